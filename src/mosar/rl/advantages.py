@@ -1,0 +1,80 @@
+"""Advantage estimation: GAE (App. B.3, Table A1), batch normalisation with the teacher / student
+scaling alpha_T = 1 / alpha_S (App. B.3), and GRPO group advantages (App. A.5).
+
+All advantages are float32. Rollouts are time-major: ``(T, B)`` with T chunks per env.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def gae(
+    rewards: Tensor,
+    values: Tensor,
+    next_values: Tensor,
+    terminated: Tensor,
+    truncated: Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[Tensor, Tensor]:
+    """Generalised advantage estimation, GAE(gamma, lambda) (Schulman et al. 2016; App. B.3).
+
+    Args (all ``(T, B)``):
+        rewards: reward of chunk t (sparse +1 at success in our tasks).
+        values: V(s_t).
+        next_values: V of the state that followed chunk t: V(s_{t+1}) inside an episode, the value of
+            the final observation where the episode was *truncated* by the time limit or where the
+            rollout ends; ignored where ``terminated``.
+        terminated: chunk t ended the episode by success (no bootstrap).
+        truncated: chunk t ended the episode at the time limit (bootstrap from ``next_values``).
+
+    ``delta_t = r_t + gamma (1 - term_t) V'_t - V_t`` and
+    ``A_t = delta_t + gamma lam (1 - done_t) A_{t+1}`` with ``done = term or trunc``.
+    Returns ``(advantages, returns = advantages + values)``, float32.
+    """
+    if not (rewards.shape == values.shape == next_values.shape == terminated.shape == truncated.shape):
+        raise ValueError("gae: rewards, values, next_values, terminated, truncated must share one (T, B) shape")
+    r = rewards.to(torch.float32)
+    v = values.to(torch.float32)
+    nv = next_values.to(torch.float32)
+    term = terminated.to(torch.float32)
+    done = torch.clamp(term + truncated.to(torch.float32), max=1.0)
+    adv = torch.zeros_like(r)
+    last = torch.zeros_like(r[0])
+    for t in range(r.shape[0] - 1, -1, -1):
+        delta = r[t] + gamma * (1.0 - term[t]) * nv[t] - v[t]
+        last = delta + gamma * lam * (1.0 - done[t]) * last
+        adv[t] = last
+    return adv, adv + v
+
+
+def normalize_advantages(advantages: Tensor, eps: float = 1e-8) -> Tensor:
+    """Standardise advantages over the *whole* rollout batch B (Table A1: "advantages normalized
+    over B"), ``(A - mean) / (std + eps)`` with the unbiased std; a batch of identical
+    advantages maps to zeros."""
+    a = advantages.to(torch.float32)
+    if a.numel() < 2:
+        return torch.zeros_like(a)
+    return (a - a.mean()) / (a.std() + eps)
+
+
+def scale_actor_advantages(normalized: Tensor, is_student: Tensor, alpha_s: float, alpha_t: float = 1.0) -> Tensor:
+    """Scale normalised advantages for the actor term of Eq. 10: ``alpha_T = 1`` on teacher-prompt
+    samples and ``alpha_S < 1`` on student-prompt samples, *after* normalisation (App. B.3)."""
+    scale = torch.where(is_student.bool(), torch.as_tensor(alpha_s), torch.as_tensor(alpha_t)).to(torch.float32)
+    return normalized.to(torch.float32) * scale
+
+
+def grpo_advantages(returns: Tensor, group_size: int, eps: float = 1e-8) -> Tensor:
+    """GRPO advantages (App. A.5): episode returns standardised within groups of ``group_size``
+    adjacent environments that share a layout, ``(R - mean_g) / (std_g + eps)`` with the population
+    std (as Flow-GRPO). ``returns`` is ``(B,)`` with B a multiple of the group size."""
+    r = returns.to(torch.float32)
+    if r.dim() != 1 or r.numel() % group_size != 0:
+        raise ValueError(f"grpo: returns must be 1-D with a length divisible by group_size={group_size}, got {tuple(r.shape)}")
+    g = r.reshape(-1, group_size)
+    mean = g.mean(dim=1, keepdim=True)
+    std = g.std(dim=1, unbiased=False, keepdim=True)
+    return ((g - mean) / (std + eps)).reshape(-1)
