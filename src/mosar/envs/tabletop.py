@@ -1,0 +1,512 @@
+"""The built-in MuJoCo tabletop suite: one env per task instance, gymnasium-style.
+
+Robot: a free-floating parallel-jaw gripper (Cartesian x, y, z and yaw on position-controlled slide /
+hinge joints, two position-controlled fingers with bounded force). It grasps by friction contact
+only: nothing is welded, attached or teleported after reset.
+
+Action: one control step is a normalised end-effector target ``a in [-1, 1]^5`` =
+(x, y, z, yaw, gripper); the gripper value maps linearly from -1 (fully open, 11 cm) to +1 (closed).
+A chunk ``(H, 5)`` is H consecutive targets. The env limits the target's speed (``max_speed``,
+``max_yaw_rate``) and interpolates it over the physics substeps. Control runs at ``control_hz``
+(15 Hz as the paper); physics at ``physics_hz`` (240 Hz: MuJoCo's friction grasps of small objects
+need finer steps than the paper's 60 Hz).
+
+Observation: ``{"external": uint8 (S, S, 3), "wrist": uint8 (S, S, 3), "state": float32 (6,),
+"instruction": str}``; ``state`` = TCP xyz (normalised like the action), sin/cos of yaw, finger
+opening in [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from mosar.envs.render import configure_gl
+
+configure_gl()
+
+import mujoco  # noqa: E402
+
+from mosar.envs.scenes import DISTRACTORS, SCENES, ObjectSpec, SceneSpec, TaskSpec, get_task  # noqa: E402
+
+ACTION_DIM = 5
+STATE_DIM = 6
+#: workspace of the TCP target: x, y, z (m) and yaw (rad)
+WORKSPACE_LOW = np.array([-0.36, -0.26, 0.0, -math.pi / 2], dtype=np.float64)
+WORKSPACE_HIGH = np.array([0.36, 0.28, 0.32, math.pi / 2], dtype=np.float64)
+FINGER_MAX = 0.055  # max finger travel each side (m): 11 cm opening
+HAND_HOME = np.array([0.0, -0.12, 0.22, 0.0])
+TABLE_X, TABLE_Y = 0.45, 0.35
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of one tabletop env (any field overridable)."""
+
+    image_size: int = 64  # square camera images (pixels)
+    cameras: tuple[str, ...] = ("external", "wrist")
+    control_hz: int = 15  # policy / control rate (paper: 15 Hz)
+    physics_hz: int = 240  # physics rate (a multiple of control_hz)
+    time_limit: int = 150  # control steps per episode (paper: 450; CPU default 10 s)
+    layout_displacement: float = 0.07  # per env index, each object up to 7 cm from the default (App. A.1)
+    reset_displacement: float = 0.07  # each reset adds up to 7 cm ...
+    reset_yaw: float = 0.5  # ... and a yaw up to 0.5 rad (App. A.1)
+    max_speed: float = 0.45  # TCP target speed limit (m/s)
+    max_yaw_rate: float = 3.0  # yaw target speed limit (rad/s)
+    settle_steps: int = 30  # physics steps to let objects settle after a reset
+
+    def __post_init__(self) -> None:
+        if self.image_size < 8:
+            raise ValueError(f"image_size must be >= 8, got {self.image_size}")
+        if self.physics_hz % self.control_hz:
+            raise ValueError(f"physics_hz {self.physics_hz} must be a multiple of control_hz {self.control_hz}")
+        if self.time_limit < 1:
+            raise ValueError(f"time_limit must be >= 1, got {self.time_limit}")
+        for cam in self.cameras:
+            if cam not in ("external", "wrist"):
+                raise ValueError(f"unknown camera {cam!r}; cameras are 'external' and 'wrist'")
+
+    @property
+    def substeps(self) -> int:
+        return self.physics_hz // self.control_hz
+
+
+# ----------------------------------------------------------------------------------- normalisation
+def normalize_target(target: np.ndarray) -> np.ndarray:
+    """Physical (x, y, z, yaw, grip) -> normalised action in [-1, 1]^5."""
+    out = np.empty(ACTION_DIM, dtype=np.float64)
+    out[:4] = 2.0 * (target[:4] - WORKSPACE_LOW) / (WORKSPACE_HIGH - WORKSPACE_LOW) - 1.0
+    out[4] = target[4]
+    return out
+
+
+def denormalize_action(action: np.ndarray) -> np.ndarray:
+    """Normalised action -> physical (x, y, z, yaw, grip), clipped to the workspace."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    out = np.empty(ACTION_DIM, dtype=np.float64)
+    out[:4] = WORKSPACE_LOW + (a[:4] + 1.0) * 0.5 * (WORKSPACE_HIGH - WORKSPACE_LOW)
+    out[4] = a[4]
+    return out
+
+
+def grip_for_opening(width: float) -> float:
+    """Gripper command whose finger target opening is ``width`` (m)."""
+    return float(np.clip(1.0 - width / FINGER_MAX, -1.0, 1.0))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def quat_yaw(q: np.ndarray) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def wrap_half_pi(angle: float) -> float:
+    """Wrap to [-pi/2, pi/2): a parallel gripper is symmetric under a half turn."""
+    return (angle + math.pi / 2) % math.pi - math.pi / 2
+
+
+# ---------------------------------------------------------------------------------------- model
+def build_xml(scene: SceneSpec, distractors: bool, config: EnvConfig) -> str:
+    """The MJCF of a scene (with or without the three visual distractors)."""
+    bodies = "".join(o.build().xml for o in scene.objects)
+    if distractors:
+        bodies += "".join(o.build().xml for o in DISTRACTORS)
+    s = config.image_size
+    return f"""
+<mujoco model="mosar_{scene.name}">
+  <compiler angle="degree" autolimits="true"/>
+  <option timestep="{1.0 / config.physics_hz:.8f}" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <size memory="8M"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{max(s, 320)}" offheight="{max(s, 320)}" fovy="50"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+  </visual>
+  <asset>
+    <texture name="rubiks" type="cube" builtin="checker" rgb1="0.9 0.1 0.1" rgb2="0.1 0.3 0.9" mark="edge" markrgb="0.05 0.05 0.05" width="60" height="60"/>
+    <material name="rubiks" texture="rubiks" texrepeat="1 1"/>
+    <texture name="wood" type="2d" builtin="flat" rgb1="0.62 0.48 0.33" width="8" height="8"/>
+    <material name="table" texture="wood"/>
+  </asset>
+  <default>
+    <default class="obj"><geom condim="4" friction="1.0 0.02 0.001" solref="0.01 1"/></default>
+    <default class="fixture"><geom condim="3" friction="0.8 0.02 0.001"/></default>
+    <default class="finger"><geom condim="4" friction="1.6 0.03 0.001" solref="0.01 1" rgba="0.25 0.25 0.28 1"/></default>
+  </default>
+  <worldbody>
+    <light pos="0 -0.2 1.4" dir="0 0.15 -1" diffuse="0.45 0.45 0.45" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
+    <geom name="table" type="box" size="{TABLE_X} {TABLE_Y} 0.02" pos="0 0 -0.02" material="table" friction="0.8 0.02 0.001"/>
+    <camera name="external" pos="0 -0.58 0.52" xyaxes="1 0 0 0 0.68 0.73" fovy="58"/>
+    <body name="hand" pos="0 0 0.06" gravcomp="1">
+      <joint name="hand_x" type="slide" axis="1 0 0" damping="70" range="-0.4 0.4"/>
+      <joint name="hand_y" type="slide" axis="0 1 0" damping="70" range="-0.3 0.32"/>
+      <joint name="hand_z" type="slide" axis="0 0 1" damping="70" range="-0.02 0.36"/>
+      <joint name="hand_yaw" type="hinge" axis="0 0 1" damping="1.5" armature="0.01" range="-120 120"/>
+      <inertial pos="0 0 0" mass="0.35" diaginertia="0.001 0.001 0.001"/>
+      <geom name="palm" type="box" size="0.016 0.032 0.01" rgba="0.2 0.2 0.22 1" contype="1" conaffinity="1"/>
+      <geom type="cylinder" size="0.012 0.04" pos="0 0 0.05" rgba="0.85 0.85 0.87 1" contype="0" conaffinity="0" group="1"/>
+      <camera name="wrist" pos="0 -0.05 -0.02" xyaxes="1 0 0 0 0.89 0.45" fovy="80"/>
+      <site name="tcp" pos="0 0 -0.06" size="0.004" rgba="1 0 0 0" group="3"/>
+      <body name="finger_l" pos="-0.006 0 -0.04" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="-1 0 0" range="0 {FINGER_MAX}" damping="6" armature="0.005"/>
+        <geom name="finger_l" type="box" size="0.006 0.012 0.03" mass="0.04" class="finger"/>
+      </body>
+      <body name="finger_r" pos="0.006 0 -0.04" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {FINGER_MAX}" damping="6" armature="0.005"/>
+        <geom name="finger_r" type="box" size="0.006 0.012 0.03" mass="0.04" class="finger"/>
+      </body>
+    </body>
+    {bodies}
+  </worldbody>
+  <actuator>
+    <position name="act_x" joint="hand_x" kp="3000" ctrlrange="-0.4 0.4"/>
+    <position name="act_y" joint="hand_y" kp="3000" ctrlrange="-0.3 0.32"/>
+    <position name="act_z" joint="hand_z" kp="3000" ctrlrange="-0.02 0.36"/>
+    <position name="act_yaw" joint="hand_yaw" kp="30" ctrlrange="-2.1 2.1"/>
+    <position name="act_fl" joint="finger_l" kp="500" forcerange="-25 25" ctrlrange="0 {FINGER_MAX}"/>
+    <position name="act_fr" joint="finger_r" kp="500" forcerange="-25 25" ctrlrange="0 {FINGER_MAX}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+# --------------------------------------------------------------------------------------- layouts
+Pose = tuple[float, float, float]  # x, y, yaw
+
+
+def _valid(scene: SceneSpec, poses: dict[str, Pose], fp: dict[str, float]) -> bool:
+    names = list(poses)
+    for i, a in enumerate(names):
+        x, y, _ = poses[a]
+        if abs(x) > 0.34 - 0.5 * fp[a] or not -0.21 < y < 0.25 or abs(x) + fp[a] > TABLE_X or abs(y) + fp[a] > TABLE_Y:
+            return False
+        for b in names[i + 1 :]:
+            if math.hypot(x - poses[b][0], y - poses[b][1]) < fp[a] + fp[b] + 0.012:
+                return False
+    for a, b, axis, gap in scene.relations:
+        if not poses[a][axis] + gap < poses[b][axis]:
+            return False
+    return True
+
+
+def _perturb(scene: SceneSpec, base: dict[str, Pose], rng: np.random.Generator, radius: float, yaw: float,
+             fp: dict[str, float]) -> dict[str, Pose]:
+    """Displace every object uniformly within ``radius`` (disk) and yaw it within ``yaw``,
+    rejecting overlaps and broken relations; the radius shrinks if no valid draw is found."""
+    r = radius
+    for attempt in range(2000):
+        if attempt and attempt % 200 == 0:
+            r *= 0.8
+        out = {}
+        for o in scene.objects:
+            bx, by, byaw = base[o.name]
+            rho, phi = r * math.sqrt(rng.random()), 2 * math.pi * rng.random()
+            dyaw = rng.uniform(-yaw, yaw) if o.yaw_randomised else 0.0
+            out[o.name] = (bx + rho * math.cos(phi), by + rho * math.sin(phi), byaw + dyaw)
+        if _valid(scene, out, fp):
+            return out
+    return dict(base)
+
+
+def layout_for_env(scene: SceneSpec, seed: int, env_index: int, config: EnvConfig) -> dict[str, Pose]:
+    """The env index's own layout (App. A.1): each object up to ``layout_displacement`` from the
+    task default; a function of (seed, scene, env index) only, the same for every method."""
+    fp = {o.name: o.build().footprint for o in scene.objects}
+    rng = np.random.default_rng([seed, env_index, _stable_hash(scene.name), 0])
+    default = {o.name: (o.pos[0], o.pos[1], o.yaw) for o in scene.objects}
+    return _perturb(scene, default, rng, config.layout_displacement, 0.0, fp)
+
+
+def _stable_hash(text: str) -> int:
+    return int.from_bytes(text.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+
+
+# ------------------------------------------------------------------------------------------- env
+@dataclass
+class StepInfo:
+    success: bool
+    steps: int
+
+
+class TabletopEnv:
+    """One task instance of the tabletop suite (gymnasium-style ``reset`` / ``step``).
+
+    Determinism: the layout depends on ``(seed, env_index)``; the k-th reset draws its extra
+    displacement and yaw from ``(seed, env_index, k)``. The same seed gives the same layouts,
+    episodes and (for a deterministic policy) trajectories.
+    """
+
+    def __init__(self, task: str, config: EnvConfig | None = None, seed: int = 0, env_index: int = 0,
+                 distractors: bool = False, render: bool = True, instruction: str | None = None) -> None:
+        self.task: TaskSpec = get_task(task)
+        self.config = config or EnvConfig()
+        self.scene: SceneSpec = SCENES[self.task.scene]
+        self.seed, self.env_index, self.distractors = int(seed), int(env_index), bool(distractors)
+        self.instruction = instruction or self.task.instructions["default"]
+        self.model = mujoco.MjModel.from_xml_string(build_xml(self.scene, self.distractors, self.config))
+        self.data = mujoco.MjData(self.model)
+        self._render = render
+        self._renderer = None
+        self._ids()
+        self.layout = layout_for_env(self.scene, self.seed, self.env_index, self.config)
+        self.reset_count = 0
+        self.steps = 0
+        self.succeeded = False
+        self._target = np.zeros(ACTION_DIM)
+
+    # ---- ids and state access
+    def _ids(self) -> None:
+        m = self.model
+        name2id = lambda kind, n: mujoco.mj_name2id(m, kind, n)
+        self._tcp = name2id(mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        self._finger_geoms = {name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_l"), name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_r")}
+        self._table = name2id(mujoco.mjtObj.mjOBJ_GEOM, "table")
+        self._hand_qadr = [m.jnt_qposadr[name2id(mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("hand_x", "hand_y", "hand_z", "hand_yaw", "finger_l", "finger_r")]
+        self._body = {}
+        specs = list(self.scene.objects) + (list(DISTRACTORS) if self.distractors else [])
+        self._specs = {o.name: o for o in specs}
+        self._built = {o.name: o.build() for o in specs}
+        for o in specs:
+            self._body[o.name] = name2id(mujoco.mjtObj.mjOBJ_BODY, o.name)
+        self._mocap = {n: m.body_mocapid[b] for n, b in self._body.items() if m.body_mocapid[b] >= 0}
+        self._qadr = {}
+        for n, b in self._body.items():
+            if m.body_mocapid[b] < 0:
+                self._qadr[n] = m.jnt_qposadr[m.body_jntadr[b]]
+
+    def object_position(self, name: str) -> np.ndarray:
+        """World position of the object's base origin."""
+        return self.data.xpos[self._body[name]].copy()
+
+    def object_com(self, name: str) -> np.ndarray:
+        return self.data.xipos[self._body[name]].copy()
+
+    def object_yaw(self, name: str) -> float:
+        return quat_yaw(self.data.xquat[self._body[name]])
+
+    def object_height(self, name: str) -> float:
+        return self._built[name].height
+
+    def object_footprint(self, name: str) -> float:
+        return self._built[name].footprint
+
+    def spec(self, name: str) -> ObjectSpec:
+        return self._specs[name]
+
+    def tcp_position(self) -> np.ndarray:
+        return self.data.site_xpos[self._tcp].copy()
+
+    def hand_yaw(self) -> float:
+        return float(self.data.qpos[self._hand_qadr[3]])
+
+    def finger_opening(self) -> float:
+        """Distance between the finger pads (m)."""
+        return float(self.data.qpos[self._hand_qadr[4]] + self.data.qpos[self._hand_qadr[5]])
+
+    def contacts(self, name: str) -> tuple[bool, bool, set[int]]:
+        """(touches a finger, touches the table, ids of other bodies touched) for object ``name``."""
+        b = self._body[name]
+        finger = table = False
+        others: set[int] = set()
+        gb = self.model.geom_bodyid
+        for c in self.data.contact[: self.data.ncon]:
+            g1, g2 = c.geom1, c.geom2
+            if gb[g1] == b:
+                other = g2
+            elif gb[g2] == b:
+                other = g1
+            else:
+                continue
+            if other in self._finger_geoms:
+                finger = True
+            elif other == self._table:
+                table = True
+            else:
+                others.add(int(gb[other]))
+        return finger, table, others
+
+    def body_id(self, name: str) -> int:
+        return self._body[name]
+
+    # ---- reset / step
+    def reset(self, instruction: str | None = None) -> dict:
+        """Start an episode: the env index's layout plus this reset's displacement and yaw."""
+        if instruction is not None:
+            if not isinstance(instruction, str) or not instruction.strip():
+                raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
+            self.instruction = instruction
+        cfg = self.config
+        fp = {o.name: self._built[o.name].footprint for o in self.scene.objects}
+        rng = np.random.default_rng([self.seed, self.env_index, _stable_hash(self.scene.name), 1, self.reset_count])
+        poses = _perturb(self.scene, self.layout, rng, cfg.reset_displacement, cfg.reset_yaw, fp)
+        self.reset_count += 1
+        mujoco.mj_resetData(self.model, self.data)
+        for name, (x, y, yaw) in poses.items():
+            self._place(name, x, y, yaw)
+        if self.distractors:
+            for name, (x, y, yaw) in self._distractor_poses(poses, rng).items():
+                self._place(name, x, y, yaw)
+        hand = HAND_HOME
+        q = self.data.qpos
+        for i, v in enumerate(hand):
+            q[self._hand_qadr[i]] = v
+        q[self._hand_qadr[4]] = q[self._hand_qadr[5]] = FINGER_MAX
+        self._target = np.array([*hand, -1.0])
+        self._write_ctrl(self._target)
+        mujoco.mj_forward(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, nstep=cfg.settle_steps)
+        self.steps = 0
+        self.succeeded = False
+        return self.observation()
+
+    def _place(self, name: str, x: float, y: float, yaw: float) -> None:
+        if name in self._mocap:
+            mid = self._mocap[name]
+            self.data.mocap_pos[mid] = (x, y, 0.0)
+            self.data.mocap_quat[mid] = yaw_quat(yaw)
+        else:
+            a = self._qadr[name]
+            self.data.qpos[a : a + 3] = (x, y, 0.0015)
+            self.data.qpos[a + 3 : a + 7] = yaw_quat(yaw)
+
+    def _distractor_poses(self, poses: dict[str, Pose], rng: np.random.Generator) -> dict[str, Pose]:
+        """Distractors in free space: clear of every object and of the straight path from each
+        object the task moves to its goal (App. A.6)."""
+        segments = []
+        goal = self.task.goal.target
+        for p in self.task.pick:
+            segments.append((np.array(poses[p][:2]), np.array(poses[goal][:2])))
+        placed: dict[str, Pose] = {}
+        fps = {n: self._built[n].footprint for n in poses}
+        for d in DISTRACTORS:
+            r = self._built[d.name].footprint
+            for _ in range(5000):
+                x, y = rng.uniform(-0.33 + r, 0.33 - r), rng.uniform(-0.2 + r, 0.24 - r)
+                p = np.array([x, y])
+                if any(math.hypot(x - px, y - py) < r + fps[n] + 0.02 for n, (px, py, _) in poses.items()):
+                    continue
+                if any(math.hypot(x - px, y - py) < r + self._built[n].footprint + 0.02 for n, (px, py, _) in placed.items()):
+                    continue
+                if any(_segment_distance(p, a, b) < r + 0.06 for a, b in segments):
+                    continue
+                placed[d.name] = (x, y, rng.uniform(-math.pi, math.pi))
+                break
+            else:  # no free spot: park it off the workspace edge, still in view
+                placed[d.name] = (-0.4 + 0.1 * len(placed), 0.3, 0.0)
+        return placed
+
+    def _write_ctrl(self, target: np.ndarray) -> None:
+        c = self.data.ctrl
+        c[0:3] = target[0:3]
+        c[3] = target[3]
+        opening = FINGER_MAX * (1.0 - target[4]) / 2.0
+        c[4] = c[5] = opening
+
+    def check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains a non-finite value: {a.tolist()}")
+        return a
+
+    def step(self, action, render: bool = True) -> tuple[dict | None, float, bool, bool, dict]:
+        """One control step toward the normalised target ``action`` (5,)."""
+        a = self.check_action(action)
+        if self.succeeded or self.steps >= self.config.time_limit:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        cfg = self.config
+        goal = denormalize_action(a)
+        prev = self._target
+        new = goal.copy()
+        dt = 1.0 / cfg.control_hz
+        move = goal[:3] - prev[:3]
+        dist = float(np.linalg.norm(move))
+        max_d = cfg.max_speed * dt
+        if dist > max_d:
+            new[:3] = prev[:3] + move * (max_d / dist)
+        new[3] = prev[3] + np.clip(goal[3] - prev[3], -cfg.max_yaw_rate * dt, cfg.max_yaw_rate * dt)
+        segments = 4
+        per = cfg.substeps // segments
+        for k in range(segments):
+            frac = (k + 1) / segments
+            self._write_ctrl(prev + (new - prev) * frac)
+            mujoco.mj_step(self.model, self.data, nstep=per if k < segments - 1 else cfg.substeps - per * (segments - 1))
+        self._target = new
+        self.steps += 1
+        success = self.check_success()
+        reward = 1.0 if success and not self.succeeded else 0.0
+        self.succeeded = self.succeeded or success
+        terminated = success
+        truncated = (not terminated) and self.steps >= cfg.time_limit
+        obs = self.observation() if render else None
+        return obs, reward, terminated, truncated, {"success": self.succeeded, "steps": self.steps}
+
+    def step_chunk(self, actions) -> tuple[dict, float, bool, bool, dict]:
+        """Execute up to H control steps of a chunk ``(H, 5)``; stop early at the end of the episode.
+        Renders once, at the end (the policy sees observations at chunk boundaries)."""
+        acts = np.asarray(actions, dtype=np.float64)
+        if acts.ndim != 2 or acts.shape[1] != ACTION_DIM:
+            raise ValueError(f"action chunk must have shape (H, {ACTION_DIM}), got {acts.shape}")
+        if not np.all(np.isfinite(acts)):
+            raise ValueError("action chunk contains a non-finite value")
+        total, terminated, truncated, info = 0.0, False, False, {}
+        executed = 0
+        for a in acts:
+            _, r, terminated, truncated, info = self.step(a, render=False)
+            total += r
+            executed += 1
+            if terminated or truncated:
+                break
+        info = dict(info, executed=executed)
+        return self.observation(), total, terminated, truncated, info
+
+    # ---- observation and success
+    def state_vector(self) -> np.ndarray:
+        tcp = self.tcp_position()
+        yaw = self.hand_yaw()
+        norm = normalize_target(np.array([*tcp, yaw, 0.0]))
+        return np.array([norm[0], norm[1], norm[2], math.sin(yaw), math.cos(yaw), self.finger_opening() / (2 * FINGER_MAX)],
+                        dtype=np.float32)
+
+    def render(self, camera: str, size: int | None = None) -> np.ndarray:
+        """RGB image (size, size, 3) uint8 from ``camera``."""
+        size = size or self.config.image_size
+        if self._renderer is None or self._renderer.height != size:
+            from mosar.envs.render import make_renderer
+
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = make_renderer(self.model, size, size)
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render().copy()
+
+    def observation(self) -> dict:
+        obs = {"state": self.state_vector(), "instruction": self.instruction}
+        if self._render:
+            for cam in self.config.cameras:
+                obs[cam] = self.render(cam)
+        return obs
+
+    def check_success(self) -> bool:
+        from mosar.envs.success import task_success
+
+        return task_success(self)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom == 0 else float(np.clip((p - a) @ ab / denom, 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
