@@ -51,7 +51,49 @@ def _selfcheck(samples: int = 100_000, steps: int = 100, seed: int = 0) -> int:
     return selfcheck(samples, steps, seed)
 
 
-COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo}
+def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, workers: int = 0, distractors: bool = True,
+           out: str | None = None) -> int:
+    """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from mosar.envs.scenes import TASKS, get_task
+    from mosar.envs.tools import cells_to_dict, evaluate_expert, write_json_atomic
+
+    names = list(tasks) or list(TASKS)
+    for t in names:
+        get_task(t)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    import time
+
+    t0 = time.perf_counter()
+    cells = evaluate_expert(names, episodes, seed=seed, workers=workers or None, distractor_variants=distractors)
+    table = Table(title=f"scripted expert, {episodes} episodes per cell, seed {seed} ({time.perf_counter() - t0:.0f} s)")
+    for col in ("task", "split", "distractors", "success", "mean steps"):
+        table.add_column(col)
+    for c in cells:
+        table.add_row(c.task, TASKS[c.task].split, "yes" if c.distractors else "no", f"{c.successes}/{c.episodes} ({100 * c.rate:.0f}%)", f"{c.mean_steps:.0f}")
+    Console().print(table)
+    if out:
+        write_json_atomic(out, cells_to_dict(cells))
+        print(f"wrote {out}")
+    return 0
+
+
+def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 0, distractors: bool = False,
+           size: int = 160, instruction: str | None = None) -> int:
+    """Record a scripted-expert episode (external | wrist camera) to a GIF or MP4."""
+    from mosar.envs.scenes import get_task
+    from mosar.envs.tools import record_episode
+
+    get_task(task)
+    success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction)
+    print(f"{task}: {'success' if success else 'failure'} after {steps} control steps -> {path}")
+    return 0
+
+
+COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record}
 
 
 def main(argv: list[str] | None = None) -> int:

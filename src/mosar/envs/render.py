@@ -41,5 +41,6 @@ def make_renderer(model, height: int, width: int):
     except Exception as err:  # pragma: no cover - depends on the machine's GL stack
         raise RuntimeError(
             f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {err}. "
-            f"Install {_DEBIAN} or try MUJOCO_GL=osmesa."
+            f"Install {_DEBIAN} or try MUJOCO_GL=osmesa; if mujoco was imported before mosar.envs, set MUJOCO_GL=egl in the "
+            f"environment or import mosar.envs first."
         ) from err

@@ -1,0 +1,99 @@
+"""Control steps per second of the tabletop suite with both 64x64 cameras, measured side by side:
+
+  raw       mj_step over the substeps of one control step + rendering both cameras (no env logic)
+  env-step  TabletopEnv.step, rendering both cameras every control step
+  env-chunk TabletopEnv.step_chunk of H steps, rendering once per chunk (what rollouts do)
+  batched   SubprocEnvs over N envs and W worker processes, per step (H = 1) and per chunk
+
+Usage: .venv/bin/python benchmarks/env_throughput.py [--task T] [--envs 16] [--workers 2] [--seconds 3]
+Target on a 2-core machine: >= 250 control steps/s aggregate with two 64x64 cameras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def _timed(fn, seconds: float) -> float:
+    """Calls of ``fn`` (each returning its control steps) per second over about ``seconds``."""
+    fn()  # warm-up
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        steps += fn()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    from mosar.envs.tabletop import TabletopEnv  # selects the GL backend before mujoco loads
+    from mosar.envs.vector import EnvSpec, SubprocEnvs
+
+    import mujoco
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="SauceBottlesCrate")
+    p.add_argument("--envs", type=int, default=16)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--chunk", type=int, default=15)
+    p.add_argument("--seconds", type=float, default=3.0)
+    args = p.parse_args()
+    rng = np.random.default_rng(0)
+
+    env = TabletopEnv(args.task, seed=0)
+    env.reset()
+    m, d = env.model, env.data
+    n_sub = env.config.substeps
+
+    def raw() -> int:
+        mujoco.mj_step(m, d, nstep=n_sub)
+        env.render("external")
+        env.render("wrist")
+        return 1
+
+    def env_step() -> int:
+        if env.steps >= env.config.time_limit - 1 or env.succeeded:
+            env.reset()
+        env.step(rng.uniform(-1, 1, 5))
+        return 1
+
+    def env_chunk() -> int:
+        if env.steps >= env.config.time_limit - args.chunk or env.succeeded:
+            env.reset()
+        _, _, _, _, info = env.step_chunk(rng.uniform(-1, 1, (args.chunk, 5)))
+        return info["executed"]
+
+    results = {"raw (1 env)": _timed(raw, args.seconds)}
+    results["env-step (1 env)"] = _timed(env_step, args.seconds)
+    results[f"env-chunk H={args.chunk} (1 env)"] = _timed(env_chunk, args.seconds)
+    env.close()
+
+    specs = [EnvSpec(args.task, i) for i in range(args.envs)]
+    venv = SubprocEnvs(specs, seed=0, num_workers=args.workers)
+    for h in (1, args.chunk):
+        venv.reset()
+        state = {"left": env.config.time_limit}
+
+        def batched() -> int:
+            if state["left"] < h:
+                venv.reset()
+                state["left"] = env.config.time_limit
+            out = venv.step_chunk(rng.uniform(-1, 1, (args.envs, h, 5)))
+            state["left"] -= h
+            return int(out.executed.sum())
+
+        results[f"batched N={args.envs} W={args.workers} H={h}"] = _timed(batched, args.seconds)
+    venv.close()
+
+    base = results["raw (1 env)"]
+    print(f"task {args.task}, two {env.config.image_size}x{env.config.image_size} cameras, {n_sub} physics substeps per control step")
+    print(f"{'mode':34s} {'control steps/s':>16s} {'ratio to raw':>13s}")
+    for k, v in results.items():
+        print(f"{k:34s} {v:16.0f} {v / base:13.2f}")
+    agg = results[f"batched N={args.envs} W={args.workers} H=1"]
+    print(f"target >= 250 steps/s aggregate, rendering every step: {'met' if agg >= 250 else 'NOT met'} ({agg:.0f})")
+
+
+if __name__ == "__main__":
+    main()

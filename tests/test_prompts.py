@@ -1,0 +1,27 @@
+"""The packaged prompt sets match the paper's tables and the suite's tasks."""
+
+import pytest
+
+from mosar.data import PERTURBATION_TYPES, paper_results, task_prompts
+from mosar.envs.scenes import TASKS, TRAINING_TASKS
+
+
+@pytest.mark.parametrize("task", TRAINING_TASKS)
+def test_prompt_pools_have_the_paper_shape(task):
+    tp = task_prompts(task)
+    assert len(tp.train) == 10 and len(tp.unseen) == 25
+    for t in PERTURBATION_TYPES:
+        assert sum(p.type == t for p in tp.train) == 2
+        assert sum(p.type == t for p in tp.unseen) == 5
+    assert tp.teacher == TASKS[task].instructions["specific"]  # the teacher is the specific instruction
+    assert tp.instructions == TASKS[task].instructions  # Table A4 as in the suite
+    assert not {p.text for p in tp.train} & {p.text for p in tp.unseen}
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="NoSuchTask"):
+        task_prompts("NoSuchTask")
+
+
+def test_paper_results_are_packaged():
+    assert "table1_trained_unseen" in paper_results()
