@@ -25,3 +25,16 @@ def test_unknown_task_is_refused():
 
 def test_paper_results_are_packaged():
     assert "table1_trained_unseen" in paper_results()
+
+
+def test_pretraining_instructions_exclude_the_paper_prompts():
+    from mosar.data import all_paper_prompts, normalise
+    from mosar.data.pretrain_instructions import pretrain_instructions
+
+    paper = all_paper_prompts()
+    assert len(paper) == 4 * 35
+    for task in TASKS:
+        pool = pretrain_instructions(task)
+        assert TASKS[task].instructions["specific"] in pool
+        leaked = [p for p in pool if normalise(p) in paper]
+        assert not leaked, leaked

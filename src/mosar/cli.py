@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import asdict
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
+
+from mosar.pretrain import PretrainConfig
 
 
 def constants(preset: Literal["paper-robolab", "paper-realm"] = "paper-robolab", json_out: bool = False) -> int:
@@ -93,7 +95,24 @@ def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 
     return 0
 
 
-COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record}
+def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
+    """Collect expert demonstrations and pretrain the built-in VLA (flow-matching BC) -> out/base."""
+    from mosar.pretrain import pretrain
+
+    pretrain(cfg)
+    return 0
+
+
+def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int = 0, out: str | None = None) -> int:
+    """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven)."""
+    from mosar.eval.calibrate import calibrate as run
+
+    run(checkpoint, trials, workers or None, out)
+    return 0
+
+
+COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
+            "pretrain": _pretrain, "calibrate": calibrate}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ class EnvSpec:
     task: str
     env_index: int
     distractors: bool = False
+    seed: int | None = None  # layout seed of this env; None: the backend's seed
 
 
 @dataclass
@@ -48,6 +49,8 @@ class EnvBackend(Protocol):
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep: ...
 
+    def reconfigure(self, specs: Sequence[EnvSpec]) -> None: ...
+
     def close(self) -> None: ...
 
 
@@ -65,7 +68,8 @@ class _EnvGroup:
     def __init__(self, specs: Sequence[EnvSpec], config, seed: int, render: bool) -> None:
         from mosar.envs.tabletop import TabletopEnv
 
-        self.envs = [TabletopEnv(s.task, config, seed=seed, env_index=s.env_index, distractors=s.distractors, render=render) for s in specs]
+        self.envs = [TabletopEnv(s.task, config, seed=seed if s.seed is None else s.seed, env_index=s.env_index,
+                                 distractors=s.distractors, render=render) for s in specs]
         self.last_obs: list[dict | None] = [None] * len(self.envs)
         self.done = [False] * len(self.envs)
 
@@ -129,9 +133,15 @@ class SerialEnvs:
     """All envs in this process (tests, debugging, one-core machines)."""
 
     def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True) -> None:
+        self._args = (config, seed, render)
+        self.reconfigure(specs)
+
+    def reconfigure(self, specs: Sequence[EnvSpec]) -> None:
+        if getattr(self, "_group", None) is not None:
+            self._group.close()
         self.specs = list(specs)
         self.num_envs = len(self.specs)
-        self._group = _EnvGroup(self.specs, config, seed, render)
+        self._group = _EnvGroup(self.specs, *self._args)
 
     def reset(self, instructions: Sequence[str] | None = None) -> dict:
         return stack_obs(self._group.reset(_instructions(instructions, self.num_envs)))
@@ -162,6 +172,10 @@ def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - ru
                 conn.send(("ok", group.reset(payload)))
             elif cmd == "step":
                 conn.send(("ok", group.step_chunk(payload)))
+            elif cmd == "build":
+                group.close()
+                group = _EnvGroup(payload, config, seed, render)
+                conn.send(("ok", None))
             elif cmd == "close":
                 group.close()
                 conn.send(("ok", None))
@@ -201,6 +215,17 @@ class SubprocEnvs:
         if status != "ok":
             raise RuntimeError(f"env worker failed: {payload}")
         return payload
+
+    def reconfigure(self, specs: Sequence[EnvSpec]) -> None:
+        """Replace the envs by ``specs`` in the running workers (no process start-up)."""
+        self.specs = list(specs)
+        self.num_envs = len(self.specs)
+        bounds = np.linspace(0, self.num_envs, len(self._conns) + 1).astype(int)
+        self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        for conn, sl in zip(self._conns, self._slices):
+            conn.send(("build", self.specs[sl]))
+        for conn in self._conns:
+            self._recv(conn)
 
     def reset(self, instructions: Sequence[str] | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)

@@ -1,0 +1,85 @@
+"""``mosar calibrate``: does a base checkpoint show the paper's premise? (issue: built-in VLA)
+
+Cells, all with the deterministic sampler and the layout rule: per training task the teacher prompt
+(40 episodes), its 10 training prompts (4 each = 40) and its 25 unseen prompts (4 each = 100), and
+each mirror and OOD task with its default instruction (40). Bands: teacher >= 40 %; training-prompt
+mean >= 10 points below the teacher; CV of per-prompt success over the unseen prompts >= 30 %;
+mirror / OOD tasks above 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mosar.envs.scenes import TASKS, TRAINING_TASKS
+from mosar.eval import protocols as P
+from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
+
+
+def calibration_requests(trials: int = 40) -> list:
+    reqs = P.teacher(trials=trials) + P.trained(reps=1) + P.unseen(reps=1)
+    others = [t for t in TASKS if t not in TRAINING_TASKS]
+    per_seed = -(-trials // len(P.EVAL_SEEDS))
+    for t in others:
+        reqs += [r for r in P._prompt_cells("default", t, [(TASKS[t].instructions["default"], "default")], P.EVAL_SEEDS, per_seed)][:trials]
+    return reqs
+
+
+def summarise(rows: list[dict]) -> dict:
+    out: dict = {"tasks": {}, "other_tasks": {}}
+    for task in TRAINING_TASKS:
+        trows = [r for r in rows if r["task"] == task]
+        teacher = [r["success"] for r in trows if r["protocol"] == "teacher"]
+        train_rates = per_prompt_rates([r for r in trows if r["protocol"] == "trained"])
+        unseen_rates = per_prompt_rates([r for r in trows if r["protocol"] == "unseen"])
+        t_rate = float(np.mean(teacher))
+        train_mean = float(np.mean(list(train_rates.values())))
+        cv = coefficient_of_variation(list(unseen_rates.values()))
+        out["tasks"][task] = {
+            "teacher": t_rate, "teacher_episodes": len(teacher), "train_mean": train_mean,
+            "unseen_mean": float(np.mean(list(unseen_rates.values()))), "unseen_cv": cv,
+            "bands": {"teacher>=0.40": t_rate >= 0.40, "train<=teacher-0.10": train_mean <= t_rate - 0.10,
+                      "unseen_cv>=0.30": bool(cv >= 0.30) if cv == cv else False},
+        }
+    for task in TASKS:
+        if task in TRAINING_TASKS:
+            continue
+        s = [r["success"] for r in rows if r["task"] == task]
+        out["other_tasks"][task] = {"default": float(np.mean(s)), "episodes": len(s), "band>0": float(np.mean(s)) > 0}
+    return out
+
+
+def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+
+    from mosar.envs.tools import write_json_atomic
+    from mosar.eval.rollout import run_episodes
+    from mosar.policy.checkpoint import load_policy
+
+    policy = load_policy(checkpoint)
+    reqs = calibration_requests(trials)
+    t0 = time.perf_counter()
+    results = run_episodes(policy, reqs, workers=workers)
+    rows = [r.row() for r in results]
+    summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0}
+    table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
+    for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
+        table.add_column(c)
+    for task, s in summary["tasks"].items():
+        table.add_row(task, f"{100 * s['teacher']:.0f}%", f"{100 * s['train_mean']:.0f}%", f"{100 * s['unseen_mean']:.0f}%",
+                      f"{100 * s['unseen_cv']:.0f}%", " ".join(("ok" if v else "MISS") + ":" + k for k, v in s["bands"].items()))
+    for task, s in summary["other_tasks"].items():
+        table.add_row(task, "", "", "", "", f"default {100 * s['default']:.0f}% ({'ok' if s['band>0'] else 'MISS'})")
+    Console().print(table)
+    if out:
+        write_json_atomic(Path(out) / "calibration.json", summary)
+        with open(Path(out) / "calibration_episodes.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    return summary

@@ -1,0 +1,106 @@
+"""Closed-loop evaluation episodes of a policy on the tabletop suite: batched inference in this
+process, envs in worker processes, the deterministic sampler (App. A.6)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class EpisodeRequest:
+    """One evaluation episode: a task instance (layout seed and env index) and a prompt."""
+
+    task: str
+    prompt: str
+    prompt_type: str
+    seed: int
+    env_index: int
+    distractors: bool = False
+    protocol: str = ""
+    scorer: str | None = None  # score the episode with another task's predicate (goal swap)
+
+
+@dataclass
+class EpisodeResult:
+    request: EpisodeRequest
+    success: bool
+    steps: int
+    also_success: dict = field(default_factory=dict)  # extra scorers (goal swap: both bowl scorers)
+
+    def row(self) -> dict:
+        r = asdict(self.request)
+        return {**r, "success": int(self.success), "steps": self.steps, **{f"success_{k}": int(v) for k, v in self.also_success.items()}}
+
+
+def obs_to_torch(obs: dict, cameras: Sequence[str], index: np.ndarray | None = None) -> tuple[dict, torch.Tensor]:
+    sel = slice(None) if index is None else index
+    images = {c: torch.from_numpy(np.ascontiguousarray(obs[c][sel])) for c in cameras}
+    return images, torch.from_numpy(np.ascontiguousarray(obs["state"][sel]))
+
+
+@torch.no_grad()
+def policy_actions(policy, obs: dict, prompts: list[str], generator: torch.Generator, num_steps: int,
+                   index: np.ndarray | None = None) -> np.ndarray:
+    """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1]."""
+    from mosar.policy.interface import sample_actions
+
+    images, state = obs_to_torch(obs, policy.cfg.cameras, index)
+    prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
+    noise = torch.randn((state.shape[0], policy.chunk_horizon, policy.action_dim), generator=generator)
+    return sample_actions(policy, prefix, noise, num_steps).clamp(-1, 1).numpy()
+
+
+def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,
+                 wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None) -> list[EpisodeResult]:
+    """Run every request once, ``wave`` envs at a time; returns results in request order."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mosar.envs.scenes import get_task
+    from mosar.envs.success import PREDICATES
+    from mosar.envs.tabletop import EnvConfig
+    from mosar.envs.vector import EnvSpec, SubprocEnvs
+
+    for r in requests:
+        get_task(r.task)
+        if r.scorer:
+            get_task(r.scorer)
+    env_config = env_config or EnvConfig(image_size=policy.cfg.image_size)
+    if env_config.image_size != policy.cfg.image_size:
+        raise ValueError(f"env image size {env_config.image_size} != policy image size {policy.cfg.image_size}")
+    policy.eval()
+    results: list[EpisodeResult | None] = [None] * len(requests)
+    own = backend is None
+    gen = torch.Generator().manual_seed(noise_seed)
+    with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not progress,
+                  transient=True) as bar:
+        tid = bar.add_task("episodes", total=len(requests))
+        for start in range(0, len(requests), wave):
+            batch = list(requests[start : start + wave])
+            specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed) for r in batch]
+            if backend is None:
+                backend = SubprocEnvs(specs, env_config, num_workers=workers)
+            else:
+                backend.reconfigure(specs)
+            obs = backend.reset([r.prompt for r in batch])
+            active = np.ones(len(batch), dtype=bool)
+            outcome = [(False, 0)] * len(batch)
+            while active.any():
+                idx = np.nonzero(active)[0]
+                acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
+                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], gen, num_steps, idx)
+                step = backend.step_chunk(acts)
+                obs = step.obs
+                for i in idx:
+                    if step.terminated[i] or step.truncated[i]:
+                        active[i] = False
+                        outcome[i] = (bool(step.success[i]), int(step.steps[i]))
+            for i, r in enumerate(batch):
+                results[start + i] = EpisodeResult(r, *outcome[i])
+            bar.advance(tid, len(batch))
+    if own and backend is not None:
+        backend.close()
+    return results  # type: ignore[return-value]

@@ -1,0 +1,82 @@
+"""Policy checkpoints: safetensors weights + JSON config + metadata, written atomically.
+
+The frozen MiniLM base weights are not stored (they come from the installed package); LoRA
+adapters and every other parameter are. Loading a checkpoint of another architecture, or one whose
+tensors do not match the config, fails with a message naming the difference.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from mosar import __version__
+
+WEIGHTS, CONFIG, META = "model.safetensors", "config.json", "meta.json"
+
+
+def _is_frozen_text_base(key: str) -> bool:
+    return key.startswith("text.") and "lora_" not in key
+
+
+def policy_state(policy) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items() if not _is_frozen_text_base(k)}
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> Path:
+    """Write ``model.safetensors``, ``config.json`` (architecture + config) and ``meta.json``
+    (version, time, caller's metadata such as seed and training config) into ``directory``."""
+    from safetensors.torch import save
+
+    from mosar.policy.builtin.modeling import ARCHITECTURE
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    _atomic_bytes(d / WEIGHTS, save(policy_state(policy)))
+    meta = {"mosar_version": __version__, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **(metadata or {})}
+    _atomic_bytes(d / META, json.dumps(meta, indent=2, default=str).encode())
+    _atomic_bytes(d / CONFIG, json.dumps({"architecture": ARCHITECTURE, "config": policy.cfg.to_dict()}, indent=2).encode())
+    return d
+
+
+def read_metadata(directory: str | Path) -> dict:
+    p = Path(directory) / META
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def load_policy(directory: str | Path, map_location: str = "cpu"):
+    """Load a built-in VLA checkpoint; clear errors for a missing path or another architecture."""
+    from safetensors.torch import load_file
+
+    from mosar.policy.builtin import ARCHITECTURE, BuiltinVLA, BuiltinVLAConfig
+
+    d = Path(directory)
+    if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
+        raise FileNotFoundError(f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS})")
+    info = json.loads((d / CONFIG).read_text())
+    arch = info.get("architecture")
+    if arch != ARCHITECTURE:
+        raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads {ARCHITECTURE!r}")
+    policy = BuiltinVLA(BuiltinVLAConfig.from_dict(info["config"]))
+    state = load_file(str(d / WEIGHTS), device=map_location)
+    expected = policy_state(policy)
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    bad_shape = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+    if missing or unexpected or bad_shape:
+        raise ValueError(
+            f"checkpoint {str(d)!r} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}, "
+            f"wrong shape {bad_shape[:5]}"
+        )
+    policy.load_state_dict(state, strict=False)
+    return policy

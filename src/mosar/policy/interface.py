@@ -1,0 +1,57 @@
+"""The policy interface the trainer uses; the built-in VLA implements it and a pi0.5 adapter will.
+
+A policy maps (observation, prompt) to a *prefix* once, then evaluates a differentiable velocity
+field ``v(x_t, t | prefix)`` over action chunks ``(B, H, D)`` as many times as the sampler needs,
+and a value ``V(prefix)``. Vision features can be computed separately and cached per stored sample
+(the vision encoder is frozen in post-training).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+from torch import Tensor, nn
+
+from mosar.flow.sampling import HybridSample, euler_sample, hybrid_sample
+
+
+@dataclass
+class Prefix:
+    """Encoded (observation, prompt) context, reused across the N denoising steps."""
+
+    tokens: Tensor  # (B, T, d) prefix features
+    mask: Tensor  # (B, T) bool, True where a token is valid
+    pooled: Tensor  # (B, d) pooled features for the value head
+    cache: dict = field(default_factory=dict)  # per-layer keys / values of the action expert
+
+    @property
+    def batch(self) -> int:
+        return self.tokens.shape[0]
+
+
+class Policy(Protocol):
+    chunk_horizon: int  # H
+    action_dim: int  # D
+
+    def encode_vision(self, images: dict[str, Tensor]) -> Tensor: ...
+
+    def encode_prefix(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Prefix: ...
+
+    def velocity(self, prefix: Prefix, x_t: Tensor, t: Tensor) -> Tensor: ...
+
+    def value(self, prefix: Prefix) -> Tensor: ...
+
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]: ...
+
+
+def sample_actions(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int) -> Tensor:
+    """Deterministic chunk ``a = pi(o, p; x_1)`` by the Euler sampler (Eq. A1)."""
+    return euler_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps)
+
+
+def sample_actions_hybrid(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int, window: int, noise_level: float,
+                          generator: torch.Generator | None = None) -> HybridSample:
+    """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3)."""
+    return hybrid_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator)

@@ -1,0 +1,239 @@
+"""``mosar pretrain``: scripted-expert demonstrations -> flow-matching behaviour cloning of the
+built-in VLA on all ten tasks -> a base checkpoint. Seeded, deterministic, resumable."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mosar.envs.scenes import TASKS
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Settings of ``mosar pretrain`` (every field overridable from the CLI)."""
+
+    out: str = "runs/base"  # run directory: demos, resumable state, and the base checkpoint in out/base
+    tasks: tuple[str, ...] = tuple(TASKS)  # all ten tasks
+    episodes_per_task: int = 60  # expert demonstrations per task
+    demo_seed: int = 1000  # layout seed of the demonstrations (evaluation uses seeds 7-10)
+    noise_fraction: float = 0.5  # share of demos whose executed actions get noise (labels stay clean)
+    noise_std: float = 0.04  # std of that noise on the normalised x, y, z targets
+    steps: int = 3000  # optimizer steps
+    batch_size: int = 128
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 100
+    augment_shift: int = 3  # random image shift (pixels), DrQ-style
+    seed: int = 0  # training seed
+    workers: int = 0  # demo-collection processes (0: one per core)
+    checkpoint_every: int = 250
+    time_limit: int = 150  # control steps per demo episode
+    image_size: int = 64
+    chunk_horizon: int = 8
+    threads: int = 0  # torch threads (0: leave torch's default)
+
+    def __post_init__(self) -> None:
+        for t in self.tasks:
+            if t not in TASKS:
+                raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
+        for name in ("episodes_per_task", "steps", "batch_size", "checkpoint_every", "time_limit", "chunk_horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.noise_fraction <= 1.0:
+            raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
+        if self.lr <= 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+
+
+# ------------------------------------------------------------------------------ demonstrations
+def _collect_job(args) -> dict:
+    task, indices, cfg = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from mosar.envs.expert import ScriptedExpert
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv
+
+    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit)
+    frames: dict[str, list] = {"external": [], "wrist": [], "state": [], "action": []}
+    lengths, kept, tried = [], [], 0
+    for i in indices:
+        env = TabletopEnv(task, env_cfg, seed=cfg.demo_seed, env_index=i)
+        rng = np.random.default_rng([cfg.demo_seed, i, 7])
+        noisy = rng.random() < cfg.noise_fraction
+        obs = env.reset()
+        expert = ScriptedExpert(env)
+        ep: dict[str, list] = {k: [] for k in frames}
+        done = False
+        while not done:
+            a = expert.act()
+            ep["external"].append(obs["external"])
+            ep["wrist"].append(obs["wrist"])
+            ep["state"].append(obs["state"])
+            ep["action"].append(a.astype(np.float32))
+            executed = a.copy()
+            if noisy:
+                executed[:3] = np.clip(executed[:3] + rng.normal(0, cfg.noise_std, 3), -1, 1)
+            obs, _, term, trunc, _ = env.step(executed)
+            done = term or trunc
+        tried += 1
+        env.close()
+        if env.succeeded:
+            for k in frames:
+                frames[k].extend(ep[k])
+            lengths.append(len(ep["action"]))
+            kept.append(i)
+    out = {k: np.stack(v) if v else np.zeros((0,)) for k, v in frames.items()}
+    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=tried)
+    return out
+
+
+def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True) -> dict:
+    """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz."""
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    from rich.progress import Progress
+
+    per_job = max(1, cfg.episodes_per_task // 4)
+    jobs = [(t, list(range(a, min(a + per_job, cfg.episodes_per_task))), cfg) for t in cfg.tasks
+            for a in range(0, cfg.episodes_per_task, per_job)]
+    parts: list[dict] = []
+    with Progress(disable=not progress, transient=True) as bar:
+        tid = bar.add_task("collecting expert demonstrations", total=len(cfg.tasks) * cfg.episodes_per_task)
+        with ProcessPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 1, mp_context=get_context("spawn")) as pool:
+            for part in pool.map(_collect_job, jobs):
+                parts.append(part)
+                bar.advance(tid, part["tried"])
+    task_ids = {t: i for i, t in enumerate(cfg.tasks)}
+    data = {
+        "external": np.concatenate([p["external"] for p in parts if len(p["lengths"])]),
+        "wrist": np.concatenate([p["wrist"] for p in parts if len(p["lengths"])]),
+        "state": np.concatenate([p["state"] for p in parts if len(p["lengths"])]),
+        "action": np.concatenate([p["action"] for p in parts if len(p["lengths"])]),
+        "lengths": np.concatenate([p["lengths"] for p in parts]),
+        "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
+        "tried": np.asarray(sum(p["tried"] for p in parts)),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
+    return data
+
+
+class ChunkDataset:
+    """Frames with their next-H expert action chunk (padded with the episode's last action)."""
+
+    def __init__(self, demos: dict, horizon: int) -> None:
+        self.d = demos
+        lengths = demos["lengths"]
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.frame_episode = np.repeat(np.arange(len(lengths)), lengths)
+        self.frame_end = np.repeat(starts + lengths, lengths)  # exclusive end of each frame's episode
+        self.frame_task = np.repeat(demos["episode_task"], lengths)
+        self.horizon = horizon
+        self.n = int(lengths.sum())
+
+    def chunk(self, idx: np.ndarray) -> np.ndarray:
+        offs = idx[:, None] + np.arange(self.horizon)[None]
+        offs = np.minimum(offs, self.frame_end[idx, None] - 1)
+        return self.d["action"][offs]
+
+
+def _shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """Random translation of ``(B, H, W, 3)`` uint8 images by up to ``pad`` pixels per sample
+    (replicate padding, then a random crop; DrQ-style augmentation)."""
+    if pad <= 0:
+        return img
+    b, h, w, _ = img.shape
+    x = torch.nn.functional.pad(img.permute(0, 3, 1, 2), (pad, pad, pad, pad), mode="replicate")
+    ox = torch.randint(0, 2 * pad + 1, (b,), generator=gen).tolist()
+    oy = torch.randint(0, 2 * pad + 1, (b,), generator=gen).tolist()
+    return torch.stack([x[i, :, oy[i] : oy[i] + h, ox[i] : ox[i] + w] for i in range(b)]).permute(0, 2, 3, 1).contiguous()
+
+
+# ------------------------------------------------------------------------------------ training
+def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
+    """Run (or resume) pretraining; returns the base checkpoint directory ``out/base``."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from mosar.data.pretrain_instructions import pretrain_instructions
+    from mosar.flow.distill import distillation_loss, sample_distill_time
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy.checkpoint import save_policy
+
+    console = Console()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    demos = collect_demos(cfg, out / "demos.npz", progress)
+    ds = ChunkDataset(demos, cfg.chunk_horizon)
+    console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, {ds.n} frames "
+                  f"({time.perf_counter() - t0:.0f} s)")
+    torch.manual_seed(cfg.seed)
+    policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
+    policy.set_mode("pretrain")
+    params = policy.trainable_parameters()
+    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+    sched = lambda s: min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    state_path = out / "pretrain_state.pt"
+    step, history = 0, []
+    if state_path.exists():
+        st = torch.load(state_path, weights_only=False)
+        if st["config"] != asdict(cfg) | {"out": st["config"]["out"], "workers": st["config"]["workers"], "threads": st["config"]["threads"]}:
+            raise ValueError(f"{state_path} was written with another configuration; use a new --out or delete it")
+        policy.load_state_dict(st["policy"], strict=False)
+        opt.load_state_dict(st["optimizer"])
+        gen.set_state(st["generator"])
+        step, history = st["step"], st["history"]
+        console.print(f"resuming pretraining at step {step}")
+    pools = [pretrain_instructions(t) for t in cfg.tasks]
+    ext, wri, sta = (torch.from_numpy(demos[k]) for k in ("external", "wrist", "state"))
+    with Progress(TextColumn("pretrain"), BarColumn(), TextColumn("{task.completed}/{task.total} loss {task.fields[loss]:.4f}"),
+                  TimeRemainingColumn(), disable=not progress) as bar:
+        tid = bar.add_task("pretrain", total=cfg.steps, completed=step, loss=float("nan"))
+        running = None
+        while step < cfg.steps:
+            idx = torch.randint(0, ds.n, (cfg.batch_size,), generator=gen).numpy()
+            prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
+            prompts = [pools[ds.frame_task[i]][k % len(pools[ds.frame_task[i]])] for i, k in zip(idx, prompt_pick)]
+            images = {"external": _shift(ext[idx], cfg.augment_shift, gen), "wrist": _shift(wri[idx], cfg.augment_shift, gen)}
+            actions = torch.from_numpy(ds.chunk(idx))
+            noise = torch.randn(actions.shape, generator=gen)
+            t = sample_distill_time(cfg.batch_size, gen)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * sched(step)
+            prefix = policy.encode_prefix(policy.encode_vision(images), sta[idx], prompts)
+            loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite pretraining loss at step {step}; last checkpoint kept in {state_path}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            step += 1
+            running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+            if step % 25 == 0 or step == cfg.steps:
+                history.append((step, running))
+            bar.update(tid, completed=step, loss=running)
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                tmp = state_path.with_name(state_path.name + ".tmp")
+                torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                            "step": step, "history": history, "config": asdict(cfg)}, tmp)
+                os.replace(tmp, state_path)
+    base = save_policy(out / "base", policy, {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed,
+                                              "loss_history": history, "frames": ds.n})
+    console.print(f"base checkpoint: {base} (final loss {history[-1][1]:.4f}, {time.perf_counter() - t0:.0f} s)")
+    return base
