@@ -111,14 +111,52 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
     return 0
 
 
+def _train_placeholder() -> int:
+    """Post-train with MOSAR or a baseline: mosar train [--preset cpu|smoke|paper-robolab] [--method ...] (see mosar train --help)."""
+    return 0
+
+
 COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
-            "pretrain": _pretrain, "calibrate": calibrate}
+            "pretrain": _pretrain, "calibrate": calibrate,
+            "train": _train_placeholder}
+
+
+def train_main(argv: list[str]) -> int:
+    """``mosar train [--preset cpu|smoke|paper-robolab] [--FIELD VALUE ...]``: the preset sets the
+    defaults, every TrainConfig field is overridable."""
+    from mosar.method.config import PRESETS, TrainConfig, train_preset
+
+    preset = "cpu"
+    args = list(argv)
+    if "--preset" in args:
+        i = args.index("--preset")
+        if i + 1 >= len(args):
+            raise ValueError(f"--preset needs a value: {', '.join(PRESETS)}")
+        preset = args[i + 1]
+        del args[i : i + 2]
+    default = train_preset(preset)
+    cfg = tyro.cli(TrainConfig, default=default, args=args, prog="mosar train",
+                   description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}).")
+    from mosar.method.trainer import NonFiniteLoss, Trainer
+
+    trainer = Trainer(cfg)
+    try:
+        trainer.run()
+    except NonFiniteLoss as err:
+        print(f"mosar train: stopped: {err}; the last good checkpoint is {cfg.out}/latest", file=sys.stderr)
+        return 3
+    finally:
+        trainer.close()
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     try:
+        if argv and argv[0] == "train":
+            return train_main(argv[1:])
         code = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="mosar", description="MOSAR: prompt-robust post-training of flow-matching VLAs.")
-    except ValueError as err:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
         print(f"mosar: error: {err}", file=sys.stderr)
         return 2
     return int(code or 0)

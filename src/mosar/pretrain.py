@@ -230,7 +230,9 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             bar.update(tid, completed=step, loss=running)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
-                torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                from mosar.policy.checkpoint import policy_state
+
+                torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
     base = save_policy(out / "base", policy, {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed,

@@ -335,8 +335,14 @@ class TabletopEnv:
         return self._body[name]
 
     # ---- reset / step
-    def reset(self, instruction: str | None = None) -> dict:
-        """Start an episode: the env index's layout plus this reset's displacement and yaw."""
+    def reset(self, instruction: str | None = None, episode: int | None = None) -> dict:
+        """Start an episode: the env index's layout plus this reset's displacement and yaw.
+        ``episode`` sets which reset of this env index it is (default: the next one), so a resumed
+        run recreates the same episodes."""
+        if episode is not None:
+            if episode < 0:
+                raise ValueError(f"episode must be >= 0, got {episode}")
+            self.reset_count = int(episode)
         if instruction is not None:
             if not isinstance(instruction, str) or not instruction.strip():
                 raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")

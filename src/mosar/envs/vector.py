@@ -45,7 +45,7 @@ class BatchStep:
 class EnvBackend(Protocol):
     num_envs: int
 
-    def reset(self, instructions: Sequence[str] | None = None) -> dict: ...
+    def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict: ...
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep: ...
 
@@ -73,9 +73,9 @@ class _EnvGroup:
         self.last_obs: list[dict | None] = [None] * len(self.envs)
         self.done = [False] * len(self.envs)
 
-    def reset(self, instructions: Sequence[str | None]) -> list[dict]:
+    def reset(self, instructions: Sequence[str | None], episode: int | None = None) -> list[dict]:
         for i, env in enumerate(self.envs):
-            self.last_obs[i] = env.reset(instructions[i])
+            self.last_obs[i] = env.reset(instructions[i], episode)
             self.done[i] = False
         return list(self.last_obs)  # type: ignore[arg-type]
 
@@ -143,8 +143,8 @@ class SerialEnvs:
         self.num_envs = len(self.specs)
         self._group = _EnvGroup(self.specs, *self._args)
 
-    def reset(self, instructions: Sequence[str] | None = None) -> dict:
-        return stack_obs(self._group.reset(_instructions(instructions, self.num_envs)))
+    def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
+        return stack_obs(self._group.reset(_instructions(instructions, self.num_envs), episode))
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
         return _collate(self._group.step_chunk(_check_actions(actions, self.num_envs)))
@@ -169,7 +169,7 @@ def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - ru
         cmd, payload = conn.recv()
         try:
             if cmd == "reset":
-                conn.send(("ok", group.reset(payload)))
+                conn.send(("ok", group.reset(*payload)))
             elif cmd == "step":
                 conn.send(("ok", group.step_chunk(payload)))
             elif cmd == "build":
@@ -227,10 +227,10 @@ class SubprocEnvs:
         for conn in self._conns:
             self._recv(conn)
 
-    def reset(self, instructions: Sequence[str] | None = None) -> dict:
+    def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
         for conn, sl in zip(self._conns, self._slices):
-            conn.send(("reset", instr[sl]))
+            conn.send(("reset", (instr[sl], episode)))
         items = [o for conn in self._conns for o in self._recv(conn)]
         return stack_obs(items)
 

@@ -1,0 +1,143 @@
+"""Trainer configuration: one frozen dataclass, named presets, any field overridable from the CLI."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from mosar.constants import PAPER_ROBOLAB
+from mosar.envs.scenes import TASKS, TRAINING_TASKS
+from mosar.method.gate import GateConfig
+
+METHODS = ("mosar", "ppo", "grpo", "opsd-s", "opsd-m")
+ABLATIONS = ("none", "shared-optimizer", "no-task-weights", "no-rl")
+_P = PAPER_ROBOLAB
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``mosar train``; Table A1 names in the comments."""
+
+    method: str = "mosar"  # mosar | ppo | grpo | opsd-s | opsd-m
+    ablation: str = "none"  # MOSAR only: none | shared-optimizer | no-task-weights | no-rl
+    checkpoint: str = "runs/base/base"  # base policy to post-train
+    out: str = "runs/mosar"  # run directory (logs, TensorBoard, checkpoints)
+    resume: bool = False  # continue from out/ if it holds a checkpoint
+    seed: int = 0  # training seed (layouts, prompts, sampler noise)
+    iterations: int = 20
+    tasks: tuple[str, ...] = TRAINING_TASKS  # K training tasks
+    envs_per_task: int = 32
+    teacher_envs_per_task: int = 16  # teacher 16, students 6 + 5 + 5
+    student_env_split: tuple[int, ...] = (6, 5, 5)
+    num_student_prompts: int = 3  # M
+    episode_chunks: int = 30  # L: chunks per episode (time limit = L x H control steps)
+    epochs: int = 16  # E
+    num_minibatches: int = 2  # per epoch (|B~| = |B| / 2 in Table A1)
+    num_denoise_steps: int = _P.num_denoise_steps  # N
+    stochastic_window: int = _P.stochastic_window  # J
+    noise_level: float = _P.noise_level  # nu
+    gate: GateConfig = _P.gate
+    clip_eps: float = _P.clip_eps
+    dual_clip: float = _P.dual_clip
+    value_clip: float = _P.value_clip
+    gamma: float = _P.gamma
+    gae_lambda: float = _P.gae_lambda
+    alpha_s: float = _P.alpha_s
+    eta_0: float = _P.eta_0  # base RL step size
+    distill_lr_scale: float = _P.distill_lr_scale  # eta_D = 0.55 c_i eta_0
+    cosine_iterations: int = _P.cosine_iterations
+    cosine_floor: float = _P.cosine_floor
+    clip_fraction_target: float = _P.clip_fraction_target
+    controller_max_factor: float = _P.controller_max_factor
+    scale_min: float = _P.scale_min
+    scale_max: float = _P.scale_max
+    value_lr: float = _P.value_lr
+    value_loss_coef: float = _P.value_loss_coef
+    baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate
+    grpo_group_size: int = _P.grpo_group_size
+    max_grad_norm: float = _P.adamw.max_grad_norm
+    workers: int = 0  # env worker processes (0: one per core)
+    threads: int = 0  # torch threads (0: default)
+    ratio_tolerance: float = 1e-3  # first-minibatch check |rho - 1|
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
+        if self.ablation != "none" and self.method != "mosar":
+            raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
+        for t in self.tasks:
+            if t not in TASKS:
+                raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
+        if self.method in ("mosar", "opsd-s", "opsd-m"):
+            from mosar.data import task_prompts
+
+            for t in self.tasks:
+                task_prompts(t)  # a training task needs a prompt set
+        if self.method == "mosar":
+            if self.teacher_envs_per_task + sum(self.student_env_split) != self.envs_per_task:
+                raise ValueError(f"teacher envs {self.teacher_envs_per_task} + student split {self.student_env_split} != envs_per_task {self.envs_per_task}")
+            if len(self.student_env_split) != self.num_student_prompts:
+                raise ValueError(f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})")
+            if min(self.student_env_split) < 1 or self.teacher_envs_per_task < 1:
+                raise ValueError("every prompt condition needs at least one env")
+        if self.method == "opsd-m" and self.envs_per_task % 2:
+            raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
+        if self.method == "grpo" and self.envs_per_task % self.grpo_group_size:
+            raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
+        for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.stochastic_window <= self.num_denoise_steps:
+            raise ValueError(f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}")
+        for name in ("eta_0", "value_lr", "baseline_lr", "noise_level"):
+            v = getattr(self, name)
+            if not v > 0:
+                raise ValueError(f"{name} must be > 0, got {v}")
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.method in ("mosar", "ppo", "grpo") and self.ablation != "no-rl"
+
+    @property
+    def uses_distillation(self) -> bool:
+        return self.method in ("mosar", "opsd-s", "opsd-m")
+
+    @property
+    def uses_value(self) -> bool:
+        return self.uses_rl and self.method != "grpo"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+#: Table A1 as printed (4 B300 GPUs in the paper; far too slow on a CPU).
+PAPER_ROBOLAB_TRAIN = TrainConfig()
+
+#: Scaled for a 2-core CPU: 8 envs per task (teacher 4, students 2 + 1 + 1), 19 chunks of H = 8,
+#: 4 epochs x 2 minibatches; larger rates for the small model. Measured iteration time in the note.
+CPU_TRAIN = replace(
+    TrainConfig(), envs_per_task=8, teacher_envs_per_task=4, student_env_split=(2, 1, 1), episode_chunks=19, epochs=4,
+    eta_0=3e-5, value_lr=1e-3, baseline_lr=3e-5, iterations=6,
+    gate=replace(_P.gate, tau_lo=0.2, tau_hi=0.6),  # 4 episodes per condition: one SE of the smoothed gap ~0.2
+)
+
+#: Seconds per iteration, for tests.
+SMOKE_TRAIN = replace(
+    CPU_TRAIN, tasks=("SauceBottlesCrate", "BowlStackingLeftOnRight"), envs_per_task=4, teacher_envs_per_task=2,
+    student_env_split=(1, 1), num_student_prompts=2, episode_chunks=2, epochs=1, iterations=2, grpo_group_size=2,
+    num_denoise_steps=4, stochastic_window=2, workers=0, tensorboard=False,
+)
+
+PRESETS = {"paper-robolab": PAPER_ROBOLAB_TRAIN, "cpu": CPU_TRAIN, "smoke": SMOKE_TRAIN}
+
+
+def train_preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def field_names() -> list[str]:
+    return [f.name for f in fields(TrainConfig)]

@@ -1,0 +1,519 @@
+"""One trainer for MOSAR (Alg. 1, App. B.2), its baselines (PPO, GRPO, OPSD-S, OPSD-M) and its
+ablations, as configurations. Each iteration: prompt schedule -> rollouts with the hybrid sampler ->
+gate update (held fixed during the update) -> E epochs of minibatches, each an RL step U_R, then
+teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with its own AdamW state
+-> step-size controller. Everything is logged, checkpointed atomically and resumable."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mosar.data import PERTURBATION_TYPES, task_prompts
+from mosar.envs.scenes import TASKS
+from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
+from mosar.flow.sampling import euler_sample, transition_logprob
+from mosar.method.config import TrainConfig
+from mosar.method.gate import TaskGate
+from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
+from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
+from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
+from mosar.rl.schedule import controller_update, cosine_factor
+
+
+class NonFiniteLoss(FloatingPointError):
+    """Raised when a loss is NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass
+class EnvPlan:
+    """What one env does this iteration."""
+
+    task: int  # index into cfg.tasks
+    prompt: str
+    is_student: bool  # its samples are distilled (and alpha_S-scaled in the actor term)
+    condition: str  # teacher | student | ppo | opsd-a | opsd-b ...
+
+
+@dataclass
+class Batch:
+    """The rollout batch B, flat over samples (one sample = one chunk's stochastic transition)."""
+
+    vision: Tensor
+    state: Tensor
+    prompts: list[str]
+    task: Tensor
+    is_student: Tensor
+    x_t: Tensor
+    x_next: Tensor
+    t: Tensor
+    logp: Tensor
+    value: Tensor
+    returns: Tensor
+    actor_adv: Tensor
+    env: Tensor
+
+    def __len__(self) -> int:
+        return self.task.shape[0]
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
+        from mosar.envs.tabletop import EnvConfig
+        from mosar.envs.vector import EnvSpec, make_envs
+        from mosar.policy.checkpoint import load_policy
+
+        self.cfg = cfg
+        self.progress = progress
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.out = Path(cfg.out)
+        self.policy = load_policy(cfg.checkpoint)
+        self.policy.set_mode("posttrain")
+        self.frozen_teacher = None
+        if cfg.method in ("opsd-s", "opsd-m"):
+            self.frozen_teacher = load_policy(cfg.checkpoint)
+            self.frozen_teacher.requires_grad_(False)
+            self.frozen_teacher.eval()
+        self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
+        self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks} if cfg.method != "ppo" or True else {}
+        self.gate = TaskGate(cfg.gate)
+        self.scale = 1.0  # s of the step-size controller
+        self.iteration = 0
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.np_rng = np.random.default_rng([cfg.seed, 17])
+        self._build_optimizers()
+        specs = []
+        for k, task in enumerate(cfg.tasks):
+            for j in range(cfg.envs_per_task):
+                index = j // cfg.grpo_group_size if cfg.method == "grpo" else j
+                specs.append(EnvSpec(task, index, False, cfg.seed))
+        self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.H)
+        self.envs = envs or make_envs(specs, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
+        self.num_envs = len(specs)
+        self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
+        self.writer = None
+
+    # ------------------------------------------------------------------ optimizers
+    def _groups(self):
+        pol = [p for n, p in self.policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
+        val = list(self.policy.value_head.parameters())
+        return pol, val
+
+    def _build_optimizers(self) -> None:
+        cfg = self.cfg
+        pol, val = self._groups()
+        adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
+        rl_groups = [{"params": pol, "lr_scale": 1.0}]
+        if cfg.uses_value:
+            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)})
+        self.opt_r = self.opt_d = None
+        if cfg.method == "mosar":
+            if cfg.uses_rl:
+                self.opt_r = make_adamw(rl_groups, cfg.eta_0, adam)
+            if cfg.ablation == "shared-optimizer":
+                self.opt_d = self.opt_r  # one AdamW state fed by both steps (App. C.1)
+            else:
+                self.opt_d = make_adamw([{"params": pol}], cfg.eta_0, adam)
+        elif cfg.method in ("ppo", "grpo"):
+            self.opt_r = make_adamw(rl_groups, cfg.baseline_lr, adam)
+        else:  # opsd-s / opsd-m
+            self.opt_d = make_adamw([{"params": pol}], cfg.baseline_lr, adam)
+
+    def _set_rates(self) -> dict:
+        cfg, i = self.cfg, self.iteration
+        c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
+        if cfg.method == "mosar":
+            if cfg.ablation == "shared-optimizer":
+                eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
+            else:
+                eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
+        else:
+            eta_r = eta_d = cfg.baseline_lr * c
+        if self.opt_r is not None:
+            set_lr(self.opt_r, eta_r)
+        if self.opt_d is not None and self.opt_d is not self.opt_r:
+            set_lr(self.opt_d, eta_d)
+        return {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+
+    # ------------------------------------------------------------------ prompt schedule
+    def plan(self) -> tuple[list[EnvPlan], dict[int, str]]:
+        """Per env its prompt and role for this iteration; per task its teacher prompt."""
+        cfg, rng = self.cfg, self.np_rng
+        plans: list[EnvPlan] = []
+        teachers: dict[int, str] = {}
+        for k, task in enumerate(cfg.tasks):
+            spec = TASKS[task]
+            if cfg.method == "mosar":
+                pool = [p.text for p in self.prompt_sets[task].train]
+                students = [pool[i] for i in rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
+                teachers[k] = spec.instructions["specific"]
+                plans += [EnvPlan(k, teachers[k], False, "teacher")] * cfg.teacher_envs_per_task
+                for s, n in zip(students, cfg.student_env_split):
+                    plans += [EnvPlan(k, s, True, "student")] * n
+            elif cfg.method in ("ppo", "grpo"):
+                pool = [p.text for p in self.prompt_sets[task].train]
+                prompt = pool[int(rng.integers(len(pool)))]
+                plans += [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task
+            elif cfg.method == "opsd-s":
+                teachers[k] = spec.instructions["specific"]
+                plans += [EnvPlan(k, spec.instructions["vague"], True, "student")] * cfg.envs_per_task
+            else:  # opsd-m: one perturbation type, its two training prompts on half the envs each
+                ptype = PERTURBATION_TYPES[int(rng.integers(len(PERTURBATION_TYPES)))]
+                a, b = [p.text for p in self.prompt_sets[task].train if p.type == ptype][:2]
+                half = cfg.envs_per_task // 2
+                plans += [EnvPlan(k, a, True, "opsd-a")] * half + [EnvPlan(k, b, True, "opsd-b")] * half
+        return plans, teachers
+
+    # ------------------------------------------------------------------ rollouts
+    @torch.no_grad()
+    def rollout(self, plans: list[EnvPlan]) -> dict:
+        """One fixed-budget episode per env with the hybrid sampler; returns the raw samples."""
+        from mosar.eval.rollout import obs_to_torch
+        from mosar.flow.sampling import hybrid_sample
+
+        cfg, pol = self.cfg, self.policy
+        obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
+        n_env, L = self.num_envs, cfg.episode_chunks
+        active = np.ones(n_env, dtype=bool)
+        rec: dict[str, list] = {k: [] for k in ("vision", "state", "x_t", "x_next", "t", "logp", "value", "env", "chunk")}
+        rewards = np.zeros((L, n_env), np.float32)
+        term = np.zeros((L, n_env), bool)
+        trunc = np.zeros((L, n_env), bool)
+        valid = np.zeros((L, n_env), bool)
+        values = np.zeros((L, n_env), np.float32)
+        final_value = np.zeros(n_env, np.float32)
+        success = np.zeros(n_env, bool)
+        for c in range(L):
+            idx = np.nonzero(active)[0]
+            images, state = obs_to_torch(obs, pol.cfg.cameras, idx)
+            vision = pol.encode_vision(images)
+            prompts = [plans[i].prompt for i in idx]
+            prefix = pol.encode_prefix(vision, state, prompts)
+            v = pol.value(prefix) if cfg.uses_value else torch.zeros(len(idx))
+            x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
+            hs = hybrid_sample(lambda x, t: pol.velocity(prefix, x, t), x1, cfg.num_denoise_steps, cfg.stochastic_window,
+                               cfg.noise_level, self.gen)
+            if not torch.isfinite(hs.actions).all():
+                raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
+            acts = np.zeros((n_env, self.H, self.D))
+            acts[idx] = hs.actions.clamp(-1, 1).numpy()
+            step = self.envs.step_chunk(acts)
+            obs = step.obs
+            for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
+                             ("logp", hs.logp), ("value", v)):
+                rec[key].append(val)
+            rec["env"].append(torch.as_tensor(idx))
+            rec["chunk"].append(torch.full((len(idx),), c))
+            valid[c, idx] = True
+            values[c, idx] = v.numpy()
+            rewards[c, idx] = step.reward[idx]
+            term[c, idx] = step.terminated[idx]
+            trunc[c, idx] = step.truncated[idx] | (c == L - 1) & ~step.terminated[idx]
+            success[idx] = step.success[idx]
+            done_now = idx[term[c, idx] | trunc[c, idx]]
+            boot = done_now[trunc[c, done_now]]
+            if len(boot) and cfg.uses_value:  # value of the final observation after a time-limit truncation
+                im, st = obs_to_torch(obs, pol.cfg.cameras, boot)
+                final_value[boot] = pol.value(pol.encode_prefix(pol.encode_vision(im), st, [plans[i].prompt for i in boot])).numpy()
+            active[done_now] = False
+            if not active.any():
+                break
+        data = {k: torch.cat(v) for k, v in rec.items()}
+        return data | {"rewards": rewards, "term": term, "trunc": trunc, "valid": valid, "values": values,
+                       "final_value": final_value, "success": success}
+
+    def build_batch(self, raw: dict, plans: list[EnvPlan]) -> Batch:
+        """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""
+        cfg = self.cfg
+        L = raw["valid"].shape[0]
+        env, chunk = raw["env"].numpy(), raw["chunk"].numpy()
+        if cfg.method == "grpo":
+            ret_env = raw["success"].astype(np.float32)
+            adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size).numpy()
+            adv = torch.from_numpy(adv_env[env])
+            returns = torch.from_numpy(ret_env[env])
+        else:
+            values = raw["values"]
+            next_values = np.zeros_like(values)
+            next_values[:-1] = values[1:]
+            trunc = raw["trunc"]
+            next_values[trunc] = np.broadcast_to(raw["final_value"], values.shape)[trunc]
+            a, r = gae(*(torch.from_numpy(x) for x in (raw["rewards"], values, next_values, raw["term"], trunc)), cfg.gamma, cfg.gae_lambda)
+            adv = a[chunk, env]
+            returns = r[chunk, env]
+        is_student = torch.tensor([plans[e].is_student for e in env])
+        actor_adv = normalize_advantages(adv)
+        if cfg.method == "mosar":
+            actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
+        return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
+                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["logp"], raw["value"], returns, actor_adv, raw["env"])
+
+    # ------------------------------------------------------------------ gate
+    def update_gate(self, raw: dict, plans: list[EnvPlan]) -> dict[int, float]:
+        """Alg. 1 lines 5-7 once per iteration; returns the weights held during the update."""
+        cfg = self.cfg
+        succ = raw["success"]
+        weights: dict[int, float] = {}
+        self._rates = {}
+        for k, task in enumerate(cfg.tasks):
+            te = [i for i, p in enumerate(plans) if p.task == k and not p.is_student]
+            st = [i for i, p in enumerate(plans) if p.task == k and p.is_student]
+            r_t = float(succ[te].mean()) if te else float("nan")
+            r_s = float(succ[st].mean()) if st else float("nan")
+            self._rates[k] = (r_t, r_s)
+            if cfg.method == "mosar":
+                w = self.gate.update(task, r_t, r_s)
+                weights[k] = 1.0 if cfg.ablation == "no-task-weights" else w
+            else:
+                weights[k] = 1.0
+        return weights
+
+    def opsd_m_teachers(self, raw: dict, plans: list[EnvPlan]) -> dict[int, str]:
+        """OPSD-M: the prompt of the pair with the higher rollout success teaches, the other learns."""
+        teachers = {}
+        for k in range(len(self.cfg.tasks)):
+            by = {}
+            for cond in ("opsd-a", "opsd-b"):
+                ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
+                by[cond] = (float(raw["success"][ids].mean()), plans[ids[0]].prompt, ids)
+            best = "opsd-a" if by["opsd-a"][0] >= by["opsd-b"][0] else "opsd-b"
+            teachers[k] = by[best][1]
+            for i in by[best][2]:
+                plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
+        return teachers
+
+    # ------------------------------------------------------------------ update steps
+    def _velocity(self, policy, vision, state, prompts):
+        prefix = policy.encode_prefix(vision, state, prompts)
+        return prefix, (lambda x, t: policy.velocity(prefix, x, t))
+
+    def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
+        """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S)."""
+        cfg = self.cfg
+        prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()])
+        logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
+        actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
+        loss = actor.loss.mean()
+        vloss = torch.zeros(())
+        if cfg.uses_value:
+            vloss = clipped_value_loss(self.policy.value(prefix), b.value[mb], b.returns[mb], cfg.value_clip).mean()
+            loss = loss + cfg.value_loss_coef * vloss
+        if not torch.isfinite(loss):
+            raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")
+        dev = float((actor.ratio.detach() - 1).abs().max())
+        if first and dev > cfg.ratio_tolerance:
+            raise RuntimeError(f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
+                               f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy")
+        self.opt_r.zero_grad(set_to_none=True)
+        loss.backward()
+        clipped_step(self.opt_r, cfg.max_grad_norm)
+        return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
+                "approx_kl": float(actor.approx_kl), "ratio_dev": dev}
+
+    @torch.no_grad()
+    def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
+        """a_T = sg[pi(o, p_T; x_1)], fresh x_1, deterministic sampler, under the task's teacher
+        prompt, at the current parameters (theta_{i+1/2}); OPSD uses the frozen initial policy."""
+        policy = self.frozen_teacher or self.policy
+        prompts = [teachers[int(b.task[i])] for i in idx.tolist()]
+        _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
+        x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
+        return euler_sample(field_fn, x1, self.cfg.num_denoise_steps)
+
+    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
+        """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
+        w = torch.tensor([weights[int(k)] for k in b.task[idx]], dtype=torch.float32)
+        keep = w > 0  # the gradient comes only from samples of tasks with w_k > 0
+        n_students = len(idx)
+        idx, w, targets = idx[keep], w[keep], targets[keep]
+        _, field_fn = self._velocity(self.policy, b.vision[idx], b.state[idx], [b.prompts[i] for i in idx.tolist()])
+        eps = torch.randn(targets.shape, generator=self.gen)
+        t = sample_distill_time(len(idx), self.gen)
+        per = distillation_loss(field_fn, targets, eps, t)
+        loss = (w * per).sum() / n_students  # Eq. 9: normalised by all student samples of the minibatch
+        if not torch.isfinite(loss):
+            raise NonFiniteLoss(f"non-finite distillation loss at iteration {self.iteration}")
+        self.opt_d.zero_grad(set_to_none=True)
+        loss.backward()
+        clipped_step(self.opt_d, self.cfg.max_grad_norm)
+        return {"distill_loss": float(per.detach().mean())}
+
+    # ------------------------------------------------------------------ one iteration
+    def iteration_step(self) -> dict:
+        cfg = self.cfg
+        times = {"rollout": 0.0, "rl": 0.0, "teacher_targets": 0.0, "distill": 0.0}
+        t0 = time.perf_counter()
+        rates = self._set_rates()
+        plans, teachers = self.plan()
+        raw = self.rollout(plans)
+        if cfg.method == "opsd-m":
+            teachers = self.opsd_m_teachers(raw, plans)
+        weights = self.update_gate(raw, plans)
+        batch = self.build_batch(raw, plans)
+        times["rollout"] = time.perf_counter() - t0
+        logs: dict[str, list] = {}
+        mb_count, first = 0, True
+        for epoch in range(cfg.epochs):
+            perm = torch.randperm(len(batch), generator=self.gen)
+            for mb in torch.tensor_split(perm, cfg.num_minibatches):
+                if len(mb) == 0:
+                    continue
+                if cfg.uses_rl:
+                    t1 = time.perf_counter()
+                    for k, v in self.rl_step(batch, mb, first).items():
+                        logs.setdefault(k, []).append(v)
+                    self.events.append(("rl", self.iteration, mb_count))
+                    times["rl"] += time.perf_counter() - t1
+                    first = False
+                if cfg.uses_distillation:
+                    stud = mb[batch.is_student[mb]]
+                    if len(stud) and any(weights[int(k)] > 0 for k in batch.task[stud]):
+                        t1 = time.perf_counter()
+                        targets = self.teacher_targets(batch, stud, teachers)
+                        self.events.append(("targets", self.iteration, mb_count))
+                        times["teacher_targets"] += time.perf_counter() - t1
+                        t1 = time.perf_counter()
+                        for k, v in self.distill_step(batch, stud, targets, weights).items():
+                            logs.setdefault(k, []).append(v)
+                        self.events.append(("distill", self.iteration, mb_count))
+                        times["distill"] += time.perf_counter() - t1
+                mb_count += 1
+        metrics = {"iteration": self.iteration, "samples": len(batch), "success": float(raw["success"].mean()),
+                   "s": self.scale, **rates}
+        metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
+        for k, v in logs.items():
+            metrics[k] = float(np.mean(v))
+        if "ratio_dev" in logs:
+            metrics["first_minibatch_ratio_dev"] = logs["ratio_dev"][0]
+        metrics["rms_grad_R"] = rms_gradient(self.opt_r) if self.opt_r is not None else float("nan")
+        metrics["rms_grad_D"] = rms_gradient(self.opt_d) if self.opt_d is not None else float("nan")
+        for k, task in enumerate(cfg.tasks):
+            r_t, r_s = self._rates[k]
+            st = self.gate.states.get(task)
+            metrics[f"{task}/r_T_raw"] = r_t
+            metrics[f"{task}/r_S_raw"] = r_s
+            if st is not None:
+                metrics.update({f"{task}/r_T": st.r_teacher, f"{task}/r_S": st.r_student, f"{task}/delta": st.delta,
+                                f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
+            metrics[f"{task}/w"] = weights[k]
+        if cfg.uses_rl and cfg.method == "mosar" and cfg.ablation != "shared-optimizer":
+            f = metrics.get("clip_fraction", 0.0)
+            self.scale = controller_update(self.scale, f, cfg.clip_fraction_target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max)
+        times["total"] = time.perf_counter() - t0
+        metrics.update({f"time/{k}": v for k, v in times.items()})
+        self.iteration += 1
+        return metrics
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self) -> Path:
+        """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
+        from mosar.policy.checkpoint import save_policy
+
+        d = self.out / f"iter_{self.iteration:04d}"
+        tmp = self.out / f".tmp_iter_{self.iteration:04d}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        save_policy(tmp, self.policy, {"kind": "posttrained", "method": self.cfg.method, "ablation": self.cfg.ablation,
+                                        "iteration": self.iteration, "seed": self.cfg.seed, "train_config": self.cfg.to_dict(),
+                                        "base": self.cfg.checkpoint})
+        state = {"iteration": self.iteration, "scale": self.scale, "gate": self.gate.state_dict(),
+                 "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
+                 "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
+                 "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict()}
+        torch.save(state, tmp / "trainer_state.pt")
+        if d.exists():
+            shutil.rmtree(d)
+        os.replace(tmp, d)
+        pointer = self.out / "latest"
+        ptmp = self.out / "latest.tmp"
+        ptmp.write_text(d.name)
+        os.replace(ptmp, pointer)
+        for old in sorted(self.out.glob("iter_*"))[:-2]:  # keep the last two
+            shutil.rmtree(old, ignore_errors=True)
+        return d
+
+    def load(self) -> bool:
+        """Resume from out/latest if present; returns whether it did."""
+        from safetensors.torch import load_file
+
+        pointer = self.out / "latest"
+        if not pointer.exists():
+            return False
+        d = self.out / pointer.read_text().strip()
+        state = torch.load(d / "trainer_state.pt", weights_only=False)
+        mine = self.cfg.to_dict() | {"resume": None, "workers": None, "threads": None, "iterations": None}
+        theirs = state["config"] | {"resume": None, "workers": None, "threads": None, "iterations": None}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
+        self.policy.load_state_dict(load_file(str(d / "model.safetensors")), strict=False)
+        self._build_optimizers()
+        if state["opt_r"] is not None:
+            self.opt_r.load_state_dict(state["opt_r"])
+        if state["opt_d"] is not None:
+            self.opt_d.load_state_dict(state["opt_d"])
+        self.gate.load_state_dict(state["gate"])
+        self.scale = state["scale"]
+        self.iteration = state["iteration"]
+        self.gen.set_state(state["gen"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+        return True
+
+    # ------------------------------------------------------------------ run
+    def log(self, metrics: dict) -> None:
+        with open(self.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(metrics) + "\n")
+        if self.cfg.tensorboard:
+            if self.writer is None:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(str(self.out / "tb"))
+            for k, v in metrics.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.writer.add_scalar(k, v, metrics["iteration"])
+            self.writer.flush()
+
+    def run(self) -> list[dict]:
+        from rich.console import Console
+
+        console = Console()
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.cfg.resume and self.load():
+            console.print(f"resumed {self.out} at iteration {self.iteration}")
+            # drop log lines of iterations after the checkpoint (an interrupted iteration)
+            path = self.out / "metrics.jsonl"
+            if path.exists():
+                lines = [l for l in path.read_text().splitlines() if l and json.loads(l)["iteration"] < self.iteration]
+                path.write_text("".join(l + "\n" for l in lines))
+        elif (self.out / "latest").exists():
+            raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
+        else:
+            (self.out / "metrics.jsonl").unlink(missing_ok=True)
+            (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
+        history = []
+        while self.iteration < self.cfg.iterations:
+            m = self.iteration_step()
+            self.save()
+            self.log(m)
+            history.append(m)
+            tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
+                              f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
+            console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
+                          f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
+        return history
+
+    def close(self) -> None:
+        self.envs.close()
+        if self.writer is not None:
+            self.writer.close()
