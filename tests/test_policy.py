@@ -1,0 +1,157 @@
+"""The built-in VLA: shapes, which parameters train in each mode, a short pretraining that lowers
+the loss, and checkpoint round trips (real MiniLM text encoder, real MuJoCo demonstrations)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mosar.flow.distill import distillation_loss, sample_distill_time
+from mosar.policy import sample_actions
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import load_policy, save_policy
+
+CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return BuiltinVLA(CFG)
+
+
+def _inputs(b=3, size=32):
+    g = torch.Generator().manual_seed(1)
+    images = {c: torch.randint(0, 256, (b, size, size, 3), dtype=torch.uint8, generator=g) for c in ("external", "wrist")}
+    return images, torch.randn(b, 6, generator=g), ["put the red bottle in the crate", "stack the bowls", "put the red bottle in the crate"][:b]
+
+
+def test_shapes_and_dtypes(policy):
+    images, state, prompts = _inputs()
+    with torch.no_grad():
+        vision = policy.encode_vision(images)
+        prefix = policy.encode_prefix(vision, state, prompts)
+        v = policy.velocity(prefix, torch.randn(3, 4, 5), torch.rand(3))
+        val = policy.value(prefix)
+        a = sample_actions(policy, prefix, torch.randn(3, 4, 5), 10)
+    assert vision.shape == (3, 34, 64) and vision.dtype == torch.float32
+    assert prefix.tokens.shape[0] == 3 and prefix.mask.dtype == torch.bool and prefix.pooled.shape == (3, 64)
+    assert v.shape == (3, 4, 5) and val.shape == (3,) and a.shape == (3, 4, 5)
+    with pytest.raises(ValueError, match="x_t must be"):
+        policy.velocity(prefix, torch.randn(3, 5, 5), torch.rand(3))
+    with pytest.raises(ValueError, match="one prompt per sample"):
+        policy.encode_prefix(vision, state, prompts[:2])
+    with pytest.raises(ValueError, match="non-empty"):
+        policy.encode_prefix(vision, state, ["a", "", "b"])
+
+
+def test_same_prompt_encoded_once_and_cached_until_lora_changes(policy):
+    calls = []
+    orig = policy.text._encode
+    policy.text._encode = lambda ps: (calls.append(list(ps)), orig(ps))[1]
+    try:
+        policy.text._cache.clear()
+        with torch.no_grad():
+            policy.text(["a b", "c d", "a b", "a b"])
+            policy.text(["a b"])
+        assert calls == [["a b", "c d"]]  # each unique prompt once, then from the cache
+        lora = policy.text.lora_parameters()[0]
+        with torch.no_grad():
+            lora.add_(0.0)  # an in-place update (as an optimizer step) invalidates the cache
+            policy.text(["a b"])
+        assert calls[-1] == ["a b"]
+    finally:
+        policy.text._encode = orig
+
+
+def _grad_groups(policy, mode):
+    policy.set_mode(mode)
+    policy.zero_grad(set_to_none=True)
+    images, state, prompts = _inputs()
+    prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
+    loss = policy.velocity(prefix, torch.randn(3, 4, 5), torch.rand(3)).pow(2).mean() + policy.value(prefix).pow(2).mean()
+    loss.backward()
+    return {name: any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps) for name, ps in policy.parameter_groups().items()}, \
+        {name: all(p.grad is None for p in ps) for name, ps in policy.parameter_groups().items()}
+
+
+def test_posttrain_gradients_reach_exactly_lora_prefix_expert_value(policy):
+    with torch.no_grad():  # LoRA B starts at zero; make A's gradient non-zero too
+        for p in policy.text.lora_parameters():
+            if p.abs().sum() == 0:
+                p.normal_(0, 0.01)
+    got, none = _grad_groups(policy, "posttrain")
+    assert got["language_lora"] and got["prefix"] and got["expert"] and got["value"]
+    assert none["vision"] and none["language_base"]
+    got, none = _grad_groups(policy, "pretrain")
+    assert got["vision"] and got["prefix"] and got["expert"]
+    assert none["language_lora"] and none["language_base"] and none["value"]
+
+
+def test_short_pretraining_on_demonstrations_lowers_the_loss(tmp_path):
+    from mosar.pretrain import ChunkDataset, PretrainConfig, collect_demos
+
+    cfg = PretrainConfig(out=str(tmp_path), tasks=("SauceBottlesCrate",), episodes_per_task=2, image_size=32, chunk_horizon=4, workers=1)
+    demos = collect_demos(cfg, tmp_path / "demos.npz", progress=False)
+    ds = ChunkDataset(demos, 4)
+    assert ds.n == int(demos["lengths"].sum()) > 40
+    torch.manual_seed(0)
+    pol = BuiltinVLA(CFG)
+    pol.set_mode("pretrain")
+    opt = torch.optim.AdamW(pol.trainable_parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    idx = np.arange(min(ds.n, 64))
+    images = {k: torch.from_numpy(demos[k][idx]) for k in ("external", "wrist")}
+    state = torch.from_numpy(demos["state"][idx])
+    acts = torch.from_numpy(ds.chunk(idx))
+    prompts = ["Put the red bbq sauce bottle in the crate"] * len(idx)
+    eps = torch.randn(acts.shape, generator=g)
+    t = sample_distill_time(len(idx), g)
+
+    def loss_now():
+        prefix = pol.encode_prefix(pol.encode_vision(images), state, prompts)
+        return distillation_loss(lambda x, tt: pol.velocity(prefix, x, tt), acts, eps, t).mean()
+
+    with torch.no_grad():
+        start = loss_now().item()
+    for _ in range(40):
+        opt.zero_grad()
+        loss_now().backward()
+        opt.step()
+    with torch.no_grad():
+        end = loss_now().item()
+    assert end < 0.7 * start, (start, end)
+
+
+def test_checkpoint_round_trip_identical_actions(policy, tmp_path):
+    with torch.no_grad():
+        for p in policy.text.lora_parameters():
+            p.normal_(0, 0.01)  # non-trivial adapters must survive the round trip
+    d = save_policy(tmp_path / "ckpt", policy, {"seed": 3})
+    other = load_policy(d)
+    images, state, prompts = _inputs()
+    noise = torch.randn(3, 4, 5, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        a = sample_actions(policy, policy.encode_prefix(policy.encode_vision(images), state, prompts), noise, 10)
+        b = sample_actions(other, other.encode_prefix(other.encode_vision(images), state, prompts), noise, 10)
+    assert torch.equal(a, b)
+    meta = json.loads((d / "meta.json").read_text())
+    assert meta["seed"] == 3 and "mosar_version" in meta
+    assert (d / "model.safetensors").stat().st_size < 20e6  # MiniLM base weights are not copied
+
+
+def test_loading_another_architecture_fails_clearly(policy, tmp_path):
+    d = save_policy(tmp_path / "ckpt", policy)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["architecture"] = "pi05-droid"
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="architecture 'pi05-droid'"):
+        load_policy(d)
+    cfg["architecture"] = "mosar-builtin-vla/1"
+    cfg["config"]["width"] = 128
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="does not match"):
+        load_policy(d)
+    with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
+        load_policy(tmp_path / "nothing")
