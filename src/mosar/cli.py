@@ -111,6 +111,36 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
     return 0
 
 
+def eval_cmd(checkpoint: str, protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
+             reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = ()) -> int:
+    """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts)."""
+    from mosar.eval.run import evaluate
+
+    if prompts and "prompts" not in protocols:
+        protocols = (*protocols, "prompts")
+    evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None)
+    return 0
+
+
+def report_cmd(runs: tuple[str, ...], out: str = "runs/report", train_logs: tuple[str, ...] = (), labels: tuple[str, ...] = ()) -> int:
+    """Compare evaluation directories at the prompt level and write report.md with plots."""
+    from mosar.eval.report import report
+
+    path = report(runs, out, train_logs, labels)
+    print(f"report: {path}")
+    return 0
+
+
+def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | None = None, workers: int = 0,
+             fresh_base: bool = False) -> int:
+    """The end-to-end main job: base (packaged, or pretrained) -> MOSAR (cpu preset) -> eval base and
+    MOSAR on unseen and trained prompts -> report."""
+    from mosar.demo import demo
+
+    demo(out, base, iterations, workers or None, fresh_base)
+    return 0
+
+
 def _train_placeholder() -> int:
     """Post-train with MOSAR or a baseline: mosar train [--preset cpu|smoke|paper-robolab] [--method ...] (see mosar train --help)."""
     return 0
@@ -118,7 +148,7 @@ def _train_placeholder() -> int:
 
 COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
             "pretrain": _pretrain, "calibrate": calibrate,
-            "train": _train_placeholder}
+            "train": _train_placeholder, "eval": eval_cmd, "report": report_cmd, "demo": demo_cmd}
 
 
 def train_main(argv: list[str]) -> int:

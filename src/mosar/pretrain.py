@@ -192,8 +192,12 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     step, history = 0, []
     if state_path.exists():
         st = torch.load(state_path, weights_only=False)
-        if st["config"] != asdict(cfg) | {"out": st["config"]["out"], "workers": st["config"]["workers"], "threads": st["config"]["threads"]}:
-            raise ValueError(f"{state_path} was written with another configuration; use a new --out or delete it")
+        free = ("out", "workers", "threads", "steps", "checkpoint_every")  # may change on resume (steps: extend a run)
+        mine = {k: v for k, v in asdict(cfg).items() if k not in free}
+        theirs = {k: v for k, v in st["config"].items() if k not in free}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
         policy.load_state_dict(st["policy"], strict=False)
         opt.load_state_dict(st["optimizer"])
         gen.set_state(st["generator"])

@@ -63,7 +63,12 @@ def behind(env, obj: str, ref: str) -> bool:
 PREDICATES = {"in_container": in_container, "in_bowl": in_bowl, "on_bowl": on_bowl, "behind": behind}
 
 
-def task_success(env) -> bool:
-    goal = env.task.goal
+def goal_success(env, task) -> bool:
+    """Whether the scene's current state satisfies ``task``'s goal (any task of the same scene)."""
+    goal = task.goal
     pred = PREDICATES[goal.kind]
-    return any(pred(env, obj, goal.target) for obj in env.task.pick)
+    return any(pred(env, obj, goal.target) for obj in task.pick)
+
+
+def task_success(env) -> bool:
+    return goal_success(env, env.task)

@@ -243,8 +243,14 @@ class TabletopEnv:
     """
 
     def __init__(self, task: str, config: EnvConfig | None = None, seed: int = 0, env_index: int = 0,
-                 distractors: bool = False, render: bool = True, instruction: str | None = None) -> None:
+                 distractors: bool = False, render: bool = True, instruction: str | None = None,
+                 also_score: tuple[str, ...] = ()) -> None:
         self.task: TaskSpec = get_task(task)
+        self.also_score = tuple(get_task(t).name for t in also_score)
+        for t in self.also_score:
+            if get_task(t).scene != self.task.scene:
+                raise ValueError(f"extra scorer {t!r} belongs to another scene than {task!r}")
+        self.also_result: dict[str, bool] = {}
         self.config = config or EnvConfig()
         self.scene: SceneSpec = SCENES[self.task.scene]
         self.seed, self.env_index, self.distractors = int(seed), int(env_index), bool(distractors)
@@ -369,6 +375,7 @@ class TabletopEnv:
         mujoco.mj_step(self.model, self.data, nstep=cfg.settle_steps)
         self.steps = 0
         self.succeeded = False
+        self.also_result = {}
         return self.observation()
 
     def _place(self, name: str, x: float, y: float, yaw: float) -> None:
@@ -451,6 +458,10 @@ class TabletopEnv:
         self.succeeded = self.succeeded or success
         terminated = success
         truncated = (not terminated) and self.steps >= cfg.time_limit
+        if (terminated or truncated) and self.also_score:
+            from mosar.envs.success import goal_success
+
+            self.also_result = {t: goal_success(self, get_task(t)) for t in self.also_score}
         obs = self.observation() if render else None
         return obs, reward, terminated, truncated, {"success": self.succeeded, "steps": self.steps}
 

@@ -27,6 +27,7 @@ class EnvSpec:
     env_index: int
     distractors: bool = False
     seed: int | None = None  # layout seed of this env; None: the backend's seed
+    also_score: tuple[str, ...] = ()  # other tasks' scorers evaluated when the episode ends (goal swap)
 
 
 @dataclass
@@ -40,6 +41,7 @@ class BatchStep:
     success: np.ndarray  # bool (N,) the episode has succeeded (at this chunk or before)
     executed: np.ndarray  # int32 (N,) control steps run in this chunk
     steps: np.ndarray  # int32 (N,) control steps since the reset
+    also: list = field(default_factory=list)  # per env {task: success} of the extra scorers at the episode's end
 
 
 class EnvBackend(Protocol):
@@ -69,7 +71,7 @@ class _EnvGroup:
         from mosar.envs.tabletop import TabletopEnv
 
         self.envs = [TabletopEnv(s.task, config, seed=seed if s.seed is None else s.seed, env_index=s.env_index,
-                                 distractors=s.distractors, render=render) for s in specs]
+                                 distractors=s.distractors, render=render, also_score=s.also_score) for s in specs]
         self.last_obs: list[dict | None] = [None] * len(self.envs)
         self.done = [False] * len(self.envs)
 
@@ -83,12 +85,12 @@ class _EnvGroup:
         out = []
         for i, env in enumerate(self.envs):
             if self.done[i]:
-                out.append((self.last_obs[i], 0.0, env.succeeded, not env.succeeded, env.succeeded, 0, env.steps))
+                out.append((self.last_obs[i], 0.0, env.succeeded, not env.succeeded, env.succeeded, 0, env.steps, env.also_result))
                 continue
             obs, r, term, trunc, info = env.step_chunk(actions[i])
             self.last_obs[i] = obs
             self.done[i] = term or trunc
-            out.append((obs, r, term, trunc, info["success"], info["executed"], info["steps"]))
+            out.append((obs, r, term, trunc, info["success"], info["executed"], info["steps"], env.also_result))
         return out
 
     def close(self) -> None:
@@ -97,7 +99,7 @@ class _EnvGroup:
 
 
 def _collate(results: list[tuple]) -> BatchStep:
-    obs, r, term, trunc, succ, execd, steps = zip(*results)
+    obs, r, term, trunc, succ, execd, steps, also = zip(*results)
     return BatchStep(
         obs=stack_obs(list(obs)),
         reward=np.asarray(r, dtype=np.float32),
@@ -106,6 +108,7 @@ def _collate(results: list[tuple]) -> BatchStep:
         success=np.asarray(succ, dtype=bool),
         executed=np.asarray(execd, dtype=np.int32),
         steps=np.asarray(steps, dtype=np.int32),
+        also=list(also),
     )
 
 

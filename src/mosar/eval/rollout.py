@@ -32,8 +32,12 @@ class EpisodeResult:
     also_success: dict = field(default_factory=dict)  # extra scorers (goal swap: both bowl scorers)
 
     def row(self) -> dict:
-        r = asdict(self.request)
-        return {**r, "success": int(self.success), "steps": self.steps, **{f"success_{k}": int(v) for k, v in self.also_success.items()}}
+        """One line of episodes.csv (fixed columns)."""
+        q = self.request
+        other = q.scorer or ""
+        return {"task": q.task, "protocol": q.protocol, "prompt": q.prompt, "prompt_type": q.prompt_type, "seed": q.seed,
+                "layout": q.env_index, "distractors": int(q.distractors), "success": int(self.success), "steps": self.steps,
+                "other_scorer": other, "other_success": int(self.also_success.get(other, False)) if other else ""}
 
 
 def obs_to_torch(obs: dict, cameras: Sequence[str], index: np.ndarray | None = None) -> tuple[dict, torch.Tensor]:
@@ -80,14 +84,14 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
         tid = bar.add_task("episodes", total=len(requests))
         for start in range(0, len(requests), wave):
             batch = list(requests[start : start + wave])
-            specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed) for r in batch]
+            specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed, (r.scorer,) if r.scorer else ()) for r in batch]
             if backend is None:
                 backend = SubprocEnvs(specs, env_config, num_workers=workers)
             else:
                 backend.reconfigure(specs)
             obs = backend.reset([r.prompt for r in batch])
             active = np.ones(len(batch), dtype=bool)
-            outcome = [(False, 0)] * len(batch)
+            outcome = [(False, 0, {})] * len(batch)
             while active.any():
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
@@ -97,7 +101,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
                 for i in idx:
                     if step.terminated[i] or step.truncated[i]:
                         active[i] = False
-                        outcome[i] = (bool(step.success[i]), int(step.steps[i]))
+                        outcome[i] = (bool(step.success[i]), int(step.steps[i]), dict(step.also[i]))
             for i, r in enumerate(batch):
                 results[start + i] = EpisodeResult(r, *outcome[i])
             bar.advance(tid, len(batch))

@@ -1,0 +1,156 @@
+"""``mosar report RUN_A RUN_B ...``: prompt-level comparison of evaluations (paired differences,
+paired t, prompts won / lost, bootstrap CI), PNG plots, and the paper's numbers side by side."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mosar.data import paper_results
+from mosar.eval.stats import compare, per_prompt_rates
+from mosar.eval.summary import markdown, read_episodes, summarise
+
+TASK_SHORT = {"SauceBottlesCrate": "Sauce", "MustardInRightBin": "Mustard", "LargerObjectRaisinBoxInBin": "RaisinBox",
+              "BowlStackingLeftOnRight": "BowlStacking"}
+
+
+def _label(run: Path) -> str:
+    return run.name or str(run)
+
+
+def _plot_prompt_distribution(rows_by_run: dict[str, list[dict]], protocol: str, path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {k: list(per_prompt_rates([r for r in v if r["protocol"] == protocol]).values()) for k, v in rows_by_run.items()}
+    data = {k: v for k, v in data.items() if v}
+    if not data:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    bins = np.linspace(0, 1, 6)
+    width = (bins[1] - bins[0]) / (len(data) + 1)
+    for i, (k, v) in enumerate(data.items()):
+        counts, _ = np.histogram(v, bins=bins)
+        ax.bar(bins[:-1] + (i + 0.5) * width, counts / len(v), width=width, label=f"{k} (mean {100 * np.mean(v):.0f}%)")
+    ax.set_xlabel(f"per-prompt success rate ({protocol} prompts)")
+    ax.set_ylabel("share of prompts")
+    ax.set_xticks(bins)
+    ax.legend(fontsize=8)
+    ax.set_title("Per-prompt success distribution (cf. paper Fig. 1(c))", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _plot_training(metrics_path: Path, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
+    if not lines:
+        return []
+    it = [m["iteration"] for m in lines]
+    tasks = sorted({k.split("/")[0] for m in lines for k in m if k.endswith("/w")})
+    written = []
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    axes[0].plot(it, [m["success"] for m in lines], "k-", lw=2, label="all envs")
+    for t in tasks:
+        axes[0].plot(it, [m.get(f"{t}/r_T_raw", np.nan) for m in lines], "-", label=f"{TASK_SHORT.get(t, t)} teacher")
+        axes[0].plot(it, [m.get(f"{t}/r_S_raw", np.nan) for m in lines], "--", label=f"{TASK_SHORT.get(t, t)} students")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("rollout success")
+    axes[0].legend(fontsize=6, ncol=2)
+    for key, style in (("clip_fraction", "-"), ("s", "--")):
+        if key in lines[0]:
+            axes[1].plot(it, [m.get(key, np.nan) for m in lines], style, label=key)
+    axes[1].set_xlabel("iteration")
+    axes[1].legend(fontsize=8)
+    axes[1].set_title("clip fraction and step-size scale s", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "training_curves.png", dpi=120)
+    plt.close(fig)
+    written.append("training_curves.png")
+    if any(f"{t}/lambda" in lines[0] for t in tasks):
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for t in tasks:
+            ax.plot(it, [m.get(f"{t}/lambda", np.nan) for m in lines], "-o", ms=3, label=TASK_SHORT.get(t, t))
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("lambda_k (Eq. 8)")
+        ax.set_title("Task gate", fontsize=9)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "gate_lambda.png", dpi=120)
+        plt.close(fig)
+        written.append("gate_lambda.png")
+    return written
+
+
+def _paper_table() -> list[str]:
+    p = paper_results()["table1_trained_unseen"]
+    cols = p["columns"]
+    lines = ["## The paper's RoboLab numbers (another benchmark: pi0.5 on Isaac Sim, not this suite)", "",
+             "| Model | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for name, vals in p["rows"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
+    a12 = paper_results()["tableA12_prompt_variability"]
+    lines += ["", "| Model (paper, Table A12) | " + " | ".join(a12["columns"]) + " |", "|---|" + "---|" * len(a12["columns"])]
+    for name, vals in a12["rows"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
+    return lines
+
+
+def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels: Sequence[str] = ()) -> Path:
+    """Compare evaluation directories (each with episodes.csv); the first is the reference."""
+    if len(runs) < 1:
+        raise ValueError("mosar report needs at least one evaluation directory")
+    if labels and len(labels) != len(runs):
+        raise ValueError(f"got {len(labels)} labels for {len(runs)} runs")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = list(labels) or [_label(Path(r)) for r in runs]
+    rows_by_run = {n: read_episodes(Path(r) / "episodes.csv") for n, r in zip(names, runs)}
+    lines = ["# MOSAR report", "", "Runs: " + ", ".join(f"`{n}` ({r})" for n, r in zip(names, runs)), ""]
+    summaries = {n: summarise(rows) for n, rows in rows_by_run.items()}
+    protocols = [p for p in dict.fromkeys(p for s in summaries.values() for p in s)]
+    lines += ["## Success by protocol (%)", "", "| Protocol | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for p in protocols:
+        lines.append(f"| {p} | " + " | ".join(f"{100 * summaries[n][p]['success']:.1f}" if p in summaries[n] else "–" for n in names) + " |")
+    lines += ["", "## Prompt-level comparison against the first run (App. A.6 statistics)", "",
+              "| Protocol | Run | Prompts | Mean diff (pts) | Paired t | Won / lost / tied | 95% bootstrap CI (pts) |", "|---|---|---|---|---|---|---|"]
+    ref = names[0]
+    comparisons = {}
+    for p in protocols:
+        ra = per_prompt_rates([r for r in rows_by_run[ref] if r["protocol"] == p])
+        for n in names[1:]:
+            rb = per_prompt_rates([r for r in rows_by_run[n] if r["protocol"] == p])
+            if not ra or not rb or not set(ra) & set(rb):
+                continue
+            c = compare(ra, rb)
+            comparisons[f"{p}/{n}"] = c.__dict__
+            lines.append(f"| {p} | {n} | {c.prompts} | {100 * c.mean_difference:+.1f} | {c.t_statistic:.2f} | {c.won} / {c.lost} / {c.tied} | "
+                         f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] |")
+    plots = []
+    for p in ("unseen", "trained"):
+        if _plot_prompt_distribution(rows_by_run, p, out_dir / f"prompt_distribution_{p}.png"):
+            plots.append(f"prompt_distribution_{p}.png")
+    for tl in train_logs:
+        mp = Path(tl) / "metrics.jsonl"
+        if not mp.exists():
+            raise FileNotFoundError(f"no metrics.jsonl in training run {tl!r}")
+        plots += _plot_training(mp, out_dir)
+    if plots:
+        lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    for n in names:
+        lines += ["", markdown(summaries[n], f"Run `{n}`").replace("# Run", "## Run", 1)]
+    lines += [""] + _paper_table() + [""]
+    (out_dir / "report.md").write_text("\n".join(lines))
+    (out_dir / "comparisons.json").write_text(json.dumps(comparisons, indent=2))
+    return out_dir / "report.md"

@@ -1,0 +1,121 @@
+"""Summaries and Markdown tables of evaluation episodes, in the shape of the paper's Tables 1-4,
+6 and A12."""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from mosar.data import INSTRUCTION_LEVELS, PERTURBATION_TYPES
+from mosar.envs.scenes import GOAL_SWAP
+from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
+
+COLUMNS = ["task", "protocol", "prompt", "prompt_type", "seed", "layout", "distractors", "success", "steps", "other_scorer", "other_success"]
+
+
+def write_episodes(path: Path, rows: list[dict]) -> None:
+    import os
+
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def read_episodes(path: Path) -> list[dict]:
+    if not path.exists():
+        raise FileNotFoundError(f"no episodes.csv at {str(path)!r}; run mosar eval first")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["success"] = int(r["success"])
+        r["steps"] = int(r["steps"])
+    return rows
+
+
+def _rate(rows: list[dict]) -> float:
+    return float(np.mean([r["success"] for r in rows])) if rows else float("nan")
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per protocol and task: episodes, success, per-prompt mean and CV (Eq. A5), per type."""
+    out: dict = {}
+    by_protocol: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_protocol[r["protocol"]].append(r)
+    for proto, prows in by_protocol.items():
+        tasks: dict = {}
+        for task in dict.fromkeys(r["task"] for r in prows):
+            trows = [r for r in prows if r["task"] == task]
+            rates = per_prompt_rates(trows)
+            types = {t: _rate([r for r in trows if r["prompt_type"] == t]) for t in dict.fromkeys(r["prompt_type"] for r in trows)}
+            entry = {"episodes": len(trows), "success": _rate(trows), "prompts": len(rates),
+                     "prompt_mean": float(np.mean(list(rates.values()))), "prompt_cv": coefficient_of_variation(list(rates.values())),
+                     "by_type": types}
+            if any(r.get("other_scorer") for r in trows):
+                entry["both_scorers"] = int(sum(1 for r in trows if r["success"] and str(r.get("other_success")) == "1"))
+            tasks[task] = entry
+        rates = per_prompt_rates(prows)
+        types = {t: _rate([r for r in prows if r["prompt_type"] == t]) for t in dict.fromkeys(r["prompt_type"] for r in prows)}
+        out[proto] = {"tasks": tasks, "episodes": len(prows), "success": _rate(prows),
+                      "task_average": float(np.mean([v["success"] for v in tasks.values()])),
+                      "prompt_mean": float(np.mean(list(rates.values()))), "prompt_cv": coefficient_of_variation(list(rates.values())),
+                      "by_type": types}
+    return out
+
+
+def _pct(x: float) -> str:
+    return "–" if x != x else f"{100 * x:.1f}"
+
+
+def markdown(summary: dict, title: str) -> str:
+    lines = [f"# {title}", ""]
+    if "trained" in summary or "unseen" in summary:
+        lines += ["## Trained and unseen prompts (Table 1 shape)", "", "| Task | Train | Unseen |", "|---|---|---|"]
+        tasks = list(dict.fromkeys(list(summary.get("trained", {}).get("tasks", {})) + list(summary.get("unseen", {}).get("tasks", {}))))
+        for t in tasks:
+            tr = summary.get("trained", {}).get("tasks", {}).get(t, {}).get("success", float("nan"))
+            un = summary.get("unseen", {}).get("tasks", {}).get(t, {}).get("success", float("nan"))
+            lines.append(f"| {t} | {_pct(tr)} | {_pct(un)} |")
+        lines.append(f"| **Average** | {_pct(summary.get('trained', {}).get('task_average', float('nan')))} | "
+                     f"{_pct(summary.get('unseen', {}).get('task_average', float('nan')))} |")
+        lines += ["", "## Per perturbation type (Table 6 shape)", "", "| Prompts | " + " | ".join(PERTURBATION_TYPES) + " | Average |",
+                  "|---|" + "---|" * (len(PERTURBATION_TYPES) + 1)]
+        for proto in ("trained", "unseen"):
+            if proto in summary:
+                bt = summary[proto]["by_type"]
+                vals = [bt.get(t, float("nan")) for t in PERTURBATION_TYPES]
+                lines.append(f"| {proto} | " + " | ".join(_pct(v) for v in vals) + f" | {_pct(summary[proto]['success'])} |")
+        lines += ["", "## Prompt-level variability (Table A12 shape)", "", "| Prompts | Mean success (%) | CV (%) |", "|---|---|---|"]
+        for proto in ("trained", "unseen"):
+            if proto in summary:
+                lines.append(f"| {proto} | {_pct(summary[proto]['prompt_mean'])} | {_pct(summary[proto]['prompt_cv'])} |")
+    if "ood" in summary:
+        lines += ["", "## Unseen tasks by instruction specificity (Table 2 shape)", "", "| Task | " + " | ".join(l.capitalize() for l in INSTRUCTION_LEVELS) + " |",
+                  "|---|" + "---|" * len(INSTRUCTION_LEVELS)]
+        for t, v in summary["ood"]["tasks"].items():
+            lines.append(f"| {t} | " + " | ".join(_pct(v["by_type"].get(l, float("nan"))) for l in INSTRUCTION_LEVELS) + " |")
+        lines.append(f"| **Overall** | {_pct(summary['ood']['success'])} (all {summary['ood']['episodes']} trials) | | |")
+    if "goal-swap" in summary:
+        inv = {v: k for k, v in GOAL_SWAP.items()}
+        lines += ["", "## Goal swap, default instruction (Table 3 shape)", "", "| Original → swapped | Follow success | Both scorers |", "|---|---|---|"]
+        for t, v in summary["goal-swap"]["tasks"].items():
+            lines.append(f"| {inv.get(t, '?')} → {t} | {_pct(v['success'])} | {v.get('both_scorers', '–')} of {v['episodes']} |")
+        lines.append(f"| **Average** | {_pct(summary['goal-swap']['task_average'])} | |")
+    if "distractors" in summary:
+        lines += ["", "## Visual distractors, default instruction (Table 4 shape)", "", "| Task | Success |", "|---|---|"]
+        for t, v in summary["distractors"]["tasks"].items():
+            lines.append(f"| {t} | {_pct(v['success'])} |")
+        lines.append(f"| **Average** | {_pct(summary['distractors']['task_average'])} |")
+    for proto in summary:
+        if proto not in ("trained", "unseen", "ood", "goal-swap", "distractors"):
+            lines += ["", f"## Protocol {proto}", "", "| Task | Episodes | Success | Prompt mean | CV |", "|---|---|---|---|---|"]
+            for t, v in summary[proto]["tasks"].items():
+                lines.append(f"| {t} | {v['episodes']} | {_pct(v['success'])} | {_pct(v['prompt_mean'])} | {_pct(v['prompt_cv'])} |")
+    lines += ["", "Success rates in %, deterministic sampler; layouts by seed and env index (App. A.1) are the same for every policy.", ""]
+    return "\n".join(lines)

@@ -1,0 +1,107 @@
+"""Protocols, prompt-file validation, a tiny end-to-end evaluation and report generation."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+from mosar.eval import protocols as P
+from mosar.eval.report import report
+from mosar.eval.summary import COLUMNS, read_episodes, summarise, write_episodes
+
+
+def test_protocol_sizes_follow_the_paper():
+    assert len(P.trained()) == 4 * 10 * 2 * 4  # 320 trials per policy
+    assert len(P.unseen()) == 4 * 25 * 4  # 400
+    assert len(P.ood()) == 3 * 3 * 12  # 108
+    assert len(P.goal_swap()) == 4 * 24
+    assert len(P.distractors()) == 4 * 24 and all(r.distractors for r in P.distractors())
+    tr = P.trained()
+    per_prompt = {}
+    for r in tr:
+        per_prompt.setdefault((r.task, r.prompt), set()).add((r.seed, r.env_index))
+    assert all(len(v) == 8 for v in per_prompt.values())  # eight trials, eight layouts per prompt
+    gs = P.goal_swap()
+    assert {r.task for r in gs} == {"SaladDressingCrate", "MustardInLeftBin", "SmallerObjectButterInBin", "BowlStackingRightOnLeft"}
+    assert all(r.seed == 7 and r.prompt_type == "default" and r.scorer for r in gs)
+
+
+def test_prompt_file_validation(tmp_path):
+    good = tmp_path / "good.yaml"
+    good.write_text("SauceBottlesCrate:\n  - {text: 'Put the sauce in the crate', type: S-LANG}\n  - 'Sauce into crate'\n")
+    data = P.load_prompt_file(good)
+    assert data["SauceBottlesCrate"] == [("Put the sauce in the crate", "S-LANG"), ("Sauce into crate", "custom")]
+    assert len(P.from_prompt_file(good)) == 2 * 4
+    cases = {
+        "NoTask:\n  - {text: a}\n": "unknown task 'NoTask'",
+        "SauceBottlesCrate:\n  - {text: '  '}\n": r"SauceBottlesCrate\[0\] has an empty text",
+        "SauceBottlesCrate:\n  - {text: ok, type: S-XYZ}\n": r"unknown type 'S-XYZ'",
+        "SauceBottlesCrate: []\n": "non-empty list",
+        "[1, 2]\n": "must map task names",
+        "SauceBottlesCrate: [\n": "not valid YAML",
+    }
+    for i, (text, msg) in enumerate(cases.items()):
+        f = tmp_path / f"bad{i}.yaml"
+        f.write_text(text)
+        with pytest.raises(ValueError, match=msg):
+            P.load_prompt_file(f)
+    with pytest.raises(FileNotFoundError):
+        P.load_prompt_file(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="unknown protocol"):
+        P.build("everything")
+
+
+def _fixture_run(path, rates):
+    rows = []
+    for (task, prompt), k in rates.items():
+        for i in range(4):
+            rows.append({"task": task, "protocol": "unseen", "prompt": prompt, "prompt_type": "S-LANG", "seed": 7 + i, "layout": 0,
+                         "distractors": 0, "success": int(i < k), "steps": 10, "other_scorer": "", "other_success": ""})
+    path.mkdir(parents=True)
+    write_episodes(path / "episodes.csv", rows)
+    return rows
+
+
+def test_summary_and_report_from_fixture_runs(tmp_path):
+    a = _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 0})
+    _fixture_run(tmp_path / "mosar", {("SauceBottlesCrate", "p1"): 3, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 4})
+    s = summarise(read_episodes(tmp_path / "base" / "episodes.csv"))
+    assert s["unseen"]["tasks"]["SauceBottlesCrate"]["success"] == pytest.approx(3 / 8)
+    assert s["unseen"]["prompt_mean"] == pytest.approx((0.25 + 0.5 + 0.0) / 3)
+    metrics = tmp_path / "train"
+    metrics.mkdir()
+    (metrics / "metrics.jsonl").write_text("\n".join(json.dumps({"iteration": i, "success": 0.1 * i, "clip_fraction": 0.05, "s": 1.0,
+                                                                "SauceBottlesCrate/w": 1.0, "SauceBottlesCrate/lambda": 5.5 + i,
+                                                                "SauceBottlesCrate/r_T_raw": 0.5, "SauceBottlesCrate/r_S_raw": 0.2})
+                                                    for i in range(3)) + "\n")
+    out = report([str(tmp_path / "base"), str(tmp_path / "mosar")], str(tmp_path / "report"), train_logs=[str(metrics)])
+    text = out.read_text()
+    assert "Prompt-level comparison" in text and "| unseen | mosar | 3 | +50.0 |" in text
+    assert "2 / 0 / 1" in text  # won / lost / tied
+    assert "another benchmark" in text  # the paper's numbers, labelled
+    for png in ("prompt_distribution_unseen.png", "training_curves.png", "gate_lambda.png"):
+        assert (tmp_path / "report" / png).stat().st_size > 1000
+    comp = json.loads((tmp_path / "report" / "comparisons.json").read_text())
+    assert comp["unseen/mosar"]["mean_difference"] == pytest.approx(0.5)
+    with pytest.raises(FileNotFoundError, match="episodes.csv"):
+        report([str(tmp_path / "nothing")], str(tmp_path / "r2"))
+
+
+def test_tiny_evaluation_end_to_end(tmp_path):
+    from mosar.eval.run import evaluate
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy.checkpoint import save_policy
+
+    torch.manual_seed(0)
+    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    prompts = tmp_path / "p.yaml"
+    prompts.write_text("BowlStackingLeftOnRight:\n  - {text: 'stack the left bowl on the right one', type: S-LANG}\n")
+    s = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
+    rows = read_episodes(tmp_path / "ev" / "episodes.csv")
+    assert len(rows) == 4 and list(rows[0]) == COLUMNS
+    assert s["protocols"]["prompts"]["episodes"] == 4
+    assert (tmp_path / "ev" / "report.md").exists()
+    # a second call finds the finished protocol in episodes.csv and runs nothing again
+    s2 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
+    assert s2["episodes"] == 4 and s2["seconds"] < s["seconds"]
