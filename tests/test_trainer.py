@@ -56,10 +56,7 @@ def test_teacher_targets_follow_each_rl_step(tiny_base, tmp_path):
         # every minibatch: RL step, then teacher targets at theta_{i+1/2}, then the distillation step
         assert kinds[:3] == ["rl", "targets", "distill"] and kinds.count("rl") == kinds.count("targets") == kinds.count("distill")
         # the targets are recomputed from the current parameters: an RL step changes them
-        plans, teachers = tr.plan()
-        raw = tr.rollout(plans)
-        tr.update_gate(raw, plans)
-        batch = tr.build_batch(raw, plans)
+        _, teachers, _, _, batch = tr.collect()
         idx = torch.nonzero(batch.is_student).flatten()[:4]
         g = tr.gen.get_state()
         before = tr.teacher_targets(batch, idx, teachers)
@@ -93,9 +90,7 @@ def test_two_optimizer_states_each_step_once_per_minibatch(tiny_base, tmp_path):
 def test_zero_weight_task_gives_no_distillation_gradient(tiny_base, tmp_path):
     tr = Trainer(_cfg(tiny_base, tmp_path, ablation="no-task-weights", iterations=1))
     try:
-        plans, teachers = tr.plan()
-        raw = tr.rollout(plans)
-        batch = tr.build_batch(raw, plans)
+        _, teachers, _, _, batch = tr.collect()
         idx = torch.nonzero(batch.is_student).flatten()
         assert set(batch.task[idx].tolist()) == {0, 1}
         targets = tr.teacher_targets(batch, idx, teachers)
@@ -178,10 +173,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(tiny_base, tmp_path
 def test_first_minibatch_ratio_check_catches_off_policy_logprobs(tiny_base, tmp_path):
     tr = Trainer(_cfg(tiny_base, tmp_path, method="ppo", iterations=1))
     try:
-        plans, _ = tr.plan()
-        raw = tr.rollout(plans)
-        tr.update_gate(raw, plans)
-        batch = tr.build_batch(raw, plans)
+        batch = tr.collect()[-1]
         batch.logp = batch.logp + 0.5  # as if the rollout had used another precision or parameters
         with pytest.raises(RuntimeError, match="ratio check"):
             tr.rl_step(batch, torch.arange(len(batch)), first=True)

@@ -84,13 +84,13 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
 
 
 def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 0, distractors: bool = False,
-           size: int = 160, instruction: str | None = None) -> int:
-    """Record a scripted-expert episode (external | wrist camera) to a GIF or MP4."""
+           size: int = 160, instruction: str | None = None, checkpoint: str | None = None) -> int:
+    """Record an episode of the scripted expert, or of a policy with --checkpoint (external | wrist camera), to a GIF or MP4."""
     from mosar.envs.scenes import get_task
     from mosar.envs.tools import record_episode
 
     get_task(task)
-    success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction)
+    success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint)
     print(f"{task}: {'success' if success else 'failure'} after {steps} control steps -> {path}")
     return 0
 

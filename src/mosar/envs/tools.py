@@ -70,20 +70,52 @@ def write_json_atomic(path: str | Path, data) -> None:
     os.replace(tmp, path)
 
 
+def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_steps: int = 10, noise_seed: int = 0) -> tuple[bool, int]:
+    """Closed-loop episode of a policy (deterministic sampler), recording frames every control step."""
+    import numpy as np
+    import torch
+
+    from mosar.envs.vector import stack_obs
+    from mosar.eval.rollout import policy_actions
+
+    gen = torch.Generator().manual_seed(noise_seed)
+    obs = env.reset()
+    while True:
+        chunk = policy_actions(policy, stack_obs([obs]), [env.instruction], gen, num_steps)[0]
+        for a in chunk:
+            if frames is not None:
+                frames.append(np.concatenate([env.render("external", frame_size), env.render("wrist", frame_size)], axis=1))
+            obs, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                return bool(info["success"]), int(info["steps"])
+
+
 def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0, distractors: bool = False,
-                   size: int = 160, instruction: str | None = None, fps: int = 15, config=None) -> tuple[bool, int, Path]:
-    """Run the scripted expert and write the external | wrist views to a GIF (or MP4 with imageio-ffmpeg)."""
+                   size: int = 160, instruction: str | None = None, fps: int = 15, config=None,
+                   checkpoint: str | None = None) -> tuple[bool, int, Path]:
+    """Run the scripted expert (or a policy checkpoint) and write the external | wrist views to a
+    GIF (or MP4 with imageio-ffmpeg)."""
     import imageio.v2 as imageio
 
     from mosar.envs.expert import run_expert_episode
-    from mosar.envs.tabletop import TabletopEnv
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv
 
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"recording needs a .gif or .mp4 path, got {str(out)!r}")
-    env = TabletopEnv(task, config, seed=seed, env_index=env_index, distractors=distractors, render=False, instruction=instruction)
+    policy = None
+    if checkpoint:
+        from mosar.policy.checkpoint import load_policy
+
+        policy = load_policy(checkpoint)
+        config = config or EnvConfig(image_size=policy.cfg.image_size)
+    env = TabletopEnv(task, config, seed=seed, env_index=env_index, distractors=distractors, render=policy is not None,
+                      instruction=instruction)
     frames: list = []
-    success, steps = run_expert_episode(env, frames=frames, frame_size=size)
+    if policy is None:
+        success, steps = run_expert_episode(env, frames=frames, frame_size=size)
+    else:
+        success, steps = run_policy_episode(env, policy, frames, size)
     env.close()
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".mp4":

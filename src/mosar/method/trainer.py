@@ -350,17 +350,21 @@ class Trainer:
         return {"distill_loss": float(per.detach().mean())}
 
     # ------------------------------------------------------------------ one iteration
+    def collect(self) -> tuple[list[EnvPlan], dict[int, str], dict, dict[int, float], Batch]:
+        """Alg. 1 lines 1-9: prompt schedule, rollouts, gate update, the batch B."""
+        plans, teachers = self.plan()
+        raw = self.rollout(plans)
+        if self.cfg.method == "opsd-m":
+            teachers = self.opsd_m_teachers(raw, plans)
+        weights = self.update_gate(raw, plans)
+        return plans, teachers, raw, weights, self.build_batch(raw, plans)
+
     def iteration_step(self) -> dict:
         cfg = self.cfg
         times = {"rollout": 0.0, "rl": 0.0, "teacher_targets": 0.0, "distill": 0.0}
         t0 = time.perf_counter()
         rates = self._set_rates()
-        plans, teachers = self.plan()
-        raw = self.rollout(plans)
-        if cfg.method == "opsd-m":
-            teachers = self.opsd_m_teachers(raw, plans)
-        weights = self.update_gate(raw, plans)
-        batch = self.build_batch(raw, plans)
+        plans, teachers, raw, weights, batch = self.collect()
         times["rollout"] = time.perf_counter() - t0
         logs: dict[str, list] = {}
         mb_count, first = 0, True
