@@ -155,3 +155,14 @@ def test_loading_another_architecture_fails_clearly(policy, tmp_path):
         load_policy(d)
     with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
         load_policy(tmp_path / "nothing")
+
+
+def test_packaged_base_checkpoint_loads():
+    from mosar.demo import packaged_base
+
+    path = packaged_base()
+    assert path is not None, "the base checkpoint ships in mosar/data/base"
+    pol = load_policy(path)
+    assert pol.cfg.chunk_horizon == 8 and pol.cfg.image_size == 64
+    meta = json.loads((path / "meta.json").read_text())
+    assert meta["kind"] == "base" and meta["pretrain_config"]["seed"] == 0

@@ -506,15 +506,27 @@ class Trainer:
             (self.out / "metrics.jsonl").unlink(missing_ok=True)
             (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         history = []
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn(f"{self.cfg.method} iterations"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       console=console, disable=not self.progress, transient=True)
+        task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
+        bar.start()
         while self.iteration < self.cfg.iterations:
-            m = self.iteration_step()
+            try:
+                m = self.iteration_step()
+            except BaseException:
+                bar.stop()
+                raise
             self.save()
             self.log(m)
             history.append(m)
+            bar.update(task, completed=self.iteration)
             tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
                               f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
             console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
                           f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
+        bar.stop()
         return history
 
     def close(self) -> None:
