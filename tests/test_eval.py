@@ -105,3 +105,23 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     # a second call finds the finished protocol in episodes.csv and runs nothing again
     s2 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
     assert s2["episodes"] == 4 and s2["seconds"] < s["seconds"]
+
+
+def test_episode_noise_does_not_depend_on_the_batch():
+    import numpy as np
+
+    from mosar.eval.rollout import EpisodeRequest, episode_seed, policy_actions
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+
+    torch.manual_seed(0)
+    pol = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
+    a = EpisodeRequest("SauceBottlesCrate", "put the sauce in the crate", "custom", 7, 3)
+    b = EpisodeRequest("SauceBottlesCrate", "sauce to crate", "custom", 7, 4)
+    assert episode_seed(a) == episode_seed(a) != episode_seed(b)
+    rng = np.random.default_rng(0)
+    obs = {"external": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), "wrist": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+           "state": rng.normal(size=(2, 6)).astype(np.float32)}
+    gen = lambda r: torch.Generator().manual_seed(episode_seed(r))
+    alone = policy_actions(pol, obs, [a.prompt], [gen(a)], 4, np.array([1]))
+    paired = policy_actions(pol, obs, [b.prompt, a.prompt], [gen(b), gen(a)], 4, np.array([0, 1]))
+    assert np.allclose(alone[0], paired[1], atol=1e-5)

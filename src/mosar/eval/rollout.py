@@ -46,15 +46,29 @@ def obs_to_torch(obs: dict, cameras: Sequence[str], index: np.ndarray | None = N
     return images, torch.from_numpy(np.ascontiguousarray(obs["state"][sel]))
 
 
+def episode_seed(request: EpisodeRequest, noise_seed: int = 0) -> int:
+    """A stable seed for one episode's sampler noise, so a result does not depend on which other
+    episodes share its batch."""
+    import zlib
+
+    key = f"{noise_seed}|{request.task}|{request.prompt}|{request.seed}|{request.env_index}|{int(request.distractors)}"
+    return zlib.crc32(key.encode())
+
+
 @torch.no_grad()
-def policy_actions(policy, obs: dict, prompts: list[str], generator: torch.Generator, num_steps: int,
+def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: int,
                    index: np.ndarray | None = None) -> np.ndarray:
-    """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1]."""
+    """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1].
+    ``generator`` is one ``torch.Generator`` for the batch or a list with one per selected env."""
     from mosar.policy.interface import sample_actions
 
     images, state = obs_to_torch(obs, policy.cfg.cameras, index)
     prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-    noise = torch.randn((state.shape[0], policy.chunk_horizon, policy.action_dim), generator=generator)
+    shape = (policy.chunk_horizon, policy.action_dim)
+    if isinstance(generator, (list, tuple)):
+        noise = torch.stack([torch.randn(shape, generator=g) for g in generator])
+    else:
+        noise = torch.randn((state.shape[0], *shape), generator=generator)
     return sample_actions(policy, prefix, noise, num_steps).clamp(-1, 1).numpy()
 
 
@@ -78,7 +92,6 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     policy.eval()
     results: list[EpisodeResult | None] = [None] * len(requests)
     own = backend is None
-    gen = torch.Generator().manual_seed(noise_seed)
     with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not progress,
                   transient=True) as bar:
         tid = bar.add_task("episodes", total=len(requests))
@@ -90,12 +103,13 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
             else:
                 backend.reconfigure(specs)
             obs = backend.reset([r.prompt for r in batch])
+            gens = [torch.Generator().manual_seed(episode_seed(r, noise_seed)) for r in batch]
             active = np.ones(len(batch), dtype=bool)
             outcome = [(False, 0, {})] * len(batch)
             while active.any():
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
-                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], gen, num_steps, idx)
+                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx)
                 step = backend.step_chunk(acts)
                 obs = step.obs
                 for i in idx:
