@@ -116,12 +116,12 @@ class TrainConfig:
 PAPER_ROBOLAB_TRAIN = TrainConfig()
 
 #: Scaled for a 2-core CPU: 8 envs per task (teacher 4, students 2 + 1 + 1), 19 chunks of H = 8,
-#: 4 epochs x 2 minibatches, the paper's step sizes (eta_0 = 2.5e-6 would be Table A1; 5e-6 is the
-#: baselines' rate). With eta_0 = 3e-5 the built-in base collapsed within 3 iterations (rollout
-#: success 22 % -> 0 %). Measured: 12-20 s per iteration on 2 cores.
+#: 4 epochs x 2 minibatches. Step sizes: with eta_0 = 3e-5 and with 5e-6 the packaged base collapsed
+#: within 2-3 iterations (rollout success 22 % -> 0 %; also with the value loss off, so the actor step
+#: does it), hence 1e-6 here (Table A1: 2.5e-6 for pi0.5). Measured: 12-20 s per iteration on 2 cores.
 CPU_TRAIN = replace(
     TrainConfig(), envs_per_task=8, teacher_envs_per_task=4, student_env_split=(2, 1, 1), episode_chunks=19, epochs=4,
-    eta_0=5e-6, value_lr=1e-4, baseline_lr=5e-6, iterations=6,
+    eta_0=1e-6, value_lr=1e-4, baseline_lr=1e-6, iterations=6,
     gate=replace(_P.gate, tau_lo=0.2, tau_hi=0.6),  # 4 episodes per condition: one SE of the smoothed gap ~0.2
 )
 
