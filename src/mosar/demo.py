@@ -8,7 +8,6 @@ Every stage resumes: run the same command again after an interruption.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import replace
 from importlib import resources

@@ -4,7 +4,6 @@ objects nudged during the grasp. It provides the demonstrations for pretraining.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -8,12 +8,11 @@ its own layouts, the same for every method.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
 from mosar.data import INSTRUCTION_LEVELS, PERTURBATION_TYPES, task_prompts
-from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TASKS, TRAINING_TASKS, get_task
+from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TASKS, TRAINING_TASKS
 from mosar.eval.rollout import EpisodeRequest
 
 EVAL_SEEDS = (7, 8, 9, 10)

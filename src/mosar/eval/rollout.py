@@ -3,7 +3,7 @@ process, envs in worker processes, the deterministic sampler (App. A.6)."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -78,7 +78,6 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mosar.envs.scenes import get_task
-    from mosar.envs.success import PREDICATES
     from mosar.envs.tabletop import EnvConfig
     from mosar.envs.vector import EnvSpec, SubprocEnvs
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TASKS, TRAINING_TASKS

@@ -6,13 +6,12 @@ teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with it
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from torch import Tensor
 
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
-from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
+from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
 from mosar.method.gate import TaskGate
@@ -86,7 +85,7 @@ class Trainer:
             self.frozen_teacher.requires_grad_(False)
             self.frozen_teacher.eval()
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
-        self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks} if cfg.method != "ppo" or True else {}
+        self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
         self.gate = TaskGate(cfg.gate)
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
