@@ -6,7 +6,7 @@ CPU presets of the trainer scale the budget fields down and say so.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 
 from mosar.method.gate import GateConfig
 from mosar.method.optim import AdamWConfig
@@ -149,6 +149,3 @@ def get_preset(name: str) -> PaperConstants:
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(sorted(PRESETS))}") from None
 
-
-def field_names() -> list[str]:
-    return [f.name for f in fields(PaperConstants)]

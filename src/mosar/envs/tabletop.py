@@ -228,12 +228,6 @@ def _stable_hash(text: str) -> int:
 
 
 # ------------------------------------------------------------------------------------------- env
-@dataclass
-class StepInfo:
-    success: bool
-    steps: int
-
-
 class TabletopEnv:
     """One task instance of the tabletop suite (gymnasium-style ``reset`` / ``step``).
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
@@ -140,6 +140,3 @@ def train_preset(name: str) -> TrainConfig:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     return PRESETS[name]
 
-
-def field_names() -> list[str]:
-    return [f.name for f in fields(TrainConfig)]

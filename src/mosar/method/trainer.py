@@ -179,7 +179,7 @@ class Trainer:
     def rollout(self, plans: list[EnvPlan]) -> dict:
         """One fixed-budget episode per env with the hybrid sampler; returns the raw samples."""
         from mosar.eval.rollout import obs_to_torch
-        from mosar.flow.sampling import hybrid_sample
+        from mosar.policy.interface import sample_actions_hybrid
 
         cfg, pol = self.cfg, self.policy
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
@@ -201,8 +201,7 @@ class Trainer:
             prefix = pol.encode_prefix(vision, state, prompts)
             v = pol.value(prefix) if cfg.uses_value else torch.zeros(len(idx))
             x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
-            hs = hybrid_sample(lambda x, t: pol.velocity(prefix, x, t), x1, cfg.num_denoise_steps, cfg.stochastic_window,
-                               cfg.noise_level, self.gen)
+            hs = sample_actions_hybrid(pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen)
             if not torch.isfinite(hs.actions).all():
                 raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
             acts = np.zeros((n_env, self.H, self.D))
