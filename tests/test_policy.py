@@ -166,3 +166,42 @@ def test_packaged_base_checkpoint_loads():
     assert pol.cfg.chunk_horizon == 8 and pol.cfg.image_size == 64
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "base" and meta["pretrain_config"]["seed"] == 0
+
+
+def test_prefix_repeat_matches_repeated_inputs(policy):
+    images, state, prompts = _inputs()
+    x = torch.randn(2 * state.shape[0], 4, 5, generator=torch.Generator().manual_seed(1))
+    t = torch.rand(2 * state.shape[0], generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        pre = policy.encode_prefix(policy.encode_vision(images), state, prompts)
+        a = policy.velocity(pre.repeat(2), x, t)
+        big = policy.encode_prefix(policy.encode_vision({k: v.repeat(2, 1, 1, 1) for k, v in images.items()}),
+                                   state.repeat(2, 1), prompts * 2)
+        b = policy.velocity(big, x, t)
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
+    from mosar.pretrain import PretrainConfig, pretrain
+
+    init = save_policy(tmp_path / "init", policy)
+    common = dict(out=str(tmp_path / "run"), tasks=("SauceBottlesCrate",), episodes_per_task=1, image_size=32,
+                  chunk_horizon=4, workers=1, batch_size=8, checkpoint_every=1, init=str(init), specific_share=1.0,
+                  flow_samples=2)
+    base = pretrain(PretrainConfig(steps=2, **common), progress=False)
+    first = load_policy(base)
+    before = dict(load_policy(init).named_parameters())
+    changed = [n for n, p in first.named_parameters() if n in before and not torch.equal(p, before[n])]
+    assert any(n.startswith("expert") for n in changed), "fine-tuning from init must move the action expert"
+    meta = json.loads((base / "meta.json").read_text())
+    assert meta["pretrain_config"]["init"] == str(init) and len(meta["loss_history"]) >= 1
+    resumed = pretrain(PretrainConfig(steps=3, **common), progress=False)  # extends the run from step 2
+    assert json.loads((resumed / "meta.json").read_text())["loss_history"][-1][0] == 3
+    with pytest.raises(ValueError, match="another configuration"):
+        pretrain(PretrainConfig(steps=4, **dict(common, specific_share=0.5)), progress=False)
+    with pytest.raises(ValueError, match="specific_share"):
+        PretrainConfig(specific_share=1.5)
+    with pytest.raises(FileNotFoundError, match="init checkpoint"):
+        PretrainConfig(init=str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="init checkpoint .* chunk_horizon"):
+        pretrain(PretrainConfig(**dict(common, out=str(tmp_path / "run2"), chunk_horizon=8, steps=1)), progress=False)

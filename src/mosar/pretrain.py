@@ -40,16 +40,24 @@ class PretrainConfig:
     image_size: int = 64
     chunk_horizon: int = 8
     threads: int = 0  # torch threads (0: leave torch's default)
+    init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
+    specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
+    flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
 
     def __post_init__(self) -> None:
         for t in self.tasks:
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
-        for name in ("episodes_per_task", "steps", "batch_size", "checkpoint_every", "time_limit", "chunk_horizon"):
+        for name in ("episodes_per_task", "steps", "batch_size", "checkpoint_every", "time_limit", "chunk_horizon",
+                     "flow_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.noise_fraction <= 1.0:
             raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
+        if not 0.0 <= self.specific_share <= 1.0:
+            raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
+        if self.init and not (Path(self.init) / "config.json").exists():
+            raise FileNotFoundError(f"init checkpoint {self.init!r} not found (expected a base directory with config.json)")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
 
@@ -182,7 +190,16 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, {ds.n} frames "
                   f"({time.perf_counter() - t0:.0f} s)")
     torch.manual_seed(cfg.seed)
-    policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
+    if cfg.init:
+        from mosar.policy.checkpoint import load_policy
+
+        policy = load_policy(cfg.init)
+        if (policy.cfg.chunk_horizon, policy.cfg.image_size) != (cfg.chunk_horizon, cfg.image_size):
+            raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon} and image_size "
+                             f"{policy.cfg.image_size}; this run asks for {cfg.chunk_horizon} and {cfg.image_size}")
+        console.print(f"starting from {cfg.init}")
+    else:
+        policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
     policy.set_mode("pretrain")
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
@@ -204,6 +221,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         step, history = st["step"], st["history"]
         console.print(f"resuming pretraining at step {step}")
     pools = [pretrain_instructions(t) for t in cfg.tasks]
+    specific = [TASKS[t].instructions["specific"] for t in cfg.tasks]
     ext, wri, sta = (torch.from_numpy(demos[k]) for k in ("external", "wrist", "state"))
     with Progress(TextColumn("pretrain"), BarColumn(), TextColumn("{task.completed}/{task.total} loss {task.fields[loss]:.4f}"),
                   TimeRemainingColumn(), disable=not progress) as bar:
@@ -212,14 +230,18 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         while step < cfg.steps:
             idx = torch.randint(0, ds.n, (cfg.batch_size,), generator=gen).numpy()
             prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
-            prompts = [pools[ds.frame_task[i]][k % len(pools[ds.frame_task[i]])] for i, k in zip(idx, prompt_pick)]
+            use_specific = (torch.rand(cfg.batch_size, generator=gen) < cfg.specific_share).numpy()
+            prompts = [specific[ds.frame_task[i]] if sp else pools[ds.frame_task[i]][k % len(pools[ds.frame_task[i]])]
+                       for i, k, sp in zip(idx, prompt_pick, use_specific)]
             images = {"external": _shift(ext[idx], cfg.augment_shift, gen), "wrist": _shift(wri[idx], cfg.augment_shift, gen)}
-            actions = torch.from_numpy(ds.chunk(idx))
+            actions = torch.from_numpy(ds.chunk(idx)).repeat(cfg.flow_samples, 1, 1)
             noise = torch.randn(actions.shape, generator=gen)
-            t = sample_distill_time(cfg.batch_size, gen)
+            t = sample_distill_time(actions.shape[0], gen)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * sched(step)
             prefix = policy.encode_prefix(policy.encode_vision(images), sta[idx], prompts)
+            if cfg.flow_samples > 1:
+                prefix = prefix.repeat(cfg.flow_samples)
             loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite pretraining loss at step {step}; last checkpoint kept in {state_path}")

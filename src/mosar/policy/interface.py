@@ -30,6 +30,11 @@ class Prefix:
     def batch(self) -> int:
         return self.tokens.shape[0]
 
+    def repeat(self, times: int) -> "Prefix":
+        """The batch repeated ``times`` times along dim 0 (sample j of copy c is row c * B + j);
+        the expert's key/value cache is rebuilt on first use."""
+        return Prefix(self.tokens.repeat(times, 1, 1), self.mask.repeat(times, 1), self.pooled.repeat(times, 1))
+
 
 class Policy(Protocol):
     chunk_horizon: int  # H
