@@ -195,6 +195,7 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     assert any(n.startswith("expert") for n in changed), "fine-tuning from init must move the action expert"
     meta = json.loads((base / "meta.json").read_text())
     assert meta["pretrain_config"]["init"] == str(init) and len(meta["loss_history"]) >= 1
+    assert "mosar_version" in meta["init_meta"]  # lineage of the base it started from
     resumed = pretrain(PretrainConfig(steps=3, **common), progress=False)  # extends the run from step 2
     assert json.loads((resumed / "meta.json").read_text())["loss_history"][-1][0] == 3
     with pytest.raises(ValueError, match="another configuration"):

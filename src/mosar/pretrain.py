@@ -261,7 +261,11 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                 torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
-    base = save_policy(out / "base", policy, {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed,
-                                              "loss_history": history, "frames": ds.n})
+    meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n}
+    if cfg.init:  # keep the lineage: the metadata of the base this run started from
+        import json
+
+        meta["init_meta"] = json.loads((Path(cfg.init) / "meta.json").read_text())
+    base = save_policy(out / "base", policy, meta)
     console.print(f"base checkpoint: {base} (final loss {history[-1][1]:.4f}, {time.perf_counter() - t0:.0f} s)")
     return base
