@@ -206,3 +206,18 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
         PretrainConfig(init=str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="init checkpoint .* chunk_horizon"):
         pretrain(PretrainConfig(**dict(common, out=str(tmp_path / "run2"), chunk_horizon=8, steps=1)), progress=False)
+
+
+def test_a_training_run_directory_loads_its_latest_iteration(policy, tmp_path):
+    from mosar.policy.checkpoint import resolve_checkpoint
+
+    run = tmp_path / "run"
+    save_policy(run / "iter_0001", policy)
+    (run / "config.json").write_text("{}")  # a run directory holds the training config, not a policy
+    (run / "latest").write_text("iter_0001\n")
+    assert resolve_checkpoint(run) == run / "iter_0001"
+    assert resolve_checkpoint(run / "latest") == run / "iter_0001"
+    assert load_policy(run).cfg == policy.cfg and load_policy(run / "latest").cfg == policy.cfg
+    (run / "latest").write_text("iter_0009\n")
+    with pytest.raises(FileNotFoundError, match="iter_0009"):
+        load_policy(run)

@@ -54,13 +54,25 @@ def read_metadata(directory: str | Path) -> dict:
     return json.loads(p.read_text()) if p.exists() else {}
 
 
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A policy directory from what a user may pass: the directory itself, a ``mosar train`` run
+    directory (its ``latest`` iteration) or that run's ``latest`` pointer file."""
+    d = Path(path)
+    if d.is_file() and d.name == "latest":
+        return d.parent / d.read_text().strip()
+    if d.is_dir() and not (d / WEIGHTS).exists() and (d / "latest").is_file():
+        return d / (d / "latest").read_text().strip()
+    return d
+
+
 def load_policy(directory: str | Path, map_location: str = "cpu"):
-    """Load a built-in VLA checkpoint; clear errors for a missing path or another architecture."""
+    """Load a built-in VLA checkpoint (a policy directory, or a training run's latest iteration);
+    clear errors for a missing path or another architecture."""
     from safetensors.torch import load_file
 
     from mosar.policy.builtin import ARCHITECTURE, BuiltinVLA, BuiltinVLAConfig
 
-    d = Path(directory)
+    d = resolve_checkpoint(directory)
     if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
         raise FileNotFoundError(f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS})")
     info = json.loads((d / CONFIG).read_text())
