@@ -221,3 +221,16 @@ def test_a_training_run_directory_loads_its_latest_iteration(policy, tmp_path):
     (run / "latest").write_text("iter_0009\n")
     with pytest.raises(FileNotFoundError, match="iter_0009"):
         load_policy(run)
+
+
+def test_value_on_a_detached_prefix_trains_only_the_value_head(policy):
+    images, state, prompts = _inputs()
+    policy.set_mode("posttrain")
+    policy.zero_grad(set_to_none=True)
+    prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
+    policy.value(prefix.detach()).sum().backward()
+    groups = policy.parameter_groups()
+    assert all(p.grad is not None for p in groups["value"])
+    for name in ("prefix", "language_lora", "expert"):
+        assert all(p.grad is None for p in groups[name]), name
+    policy.zero_grad(set_to_none=True)

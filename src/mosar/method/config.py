@@ -52,6 +52,7 @@ class TrainConfig:
     scale_max: float = _P.scale_max
     value_lr: float = _P.value_lr
     value_loss_coef: float = _P.value_loss_coef
+    value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -118,10 +119,13 @@ PAPER_ROBOLAB_TRAIN = TrainConfig()
 #: Scaled for a 2-core CPU: 8 envs per task (teacher 4, students 2 + 1 + 1), 19 chunks of H = 8,
 #: 4 epochs x 2 minibatches. Step sizes: with eta_0 = 3e-5 and with 5e-6 the packaged base collapsed
 #: within 2-3 iterations (rollout success 22 % -> 0 %; also with the value loss off, so the actor step
-#: does it), hence 1e-6 here (Table A1: 2.5e-6 for pi0.5). Measured: 12-20 s per iteration on 2 cores.
+#: does it), hence 1e-6 here (Table A1: 2.5e-6 for pi0.5). The value loss trains the value head only
+#: (value_detach): through the shared prefix it cost the v3 base 6 points on unseen prompts in 6
+#: iterations, while the same run with value-loss coefficient 0 gained 2 (README). Measured: 10-20 s
+#: per iteration on 2 cores.
 CPU_TRAIN = replace(
     TrainConfig(), envs_per_task=8, teacher_envs_per_task=4, student_env_split=(2, 1, 1), episode_chunks=19, epochs=4,
-    eta_0=1e-6, value_lr=1e-4, baseline_lr=1e-6, iterations=6,
+    eta_0=1e-6, value_lr=1e-4, baseline_lr=1e-6, iterations=6, value_detach=True,
     gate=replace(_P.gate, tau_lo=0.2, tau_hi=0.6),  # 4 episodes per condition: one SE of the smoothed gap ~0.2
 )
 

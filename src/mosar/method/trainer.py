@@ -305,7 +305,8 @@ class Trainer:
         loss = actor.loss.mean()
         vloss = torch.zeros(())
         if cfg.uses_value:
-            vloss = clipped_value_loss(self.policy.value(prefix), b.value[mb], b.returns[mb], cfg.value_clip).mean()
+            vprefix = prefix.detach() if cfg.value_detach else prefix
+            vloss = clipped_value_loss(self.policy.value(vprefix), b.value[mb], b.returns[mb], cfg.value_clip).mean()
             loss = loss + cfg.value_loss_coef * vloss
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")

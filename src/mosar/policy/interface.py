@@ -30,6 +30,10 @@ class Prefix:
     def batch(self) -> int:
         return self.tokens.shape[0]
 
+    def detach(self) -> "Prefix":
+        """The same features cut from the graph (a head trained on them leaves the encoder alone)."""
+        return Prefix(self.tokens.detach(), self.mask, self.pooled.detach())
+
     def repeat(self, times: int) -> "Prefix":
         """The batch repeated ``times`` times along dim 0 (sample j of copy c is row c * B + j);
         the expert's key/value cache is rebuilt on first use."""
