@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from mosar.envs.scenes import TASKS
+from mosar.policy.checkpoint import resolve_checkpoint
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class PretrainConfig:
             raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
         if not 0.0 <= self.specific_share <= 1.0:
             raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
-        if self.init and not (Path(self.init) / "config.json").exists():
+        if self.init and not (resolve_checkpoint(self.init) / "config.json").exists():
             raise FileNotFoundError(f"init checkpoint {self.init!r} not found (expected a base directory with config.json)")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
@@ -263,9 +264,9 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
-        import json
+        from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 
-        meta["init_meta"] = json.loads((Path(cfg.init) / "meta.json").read_text())
+        meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)
     console.print(f"base checkpoint: {base} (final loss {history[-1][1]:.4f}, {time.perf_counter() - t0:.0f} s)")
     return base
