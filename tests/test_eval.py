@@ -125,3 +125,20 @@ def test_episode_noise_does_not_depend_on_the_batch():
     alone = policy_actions(pol, obs, [a.prompt], [gen(a)], 4, np.array([1]))
     paired = policy_actions(pol, obs, [b.prompt, a.prompt], [gen(b), gen(a)], 4, np.array([0, 1]))
     assert np.allclose(alone[0], paired[1], atol=1e-5)
+
+
+def test_evaluation_takes_n_and_time_limit_from_the_checkpoint_and_arguments(tmp_path):
+    from mosar.eval.run import eval_settings
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy.checkpoint import save_policy
+
+    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
+    trained = str(save_policy(tmp_path / "trained", policy, {"kind": "posttrained", "train_config": {"num_denoise_steps": 4}}))
+    base = str(save_policy(tmp_path / "base", policy))
+    n, env = eval_settings(trained, policy)
+    assert n == 4 and env.image_size == 32 and env.time_limit == 150
+    assert eval_settings(base, policy)[0] == 10
+    n, env = eval_settings(trained, policy, num_steps=6, time_limit=40)
+    assert (n, env.time_limit) == (6, 40)
+    with pytest.raises(ValueError, match="num_steps"):
+        eval_settings(trained, policy, num_steps=0)

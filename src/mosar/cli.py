@@ -112,13 +112,16 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
 
 
 def eval_cmd(checkpoint: str, protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
-             reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = ()) -> int:
-    """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts)."""
+             reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = (),
+             num_steps: int | None = None, time_limit: int | None = None) -> int:
+    """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
+    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode."""
     from mosar.eval.run import evaluate
 
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
-    evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None)
+    evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
+             time_limit=time_limit)
     return 0
 
 

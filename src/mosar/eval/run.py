@@ -27,11 +27,30 @@ def build_requests(protocols: Sequence[str], trials: int | None = None, reps: in
     return reqs
 
 
+def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_limit: int | None = None):
+    """``(N, EnvConfig)`` of an evaluation: N from the argument, else the checkpoint's training
+    config, else Table A1; the env's image size from the policy and its time limit from the argument
+    or the suite's default."""
+    from mosar.constants import PAPER_ROBOLAB
+    from mosar.envs.tabletop import EnvConfig
+    from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
+
+    if num_steps is None:
+        meta = read_metadata(resolve_checkpoint(checkpoint))
+        num_steps = int(meta.get("train_config", {}).get("num_denoise_steps", PAPER_ROBOLAB.num_denoise_steps))
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    kw = {} if time_limit is None else {"time_limit": time_limit}
+    return num_steps, EnvConfig(image_size=policy.cfg.image_size, **kw)
+
+
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, num_steps: int | None = None, time_limit: int | None = None) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
-    Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume)."""
+    Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
+    ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
+    metadata), else Table A1's N; ``time_limit`` (control steps) to the suite's default."""
     from rich.console import Console
 
     from mosar.envs.tools import write_json_atomic
@@ -43,6 +62,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             raise ValueError(f"unknown protocol {p!r}; protocols: {', '.join(P.PROTOCOLS)}")
     reqs = build_requests(protocols, trials, reps, prompts, tasks)
     policy = load_policy(checkpoint)
+    num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
@@ -54,10 +74,12 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     todo = [r for r in reqs if r.protocol not in done_protocols]
     t0 = time.perf_counter()
     for proto in dict.fromkeys(r.protocol for r in todo):
-        results = run_episodes(policy, [r for r in todo if r.protocol == proto], workers=workers, progress=progress)
+        results = run_episodes(policy, [r for r in todo if r.protocol == proto], env_config, num_steps, workers=workers,
+                               progress=progress)
         rows += [r.row() for r in results]
         write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
-    summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0}
+    summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0,
+               "num_steps": num_steps, "time_limit": env_config.time_limit}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
     Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")

@@ -53,7 +53,8 @@ class TrainConfig:
     value_lr: float = _P.value_lr
     value_loss_coef: float = _P.value_loss_coef
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
-    baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate
+    baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
+    rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
@@ -66,6 +67,8 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
+        if self.rl_prompts not in ("train", "teacher"):
+            raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
             raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
         for t in self.tasks:
@@ -117,7 +120,7 @@ class TrainConfig:
 PAPER_ROBOLAB_TRAIN = TrainConfig()
 
 #: Scaled for a 2-core CPU: 8 envs per task (teacher 4, students 2 + 1 + 1), 19 chunks of H = 8,
-#: 4 epochs x 2 minibatches. Step sizes: with eta_0 = 3e-5 and with 5e-6 the packaged base collapsed
+#: 4 epochs x 2 minibatches. The baselines' rate is 2 eta_0, the paper's ratio (5e-6 : 2.5e-6). Step sizes: with eta_0 = 3e-5 and with 5e-6 the packaged base collapsed
 #: within 2-3 iterations (rollout success 22 % -> 0 %; also with the value loss off, so the actor step
 #: does it), hence 1e-6 here (Table A1: 2.5e-6 for pi0.5). The value loss trains the value head only
 #: (value_detach): through the shared prefix it cost the v3 base 6 points on unseen prompts in 6
@@ -125,7 +128,7 @@ PAPER_ROBOLAB_TRAIN = TrainConfig()
 #: per iteration on 2 cores.
 CPU_TRAIN = replace(
     TrainConfig(), envs_per_task=8, teacher_envs_per_task=4, student_env_split=(2, 1, 1), episode_chunks=19, epochs=4,
-    eta_0=1e-6, value_lr=1e-4, baseline_lr=1e-6, iterations=6, value_detach=True,
+    eta_0=1e-6, value_lr=1e-4, baseline_lr=2e-6, iterations=6, value_detach=True,
     gate=replace(_P.gate, tau_lo=0.2, tau_hi=0.6),  # 4 episodes per condition: one SE of the smoothed gap ~0.2
 )
 

@@ -92,6 +92,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.np_rng = np.random.default_rng([cfg.seed, 17])
         self._build_optimizers()
+        self._set_rates()
         specs = []
         for k, task in enumerate(cfg.tasks):
             for j in range(cfg.envs_per_task):
@@ -130,20 +131,23 @@ class Trainer:
             self.opt_d = make_adamw([{"params": pol}], cfg.baseline_lr, adam)
 
     def _set_rates(self) -> dict:
+        """The step sizes of this iteration. MOSAR: eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0
+        with c_i a cosine over ``cosine_iterations`` scheduled iterations (App. A.3); the
+        shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller (App. C.1). Baselines: one rate,
+        a cosine from ``baseline_lr`` over the run's own ``iterations`` (App. A.5: "a cosine learning
+        rate starting from 5e-6" for the 20 iterations they train)."""
         cfg, i = self.cfg, self.iteration
-        c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
         if cfg.method == "mosar":
+            c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
             if cfg.ablation == "shared-optimizer":
                 eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
             else:
                 eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
         else:
+            c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
             eta_r = eta_d = cfg.baseline_lr * c
-        if self.opt_r is not None:
-            set_lr(self.opt_r, eta_r)
-        if self.opt_d is not None and self.opt_d is not self.opt_r:
-            set_lr(self.opt_d, eta_d)
-        return {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+        self.rates = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+        return self.rates
 
     # ------------------------------------------------------------------ prompt schedule
     def plan(self) -> tuple[list[EnvPlan], dict[int, str]]:
@@ -161,8 +165,11 @@ class Trainer:
                 for s, n in zip(students, cfg.student_env_split):
                     plans += [EnvPlan(k, s, True, "student")] * n
             elif cfg.method in ("ppo", "grpo"):
-                pool = [p.text for p in self.prompt_sets[task].train]
-                prompt = pool[int(rng.integers(len(pool)))]
+                if cfg.rl_prompts == "teacher":
+                    prompt = spec.instructions["specific"]
+                else:
+                    pool = [p.text for p in self.prompt_sets[task].train]
+                    prompt = pool[int(rng.integers(len(pool)))]
                 plans += [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task
             elif cfg.method == "opsd-s":
                 teachers[k] = spec.instructions["specific"]
@@ -172,7 +179,19 @@ class Trainer:
                 a, b = [p.text for p in self.prompt_sets[task].train if p.type == ptype][:2]
                 half = cfg.envs_per_task // 2
                 plans += [EnvPlan(k, a, True, "opsd-a")] * half + [EnvPlan(k, b, True, "opsd-b")] * half
-        return plans, teachers
+        return self._shuffle_roles(plans), teachers
+
+    def _shuffle_roles(self, plans: list[EnvPlan]) -> list[EnvPlan]:
+        """Deal each task's roles (teacher / student prompts, OPSD-M halves) over its envs in a fresh
+        order every iteration, so no condition keeps a fixed set of layouts. The order is a function
+        of (seed, iteration, task) only: every method sees the same one."""
+        cfg, n = self.cfg, self.cfg.envs_per_task
+        out = list(plans)
+        for k in range(len(cfg.tasks)):
+            perm = np.random.default_rng([cfg.seed, 29, self.iteration, k]).permutation(n)
+            for j in range(n):
+                out[k * n + j] = plans[k * n + perm[j]]
+        return out
 
     # ------------------------------------------------------------------ rollouts
     @torch.no_grad()
@@ -251,7 +270,9 @@ class Trainer:
             adv = a[chunk, env]
             returns = r[chunk, env]
         is_student = torch.tensor([plans[e].is_student for e in env])
-        actor_adv = normalize_advantages(adv)
+        # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
+        # used as they are; GAE advantages are normalised over B (Table A1)
+        actor_adv = adv.to(torch.float32) if cfg.method == "grpo" else normalize_advantages(adv)
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
@@ -285,7 +306,10 @@ class Trainer:
             for cond in ("opsd-a", "opsd-b"):
                 ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
                 by[cond] = (float(raw["success"][ids].mean()), plans[ids[0]].prompt, ids)
-            best = "opsd-a" if by["opsd-a"][0] >= by["opsd-b"][0] else "opsd-b"
+            if by["opsd-a"][0] == by["opsd-b"][0]:  # a tie: broken at random with the run's generator
+                best = ("opsd-a", "opsd-b")[int(self.np_rng.integers(2))]
+            else:
+                best = "opsd-a" if by["opsd-a"][0] > by["opsd-b"][0] else "opsd-b"
             teachers[k] = by[best][1]
             for i in by[best][2]:
                 plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
@@ -316,6 +340,7 @@ class Trainer:
                                f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy")
         self.opt_r.zero_grad(set_to_none=True)
         loss.backward()
+        set_lr(self.opt_r, self.rates["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev}
@@ -330,8 +355,10 @@ class Trainer:
         x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
         return euler_sample(field_fn, x1, self.cfg.num_denoise_steps)
 
-    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
-        """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
+    def distill_objective(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> tuple[Tensor, Tensor]:
+        """Eq. 9 on a minibatch's student samples ``idx``: ``sum_z w_k(z) l_D(z) / |B~_S|``, the sum
+        over the samples of tasks with w_k > 0 and the normalisation over *all* student samples of
+        the minibatch. Returns the objective and the per-sample losses of the kept samples."""
         w = torch.tensor([weights[int(k)] for k in b.task[idx]], dtype=torch.float32)
         keep = w > 0  # the gradient comes only from samples of tasks with w_k > 0
         n_students = len(idx)
@@ -340,13 +367,18 @@ class Trainer:
         eps = torch.randn(targets.shape, generator=self.gen)
         t = sample_distill_time(len(idx), self.gen)
         per = distillation_loss(field_fn, targets, eps, t)
-        loss = (w * per).sum() / n_students  # Eq. 9: normalised by all student samples of the minibatch
+        return (w * per).sum() / n_students, per
+
+    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
+        """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
+        loss, per = self.distill_objective(b, idx, targets, weights)
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite distillation loss at iteration {self.iteration}")
         self.opt_d.zero_grad(set_to_none=True)
         loss.backward()
+        set_lr(self.opt_d, self.rates["eta_D"])  # in the shared-optimizer ablation: 0.55 eta_0 on the shared state
         clipped_step(self.opt_d, self.cfg.max_grad_norm)
-        return {"distill_loss": float(per.detach().mean())}
+        return {"distill_loss": float(per.detach().mean()), "distill_objective": float(loss.detach())}
 
     # ------------------------------------------------------------------ one iteration
     def collect(self) -> tuple[list[EnvPlan], dict[int, str], dict, dict[int, float], Batch]:

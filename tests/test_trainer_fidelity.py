@@ -1,0 +1,184 @@
+"""Tests that bite where the method lives (issue 12, part 1): each fails when the part it guards is
+broken on purpose (teacher prompt, Eq. 9's normalisation, the controller, the shared-optimizer
+rate, GRPO's advantage, OPSD-M's ties, the env roles)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import mosar.method.trainer as trainer_mod
+from mosar.envs.scenes import TASKS
+from mosar.flow.distill import distillation_loss, sample_distill_time
+from mosar.flow.sampling import euler_sample
+from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN
+from mosar.method.trainer import Trainer
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import save_policy
+from mosar.rl.advantages import grpo_advantages
+from mosar.rl.schedule import controller_update, cosine_factor
+
+
+@pytest.fixture(scope="module")
+def tiny_base(tmp_path_factory):
+    torch.manual_seed(0)
+    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
+    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
+
+
+@pytest.fixture()
+def make(tiny_base, tmp_path):
+    made = []
+
+    def _make(**kw):
+        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
+        made.append(tr)
+        return tr
+
+    yield _make
+    for tr in made:
+        tr.close()
+
+
+@pytest.fixture()
+def step_rates(monkeypatch):
+    """The learning rate of each optimizer step, in call order, read at the moment it steps."""
+    seen = []
+    real = trainer_mod.clipped_step
+
+    def spy(opt, max_norm):
+        seen.append((id(opt), [g["lr"] for g in opt.param_groups]))
+        return real(opt, max_norm)
+
+    monkeypatch.setattr(trainer_mod, "clipped_step", spy)
+    return seen
+
+
+def _manual_euler(tr, batch, idx, prompts, x1):
+    pol = tr.policy
+    with torch.no_grad():
+        prefix = pol.encode_prefix(batch.vision[idx], batch.state[idx], prompts)
+        return euler_sample(lambda x, t: pol.velocity(prefix, x, t), x1, tr.cfg.num_denoise_steps)
+
+
+def test_teacher_targets_are_the_teacher_prompts_deterministic_chunk(make):
+    tr = make(ablation="no-task-weights", iterations=1)
+    _, teachers, _, _, batch = tr.collect()
+    idx = torch.nonzero(batch.is_student).flatten()
+    g = tr.gen.get_state()
+    targets = tr.teacher_targets(batch, idx, teachers)
+    tr.gen.set_state(g)
+    x1 = torch.randn((len(idx), tr.H, tr.D), generator=tr.gen)
+    teacher_prompts = [TASKS[tr.cfg.tasks[int(k)]].instructions["specific"] for k in batch.task[idx]]
+    assert all(p != batch.prompts[i] for p, i in zip(teacher_prompts, idx.tolist()))
+    expected = _manual_euler(tr, batch, idx, teacher_prompts, x1)
+    own = _manual_euler(tr, batch, idx, [batch.prompts[i] for i in idx.tolist()], x1)
+    torch.testing.assert_close(targets, expected)
+    assert (targets - own).abs().max() > 1e-4  # under the student's own prompt the target would differ
+
+
+def test_eq9_is_normalised_by_all_student_samples(make):
+    tr = make(ablation="no-task-weights", iterations=1)
+    _, teachers, _, _, batch = tr.collect()
+    idx = torch.nonzero(batch.is_student).flatten()
+    targets = tr.teacher_targets(batch, idx, teachers)
+    weights = {0: 0.0, 1: 2.0}
+    g = tr.gen.get_state()
+    loss, _ = tr.distill_objective(batch, idx, targets, weights)
+    # independent: the kept samples (task 1) with the same eps and t draws, summed with w, over |B~_S|
+    tr.gen.set_state(g)
+    kept = idx[batch.task[idx] == 1]
+    eps = torch.randn((len(kept), tr.H, tr.D), generator=tr.gen)
+    t = sample_distill_time(len(kept), tr.gen)
+    pol = tr.policy
+    prefix = pol.encode_prefix(batch.vision[kept], batch.state[kept], [batch.prompts[i] for i in kept.tolist()])
+    per = distillation_loss(lambda x, tt: pol.velocity(prefix, x, tt), targets[batch.task[idx] == 1], eps, t)
+    assert 0 < len(kept) < len(idx)
+    torch.testing.assert_close(loss, 2.0 * per.sum() / len(idx))
+
+
+def test_controller_sets_the_next_iterations_rl_rate(make, step_rates):
+    tr = make(iterations=2)
+    m0 = tr.iteration_step()
+    s1 = controller_update(1.0, m0["clip_fraction"], tr.cfg.clip_fraction_target, tr.cfg.controller_max_factor,
+                           tr.cfg.scale_min, tr.cfg.scale_max)
+    assert s1 != 1.0 and tr.scale == pytest.approx(s1)
+    step_rates.clear()
+    m1 = tr.iteration_step()
+    rl_lrs = [lrs[0] for opt, lrs in step_rates if opt == id(tr.opt_r)]
+    assert rl_lrs and all(lr == pytest.approx(s1 * tr.cfg.eta_0) for lr in rl_lrs)
+    assert m1["eta_R"] == pytest.approx(s1 * tr.cfg.eta_0)
+    # the value head moves at its own rate, scaled by s as well (App. A.3)
+    assert step_rates[0][1][1] == pytest.approx(s1 * tr.cfg.value_lr)
+
+
+def test_shared_optimizer_distills_at_055_eta0_on_the_one_state(make, step_rates):
+    tr = make(ablation="shared-optimizer", iterations=1)
+    assert tr.opt_r is tr.opt_d
+    _, teachers, _, _, batch = tr.collect()
+    mb = torch.arange(len(batch))
+    tr.rl_step(batch, mb, first=True)
+    stud = mb[batch.is_student]
+    tr.distill_step(batch, stud, tr.teacher_targets(batch, stud, teachers), {0: 1.0, 1: 1.0})
+    (o1, rl), (o2, dist) = step_rates
+    assert o1 == o2 == id(tr.opt_r)
+    assert rl[0] == pytest.approx(tr.cfg.eta_0)
+    assert dist[0] == pytest.approx(tr.cfg.distill_lr_scale * tr.cfg.eta_0)
+
+
+def test_mosar_distillation_rate_is_cosine_scaled_and_baselines_cosine_over_their_run(make):
+    tr = make(iterations=2)
+    assert tr.rates["eta_D"] == pytest.approx(0.55 * tr.cfg.eta_0)
+    ppo = make(method="ppo", iterations=4)
+    ppo.iteration = 3
+    assert ppo._set_rates()["eta_R"] == pytest.approx(ppo.cfg.baseline_lr * cosine_factor(3, 4, ppo.cfg.cosine_floor))
+
+
+def test_grpo_uses_its_group_advantages_without_a_second_normalisation(make):
+    tr = make(method="grpo", iterations=1)
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    raw["success"] = np.array([True, False, False, False, True, True, True, False])[: tr.num_envs]
+    batch = tr.build_batch(raw, plans)
+    expected = grpo_advantages(torch.from_numpy(raw["success"].astype(np.float32)), tr.cfg.grpo_group_size)[batch.env]
+    torch.testing.assert_close(batch.actor_adv, expected)
+
+
+def test_opsd_m_ties_are_broken_at_random(make):
+    tr = make(method="opsd-m", iterations=1)
+    picked = set()
+    for _ in range(16):
+        plans, _ = tr.plan()
+        raw = {"success": np.zeros(tr.num_envs, dtype=bool)}  # every pair tied
+        a = next(p.prompt for p in plans if p.task == 0 and p.condition == "opsd-a")
+        teachers = tr.opsd_m_teachers(raw, plans)
+        picked.add(teachers[0] == a)
+    assert picked == {True, False}
+
+
+def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
+    tr = make(iterations=3)
+    sets = []
+    for i in range(3):
+        tr.iteration = i
+        plans, _ = tr.plan()
+        for k in range(len(tr.cfg.tasks)):
+            mine = plans[k * tr.cfg.envs_per_task:(k + 1) * tr.cfg.envs_per_task]
+            assert sum(not p.is_student for p in mine) == tr.cfg.teacher_envs_per_task
+        sets.append(tuple(i for i, p in enumerate(plans) if not p.is_student))
+    assert len(set(sets)) > 1
+    # the order is a function of (seed, iteration, task): another method deals the same one
+    other = make(method="opsd-s", iterations=3)
+    markers = [trainer_mod.EnvPlan(k, str(j), False, "x") for k in range(len(tr.cfg.tasks)) for j in range(tr.cfg.envs_per_task)]
+    for i in range(3):
+        tr.iteration = other.iteration = i
+        assert tr._shuffle_roles(markers) == other._shuffle_roles(markers)
+
+
+def test_scaled_presets_keep_the_papers_rate_ratio():
+    from mosar.constants import PAPER_ROBOLAB
+
+    assert PAPER_ROBOLAB.baseline_lr / PAPER_ROBOLAB.eta_0 == pytest.approx(2.0)
+    for cfg in (CPU_TRAIN, SMOKE_TRAIN):
+        assert cfg.baseline_lr / cfg.eta_0 == pytest.approx(2.0)
