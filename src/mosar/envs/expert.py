@@ -18,9 +18,10 @@ YAW_TOL = 0.06
 class ScriptedExpert:
     """A finite-state expert for one env; ``act()`` returns the next normalised action (5,)."""
 
-    def __init__(self, env: TabletopEnv, target_object: str | None = None) -> None:
+    def __init__(self, env: TabletopEnv, target_object: str | None = None, goal=None) -> None:
         self.env = env
         self.obj = target_object or env.task.pick[0]
+        self.goal = goal or env.task.goal  # another task's goal makes a deliberately wrong expert (tests)
         self.phase = "approach"
         self.timer = 0
         self.offset = np.zeros(2)  # TCP minus object xy after the grasp
@@ -36,7 +37,7 @@ class ScriptedExpert:
 
     def _place(self) -> tuple[np.ndarray, float]:
         """(xy where the object's base should go, height of its base above the table at release)."""
-        env, goal = self.env, self.env.task.goal
+        env, goal = self.env, self.goal
         ref = env.object_position(goal.target)
         if goal.kind == "in_container":
             return ref[:2], ref[2] + 0.02

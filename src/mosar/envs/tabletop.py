@@ -29,6 +29,7 @@ configure_gl()
 
 import mujoco  # noqa: E402
 
+from mosar.envs.outcomes import OutcomeTracker  # noqa: E402
 from mosar.envs.scenes import DISTRACTORS, SCENES, ObjectSpec, SceneSpec, TaskSpec, get_task  # noqa: E402
 
 ACTION_DIM = 5
@@ -245,6 +246,7 @@ class TabletopEnv:
             if get_task(t).scene != self.task.scene:
                 raise ValueError(f"extra scorer {t!r} belongs to another scene than {task!r}")
         self.also_result: dict[str, bool] = {}
+        self.outcome = ""  # why the episode ended (mosar.envs.outcomes), set at its end
         self.config = config or EnvConfig()
         self.scene: SceneSpec = SCENES[self.task.scene]
         self.seed, self.env_index, self.distractors = int(seed), int(env_index), bool(distractors)
@@ -254,6 +256,7 @@ class TabletopEnv:
         self._render = render
         self._renderer = None
         self._ids()
+        self._outcomes = OutcomeTracker(self.task, [o.name for o in self.scene.objects])
         self.layout = layout_for_env(self.scene, self.seed, self.env_index, self.config)
         self.reset_count = 0
         self.steps = 0
@@ -370,6 +373,8 @@ class TabletopEnv:
         self.steps = 0
         self.succeeded = False
         self.also_result = {}
+        self.outcome = ""
+        self._outcomes.reset()
         return self.observation()
 
     def _place(self, name: str, x: float, y: float, yaw: float) -> None:
@@ -452,6 +457,9 @@ class TabletopEnv:
         self.succeeded = self.succeeded or success
         terminated = success
         truncated = (not terminated) and self.steps >= cfg.time_limit
+        self._outcomes.update(self)
+        if terminated or truncated:
+            self.outcome = self._outcomes.outcome(self, success)
         if (terminated or truncated) and self.also_score:
             from mosar.envs.success import goal_success
 

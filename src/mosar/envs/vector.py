@@ -42,6 +42,7 @@ class BatchStep:
     executed: np.ndarray  # int32 (N,) control steps run in this chunk
     steps: np.ndarray  # int32 (N,) control steps since the reset
     also: list = field(default_factory=list)  # per env {task: success} of the extra scorers at the episode's end
+    outcome: list = field(default_factory=list)  # per env its outcome (mosar.envs.outcomes) once it ended, else ""
 
 
 class EnvBackend(Protocol):
@@ -85,12 +86,13 @@ class _EnvGroup:
         out = []
         for i, env in enumerate(self.envs):
             if self.done[i]:
-                out.append((self.last_obs[i], 0.0, env.succeeded, not env.succeeded, env.succeeded, 0, env.steps, env.also_result))
+                out.append((self.last_obs[i], 0.0, env.succeeded, not env.succeeded, env.succeeded, 0, env.steps, env.also_result,
+                            env.outcome))
                 continue
             obs, r, term, trunc, info = env.step_chunk(actions[i])
             self.last_obs[i] = obs
             self.done[i] = term or trunc
-            out.append((obs, r, term, trunc, info["success"], info["executed"], info["steps"], env.also_result))
+            out.append((obs, r, term, trunc, info["success"], info["executed"], info["steps"], env.also_result, env.outcome))
         return out
 
     def close(self) -> None:
@@ -99,7 +101,7 @@ class _EnvGroup:
 
 
 def _collate(results: list[tuple]) -> BatchStep:
-    obs, r, term, trunc, succ, execd, steps, also = zip(*results)
+    obs, r, term, trunc, succ, execd, steps, also, outcome = zip(*results)
     return BatchStep(
         obs=stack_obs(list(obs)),
         reward=np.asarray(r, dtype=np.float32),
@@ -109,6 +111,7 @@ def _collate(results: list[tuple]) -> BatchStep:
         executed=np.asarray(execd, dtype=np.int32),
         steps=np.asarray(steps, dtype=np.int32),
         also=list(also),
+        outcome=list(outcome),
     )
 
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from mosar.data import paper_results
 from mosar.eval.stats import compare, per_prompt_rates
-from mosar.eval.summary import markdown, read_episodes, summarise
+from mosar.envs.outcomes import OUTCOMES
+from mosar.eval.summary import markdown, outcome_shares, read_episodes, summarise
 
 TASK_SHORT = {"SauceBottlesCrate": "Sauce", "MustardInRightBin": "Mustard", "LargerObjectRaisinBoxInBin": "RaisinBox",
               "BowlStackingLeftOnRight": "BowlStacking"}
@@ -48,7 +49,69 @@ def _plot_prompt_distribution(rows_by_run: dict[str, list[dict]], protocol: str,
     return True
 
 
-def _plot_training(metrics_path: Path, out: Path) -> list[str]:
+def _plot_outcomes(rows_by_run: dict[str, list[dict]], path: Path) -> bool:
+    """Stacked bars: per protocol and run, the share of episodes per outcome."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bars = []
+    for proto in dict.fromkeys(r["protocol"] for rows in rows_by_run.values() for r in rows):
+        for name, rows in rows_by_run.items():
+            pr = [r for r in rows if r["protocol"] == proto]
+            if pr and any(r.get("outcome") for r in pr):
+                bars.append((f"{proto}\n{name}", outcome_shares(pr)))
+    if not bars:
+        return False
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(bars) + 2), 3.8))
+    bottom = np.zeros(len(bars))
+    colors = {"success": "#2ca02c", "wrong_object": "#d62728", "wrong_goal": "#ff7f0e", "never_grasped": "#7f7f7f",
+              "dropped": "#9467bd", "timeout_holding": "#8c564b", "unknown": "#dddddd"}
+    for o in (*OUTCOMES, "unknown"):
+        vals = np.array([sh.get(o, 0.0) for _, sh in bars])
+        if vals.any():
+            ax.bar(range(len(bars)), vals, bottom=bottom, color=colors[o], label=o.replace("_", " "))
+            bottom += vals
+    ax.set_xticks(range(len(bars)), [b for b, _ in bars], fontsize=7)
+    ax.set_ylabel("share of episodes")
+    ax.set_title("Outcomes per episode (language: wrong object / goal; motor: the rest)", fontsize=9)
+    ax.legend(fontsize=7, bbox_to_anchor=(1.01, 1), loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _plot_drift(lines: list[dict], path: Path) -> bool:
+    """Per iteration: the deterministic policy's action drift on the probe set and the update norm per group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not any("drift" in m for m in lines):
+        return False
+    it = [m["iteration"] for m in lines]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for key, style in (("drift", "-o"), ("drift_total", "--")):
+        axes[0].semilogy(it, [max(m.get(key, np.nan), 1e-12) for m in lines], style, ms=3, label=key)
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("mean squared change of the Euler chunk")
+    axes[0].legend(fontsize=8)
+    groups = sorted({k.split("/", 1)[1] for m in lines for k in m if k.startswith("update_norm/")})
+    for g in groups:
+        axes[1].semilogy(it, [max(m.get(f"update_norm/{g}", np.nan), 1e-12) for m in lines], "-", label=g)
+    axes[1].set_xlabel("iteration")
+    axes[1].set_ylabel("||delta theta||_2 per iteration")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _plot_training(metrics_path: Path, out: Path, prefix: str = "") -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,9 +138,11 @@ def _plot_training(metrics_path: Path, out: Path) -> list[str]:
     axes[1].legend(fontsize=8)
     axes[1].set_title("clip fraction and step-size scale s", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "training_curves.png", dpi=120)
+    fig.savefig(out / f"{prefix}training_curves.png", dpi=120)
     plt.close(fig)
-    written.append("training_curves.png")
+    written.append(f"{prefix}training_curves.png")
+    if _plot_drift(lines, out / f"{prefix}drift.png"):
+        written.append(f"{prefix}drift.png")
     if any(f"{t}/lambda" in lines[0] for t in tasks):
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for t in tasks:
@@ -87,9 +152,9 @@ def _plot_training(metrics_path: Path, out: Path) -> list[str]:
         ax.set_title("Task gate", fontsize=9)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(out / "gate_lambda.png", dpi=120)
+        fig.savefig(out / f"{prefix}gate_lambda.png", dpi=120)
         plt.close(fig)
-        written.append("gate_lambda.png")
+        written.append(f"{prefix}gate_lambda.png")
     return written
 
 
@@ -141,11 +206,13 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
     for p in ("unseen", "trained"):
         if _plot_prompt_distribution(rows_by_run, p, out_dir / f"prompt_distribution_{p}.png"):
             plots.append(f"prompt_distribution_{p}.png")
+    if _plot_outcomes(rows_by_run, out_dir / "outcomes.png"):
+        plots.append("outcomes.png")
     for tl in train_logs:
         mp = Path(tl) / "metrics.jsonl"
         if not mp.exists():
             raise FileNotFoundError(f"no metrics.jsonl in training run {tl!r}")
-        plots += _plot_training(mp, out_dir)
+        plots += _plot_training(mp, out_dir, prefix="" if len(train_logs) == 1 else f"{Path(tl).name}_")
     if plots:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
     for n in names:

@@ -30,6 +30,7 @@ class EpisodeResult:
     success: bool
     steps: int
     also_success: dict = field(default_factory=dict)  # extra scorers (goal swap: both bowl scorers)
+    outcome: str = ""  # success | wrong_object | wrong_goal | never_grasped | dropped | timeout_holding
 
     def row(self) -> dict:
         """One line of episodes.csv (fixed columns)."""
@@ -37,7 +38,8 @@ class EpisodeResult:
         other = q.scorer or ""
         return {"task": q.task, "protocol": q.protocol, "prompt": q.prompt, "prompt_type": q.prompt_type, "seed": q.seed,
                 "layout": q.env_index, "distractors": int(q.distractors), "success": int(self.success), "steps": self.steps,
-                "other_scorer": other, "other_success": int(self.also_success.get(other, False)) if other else ""}
+                "other_scorer": other, "other_success": int(self.also_success.get(other, False)) if other else "",
+                "outcome": self.outcome}
 
 
 def obs_to_torch(obs: dict, cameras: Sequence[str], index: np.ndarray | None = None) -> tuple[dict, torch.Tensor]:
@@ -104,7 +106,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
             obs = backend.reset([r.prompt for r in batch])
             gens = [torch.Generator().manual_seed(episode_seed(r, noise_seed)) for r in batch]
             active = np.ones(len(batch), dtype=bool)
-            outcome = [(False, 0, {})] * len(batch)
+            outcome = [(False, 0, {}, "")] * len(batch)
             while active.any():
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
@@ -114,7 +116,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
                 for i in idx:
                     if step.terminated[i] or step.truncated[i]:
                         active[i] = False
-                        outcome[i] = (bool(step.success[i]), int(step.steps[i]), dict(step.also[i]))
+                        outcome[i] = (bool(step.success[i]), int(step.steps[i]), dict(step.also[i]), step.outcome[i])
             for i, r in enumerate(batch):
                 results[start + i] = EpisodeResult(r, *outcome[i])
             bar.advance(tid, len(batch))

@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from mosar.data import INSTRUCTION_LEVELS, PERTURBATION_TYPES
+from mosar.envs.outcomes import LANGUAGE_FAILURES, OUTCOMES
 from mosar.envs.scenes import GOAL_SWAP
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
 
-COLUMNS = ["task", "protocol", "prompt", "prompt_type", "seed", "layout", "distractors", "success", "steps", "other_scorer", "other_success"]
+COLUMNS = ["task", "protocol", "prompt", "prompt_type", "seed", "layout", "distractors", "success", "steps", "other_scorer", "other_success", "outcome"]
 
 
 def write_episodes(path: Path, rows: list[dict]) -> None:
@@ -35,7 +36,23 @@ def read_episodes(path: Path) -> list[dict]:
     for r in rows:
         r["success"] = int(r["success"])
         r["steps"] = int(r["steps"])
+        r.setdefault("outcome", "")
     return rows
+
+
+def outcome_shares(rows: list[dict]) -> dict[str, float]:
+    """Share of episodes per outcome (episodes written before outcomes existed count as unknown)."""
+    n = len(rows)
+    out = {o: sum(1 for r in rows if r.get("outcome") == o) / n for o in OUTCOMES} if n else {}
+    if n and sum(out.values()) < 1 - 1e-9:
+        out["unknown"] = 1 - sum(out.values())
+    return out
+
+
+def language_share_of_failures(rows: list[dict]) -> float:
+    """Of the failed episodes, the share that failed on language (wrong object or wrong goal)."""
+    failed = [r for r in rows if not r["success"]]
+    return sum(1 for r in failed if r.get("outcome") in LANGUAGE_FAILURES) / len(failed) if failed else float("nan")
 
 
 def _rate(rows: list[dict]) -> float:
@@ -65,8 +82,26 @@ def summarise(rows: list[dict]) -> dict:
         out[proto] = {"tasks": tasks, "episodes": len(prows), "success": _rate(prows),
                       "task_average": float(np.mean([v["success"] for v in tasks.values()])),
                       "prompt_mean": float(np.mean(list(rates.values()))), "prompt_cv": coefficient_of_variation(list(rates.values())),
-                      "by_type": types}
+                      "by_type": types, "outcomes": outcome_shares(prows), "language_share_of_failures": language_share_of_failures(prows),
+                      "outcomes_by_type": {t: outcome_shares([r for r in prows if r["prompt_type"] == t]) for t in types}}
     return out
+
+
+def outcome_markdown(summary: dict) -> list[str]:
+    """Outcome table: per protocol and prompt type, the share of episodes per outcome."""
+    cols = list(OUTCOMES)
+    lines = ["", "## Why episodes fail (outcome per episode, from privileged state)", "",
+             "| Protocol | Prompts | " + " | ".join(c.replace("_", " ") for c in cols) + " | language share of failures |",
+             "|---|---|" + "---|" * (len(cols) + 1)]
+    for proto, v in summary.items():
+        if "outcomes" not in v:
+            continue
+        lines.append(f"| {proto} | all | " + " | ".join(_pct(v["outcomes"].get(c, 0.0)) for c in cols)
+                     + f" | {_pct(v['language_share_of_failures'])} |")
+        for t, sh in v.get("outcomes_by_type", {}).items():
+            lines.append(f"| | {t} | " + " | ".join(_pct(sh.get(c, 0.0)) for c in cols) + " | |")
+    lines += ["", "Language failures: wrong object, wrong goal. Motor failures: never grasped, dropped, timed out holding."]
+    return lines
 
 
 def _pct(x: float) -> str:
@@ -117,5 +152,6 @@ def markdown(summary: dict, title: str) -> str:
             lines += ["", f"## Protocol {proto}", "", "| Task | Episodes | Success | Prompt mean | CV |", "|---|---|---|---|---|"]
             for t, v in summary[proto]["tasks"].items():
                 lines.append(f"| {t} | {v['episodes']} | {_pct(v['success'])} | {_pct(v['prompt_mean'])} | {_pct(v['prompt_cv'])} |")
+    lines += outcome_markdown(summary)
     lines += ["", "Success rates in %, deterministic sampler; layouts by seed and env index (App. A.1) are the same for every policy.", ""]
     return "\n".join(lines)

@@ -59,6 +59,10 @@ class TrainConfig:
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
     threads: int = 0  # torch threads (0: default)
+    advantage_control: str = "none"  # diagnostics: none | negate | random (actor advantages replaced; must not help)
+    controller: str = "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
+    drift_target: float = 1e-4  # controller == drift: target mean squared change of the Euler chunk per iteration
+    probe_per_cell: int = 8  # drift probe: stored observations per task x condition (0: off)
     ratio_tolerance: float = 1e-3  # first-minibatch check |rho - 1|
     tensorboard: bool = True
 
@@ -67,6 +71,12 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
+        if self.advantage_control not in ("none", "negate", "random"):
+            raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random")
+        if self.controller not in ("clip", "drift"):
+            raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
+        if not self.drift_target > 0:
+            raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":

@@ -23,6 +23,7 @@ from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
+from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
@@ -101,6 +102,7 @@ class Trainer:
         self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.H)
         self.envs = envs or make_envs(specs, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
         self.num_envs = len(specs)
+        self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
         self.writer = None
 
@@ -273,6 +275,10 @@ class Trainer:
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
         actor_adv = adv.to(torch.float32) if cfg.method == "grpo" else normalize_advantages(adv)
+        if cfg.advantage_control == "negate":  # controls: an update that should not help
+            actor_adv = -actor_adv
+        elif cfg.advantage_control == "random":
+            actor_adv = torch.randn(actor_adv.shape, generator=self.gen)
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
@@ -397,6 +403,11 @@ class Trainer:
         rates = self._set_rates()
         plans, teachers, raw, weights, batch = self.collect()
         times["rollout"] = time.perf_counter() - t0
+        if self.probe is None and cfg.probe_per_cell:
+            self.probe = Probe.from_batch(batch, plans, cfg.tasks, cfg.probe_per_cell, self.H, self.D, cfg.seed + 101)
+            self.probe.measure(self.policy, cfg.num_denoise_steps)
+        groups = {k: v for k, v in self.policy.parameter_groups().items() if v and v[0].requires_grad}
+        before = snapshot(groups)
         logs: dict[str, list] = {}
         mb_count, first = 0, True
         for epoch in range(cfg.epochs):
@@ -431,6 +442,9 @@ class Trainer:
             metrics[k] = float(np.mean(v))
         if "ratio_dev" in logs:
             metrics["first_minibatch_ratio_dev"] = logs["ratio_dev"][0]
+        metrics.update({f"update_norm/{k}": v for k, v in update_norms(before, groups).items()})
+        if self.probe is not None:
+            metrics.update(self.probe.measure(self.policy, cfg.num_denoise_steps))
         metrics["rms_grad_R"] = rms_gradient(self.opt_r) if self.opt_r is not None else float("nan")
         metrics["rms_grad_D"] = rms_gradient(self.opt_d) if self.opt_d is not None else float("nan")
         for k, task in enumerate(cfg.tasks):
@@ -443,8 +457,13 @@ class Trainer:
                                 f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
             metrics[f"{task}/w"] = weights[k]
         if cfg.uses_rl and cfg.method == "mosar" and cfg.ablation != "shared-optimizer":
-            f = metrics.get("clip_fraction", 0.0)
-            self.scale = controller_update(self.scale, f, cfg.clip_fraction_target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max)
+            # App. A.3: s <- s sqrt(f*/f) on the clip fraction; or, as an option, on the measured drift
+            # of the deterministic policy (the same rule with the drift and its target)
+            if cfg.controller == "drift":
+                f, target = metrics.get("drift", 0.0), cfg.drift_target
+            else:
+                f, target = metrics.get("clip_fraction", 0.0), cfg.clip_fraction_target
+            self.scale = controller_update(self.scale, f, target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max)
         times["total"] = time.perf_counter() - t0
         metrics.update({f"time/{k}": v for k, v in times.items()})
         self.iteration += 1
@@ -465,7 +484,8 @@ class Trainer:
         state = {"iteration": self.iteration, "scale": self.scale, "gate": self.gate.state_dict(),
                  "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
                  "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
-                 "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict()}
+                 "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
+                 "probe": self.probe.state_dict() if self.probe is not None else None}
         torch.save(state, tmp / "trainer_state.pt")
         if d.exists():
             shutil.rmtree(d)
@@ -503,6 +523,7 @@ class Trainer:
         self.iteration = state["iteration"]
         self.gen.set_state(state["gen"])
         self.np_rng.bit_generator.state = state["np_rng"]
+        self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
         return True
 
     # ------------------------------------------------------------------ run
