@@ -144,6 +144,17 @@ def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | 
     return 0
 
 
+def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"] = "cpu", methods: tuple[str, ...] = ("core",),
+              base: str | None = None, prompts: str | None = None, workers: int = 0, report_only: bool = False) -> int:
+    """Every method at one budget and several training seeds, evaluated on the same episodes: Tables 1-4 and 7,
+    paired statistics against base and MOSAR, outcomes, plots (--methods core | all | NAME ...; --report-only
+    rebuilds study.json and study.md from the episode files)."""
+    from mosar.study import study
+
+    study(out, size, methods, base, prompts, workers or None, report_only)
+    return 0
+
+
 def _train_placeholder() -> int:
     """Post-train with MOSAR or a baseline: mosar train [--preset cpu|smoke|paper-robolab] [--method ...] (see mosar train --help)."""
     return 0
@@ -151,7 +162,7 @@ def _train_placeholder() -> int:
 
 COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
             "pretrain": _pretrain, "calibrate": calibrate,
-            "train": _train_placeholder, "eval": eval_cmd, "report": report_cmd, "demo": demo_cmd}
+            "train": _train_placeholder, "eval": eval_cmd, "report": report_cmd, "demo": demo_cmd, "study": study_cmd}
 
 
 def train_main(argv: list[str]) -> int:

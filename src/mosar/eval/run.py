@@ -11,10 +11,17 @@ from mosar.eval.summary import markdown, read_episodes, summarise, write_episode
 
 
 def build_requests(protocols: Sequence[str], trials: int | None = None, reps: int | None = None, prompts: str | None = None,
-                   tasks: Sequence[str] | None = None) -> list:
+                   tasks: Sequence[str] | None = None, seeds: Sequence[int] | None = None) -> list:
+    """The episode requests of ``protocols``; ``seeds`` replaces the layout seeds of the prompt
+    protocols (7-10) and, by its first entry, the single seed of the others (7)."""
     reqs = []
     for proto in protocols:
         kw: dict = {}
+        if seeds:
+            if proto in ("trained", "unseen", "prompts", "teacher"):
+                kw["seeds"] = tuple(seeds)
+            else:
+                kw["seed"] = seeds[0]
         if proto in ("trained", "unseen", "prompts") and reps is not None:
             kw["reps"] = reps
         if proto in ("ood", "goal-swap", "distractors", "teacher") and trials is not None:
@@ -46,7 +53,8 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
 
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
-             progress: bool = True, num_steps: int | None = None, time_limit: int | None = None) -> dict:
+             progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
+             seeds: Sequence[int] | None = None) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
@@ -60,7 +68,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     for p in protocols:
         if p not in P.PROTOCOLS:
             raise ValueError(f"unknown protocol {p!r}; protocols: {', '.join(P.PROTOCOLS)}")
-    reqs = build_requests(protocols, trials, reps, prompts, tasks)
+    reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     policy = load_policy(checkpoint)
     num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     out_dir = Path(out)

@@ -1,0 +1,371 @@
+"""``mosar study``: every method at one budget, several training seeds, one set of tables.
+
+base -> PPO, GRPO, OPSD-S, OPSD-M, MOSAR and the three Table 7 ablations, each trained with the same
+preset (iterations, envs, episodes and optimizer steps per iteration, layouts) for each training
+seed, each evaluated on the same episode requests (trained, unseen, OOD, goal swap, distractors and
+optionally a user's prompt file). Outputs under ``out/``:
+
+- ``runs/<method>_s<seed>/``: training runs (checkpoints are not meant to be committed);
+- ``eval/<label>/``: ``episodes.csv`` and ``summary.json`` per evaluated policy;
+- ``study.json``, ``study.md`` and plots, rebuilt from the episode files alone by ``--report-only``.
+
+Statistics (App. A.6): a method's per-prompt success is averaged over its seeds, then paired with the
+base (and with MOSAR) over prompts: mean difference, paired t, prompts won / lost, bootstrap CI. The
+trained / unseen protocols pair at the prompt level as the paper does; OOD, goal swap and distractors
+have a handful of instructions each, so they pair at the episode level (same layout, same prompt).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mosar.data import INSTRUCTION_LEVELS
+from mosar.envs.outcomes import OUTCOMES
+from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS
+from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
+from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
+
+#: method label -> (TrainConfig.method, TrainConfig.ablation); "base" is the untrained checkpoint
+METHODS = {
+    "base": (None, None),
+    "ppo": ("ppo", "none"),
+    "grpo": ("grpo", "none"),
+    "opsd-s": ("opsd-s", "none"),
+    "opsd-m": ("opsd-m", "none"),
+    "mosar": ("mosar", "none"),
+    "mosar-shared-optimizer": ("mosar", "shared-optimizer"),
+    "mosar-no-task-weights": ("mosar", "no-task-weights"),
+    "mosar-no-rl": ("mosar", "no-rl"),
+}
+CORE = ("base", "ppo", "opsd-s", "mosar")
+ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
+PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
+PROMPT_LEVEL = ("trained", "unseen", "prompts")  # paired over prompts; the others over episodes
+
+
+@dataclass(frozen=True)
+class StudySize:
+    """What one ``--size`` runs."""
+
+    preset: str  # TrainConfig preset of every trained method
+    seeds: tuple[int, ...]  # training seeds of the core methods
+    extra_seeds: tuple[int, ...]  # training seeds of the other methods (--methods all)
+    iterations: int | None = None  # override of the preset's iterations
+    trials: int | None = None  # OOD / goal-swap / distractors trials (None: the protocol's own)
+    reps: int | None = None  # trained / unseen repetitions per seed (None: the protocol's own)
+    eval_seeds: tuple[int, ...] | None = None  # layout seeds of the evaluation (None: 7-10)
+    time_limit: int | None = None  # evaluation control steps (None: the suite's default)
+    tasks: tuple[str, ...] | None = None  # training tasks (None: the preset's)
+
+
+SIZES = {
+    "quick": StudySize("smoke", (0,), (0,), iterations=1, trials=1, reps=1, eval_seeds=(7,), time_limit=8,
+                       tasks=("SauceBottlesCrate",)),
+    "cpu": StudySize("cpu", (0, 1), (0,)),
+    "paper": StudySize("paper-robolab", (0, 1, 2), (0, 1, 2)),
+}
+
+
+def plan_runs(size: StudySize, methods: Sequence[str]) -> list[tuple[str, int]]:
+    """(method, seed) of every training run, core methods first."""
+    runs = []
+    for m in methods:
+        if m == "base":
+            continue
+        for s in size.seeds if m in CORE else size.extra_seeds:
+            runs.append((m, s))
+    return runs
+
+
+def resolve_methods(methods: str | Sequence[str]) -> list[str]:
+    if isinstance(methods, str):
+        methods = (methods,)
+    out: list[str] = []
+    for m in methods:
+        if m == "core":
+            out += CORE
+        elif m == "all":
+            out += list(METHODS)
+        elif m in METHODS:
+            out.append(m)
+        else:
+            raise ValueError(f"unknown study method {m!r}; methods: core, all, {', '.join(METHODS)}")
+    out = list(dict.fromkeys(["base", *out]))
+    if "mosar" not in out:
+        out.append("mosar")  # every method is compared against MOSAR
+    return out
+
+
+def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
+          prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True) -> dict:
+    """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content."""
+    from rich.console import Console
+
+    if size not in SIZES:
+        raise ValueError(f"unknown study size {size!r}; sizes: {', '.join(SIZES)}")
+    sz = SIZES[size]
+    names = resolve_methods(methods)
+    root = Path(out)
+    protocols = PROTOCOLS + (("prompts",) if prompts else ())
+    if prompts:
+        from mosar.eval.protocols import load_prompt_file
+
+        load_prompt_file(prompts)  # a bad prompt file fails before any training
+    console = Console()
+    if not report_only:
+        _run(root, sz, names, protocols, base, prompts, workers, progress, console)
+    result = build_report(root, names, protocols)
+    console.print(f"study -> {root}/study.md, study.json")
+    return result
+
+
+def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
+         workers: int | None, progress: bool, console) -> None:
+    from mosar.demo import packaged_base
+    from mosar.eval.run import evaluate
+    from mosar.method.config import train_preset
+    from mosar.method.trainer import Trainer
+    from mosar.policy.checkpoint import load_policy
+
+    if base is None:
+        shipped = packaged_base()
+        if shipped is None:
+            raise FileNotFoundError("no packaged base checkpoint; pass --base DIR (mosar pretrain makes one)")
+        base = str(shipped)
+    load_policy(base)  # a bad base fails before any long work
+    preset = train_preset(sz.preset)
+    tasks = sz.tasks or preset.tasks
+    runs = plan_runs(sz, names)
+    configs = {}
+    for m, s in runs:  # validate every configuration before training any
+        method, ablation = METHODS[m]
+        kw = {"iterations": sz.iterations} if sz.iterations else {}
+        configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=tasks,
+                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, **kw)
+    eval_kw = dict(trials=sz.trials, reps=sz.reps, prompts=prompts, workers=workers, tasks=tasks, progress=progress,
+                   time_limit=sz.time_limit, seeds=sz.eval_seeds)
+    t0 = time.perf_counter()
+    console.print(f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations")
+    evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)
+    for (m, s), cfg in configs.items():
+        run_dir = Path(cfg.out)
+        cfg = replace(cfg, resume=(run_dir / "latest").exists())
+        console.print(f"[bold]train[/] {m} seed {s} -> {run_dir}")
+        trainer = Trainer(cfg, progress=progress)
+        try:
+            trainer.run()
+        finally:
+            trainer.close()
+        evaluate(str(run_dir), protocols, str(root / "eval" / f"{m}_s{s}"), **eval_kw)
+        console.print(f"  done {m} seed {s} ({(time.perf_counter() - t0) / 60:.1f} min so far)")
+    manifest = {"size": sz.__dict__, "methods": names, "protocols": list(protocols), "base": base, "preset": sz.preset,
+                "runs": [f"{m}_s{s}" for m, s in runs], "seconds": time.perf_counter() - t0}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=2, default=list))
+
+
+# ---------------------------------------------------------------------------------------------- report
+def _evals(root: Path) -> dict[str, dict[int | None, list[dict]]]:
+    """method -> seed -> episode rows, from out/eval/* alone."""
+    out: dict[str, dict] = {}
+    ev = root / "eval"
+    if not ev.exists():
+        raise FileNotFoundError(f"no evaluations under {str(ev)!r}; run mosar study without --report-only first")
+    for d in sorted(ev.iterdir()):
+        if not (d / "episodes.csv").exists():
+            continue
+        if d.name == "base":
+            out.setdefault("base", {})[None] = read_episodes(d / "episodes.csv")
+            continue
+        m, _, s = d.name.rpartition("_s")
+        if m in METHODS and s.isdigit():
+            out.setdefault(m, {})[int(s)] = read_episodes(d / "episodes.csv")
+    return out
+
+
+def _key(protocol: str) -> tuple[str, ...]:
+    return ("task", "prompt") if protocol in PROMPT_LEVEL else ("task", "prompt", "seed", "layout")
+
+
+def pooled_rates(rows_by_seed: dict, protocol: str) -> dict[tuple, float]:
+    """Per prompt (or episode) success averaged over the training seeds."""
+    per_seed = [per_prompt_rates([r for r in rows if r["protocol"] == protocol], _key(protocol)) for rows in rows_by_seed.values()]
+    per_seed = [p for p in per_seed if p]
+    if not per_seed:
+        return {}
+    common = set.intersection(*(set(p) for p in per_seed))
+    return {k: float(np.mean([p[k] for p in per_seed])) for k in common}
+
+
+def _train_seconds(root: Path, label: str) -> float | None:
+    p = root / "runs" / label / "metrics.jsonl"
+    if not p.exists():
+        return None
+    return float(sum(json.loads(l).get("time/total", 0.0) for l in p.read_text().splitlines() if l.strip()))
+
+
+def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequence[str] = PROTOCOLS) -> dict:
+    """study.json, study.md and plots from the episode files under ``root/eval``."""
+    evals = _evals(root)
+    if "base" not in evals:
+        raise FileNotFoundError(f"no base evaluation under {str(root / 'eval' / 'base')!r}")
+    names = [n for n in (names or METHODS) if n in evals]
+    protocols = [p for p in protocols if any(r["protocol"] == p for rows in evals["base"].values() for r in rows)]
+    rates = {m: {p: pooled_rates(evals[m], p) for p in protocols} for m in names}
+    result: dict = {}
+    for m in names:
+        result[m] = {}
+        for p in protocols:
+            r = rates[m][p]
+            entry = {"success": float(np.mean(list(r.values()))) if r else float("nan"),
+                     "seeds": sorted(s for s in evals[m] if s is not None)}
+            for ref, tag in (("base", "base"), ("mosar", "mosar")):
+                if ref in rates and m != ref and rates[ref][p] and r:
+                    c = compare(rates[ref][p], r)
+                    entry |= {f"diff_vs_{tag}": c.mean_difference, f"t_vs_{tag}": c.t_statistic, f"won_lost_vs_{tag}": [c.won, c.lost],
+                              f"ci_vs_{tag}": [c.ci_low, c.ci_high], f"pairs_vs_{tag}": c.prompts}
+            rows = [row for rs in evals[m].values() for row in rs if row["protocol"] == p]
+            entry["outcomes"] = outcome_shares(rows)
+            entry["language_share_of_failures"] = language_share_of_failures(rows)
+            if p in ("trained", "unseen"):
+                entry["prompt_cv"] = coefficient_of_variation(list(r.values()))
+            entry["per_seed"] = {str(s): float(np.mean([row["success"] for row in rs if row["protocol"] == p]))
+                                 for s, rs in evals[m].items() if any(row["protocol"] == p for row in rs)}
+            result[m][p] = entry
+        labels = [f"{m}_s{s}" for s in sorted(x for x in evals[m] if x is not None)]
+        secs = [_train_seconds(root, lb) for lb in labels]
+        result[m]["train_seconds_per_run"] = float(np.mean([x for x in secs if x is not None])) if any(x is not None for x in secs) else None
+    from mosar.envs.tools import write_json_atomic
+
+    write_json_atomic(root / "study.json", result)
+    (root / "study.md").write_text(study_markdown(result, evals, names, protocols, root))
+    _plots(root, result, evals, names, protocols)
+    return result
+
+
+def _pct(x) -> str:
+    return "–" if x is None or x != x else f"{100 * x:.1f}"
+
+
+def _signed(x) -> str:
+    return "–" if x is None or x != x else f"{100 * x:+.1f}"
+
+
+def _t(x) -> str:
+    return "–" if x is None or x != x else f"{x:.2f}"
+
+
+def _task_rate(evals, m, p, task, level=None) -> float:
+    rows = [r for rs in evals[m].values() for r in rs if r["protocol"] == p and r["task"] == task and (level is None or r["prompt_type"] == level)]
+    return float(np.mean([r["success"] for r in rows])) if rows else float("nan")
+
+
+def study_markdown(result: dict, evals: dict, names: Sequence[str], protocols: Sequence[str], root: Path) -> str:
+    seeds = {m: result[m][protocols[0]]["seeds"] for m in names}
+    L = ["# MOSAR study", "", f"Evaluations under `{root}/eval`; every number below is re-derived by "
+         f"`mosar study --out {root} --report-only`. Methods pool their training seeds (per-prompt success "
+         "averaged over seeds, then paired with the reference).", ""]
+    L += ["## Headline: success by protocol (%), pooled over seeds", "",
+          "| Method | seeds | " + " | ".join(protocols) + " | train time / run (s) |", "|---|---|" + "---|" * (len(protocols) + 1)]
+    for m in names:
+        ts = result[m].get("train_seconds_per_run")
+        L.append(f"| {m} | {len(seeds[m]) or '–'} | " + " | ".join(_pct(result[m][p]["success"]) for p in protocols)
+                 + f" | {'–' if ts is None else f'{ts:.0f}'} |")
+    for ref in ("base", "mosar"):
+        L += ["", f"## Paired differences against {ref} (points; paired t; prompts won / lost; 95 % bootstrap CI)", "",
+              "| Method | " + " | ".join(protocols) + " |", "|---|" + "---|" * len(protocols)]
+        for m in names:
+            if m == ref:
+                continue
+            cells = []
+            for p in protocols:
+                e = result[m][p]
+                if f"diff_vs_{ref}" not in e:
+                    cells.append("–")
+                    continue
+                w, lo = e[f"won_lost_vs_{ref}"]
+                ci = e[f"ci_vs_{ref}"]
+                cells.append(f"{_signed(e[f'diff_vs_{ref}'])} (t {_t(e[f't_vs_{ref}'])}, {w}/{lo}, [{_signed(ci[0])}, {_signed(ci[1])}])")
+            L.append(f"| {m} | " + " | ".join(cells) + " |")
+    L += ["", "Trained / unseen prompts pair over prompts; OOD, goal swap and distractors over episodes (same layout and instruction).",
+          "A difference with |t| < 2 is noise."]
+    if "trained" in protocols and "unseen" in protocols:
+        tasks = list(dict.fromkeys(r["task"] for rs in evals["base"].values() for r in rs if r["protocol"] == "unseen"))
+        L += ["", "## Table 1 shape: trained and unseen prompts per task (%)", "",
+              "| Method | " + " | ".join(f"{t} train | {t} unseen" for t in tasks) + " | Avg train | Avg unseen | CV unseen |",
+              "|---|" + "---|" * (2 * len(tasks) + 3)]
+        for m in names:
+            cells = [f"{_pct(_task_rate(evals, m, 'trained', t))} | {_pct(_task_rate(evals, m, 'unseen', t))}" for t in tasks]
+            L.append(f"| {m} | " + " | ".join(cells) + f" | {_pct(result[m]['trained']['success'])} | {_pct(result[m]['unseen']['success'])} | "
+                     f"{_pct(result[m]['unseen'].get('prompt_cv'))} |")
+    if "ood" in protocols:
+        L += ["", "## Table 2 shape: unseen tasks by instruction specificity (%)", "",
+              "| Method | " + " | ".join(f"{t} {lv}" for t in OOD_TASKS for lv in INSTRUCTION_LEVELS) + " | Overall |",
+              "|---|" + "---|" * (len(OOD_TASKS) * len(INSTRUCTION_LEVELS) + 1)]
+        for m in names:
+            L.append(f"| {m} | " + " | ".join(_pct(_task_rate(evals, m, "ood", t, lv)) for t in OOD_TASKS for lv in INSTRUCTION_LEVELS)
+                     + f" | {_pct(result[m]['ood']['success'])} |")
+    for p, title in (("goal-swap", "Table 3 shape: goal swap, default instruction of the mirror task (%)"),
+                     ("distractors", "Table 4 shape: visual distractors, default instruction (%)")):
+        if p in protocols:
+            tasks = list(dict.fromkeys(r["task"] for rs in evals["base"].values() for r in rs if r["protocol"] == p))
+            inv = {v: k for k, v in GOAL_SWAP.items()}
+            heads = [f"{inv.get(t, t)} → {t}" if p == "goal-swap" else t for t in tasks]
+            L += ["", f"## {title}", "", "| Method | " + " | ".join(heads) + " | Avg |", "|---|" + "---|" * (len(tasks) + 1)]
+            for m in names:
+                L.append(f"| {m} | " + " | ".join(_pct(_task_rate(evals, m, p, t)) for t in tasks) + f" | {_pct(result[m][p]['success'])} |")
+    abl = [m for m in names if m in ABLATIONS]
+    if abl and "unseen" in protocols:
+        tasks = list(dict.fromkeys(r["task"] for rs in evals["base"].values() for r in rs if r["protocol"] == "unseen"))
+        L += ["", "## Table 7 shape: ablations on unseen prompts and OOD instructions (%)", "",
+              "| Method | " + " | ".join(tasks) + " | Avg unseen | OOD |", "|---|" + "---|" * (len(tasks) + 2)]
+        for m in ["mosar", *abl, "base"]:
+            L.append(f"| {m} | " + " | ".join(_pct(_task_rate(evals, m, "unseen", t)) for t in tasks)
+                     + f" | {_pct(result[m]['unseen']['success'])} | {_pct(result[m].get('ood', {}).get('success'))} |")
+    L += ["", "## Why episodes fail: outcome shares (%)", "",
+          "| Method | Protocol | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " | language share of failures |",
+          "|---|---|" + "---|" * (len(OUTCOMES) + 1)]
+    for m in names:
+        for p in protocols:
+            e = result[m][p]
+            L.append(f"| {m} | {p} | " + " | ".join(_pct(e["outcomes"].get(o, 0.0)) for o in OUTCOMES) + f" | {_pct(e['language_share_of_failures'])} |")
+    L += ["", "## Per-seed success (%)", "", "| Method | seed | " + " | ".join(protocols) + " |", "|---|---|" + "---|" * len(protocols)]
+    for m in names:
+        for s in sorted({s for p in protocols for s in result[m][p]["per_seed"]}):
+            L.append(f"| {m} | {s if s != 'None' else '–'} | " + " | ".join(_pct(result[m][p]["per_seed"].get(s)) for p in protocols) + " |")
+    L += ["", "![success](study_success.png)", "", "![outcomes](study_outcomes.png)", ""]
+    return "\n".join(L)
+
+
+def _plots(root: Path, result: dict, evals: dict, names: Sequence[str], protocols: Sequence[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mosar.eval.report import _plot_outcomes
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(protocols) * len(names) / 3), 3.8))
+    width = 0.8 / len(names)
+    for i, m in enumerate(names):
+        vals = [result[m][p]["success"] for p in protocols]
+        err = []
+        for p in protocols:
+            ci = result[m][p].get("ci_vs_base")
+            err.append(0.0 if ci is None else (ci[1] - ci[0]) / 2)
+        ax.bar(np.arange(len(protocols)) + i * width, vals, width, yerr=err if m != "base" else None, capsize=2, label=m)
+    ax.set_xticks(np.arange(len(protocols)) + 0.4 - width / 2, protocols)
+    ax.set_ylabel("success (pooled over seeds)")
+    ax.set_title("Success per protocol; error bars: half-width of the 95 % CI of the paired difference to base", fontsize=8)
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(root / "study_success.png", dpi=120)
+    plt.close(fig)
+    pooled = {m: [r for rs in evals[m].values() for r in rs if r["protocol"] in ("unseen", "trained")] for m in names}
+    _plot_outcomes(pooled, root / "study_outcomes.png")

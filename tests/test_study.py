@@ -1,0 +1,57 @@
+"""``mosar study --size quick`` end to end on a tiny policy and the real suite; --report-only
+re-derives every number from the episode files."""
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import save_policy
+from mosar.study import CORE, build_report, plan_runs, pooled_rates, resolve_methods, study, SIZES
+
+
+def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
+    torch.manual_seed(0)
+    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
+    base = str(save_policy(tmp_path / "base", policy))
+    out = tmp_path / "study"
+    result = study(str(out), "quick", "core", base=base, workers=1, progress=False)
+    assert set(result) == set(CORE)
+    for m in CORE:
+        for p in ("unseen", "trained", "ood", "goal-swap", "distractors"):
+            e = result[m][p]
+            assert 0.0 <= e["success"] <= 1.0 and abs(sum(e["outcomes"].values()) - 1) < 1e-9
+            if m != "base":
+                assert "diff_vs_base" in e and e["seeds"] == [0]
+            if m != "mosar":
+                assert "diff_vs_mosar" in e
+    md = (out / "study.md").read_text()
+    for title in ("Table 1 shape", "Table 2 shape", "Table 3 shape", "Table 4 shape", "outcome shares", "Per-seed"):
+        assert title in md
+    assert (out / "study_success.png").exists()
+    # report-only from the episode files alone (checkpoints and training runs removed)
+    shutil.rmtree(out / "runs")
+    (out / "study.json").unlink()
+    again = study(str(out), "quick", "core", report_only=True, progress=False)
+    strip = lambda r: json.loads(json.dumps({m: {p: {k: v for k, v in e.items()} for p, e in d.items() if p != "train_seconds_per_run"}
+                                             for m, d in r.items()}))
+    assert strip(again) == strip(result)
+
+
+def test_pooling_averages_seeds_per_prompt_then_pairs():
+    rows = lambda succ: [{"protocol": "unseen", "task": "T", "prompt": f"p{i}", "success": s} for i, s in enumerate(succ)]
+    pooled = pooled_rates({0: rows([1, 0, 1]), 1: rows([0, 0, 1])}, "unseen")
+    assert pooled == {("T", "p0"): 0.5, ("T", "p1"): 0.0, ("T", "p2"): 1.0}
+
+
+def test_methods_and_sizes_are_validated():
+    assert resolve_methods("core") == list(CORE)
+    assert "mosar" in resolve_methods(["ppo"])
+    with pytest.raises(ValueError, match="unknown study method"):
+        resolve_methods(["dpo"])
+    with pytest.raises(ValueError, match="unknown study size"):
+        study("x", "huge")
+    runs = plan_runs(SIZES["cpu"], resolve_methods("all"))
+    assert ("mosar", 1) in runs and ("grpo", 0) in runs and ("grpo", 1) not in runs
