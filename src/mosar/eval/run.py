@@ -6,8 +6,12 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from mosar.envs.vector import EnvSpec, SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
+
+
+WAVE = 48  # envs evaluated at a time
 
 
 def build_requests(protocols: Sequence[str], trials: int | None = None, reps: int | None = None, prompts: str | None = None,
@@ -81,11 +85,19 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         done_protocols = {r["protocol"] for r in rows}
     todo = [r for r in reqs if r.protocol not in done_protocols]
     t0 = time.perf_counter()
-    for proto in dict.fromkeys(r.protocol for r in todo):
-        results = run_episodes(policy, [r for r in todo if r.protocol == proto], env_config, num_steps, workers=workers,
-                               progress=progress)
-        rows += [r.row() for r in results]
-        write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
+    backend = None  # one set of env workers for every protocol (reconfigured per wave)
+    try:
+        for proto in dict.fromkeys(r.protocol for r in todo):
+            preqs = [r for r in todo if r.protocol == proto]
+            if backend is None:
+                specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed, (r.scorer,) if r.scorer else ()) for r in preqs[:WAVE]]
+                backend = SubprocEnvs(specs, env_config, num_workers=workers)
+            results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend)
+            rows += [r.row() for r in results]
+            write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
+    finally:
+        if backend is not None:
+            backend.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0,
                "num_steps": num_steps, "time_limit": env_config.time_limit}
     write_json_atomic(out_dir / "summary.json", summary)
