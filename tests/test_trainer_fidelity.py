@@ -182,3 +182,22 @@ def test_scaled_presets_keep_the_papers_rate_ratio():
     assert PAPER_ROBOLAB.baseline_lr / PAPER_ROBOLAB.eta_0 == pytest.approx(2.0)
     for cfg in (CPU_TRAIN, SMOKE_TRAIN):
         assert cfg.baseline_lr / cfg.eta_0 == pytest.approx(2.0)
+
+
+def test_frozen_group_stays_put_and_drift_is_logged(make):
+    tr = make(freeze=("prefix",), iterations=1)
+    prefix = [p.detach().clone() for p in tr.policy.parameter_groups()["prefix"]]
+    expert = [p.detach().clone() for p in tr.policy.parameter_groups()["expert"]]
+    m = tr.iteration_step()
+    assert all(torch.equal(a, p) for a, p in zip(prefix, tr.policy.parameter_groups()["prefix"]))
+    assert not all(torch.equal(a, p) for a, p in zip(expert, tr.policy.parameter_groups()["expert"]))
+    assert "update_norm/prefix" not in m and m["update_norm/expert"] > 0
+    assert m["drift"] > 0 and m["drift"] == pytest.approx(m["drift_total"])
+    assert any(k.startswith("drift/SauceBottlesCrate/") for k in m)
+
+
+def test_drift_controller_steers_s_by_the_measured_drift(make):
+    tr = make(controller="drift", drift_target=1e-3, iterations=1)
+    m = tr.iteration_step()
+    expected = controller_update(1.0, m["drift"], 1e-3, tr.cfg.controller_max_factor, tr.cfg.scale_min, tr.cfg.scale_max)
+    assert tr.scale == pytest.approx(expected) and tr.scale != 1.0

@@ -52,6 +52,7 @@ class TrainConfig:
     scale_max: float = _P.scale_max
     value_lr: float = _P.value_lr
     value_loss_coef: float = _P.value_loss_coef
+    freeze: tuple[str, ...] = ()  # policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
@@ -71,6 +72,9 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
+        for g in self.freeze:
+            if g not in ("language_lora", "prefix", "expert"):
+                raise ValueError(f"cannot freeze {g!r}; post-trained groups: language_lora, prefix, expert")
         if self.advantage_control not in ("none", "negate", "random"):
             raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random")
         if self.controller not in ("clip", "drift"):

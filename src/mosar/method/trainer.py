@@ -80,6 +80,9 @@ class Trainer:
         self.out = Path(cfg.out)
         self.policy = load_policy(cfg.checkpoint)
         self.policy.set_mode("posttrain")
+        for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
+            for p in self.policy.parameter_groups()[g]:
+                p.requires_grad_(False)
         self.frozen_teacher = None
         if cfg.method in ("opsd-s", "opsd-m"):
             self.frozen_teacher = load_policy(cfg.checkpoint)
