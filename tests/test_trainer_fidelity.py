@@ -99,7 +99,7 @@ def test_eq9_is_normalised_by_all_student_samples(make):
 
 
 def test_controller_sets_the_next_iterations_rl_rate(make, step_rates):
-    tr = make(iterations=2)
+    tr = make(iterations=2, controller="clip")
     m0 = tr.iteration_step()
     s1 = controller_update(1.0, m0["clip_fraction"], tr.cfg.clip_fraction_target, tr.cfg.controller_max_factor,
                            tr.cfg.scale_min, tr.cfg.scale_max)
@@ -176,8 +176,13 @@ def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
         assert tr._shuffle_roles(markers) == other._shuffle_roles(markers)
 
 
-def test_scaled_presets_keep_the_papers_rate_ratio():
+def test_scaled_presets_keep_the_papers_rate_ratio_and_the_gate_rule():
     from mosar.constants import PAPER_ROBOLAB
+    from mosar.method.gate import tau_lo_from_budget
+
+    per_condition = CPU_TRAIN.teacher_envs_per_task
+    assert sum(CPU_TRAIN.student_env_split) == per_condition
+    assert CPU_TRAIN.gate.tau_lo == pytest.approx(tau_lo_from_budget(per_condition)) and CPU_TRAIN.gate.tau_lo <= 0.15
 
     assert PAPER_ROBOLAB.baseline_lr / PAPER_ROBOLAB.eta_0 == pytest.approx(2.0)
     for cfg in (CPU_TRAIN, SMOKE_TRAIN):

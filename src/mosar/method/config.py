@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
-from mosar.method.gate import GateConfig
+from mosar.method.gate import GateConfig, tau_lo_from_budget
 
 METHODS = ("mosar", "ppo", "grpo", "opsd-s", "opsd-m")
 ABLATIONS = ("none", "shared-optimizer", "no-task-weights", "no-rl")
@@ -133,17 +133,26 @@ class TrainConfig:
 #: Table A1 as printed (4 B300 GPUs in the paper; far too slow on a CPU).
 PAPER_ROBOLAB_TRAIN = TrainConfig()
 
-#: Scaled for a 2-core CPU: 8 envs per task (teacher 4, students 2 + 1 + 1), 19 chunks of H = 8,
-#: 4 epochs x 2 minibatches. The baselines' rate is 2 eta_0, the paper's ratio (5e-6 : 2.5e-6). Step sizes: with eta_0 = 3e-5 and with 5e-6 the packaged base collapsed
-#: within 2-3 iterations (rollout success 22 % -> 0 %; also with the value loss off, so the actor step
-#: does it), hence 1e-6 here (Table A1: 2.5e-6 for pi0.5). The value loss trains the value head only
-#: (value_detach): through the shared prefix it cost the v3 base 6 points on unseen prompts in 6
-#: iterations, while the same run with value-loss coefficient 0 gained 2 (README). Measured: 10-20 s
-#: per iteration on 2 cores.
+#: Scaled for a 2-core CPU; every change from Table A1 is listed with the measurement behind it.
+#: - 16 envs per task (teacher 8, students 3 + 3 + 2), 19 chunks of H = 8, 4 epochs x 2 minibatches.
+#:   8 episodes per condition give tau_lo = 0.15 by the App. A.2 rule (tau_lo_from_budget), tau_hi = 3 tau_lo.
+#: - eta_0 = 2e-6 (Table A1: 2.5e-6), baselines at 2 eta_0 (the paper's 2 : 1). Measured (PPO, MustardInRightBin,
+#:   32 envs): at 1e-5 rollout success fell 0.81 -> 0.34 in 6 iterations; at 2e-6 with random advantages it fell
+#:   0.81 -> 0.12-0.31 in 10 iterations while true advantages kept it at 0.6-0.8 for 30 iterations.
+#: - freeze = ("prefix",): the prefix transformer plays the VLM body, which Table A1 adapts by LoRA only. Measured
+#:   (benchmarks/rl_drift.py, 8 PPO steps at 1e-5): trained in full it moves the deterministic Euler chunk by
+#:   3.9e-3 (mean squared) while the PPO ratio's Gaussian mean moves 1.7e-5; LoRA + expert move it 2.7e-3 vs
+#:   all groups' 7.6e-3.
+#: - controller = "drift": the clip fraction was 0.000 in every iteration of every cpu run at these rates, so
+#:   s <- s sqrt(f*/f) only ran s to its cap; the same rule on the measured drift of the Euler chunk (target 1e-4,
+#:   an RMS change of 0.01 per iteration) keeps s inside (0.15, 2). controller = "clip" restores App. A.3.
+#: - value_detach: the value loss trains the value head only (through the shared prefix it cost the base 6
+#:   points on unseen prompts in 6 iterations, README).
 CPU_TRAIN = replace(
-    TrainConfig(), envs_per_task=8, teacher_envs_per_task=4, student_env_split=(2, 1, 1), episode_chunks=19, epochs=4,
-    eta_0=1e-6, value_lr=1e-4, baseline_lr=2e-6, iterations=6, value_detach=True,
-    gate=replace(_P.gate, tau_lo=0.2, tau_hi=0.6),  # 4 episodes per condition: one SE of the smoothed gap ~0.2
+    TrainConfig(), envs_per_task=16, teacher_envs_per_task=8, student_env_split=(3, 3, 2), episode_chunks=19, epochs=4,
+    eta_0=2e-6, value_lr=1e-4, baseline_lr=4e-6, iterations=12, value_detach=True, freeze=("prefix",),
+    controller="drift", drift_target=1e-4,
+    gate=replace(_P.gate, tau_lo=tau_lo_from_budget(8), tau_hi=round(3 * tau_lo_from_budget(8), 2)),
 )
 
 #: Seconds per iteration, for tests.
