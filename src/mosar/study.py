@@ -221,6 +221,9 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
     result: dict = {}
     for m in names:
         result[m] = {}
+        labels = [f"{m}_s{s}" for s in sorted(x for x in evals[m] if x is not None)]
+        secs = [x for x in (_train_seconds(root, lb) for lb in labels) if x is not None]
+        train_seconds = float(np.mean(secs)) if secs else None
         for p in protocols:
             r = rates[m][p]
             entry = {"success": float(np.mean(list(r.values()))) if r else float("nan"),
@@ -237,10 +240,8 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
                 entry["prompt_cv"] = coefficient_of_variation(list(r.values()))
             entry["per_seed"] = {str(s): float(np.mean([row["success"] for row in rs if row["protocol"] == p]))
                                  for s, rs in evals[m].items() if any(row["protocol"] == p for row in rs)}
+            entry["train_seconds_per_run"] = train_seconds  # wall time of one training run (method level)
             result[m][p] = entry
-        labels = [f"{m}_s{s}" for s in sorted(x for x in evals[m] if x is not None)]
-        secs = [_train_seconds(root, lb) for lb in labels]
-        result[m]["train_seconds_per_run"] = float(np.mean([x for x in secs if x is not None])) if any(x is not None for x in secs) else None
     from mosar.envs.tools import write_json_atomic
 
     write_json_atomic(root / "study.json", result)
@@ -274,7 +275,7 @@ def study_markdown(result: dict, evals: dict, names: Sequence[str], protocols: S
     L += ["## Headline: success by protocol (%), pooled over seeds", "",
           "| Method | seeds | " + " | ".join(protocols) + " | train time / run (s) |", "|---|---|" + "---|" * (len(protocols) + 1)]
     for m in names:
-        ts = result[m].get("train_seconds_per_run")
+        ts = result[m][protocols[0]].get("train_seconds_per_run")
         L.append(f"| {m} | {len(seeds[m]) or '–'} | " + " | ".join(_pct(result[m][p]["success"]) for p in protocols)
                  + f" | {'–' if ts is None else f'{ts:.0f}'} |")
     for ref in ("base", "mosar"):
