@@ -6,7 +6,7 @@ seed, each evaluated on the same episode requests (trained, unseen, OOD, goal sw
 optionally a user's prompt file). Outputs under ``out/``:
 
 - ``runs/<method>_s<seed>/``: training runs (checkpoints are not meant to be committed);
-- ``eval/<label>/``: ``episodes.csv`` and ``summary.json`` per evaluated policy;
+- ``eval/<label>/``: ``episodes.csv``, ``summary.json`` and the training log ``train_metrics.jsonl``;
 - ``study.json``, ``study.md`` and plots, rebuilt from the episode files alone by ``--report-only``.
 
 Statistics (App. A.6): a method's per-prompt success is averaged over its seeds, then paired with the
@@ -18,6 +18,7 @@ have a handful of instructions each, so they pair at the episode level (same lay
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -163,6 +164,8 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
         finally:
             trainer.close()
         evaluate(str(run_dir), protocols, str(root / "eval" / f"{m}_s{s}"), **eval_kw)
+        # the training log travels with the evaluation (runs/ holds checkpoints and stays out of git)
+        shutil.copyfile(run_dir / "metrics.jsonl", root / "eval" / f"{m}_s{s}" / "train_metrics.jsonl")
         console.print(f"  done {m} seed {s} ({(time.perf_counter() - t0) / 60:.1f} min so far)")
     manifest = {"size": sz.__dict__, "methods": names, "protocols": list(protocols), "base": base, "preset": sz.preset,
                 "runs": [f"{m}_s{s}" for m, s in runs], "seconds": time.perf_counter() - t0}
@@ -204,7 +207,9 @@ def pooled_rates(rows_by_seed: dict, protocol: str) -> dict[tuple, float]:
 
 
 def _train_seconds(root: Path, label: str) -> float | None:
-    p = root / "runs" / label / "metrics.jsonl"
+    p = root / "eval" / label / "train_metrics.jsonl"
+    if not p.exists():
+        p = root / "runs" / label / "metrics.jsonl"
     if not p.exists():
         return None
     return float(sum(json.loads(l).get("time/total", 0.0) for l in p.read_text().splitlines() if l.strip()))
