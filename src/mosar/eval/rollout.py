@@ -23,6 +23,12 @@ class EpisodeRequest:
     protocol: str = ""
     scorer: str | None = None  # score the episode with another task's predicate (goal swap)
 
+    def env_spec(self):
+        """The env this episode runs in."""
+        from mosar.envs.vector import EnvSpec
+
+        return EnvSpec(self.task, self.env_index, self.distractors, self.seed, (self.scorer,) if self.scorer else ())
+
 
 @dataclass
 class EpisodeResult:
@@ -81,7 +87,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
 
     from mosar.envs.scenes import get_task
     from mosar.envs.tabletop import EnvConfig
-    from mosar.envs.vector import EnvSpec, SubprocEnvs
+    from mosar.envs.vector import SubprocEnvs
 
     for r in requests:
         get_task(r.task)
@@ -98,7 +104,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
         tid = bar.add_task("episodes", total=len(requests))
         for start in range(0, len(requests), wave):
             batch = list(requests[start : start + wave])
-            specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed, (r.scorer,) if r.scorer else ()) for r in batch]
+            specs = [r.env_spec() for r in batch]
             if backend is None:
                 backend = SubprocEnvs(specs, env_config, num_workers=workers)
             else:

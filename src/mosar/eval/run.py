@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from mosar.envs.vector import EnvSpec, SubprocEnvs
+from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 
@@ -90,8 +90,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         for proto in dict.fromkeys(r.protocol for r in todo):
             preqs = [r for r in todo if r.protocol == proto]
             if backend is None:
-                specs = [EnvSpec(r.task, r.env_index, r.distractors, r.seed, (r.scorer,) if r.scorer else ()) for r in preqs[:WAVE]]
-                backend = SubprocEnvs(specs, env_config, num_workers=workers)
+                backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
             results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend)
             rows += [r.row() for r in results]
             write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
-from mosar.flow.distill import distillation_loss, sample_distill_time
+from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
 from mosar.method.drift import Probe, snapshot, update_norms
@@ -376,7 +376,9 @@ class Trainer:
         eps = torch.randn(targets.shape, generator=self.gen)
         t = sample_distill_time(len(idx), self.gen)
         per = distillation_loss(field_fn, targets, eps, t)
-        return (w * per).sum() / n_students, per
+        per_all = per.new_zeros(n_students).masked_scatter(keep, per)  # zero-weight samples: no forward, no gradient
+        w_all = torch.zeros(n_students).masked_scatter(keep, w)
+        return weighted_distillation_objective(per_all, w_all), per
 
     def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
         """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
