@@ -16,6 +16,7 @@ import torch
 
 from mosar.envs.scenes import TASKS
 from mosar.policy.checkpoint import resolve_checkpoint
+from mosar.recovery import collect_recovery_job
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,11 @@ class PretrainConfig:
     init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
     specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
+    recovery_episodes_per_task: int = 0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
+    recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
+    recovery_seed: int = 2000  # layout seed of the recovery episodes
+    recovery_max_takeover: int = 90  # the expert takes over at a control step drawn from 0..this
+    recovery_num_steps: int = 10  # Euler steps of that policy
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -59,6 +65,12 @@ class PretrainConfig:
             raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
         if self.init and not (resolve_checkpoint(self.init) / "config.json").exists():
             raise FileNotFoundError(f"init checkpoint {self.init!r} not found (expected a base directory with config.json)")
+        if self.recovery_episodes_per_task < 0:
+            raise ValueError(f"recovery_episodes_per_task must be >= 0, got {self.recovery_episodes_per_task}")
+        if self.recovery_episodes_per_task and not (self.recovery_policy or self.init):
+            raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
+        if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
+            raise FileNotFoundError(f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)")
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
 
@@ -104,29 +116,30 @@ def _collect_job(args) -> dict:
     return out
 
 
-def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True) -> dict:
-    """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz."""
+def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_collect_job, episodes: int | None = None,
+                  label: str = "collecting expert demonstrations") -> dict:
+    """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz.
+    ``job`` collects one worker's share (``_collect_job``; ``mosar.recovery.collect_recovery_job``)."""
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     from rich.progress import Progress
 
-    per_job = max(1, cfg.episodes_per_task // 4)
-    jobs = [(t, list(range(a, min(a + per_job, cfg.episodes_per_task))), cfg) for t in cfg.tasks
-            for a in range(0, cfg.episodes_per_task, per_job)]
+    episodes = cfg.episodes_per_task if episodes is None else episodes
+    per_job = max(1, episodes // 4)
+    jobs = [(t, list(range(a, min(a + per_job, episodes))), cfg) for t in cfg.tasks for a in range(0, episodes, per_job)]
     parts: list[dict] = []
     with Progress(disable=not progress, transient=True) as bar:
-        tid = bar.add_task("collecting expert demonstrations", total=len(cfg.tasks) * cfg.episodes_per_task)
+        tid = bar.add_task(label, total=len(cfg.tasks) * episodes)
         with ProcessPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 1, mp_context=get_context("spawn")) as pool:
-            for part in pool.map(_collect_job, jobs):
+            for part in pool.map(job, jobs):
                 parts.append(part)
                 bar.advance(tid, part["tried"])
     task_ids = {t: i for i, t in enumerate(cfg.tasks)}
+    if not any(len(p["lengths"]) for p in parts):
+        raise RuntimeError(f"{label}: no successful episode in {sum(p['tried'] for p in parts)} tries")
     data = {
-        "external": np.concatenate([p["external"] for p in parts if len(p["lengths"])]),
-        "wrist": np.concatenate([p["wrist"] for p in parts if len(p["lengths"])]),
-        "state": np.concatenate([p["state"] for p in parts if len(p["lengths"])]),
-        "action": np.concatenate([p["action"] for p in parts if len(p["lengths"])]),
+        **{k: np.concatenate([p[k] for p in parts if len(p["lengths"])]) for k in ("external", "wrist", "state", "action")},
         "lengths": np.concatenate([p["lengths"] for p in parts]),
         "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
         "tried": np.asarray(sum(p["tried"] for p in parts)),
@@ -136,6 +149,15 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True) -> dic
     np.savez(tmp, **data)
     os.replace(tmp, path)
     return data
+
+
+def merge_demos(demos: dict, recovery: dict) -> dict:
+    """Demonstrations followed by recovery demonstrations, flagged per episode (``episode_recovery``)."""
+    out = {k: np.concatenate([demos[k], recovery[k]]) for k in ("external", "wrist", "state", "action", "lengths",
+                                                               "episode_task")}
+    out["tried"] = np.asarray(int(demos["tried"]) + int(recovery["tried"]))
+    out["episode_recovery"] = np.concatenate([demos["episode_recovery"], np.ones(len(recovery["lengths"]), dtype=bool)])
+    return out
 
 
 class ChunkDataset:
@@ -148,6 +170,8 @@ class ChunkDataset:
         self.frame_episode = np.repeat(np.arange(len(lengths)), lengths)
         self.frame_end = np.repeat(starts + lengths, lengths)  # exclusive end of each frame's episode
         self.frame_task = np.repeat(demos["episode_task"], lengths)
+        recovery = demos.get("episode_recovery", np.zeros(len(lengths), dtype=bool))
+        self.frame_recovery = np.repeat(recovery, lengths)  # recovery frames: always the specific instruction
         self.horizon = horizon
         self.n = int(lengths.sum())
 
@@ -155,6 +179,17 @@ class ChunkDataset:
         offs = idx[:, None] + np.arange(self.horizon)[None]
         offs = np.minimum(offs, self.frame_end[idx, None] - 1)
         return self.d["action"][offs]
+
+
+def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
+                  pools: list[tuple[str, ...]], specific: list[str]) -> list[str]:
+    """The instruction of each sampled frame: its task's specific instruction where ``use_specific``
+    or for a recovery frame (those were collected under it), else ``pick``'s entry of the task's pool."""
+    out = []
+    for i, k, sp in zip(idx, pick, use_specific | ds.frame_recovery[idx]):
+        task = ds.frame_task[i]
+        out.append(specific[task] if sp else pools[task][k % len(pools[task])])
+    return out
 
 
 def _shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
@@ -187,9 +222,16 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
+    console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, "
+                  f"{int(demos['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+    demos["episode_recovery"] = np.zeros(len(demos["lengths"]), dtype=bool)
+    if cfg.recovery_episodes_per_task:
+        rec = collect_demos(cfg, out / "recovery.npz", progress, collect_recovery_job, cfg.recovery_episodes_per_task,
+                            "collecting recovery demonstrations")
+        console.print(f"recovery demonstrations: {len(rec['lengths'])} finished by the expert of {int(rec['tried'])} "
+                      f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+        demos = merge_demos(demos, rec)
     ds = ChunkDataset(demos, cfg.chunk_horizon)
-    console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, {ds.n} frames "
-                  f"({time.perf_counter() - t0:.0f} s)")
     torch.manual_seed(cfg.seed)
     if cfg.init:
         from mosar.policy.checkpoint import load_policy
@@ -232,8 +274,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             idx = torch.randint(0, ds.n, (cfg.batch_size,), generator=gen).numpy()
             prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
             use_specific = (torch.rand(cfg.batch_size, generator=gen) < cfg.specific_share).numpy()
-            prompts = [specific[ds.frame_task[i]] if sp else pools[ds.frame_task[i]][k % len(pools[ds.frame_task[i]])]
-                       for i, k, sp in zip(idx, prompt_pick, use_specific)]
+            prompts = batch_prompts(ds, idx, prompt_pick, use_specific, pools, specific)
             images = {"external": _shift(ext[idx], cfg.augment_shift, gen), "wrist": _shift(wri[idx], cfg.augment_shift, gen)}
             actions = torch.from_numpy(ds.chunk(idx)).repeat(cfg.flow_samples, 1, 1)
             noise = torch.randn(actions.shape, generator=gen)
@@ -262,7 +303,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                 torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
-    meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n}
+    meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
+            "recovery_frames": int(ds.frame_recovery.sum())}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 

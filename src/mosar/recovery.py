@@ -1,0 +1,83 @@
+"""Recovery demonstrations (issue 12, part 4): the base policy acts for a while, then the scripted
+expert takes over and finishes the episode; only the expert's part is kept.
+
+Behaviour cloning from clean expert demonstrations never shows the policy how to get out of the
+states it drifts into (a grasp that slid off, a gripper closed beside the bottle). Here a policy rolls
+out under the task's teacher (specific) instruction with the deterministic sampler; the expert
+shadows it from the first step (``act()`` is called every control step, so its phase follows the
+state), and at a random control step ``T`` it takes control. The frames from ``T`` on are labelled with
+the expert's own actions along the expert's own trajectory, so their H-step chunks are consistent
+(a DAgger-style relabelling of the policy's states with the expert's future would not be). Episodes
+the expert does not finish, or that end before ``T``, are dropped. Everything is a function of
+(seed, task, env index)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+FRAME_KEYS = ("external", "wrist", "state", "action")
+
+
+def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator: torch.Generator,
+                     num_steps: int) -> dict | None:
+    """One episode: ``policy`` acts (whole chunks) until control step ``takeover``, then ``expert``.
+    Returns the expert's frames from the takeover on, or None when the episode did not end in
+    success after the takeover."""
+    from mosar.eval.rollout import policy_actions
+
+    obs = env.reset(instruction=prompt)
+    ep: dict[str, list] = {k: [] for k in FRAME_KEYS}
+    step, done, chunk = 0, False, []
+    while not done:
+        label = expert.act()  # shadowing: the expert's phase follows the state even while the policy acts
+        if step >= takeover:
+            for k in ("external", "wrist", "state"):
+                ep[k].append(obs[k])
+            ep["action"].append(label.astype(np.float32))
+            action = label
+        else:
+            if not chunk:
+                batch = {k: obs[k][None] for k in ("external", "wrist", "state")}
+                chunk = list(policy_actions(policy, batch, [prompt], [generator], num_steps)[0])
+            action = chunk.pop(0)
+        obs, _, term, trunc, _ = env.step(action)
+        step += 1
+        done = term or trunc
+    if not ep["action"] or not env.succeeded:
+        return None
+    return {k: np.stack(v) for k, v in ep.items()}
+
+
+def collect_recovery_job(args) -> dict:
+    """A worker's share of the recovery demonstrations: ``(task, env indices, PretrainConfig)``."""
+    task, indices, cfg = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    from mosar.envs.expert import ScriptedExpert
+    from mosar.envs.scenes import TASKS
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv
+    from mosar.policy.checkpoint import load_policy
+
+    policy = load_policy(cfg.recovery_policy or cfg.init)
+    policy.eval()
+    prompt = TASKS[task].instructions["specific"]
+    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit)
+    frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
+    lengths = []
+    for i in indices:
+        env = TabletopEnv(task, env_cfg, seed=cfg.recovery_seed, env_index=i)
+        rng = np.random.default_rng([cfg.recovery_seed, i, 11])
+        takeover = int(rng.integers(0, cfg.recovery_max_takeover + 1))
+        gen = torch.Generator().manual_seed(int(rng.integers(0, 2**31)))
+        ep = recovery_episode(env, ScriptedExpert(env), policy, prompt, takeover, gen, cfg.recovery_num_steps)
+        env.close()
+        if ep is not None:
+            for k in FRAME_KEYS:
+                frames[k].append(ep[k])
+            lengths.append(len(ep["action"]))
+    out = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in frames.items()}
+    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=len(indices))
+    return out
