@@ -5,7 +5,8 @@
 #     has a torch, so a CUDA torch you installed yourself is kept);
 #   - installs torch==2.13.0 (the CPU wheel) first when no torch is importable, so nothing can
 #     resolve a multi-GB CUDA build;
-#   - installs the project with its pinned dependencies (and pytest).
+#   - installs the project with its pinned dependencies (and pytest, and the [serve] extra with
+#     openpi's client for the serving tests).
 # Idempotent: a second run only checks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -51,6 +52,10 @@ fi
 
 # 4. The project with pinned dependencies; torch is a range that the installed torch satisfies.
 log "installing mosar and its pinned dependencies"
-"$VPY" -m pip install -q --disable-pip-version-check -e ".[dev]"
+"$VPY" -m pip install -q --disable-pip-version-check -e ".[dev,serve]"
+# openpi's client, for the tests that drive `mosar serve` with it: --no-deps, since it pins numpy<2
+# (it runs on numpy 2) and dm-tree (only for its ActionChunkBroker)
+"$VPY" -c "import openpi_client" >/dev/null 2>&1 || \
+  "$VPY" -m pip install -q --disable-pip-version-check --no-deps "openpi-client==0.1.2"
 log "torch $("$VPY" -c 'import torch; print(torch.__version__)'), mosar $("$VPY" -c 'import mosar; print(mosar.__version__)')"
 log "done: activate with 'source .venv/bin/activate'"

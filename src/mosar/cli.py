@@ -111,17 +111,46 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
     return 0
 
 
-def eval_cmd(checkpoint: str, protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
+def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
              reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = (),
              num_steps: int | None = None, time_limit: int | None = None) -> int:
     """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
-    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode."""
+    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
+    --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint."""
     from mosar.eval.run import evaluate
+
+    if not checkpoint and not server:
+        raise ValueError("pass --checkpoint RUN_OR_DIR or --server ws://HOST:PORT")
 
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
     evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
-             time_limit=time_limit)
+             time_limit=time_limit, server=server or None)
+    return 0
+
+
+def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_steps: int | None = None,
+              max_message_mb: float = 4.0, seed: int = 0) -> int:
+    """Serve a policy over openpi's websocket protocol (openpi_client.WebsocketClientPolicy drives it; GET /healthz).
+    --num-steps: Euler steps (default: the checkpoint's training N, else 10)."""
+    from mosar.eval.run import eval_settings
+    from mosar.policy.checkpoint import load_policy
+    from mosar.serve import PolicyServer
+
+    policy = load_policy(checkpoint)
+    n, _ = eval_settings(checkpoint, policy, num_steps)
+    try:
+        server = PolicyServer(policy, checkpoint, host, port, n, int(max_message_mb * (1 << 20)), seed)
+    except OSError as e:
+        raise ValueError(f"cannot listen on {host}:{port} ({e})") from None
+    print(f"serving {checkpoint} at {server.uri} (H={policy.chunk_horizon}, D={policy.action_dim}, N={n}); Ctrl-C stops",
+          flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
     return 0
 
 
@@ -162,7 +191,7 @@ def _train_placeholder() -> int:
 
 COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
             "pretrain": _pretrain, "calibrate": calibrate,
-            "train": _train_placeholder, "eval": eval_cmd, "report": report_cmd, "demo": demo_cmd, "study": study_cmd}
+            "train": _train_placeholder, "eval": eval_cmd, "serve": serve_cmd, "report": report_cmd, "demo": demo_cmd, "study": study_cmd}
 
 
 def train_main(argv: list[str]) -> int:

@@ -65,18 +65,25 @@ def episode_seed(request: EpisodeRequest, noise_seed: int = 0) -> int:
 
 @torch.no_grad()
 def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: int,
-                   index: np.ndarray | None = None) -> np.ndarray:
+                   index: np.ndarray | None = None, noise: torch.Tensor | None = None) -> np.ndarray:
     """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1].
-    ``generator`` is one ``torch.Generator`` for the batch or a list with one per selected env."""
+    ``generator`` is one ``torch.Generator`` for the batch or a list with one per selected env;
+    ``noise`` (B, H, D), when given, is the x_1 instead. A remote policy (``mosar.serve.RemotePolicy``)
+    gets the same x_1 sent along with each observation."""
     from mosar.policy.interface import sample_actions
 
+    shape = (policy.chunk_horizon, policy.action_dim)
+    b = len(prompts)
+    if noise is None:
+        if isinstance(generator, (list, tuple)):
+            noise = torch.stack([torch.randn(shape, generator=g) for g in generator])
+        else:
+            noise = torch.randn((b, *shape), generator=generator)
+    if getattr(policy, "is_remote", False):
+        sel = slice(None) if index is None else index
+        return policy.remote_actions({k: obs[k][sel] for k in (*policy.cfg.cameras, "state")}, prompts, noise.numpy())
     images, state = obs_to_torch(obs, policy.cfg.cameras, index)
     prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-    shape = (policy.chunk_horizon, policy.action_dim)
-    if isinstance(generator, (list, tuple)):
-        noise = torch.stack([torch.randn(shape, generator=g) for g in generator])
-    else:
-        noise = torch.randn((state.shape[0], *shape), generator=generator)
     return sample_actions(policy, prefix, noise, num_steps).clamp(-1, 1).numpy()
 
 

@@ -58,11 +58,13 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
              progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
-             seeds: Sequence[int] | None = None) -> dict:
+             seeds: Sequence[int] | None = None, server: str | None = None) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
-    metadata), else Table A1's N; ``time_limit`` (control steps) to the suite's default."""
+    metadata), else Table A1's N; ``time_limit`` (control steps) to the suite's default. With
+    ``server`` (``ws://HOST:PORT``) the policy is the one behind that openpi-protocol server and
+    ``checkpoint`` is only a label (N is the server's)."""
     from rich.console import Console
 
     from mosar.envs.tools import write_json_atomic
@@ -73,8 +75,17 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         if p not in P.PROTOCOLS:
             raise ValueError(f"unknown protocol {p!r}; protocols: {', '.join(P.PROTOCOLS)}")
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
-    policy = load_policy(checkpoint)
-    num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
+    if server:
+        from mosar.envs.tabletop import EnvConfig
+        from mosar.serve import RemotePolicy
+
+        policy = RemotePolicy(server)
+        checkpoint = checkpoint or server
+        num_steps = int(policy.metadata.get("num_steps", 0))
+        env_config = EnvConfig(image_size=policy.cfg.image_size, **({} if time_limit is None else {"time_limit": time_limit}))
+    else:
+        policy = load_policy(checkpoint)
+        num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
@@ -97,6 +108,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     finally:
         if backend is not None:
             backend.close()
+        if server:
+            policy.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0,
                "num_steps": num_steps, "time_limit": env_config.time_limit}
     write_json_atomic(out_dir / "summary.json", summary)

@@ -1,0 +1,164 @@
+"""`mosar serve`: an unmodified openpi client drives a MOSAR policy over openpi's websocket protocol;
+bad requests are answered and the server survives; remote evaluation scores what in-process scores."""
+
+import threading
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from openpi_client import msgpack_numpy as openpi_wire
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from mosar.eval.rollout import policy_actions
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.serve import PolicyServer, RemotePolicy
+from mosar.serve.wire import packb, unpackb
+
+CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return BuiltinVLA(CFG).eval()
+
+
+@pytest.fixture(scope="module")
+def server(policy):
+    with PolicyServer(policy, "tiny", port=0, num_steps=3, max_message_bytes=64 << 10) as s:
+        yield s
+
+
+def _obs(seed=0, prompt="put the red bottle in the crate"):
+    r = np.random.default_rng(seed)
+    return {"external": r.integers(0, 256, (32, 32, 3), dtype=np.uint8), "wrist": r.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+            "state": r.normal(size=6).astype(np.float32), "prompt": prompt}
+
+
+def _local(policy, obs, noise):
+    batch = {k: obs[k][None] for k in ("external", "wrist", "state")}
+    return policy_actions(policy, batch, [obs["prompt"]], None, 3, noise=torch.from_numpy(noise)[None])[0]
+
+
+def test_wire_format_is_openpis_both_ways():
+    msg = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.int64(7), "c": {"d": [1, "x", np.uint8(3)]}}
+    for pack, unpack in ((packb, openpi_wire.unpackb), (openpi_wire.packb, unpackb)):
+        out = unpack(pack(msg))
+        np.testing.assert_array_equal(out["a"], msg["a"])
+        assert out["a"].dtype == np.float32 and out["b"] == 7 and out["b"].dtype == np.int64
+        assert out["c"]["d"][:2] == [1, "x"] and out["c"]["d"][2].dtype == np.uint8
+    with pytest.raises(ValueError, match="dtype"):
+        packb({"x": np.array([object()])})
+    forged = msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]})
+    with pytest.raises(ValueError, match="refused"):
+        unpackb(forged)
+
+
+def test_openpi_client_gets_metadata_and_the_in_process_actions(server, policy):
+    client = WebsocketClientPolicy("127.0.0.1", server.port)
+    meta = client.get_server_metadata()
+    assert (meta["chunk_horizon"], meta["action_dim"], meta["image_size"], meta["num_steps"]) == (4, 5, 32, 3)
+    assert meta["cameras"] == ["external", "wrist"] and "normalised" in meta["action_convention"]
+    obs = _obs()
+    noise = np.random.default_rng(1).normal(size=(4, 5)).astype(np.float32)
+    reply = client.infer({**obs, "noise": noise})
+    assert reply["actions"].shape == (4, 5) and reply["actions"].dtype == np.float32
+    np.testing.assert_allclose(reply["actions"], _local(policy, obs, noise), atol=1e-6)
+    assert "infer_ms" in reply["server_timing"] and "infer_ms" in reply["policy_timing"]
+    a = client.infer({**obs, "noise_seed": 5})["actions"]
+    b = client.infer({**obs, "noise_seed": 5})["actions"]
+    c = client.infer({**obs, "noise_seed": 6})["actions"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    assert "server_timing" in client.infer(obs)  # no noise given: the server draws its own
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=10) as r:
+        assert r.status == 200
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda o: o.pop("wrist"), "missing key 'wrist'"),
+    (lambda o: o.__setitem__("external", o["external"].astype(np.float32)), "'external' must be a uint8 image"),
+    (lambda o: o.__setitem__("external", o["external"][:16]), r"shape \(32, 32, 3\)"),
+    (lambda o: o.__setitem__("state", np.full(6, np.nan, np.float32)), "non-finite"),
+    (lambda o: o.__setitem__("state", np.zeros(7, np.float32)), r"'state' must be a float array of shape \(6,\)"),
+    (lambda o: o.__setitem__("prompt", "  "), "'prompt' must be a non-empty string"),
+    (lambda o: o.__setitem__("noise", np.zeros((3, 5), np.float32)), "'noise' must be"),
+    (lambda o: o.__setitem__("noise_seed", -1), "'noise_seed' must be"),
+])
+def test_a_bad_observation_gets_a_clear_error_and_the_connection_keeps_serving(server, change, message):
+    client = WebsocketClientPolicy("127.0.0.1", server.port)
+    obs = _obs()
+    change(obs)
+    with pytest.raises(RuntimeError, match=message):
+        client.infer(obs)
+    assert client.infer(_obs())["actions"].shape == (4, 5)  # same connection, next request served
+
+
+def test_garbage_frames_and_oversized_frames_do_not_take_the_server_down(server):
+    with connect(server.uri, max_size=None) as ws:
+        unpackb(ws.recv())
+        ws.send(b"\xc1\xc1 not msgpack")
+        assert ws.recv().startswith("bad request: the frame is not msgpack")
+        ws.send("a text frame")
+        assert "expected a binary msgpack frame" in ws.recv()
+        ws.send(packb([1, 2, 3]))
+        assert "map of keys" in ws.recv()
+    with connect(server.uri, max_size=None) as ws:
+        unpackb(ws.recv())
+        ws.send(b"\x00" * (65 << 10))  # over this server's 64 KiB limit
+        with pytest.raises(ConnectionClosed) as err:
+            ws.recv()
+        assert err.value.rcvd.code == 1009
+    assert WebsocketClientPolicy("127.0.0.1", server.port).infer(_obs())["actions"].shape == (4, 5)
+
+
+def test_eight_concurrent_clients_each_get_their_own_answer(server, policy):
+    results, errors = {}, []
+
+    def work(i):
+        try:
+            client = WebsocketClientPolicy("127.0.0.1", server.port)
+            noise = np.random.default_rng(100 + i).normal(size=(4, 5)).astype(np.float32)
+            for _ in range(3):
+                results[i] = (client.infer({**_obs(i), "noise": noise})["actions"], noise)
+        except Exception as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors and len(results) == 8
+    for i, (actions, noise) in results.items():
+        np.testing.assert_allclose(actions, _local(policy, _obs(i), noise), atol=1e-6)
+
+
+def test_remote_evaluation_scores_what_in_process_evaluation_scores(policy, tmp_path):
+    from mosar.eval.run import evaluate
+    from mosar.eval.summary import read_episodes
+    from mosar.policy.checkpoint import save_policy
+
+    ckpt = save_policy(tmp_path / "tiny", policy)
+    kw = dict(protocols=("teacher",), trials=2, tasks=("MustardInRightBin",), workers=1, progress=False, num_steps=3,
+              time_limit=12)
+    evaluate(str(ckpt), out=str(tmp_path / "local"), **kw)
+    with PolicyServer(policy, str(ckpt), port=0, num_steps=3) as s:
+        evaluate("", out=str(tmp_path / "remote"), server=s.uri, **kw)
+        remote_policy = RemotePolicy(s.uri)
+        obs = [_obs(i) for i in range(3)]
+        batch = {k: np.stack([o[k] for o in obs]) for k in ("external", "wrist", "state")}
+        prompts = ["put the red bottle in the crate", "stack the bowls", "put the mustard in the right bin"]
+        gens = lambda: [torch.Generator().manual_seed(i) for i in range(3)]  # noqa: E731
+        np.testing.assert_allclose(policy_actions(remote_policy, batch, prompts, gens(), 3),
+                                   policy_actions(policy, batch, prompts, gens(), 3), atol=1e-6)
+        remote_policy.close()
+    local, remote = read_episodes(tmp_path / "local" / "episodes.csv"), read_episodes(tmp_path / "remote" / "episodes.csv")
+    assert len(local) == 2 and [(r["steps"], r["outcome"], r["success"]) for r in local] == \
+        [(r["steps"], r["outcome"], r["success"]) for r in remote]
+    with pytest.raises(ConnectionError, match="no policy server"):
+        evaluate("", out=str(tmp_path / "none"), server="ws://127.0.0.1:1", **kw)
