@@ -210,7 +210,7 @@ def train_main(argv: list[str]) -> int:
     default = train_preset(preset)
     cfg = tyro.cli(TrainConfig, default=default, args=args, prog="mosar train",
                    description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}).")
-    from mosar.method.trainer import NonFiniteLoss, Trainer
+    from mosar.method.trainer import NonFiniteLoss, Trainer, TrainingInterrupted
 
     trainer = Trainer(cfg)
     try:
@@ -218,6 +218,11 @@ def train_main(argv: list[str]) -> int:
     except NonFiniteLoss as err:
         print(f"mosar train: stopped: {err}; the last good checkpoint is {cfg.out}/latest", file=sys.stderr)
         return 3
+    except TrainingInterrupted as err:
+        kept = (trainer.out / "latest").read_text().strip() if (trainer.out / "latest").exists() else "none"
+        print(f"mosar train: interrupted by {err} during iteration {trainer.iteration}; that iteration was dropped, "
+              f"the last checkpoint ({kept}) kept; continue with --resume", file=sys.stderr)
+        return err.exit_code
     finally:
         trainer.close()
     return 0

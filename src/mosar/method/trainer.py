@@ -6,10 +6,13 @@ teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with it
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +32,52 @@ from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradie
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
+
+
+class TrainingInterrupted(Exception):
+    """SIGTERM or SIGINT during training: the unfinished iteration was dropped, the last checkpoint kept."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+        self.exit_code = 128 + signum
+
+
+class SignalGuard:
+    """While entered (in the main thread), SIGTERM and SIGINT raise ``TrainingInterrupted``, which drops
+    the iteration in progress; inside ``critical()`` they are held until the section ends."""
+
+    def __init__(self) -> None:
+        self._in_critical = False
+        self._pending: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self._in_critical:
+            self._pending = signum
+        else:
+            raise TrainingInterrupted(signum)
+
+    def __enter__(self) -> "SignalGuard":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    @contextlib.contextmanager
+    def critical(self):
+        self._in_critical = True
+        try:
+            yield
+        finally:
+            self._in_critical = False
+        if self._pending is not None:
+            signum, self._pending = self._pending, None
+            raise TrainingInterrupted(signum)
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -75,6 +124,7 @@ class Trainer:
 
         self.cfg = cfg
         self.progress = progress
+        self._guard = SignalGuard()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.out = Path(cfg.out)
@@ -477,7 +527,7 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def save(self) -> Path:
         """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
-        from mosar.policy.checkpoint import save_policy
+        from mosar.policy.checkpoint import save_policy, write_checksums
 
         d = self.out / f"iter_{self.iteration:04d}"
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
@@ -492,6 +542,7 @@ class Trainer:
                  "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
                  "probe": self.probe.state_dict() if self.probe is not None else None}
         torch.save(state, tmp / "trainer_state.pt")
+        write_checksums(tmp)
         if d.exists():
             shutil.rmtree(d)
         os.replace(tmp, d)
@@ -503,15 +554,39 @@ class Trainer:
             shutil.rmtree(old, ignore_errors=True)
         return d
 
+    def resume_candidates(self) -> list[Path]:
+        """Kept iterations to resume from, best first: the one ``latest`` names, then older ones."""
+        pointer = self.out / "latest"
+        named = [self.out / pointer.read_text().strip()] if pointer.exists() else []
+        older = sorted((d for d in self.out.glob("iter_*") if d.is_dir() and d not in named), reverse=True)
+        return named + older
+
     def load(self) -> bool:
-        """Resume from out/latest if present; returns whether it did."""
+        """Resume from out/latest if present; returns whether it did. A kept iteration whose files are
+        missing, truncated or corrupted (checksums.json) is skipped, with a message, for the one before."""
+        from rich.console import Console
         from safetensors.torch import load_file
 
-        pointer = self.out / "latest"
-        if not pointer.exists():
+        from mosar.policy.checkpoint import CorruptCheckpoint, verify_checkpoint
+
+        candidates = self.resume_candidates()
+        if not candidates:
             return False
-        d = self.out / pointer.read_text().strip()
-        state = torch.load(d / "trainer_state.pt", weights_only=False)
+        problems = []
+        for d in candidates:
+            try:
+                if not (d / "trainer_state.pt").exists():
+                    raise CorruptCheckpoint(f"checkpoint {str(d)!r}: trainer_state.pt is missing")
+                verify_checkpoint(d)
+                state = torch.load(d / "trainer_state.pt", weights_only=False)
+                break
+            except (CorruptCheckpoint, RuntimeError, EOFError, OSError) as e:
+                problems.append(str(e))
+                Console(stderr=True).print(f"[yellow]cannot resume from {d.name}: {e}[/]")
+        else:
+            raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
+        if problems:
+            Console(stderr=True).print(f"[yellow]resuming from {d.name} instead[/]")
         mine = self.cfg.to_dict() | {"resume": None, "workers": None, "threads": None, "iterations": None}
         theirs = state["config"] | {"resume": None, "workers": None, "threads": None, "iterations": None}
         if mine != theirs:
@@ -569,22 +644,27 @@ class Trainer:
                        console=console, disable=not self.progress, transient=True)
         task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
         bar.start()
-        while self.iteration < self.cfg.iterations:
-            try:
-                m = self.iteration_step()
-            except BaseException:
-                bar.stop()
-                raise
-            self.save()
-            self.log(m)
-            history.append(m)
-            bar.update(task, completed=self.iteration)
-            tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
-                              f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
-            console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
-                          f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
+        with self._guard:
+            while self.iteration < self.cfg.iterations:
+                try:
+                    m = self.iteration_step()
+                except BaseException:
+                    bar.stop()
+                    raise
+                with self._guard.critical():  # a signal here waits until the checkpoint and its log line are written
+                    self.save()
+                    self.log(m)
+                history.append(m)
+                self._report(bar, task, m, console)
         bar.stop()
         return history
+
+    def _report(self, bar, task, m: dict, console) -> None:
+        bar.update(task, completed=self.iteration)
+        tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
+                          f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
+        console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
+                      f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
 
     def close(self) -> None:
         self.envs.close()

@@ -2,11 +2,14 @@
 
 The frozen MiniLM base weights are not stored (they come from the installed package); LoRA
 adapters and every other parameter are. Loading a checkpoint of another architecture, or one whose
-tensors do not match the config, fails with a message naming the difference.
+tensors do not match the config, fails with a message naming the difference. Every directory
+carries ``checksums.json`` (SHA-256 of each file, written last); a truncated or corrupted file is
+refused with a message naming it (``CorruptCheckpoint``), never a stack trace.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -16,7 +19,44 @@ import torch
 
 from mosar import __version__
 
-WEIGHTS, CONFIG, META = "model.safetensors", "config.json", "meta.json"
+WEIGHTS, CONFIG, META, CHECKSUMS = "model.safetensors", "config.json", "meta.json", "checksums.json"
+
+
+class CorruptCheckpoint(ValueError):
+    """A checkpoint file is missing, truncated or altered since it was written."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_checksums(directory: str | Path, names: list[str] | None = None) -> None:
+    """Record the SHA-256 of ``names`` (default: every file) of ``directory`` in checksums.json."""
+    d = Path(directory)
+    names = names or sorted(p.name for p in d.iterdir() if p.is_file() and p.name != CHECKSUMS and ".tmp" not in p.name)
+    _atomic_bytes(d / CHECKSUMS, json.dumps({n: _sha256(d / n) for n in names}, indent=1).encode())
+
+
+def verify_checkpoint(directory: str | Path) -> None:
+    """Raise ``CorruptCheckpoint`` naming the first file that is missing or whose hash differs from
+    checksums.json. A directory without checksums.json (written before they existed) passes."""
+    d = Path(directory)
+    if not (d / CHECKSUMS).exists():
+        return
+    try:
+        sums = json.loads((d / CHECKSUMS).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {CHECKSUMS} is unreadable ({e})") from None
+    for name, digest in sums.items():
+        if not (d / name).exists():
+            raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is missing")
+        if _sha256(d / name) != digest:
+            raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is corrupted or truncated (its SHA-256 differs from "
+                                    f"the one recorded when it was written)")
 
 
 def _is_frozen_text_base(key: str) -> bool:
@@ -46,6 +86,7 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     meta = {"mosar_version": __version__, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **(metadata or {})}
     _atomic_bytes(d / META, json.dumps(meta, indent=2, default=str).encode())
     _atomic_bytes(d / CONFIG, json.dumps({"architecture": ARCHITECTURE, "config": policy.cfg.to_dict()}, indent=2).encode())
+    write_checksums(d, [WEIGHTS, CONFIG, META])
     return d
 
 
@@ -75,6 +116,7 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     d = resolve_checkpoint(directory)
     if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
         raise FileNotFoundError(f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS})")
+    verify_checkpoint(d)
     info = json.loads((d / CONFIG).read_text())
     arch = info.get("architecture")
     if arch != ARCHITECTURE:

@@ -1,0 +1,120 @@
+"""Faults a long run must survive: corrupted or truncated checkpoints (refused by name; resume falls
+back to the previous kept iteration) and SIGTERM / SIGINT during training (the iteration in progress
+is dropped, the checkpoint kept, the exit code says so, --resume continues)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import pytest
+import torch
+
+from mosar.method.config import SMOKE_TRAIN
+from mosar.method.trainer import SignalGuard, Trainer, TrainingInterrupted
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, save_policy, verify_checkpoint
+
+
+@pytest.fixture(scope="module")
+def tiny_base(tmp_path_factory):
+    torch.manual_seed(0)
+    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
+    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
+
+
+def _flip_byte(path, offset=-100):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_corrupted_or_truncated_checkpoint_is_refused_by_name(tiny_base, tmp_path):
+    import shutil
+
+    good = tmp_path / "good"
+    shutil.copytree(tiny_base, good)
+    verify_checkpoint(good)
+    load_policy(good)
+    bad = tmp_path / "flipped"
+    shutil.copytree(tiny_base, bad)
+    _flip_byte(bad / "model.safetensors")
+    with pytest.raises(CorruptCheckpoint, match="model.safetensors is corrupted"):
+        load_policy(bad)
+    short = tmp_path / "truncated"
+    shutil.copytree(tiny_base, short)
+    (short / "config.json").write_text((short / "config.json").read_text()[:20])
+    with pytest.raises(CorruptCheckpoint, match="config.json is corrupted or truncated"):
+        load_policy(short)
+    from mosar.cli import main
+
+    assert main(["eval", "--checkpoint", str(bad), "--out", str(tmp_path / "e")]) == 2  # one clear line, no traceback
+    legacy = tmp_path / "legacy"  # written before checksums existed: still loads
+    shutil.copytree(tiny_base, legacy)
+    (legacy / "checksums.json").unlink()
+    load_policy(legacy)
+
+
+def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base, tmp_path, capsys):
+    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=2)
+    tr = Trainer(cfg, progress=False)
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    _flip_byte(tmp_path / "run" / "iter_0002" / "trainer_state.pt")
+    tr = Trainer(replace(cfg, iterations=3, resume=True), progress=False)
+    try:
+        history = tr.run()
+    finally:
+        tr.close()
+    err = capsys.readouterr().err
+    assert "cannot resume from iter_0002" in err and "trainer_state.pt is corrupted" in err and "resuming from iter_0001" in err
+    assert [m["iteration"] for m in history] == [1, 2]
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2]
+    for d in ("iter_0002", "iter_0003"):
+        _flip_byte(tmp_path / "run" / d / "model.safetensors")
+    with pytest.raises(ValueError, match="no kept iteration is intact"):
+        Trainer(replace(cfg, iterations=4, resume=True), progress=False).load()
+
+
+def test_a_signal_outside_a_critical_section_interrupts_and_inside_one_waits():
+    guard = SignalGuard()
+    with guard:
+        with pytest.raises(TrainingInterrupted) as err:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        assert err.value.exit_code == 143
+        reached_end = False
+        with pytest.raises(TrainingInterrupted):
+            with guard.critical():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.2)
+                reached_end = True
+        assert reached_end
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+
+
+def test_sigterm_during_training_keeps_the_checkpoint_and_resume_finishes(tiny_base, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "mosar.cli", "train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(out),
+           "--iterations", "4", "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not (out / "latest").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "interrupted by SIGTERM" in err and "--resume" in err
+    kept = (out / "latest").read_text().strip()
+    assert (out / kept / "checksums.json").exists()
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2, 3]
