@@ -113,10 +113,11 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
 
 def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
              reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = (),
-             num_steps: int | None = None, time_limit: int | None = None) -> int:
+             num_steps: int | None = None, time_limit: int | None = None, device: str = "cpu") -> int:
     """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
-    --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint."""
+    --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
+    --device auto|cpu|cuda[:i] (bf16 autocast on CUDA)."""
     from mosar.eval.run import evaluate
 
     if not checkpoint and not server:
@@ -125,19 +126,20 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
     evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
-             time_limit=time_limit, server=server or None)
+             time_limit=time_limit, server=server or None, device=device)
     return 0
 
 
 def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_steps: int | None = None,
-              max_message_mb: float = 4.0, seed: int = 0) -> int:
+              max_message_mb: float = 4.0, seed: int = 0, device: str = "cpu") -> int:
     """Serve a policy over openpi's websocket protocol (openpi_client.WebsocketClientPolicy drives it; GET /healthz).
-    --num-steps: Euler steps (default: the checkpoint's training N, else 10)."""
+    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --device auto|cpu|cuda[:i]."""
     from mosar.eval.run import eval_settings
     from mosar.policy.checkpoint import load_policy
+    from mosar.policy.device import resolve_device
     from mosar.serve import PolicyServer
 
-    policy = load_policy(checkpoint)
+    policy = load_policy(checkpoint).to(resolve_device(device))
     n, _ = eval_settings(checkpoint, policy, num_steps)
     try:
         server = PolicyServer(policy, checkpoint, host, port, n, int(max_message_mb * (1 << 20)), seed)

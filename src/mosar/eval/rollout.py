@@ -9,6 +9,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from mosar.policy.device import autocast, policy_device
+
 
 @dataclass(frozen=True)
 class EpisodeRequest:
@@ -82,9 +84,15 @@ def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: 
     if getattr(policy, "is_remote", False):
         sel = slice(None) if index is None else index
         return policy.remote_actions({k: obs[k][sel] for k in (*policy.cfg.cameras, "state")}, prompts, noise.numpy())
+    device = policy_device(policy)
     images, state = obs_to_torch(obs, policy.cfg.cameras, index)
-    prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-    return sample_actions(policy, prefix, noise, num_steps).clamp(-1, 1).numpy()
+    if device.type != "cpu":  # one transfer in, one out per chunk
+        images = {c: v.to(device, non_blocking=True) for c, v in images.items()}
+        state, noise = state.to(device, non_blocking=True), noise.to(device, non_blocking=True)
+    with autocast(device):
+        prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
+        actions = sample_actions(policy, prefix, noise, num_steps)
+    return actions.float().clamp(-1, 1).cpu().numpy()
 
 
 def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,

@@ -9,6 +9,7 @@ from typing import Sequence
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
+from mosar.policy.device import resolve_device
 
 
 WAVE = 48  # envs evaluated at a time
@@ -58,13 +59,14 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
              progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
-             seeds: Sequence[int] | None = None, server: str | None = None) -> dict:
+             seeds: Sequence[int] | None = None, server: str | None = None, device: str = "cpu") -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
     metadata), else Table A1's N; ``time_limit`` (control steps) to the suite's default. With
     ``server`` (``ws://HOST:PORT``) the policy is the one behind that openpi-protocol server and
-    ``checkpoint`` is only a label (N is the server's)."""
+    ``checkpoint`` is only a label (N is the server's). ``device``: auto | cpu | cuda[:i] for the
+    policy (bf16 autocast on CUDA)."""
     from rich.console import Console
 
     from mosar.envs.tools import write_json_atomic
@@ -84,7 +86,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         num_steps = int(policy.metadata.get("num_steps", 0))
         env_config = EnvConfig(image_size=policy.cfg.image_size, **({} if time_limit is None else {"time_limit": time_limit}))
     else:
-        policy = load_policy(checkpoint)
+        policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
