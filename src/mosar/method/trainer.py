@@ -26,6 +26,8 @@ from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
+from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
+                               normalize_over_ranks)
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
@@ -123,7 +125,8 @@ class Trainer:
         from mosar.policy.checkpoint import load_policy
 
         self.cfg = cfg
-        self.progress = progress
+        self.rank, self.world = init_from_env()  # torchrun: data-parallel learners (mosar.method.dist)
+        self.progress = progress and self.rank == 0
         self._guard = SignalGuard()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
@@ -143,7 +146,7 @@ class Trainer:
         self.gate = TaskGate(cfg.gate)
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
-        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 7919 * self.rank)  # each rank its own sampler noise
         self.np_rng = np.random.default_rng([cfg.seed, 17])
         self._build_optimizers()
         self._set_rates()
@@ -152,12 +155,26 @@ class Trainer:
             for j in range(cfg.envs_per_task):
                 index = j // cfg.grpo_group_size if cfg.method == "grpo" else j
                 specs.append(EnvSpec(task, index, False, cfg.seed))
+        self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.H)
-        self.envs = envs or make_envs(specs, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
-        self.num_envs = len(specs)
+        self.envs = envs or make_envs([specs[i] for i in self.own], self.env_config, seed=cfg.seed,
+                                      num_workers=cfg.workers or None)
+        self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
         self.writer = None
+
+    def _owned_envs(self, total: int) -> list[int]:
+        """Env ids of this rank: blocks of ``unit`` envs (a GRPO group stays on one rank) dealt
+        round-robin over the ranks, so every rank holds every task."""
+        cfg = self.cfg
+        if self.world == 1:
+            return list(range(total))
+        unit = cfg.grpo_group_size if cfg.method == "grpo" else 1
+        if (cfg.envs_per_task // unit) % self.world:
+            raise ValueError(f"envs_per_task {cfg.envs_per_task} does not split over {self.world} ranks "
+                             f"(in blocks of {unit}); use a multiple of {unit * self.world}")
+        return [i for i in range(total) if (i // unit) % self.world == self.rank]
 
     # ------------------------------------------------------------------ optimizers
     def _groups(self):
@@ -327,7 +344,7 @@ class Trainer:
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
-        actor_adv = adv.to(torch.float32) if cfg.method == "grpo" else normalize_advantages(adv)
+        actor_adv = adv.to(torch.float32) if cfg.method == "grpo" else normalize_over_ranks(adv)
         if cfg.advantage_control == "negate":  # controls: an update that should not help
             actor_adv = -actor_adv
         elif cfg.advantage_control == "random":
@@ -344,11 +361,16 @@ class Trainer:
         succ = raw["success"]
         weights: dict[int, float] = {}
         self._rates = {}
-        for k, task in enumerate(cfg.tasks):
+        counts = []  # per task: teacher successes, teacher episodes, student successes, student episodes
+        for k in range(len(cfg.tasks)):
             te = [i for i, p in enumerate(plans) if p.task == k and not p.is_student]
             st = [i for i, p in enumerate(plans) if p.task == k and p.is_student]
-            r_t = float(succ[te].mean()) if te else float("nan")
-            r_s = float(succ[st].mean()) if st else float("nan")
+            counts += [float(succ[te].sum()), len(te), float(succ[st].sum()), len(st)]
+        counts = all_reduce_sum(torch.tensor(counts)).view(-1, 4).tolist()  # over every rank's envs
+        for k, task in enumerate(cfg.tasks):
+            ts, tn, ss, sn = counts[k]
+            r_t = ts / tn if tn else float("nan")
+            r_s = ss / sn if sn else float("nan")
             self._rates[k] = (r_t, r_s)
             if cfg.method == "mosar":
                 w = self.gate.update(task, r_t, r_s)
@@ -364,7 +386,8 @@ class Trainer:
             by = {}
             for cond in ("opsd-a", "opsd-b"):
                 ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
-                by[cond] = (float(raw["success"][ids].mean()), plans[ids[0]].prompt, ids)
+                hits, n = all_reduce_sum(torch.tensor([float(raw["success"][ids].sum()), len(ids)])).tolist()
+                by[cond] = (hits / n, plans[ids[0]].prompt, ids)
             if by["opsd-a"][0] == by["opsd-b"][0]:  # a tie: broken at random with the run's generator
                 best = ("opsd-a", "opsd-b")[int(self.np_rng.integers(2))]
             else:
@@ -399,6 +422,7 @@ class Trainer:
                                f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy")
         self.opt_r.zero_grad(set_to_none=True)
         loss.backward()
+        average_gradients(self._params(self.opt_r))
         set_lr(self.opt_r, self.rates["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
@@ -437,14 +461,28 @@ class Trainer:
             raise NonFiniteLoss(f"non-finite distillation loss at iteration {self.iteration}")
         self.opt_d.zero_grad(set_to_none=True)
         loss.backward()
+        average_gradients(self._params(self.opt_d))
         set_lr(self.opt_d, self.rates["eta_D"])  # in the shared-optimizer ablation: 0.55 eta_0 on the shared state
         clipped_step(self.opt_d, self.cfg.max_grad_norm)
         return {"distill_loss": float(per.detach().mean()), "distill_objective": float(loss.detach())}
+
+    @staticmethod
+    def _params(opt) -> list:
+        return [p for g in opt.param_groups for p in g["params"]]
+
+    def idle_distill_step(self) -> None:
+        """Data-parallel only: this rank has no kept student sample in the minibatch but another has;
+        it joins the step with a zero gradient, so the parameters stay the same on every rank."""
+        self.opt_d.zero_grad(set_to_none=True)
+        average_gradients(self._params(self.opt_d))
+        set_lr(self.opt_d, self.rates["eta_D"])
+        clipped_step(self.opt_d, self.cfg.max_grad_norm)
 
     # ------------------------------------------------------------------ one iteration
     def collect(self) -> tuple[list[EnvPlan], dict[int, str], dict, dict[int, float], Batch]:
         """Alg. 1 lines 1-9: prompt schedule, rollouts, gate update, the batch B."""
         plans, teachers = self.plan()
+        plans = [plans[i] for i in self.own]  # this rank's envs
         raw = self.rollout(plans)
         if self.cfg.method == "opsd-m":
             teachers = self.opsd_m_teachers(raw, plans)
@@ -465,10 +503,12 @@ class Trainer:
         before = snapshot(groups)
         logs: dict[str, list] = {}
         mb_count, first = 0, True
+        if self.world > 1 and all_reduce_min(float(len(batch))) < cfg.num_minibatches:  # every rank must step together
+            raise ValueError(f"a rank collected fewer samples than num_minibatches={cfg.num_minibatches}; use more envs")
         for epoch in range(cfg.epochs):
             perm = torch.randperm(len(batch), generator=self.gen)
             for mb in torch.tensor_split(perm, cfg.num_minibatches):
-                if len(mb) == 0:
+                if len(mb) == 0 and self.world == 1:
                     continue
                 if cfg.uses_rl:
                     t1 = time.perf_counter()
@@ -479,7 +519,10 @@ class Trainer:
                     first = False
                 if cfg.uses_distillation:
                     stud = mb[batch.is_student[mb]]
-                    if len(stud) and any(weights[int(k)] > 0 for k in batch.task[stud]):
+                    local = bool(len(stud)) and any(weights[int(k)] > 0 for k in batch.task[stud])
+                    if all_reduce_max(local) and not local:
+                        self.idle_distill_step()
+                    elif local:
                         t1 = time.perf_counter()
                         targets = self.teacher_targets(batch, stud, teachers)
                         self.events.append(("targets", self.iteration, mb_count))
@@ -490,16 +533,18 @@ class Trainer:
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
-        metrics = {"iteration": self.iteration, "samples": len(batch), "success": float(raw["success"].mean()),
-                   "s": self.scale, **rates}
+        samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw["success"].sum()),
+                                                               len(raw["success"])])).tolist()  # over every rank
+        metrics = {"iteration": self.iteration, "samples": int(samples), "success": hits / episodes, "s": self.scale, **rates}
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
-        for k, v in logs.items():
-            metrics[k] = float(np.mean(v))
+        metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:
             metrics["first_minibatch_ratio_dev"] = logs["ratio_dev"][0]
         metrics.update({f"update_norm/{k}": v for k, v in update_norms(before, groups).items()})
-        if self.probe is not None:
-            metrics.update(self.probe.measure(self.policy, cfg.num_denoise_steps))
+        if self.probe is not None:  # per-cell drift from this rank's probe; the totals averaged over ranks
+            drift = self.probe.measure(self.policy, cfg.num_denoise_steps)
+            drift.update(mean_over_ranks({k: drift[k] for k in ("drift", "drift_total")}))
+            metrics.update(drift)
         metrics["rms_grad_R"] = rms_gradient(self.opt_r) if self.opt_r is not None else float("nan")
         metrics["rms_grad_D"] = rms_gradient(self.opt_d) if self.opt_d is not None else float("nan")
         for k, task in enumerate(cfg.tasks):
@@ -524,6 +569,18 @@ class Trainer:
         self.iteration += 1
         return metrics
 
+    LOG_KEYS = ("actor_loss", "value_loss", "clip_fraction", "approx_kl", "ratio_dev", "distill_loss", "distill_objective")
+
+    def _mean_logs(self, logs: dict[str, list]) -> dict[str, float]:
+        """Per-minibatch logs averaged over minibatches (and ranks: a rank may have no entry of a key,
+        e.g. no distillation step of its own)."""
+        keys = [k for k in self.LOG_KEYS if k in logs or self.world > 1]
+        if not keys:
+            return {}
+        sums = all_reduce_sum(torch.tensor([[float(np.sum(logs.get(k, []))), len(logs.get(k, []))] for k in keys]
+                                           ))
+        return {k: s / n for k, (s, n) in zip(keys, sums.tolist()) if n}
+
     # ------------------------------------------------------------------ checkpoints
     def save(self) -> Path:
         """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
@@ -531,6 +588,15 @@ class Trainer:
 
         d = self.out / f"iter_{self.iteration:04d}"
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
+        if self.rank > 0:  # data-parallel: a rank's own sampler state goes beside rank 0's checkpoint
+            part = self.out / f".rank{self.rank}_iter_{self.iteration:04d}.pt"
+            torch.save({"gen": self.gen.get_state(), "probe": self.probe.state_dict() if self.probe is not None else None},
+                       part.with_name(part.name + ".tmp"))
+            os.replace(part.with_name(part.name + ".tmp"), part)
+            barrier()
+            barrier()
+            return d
+        barrier()
         if tmp.exists():
             shutil.rmtree(tmp)
         save_policy(tmp, self.policy, {"kind": "posttrained", "method": self.cfg.method, "ablation": self.cfg.ablation,
@@ -542,6 +608,8 @@ class Trainer:
                  "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
                  "probe": self.probe.state_dict() if self.probe is not None else None}
         torch.save(state, tmp / "trainer_state.pt")
+        for r in range(1, self.world):
+            os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
         write_checksums(tmp)
         if d.exists():
             shutil.rmtree(d)
@@ -552,6 +620,7 @@ class Trainer:
         os.replace(ptmp, pointer)
         for old in sorted(self.out.glob("iter_*"))[:-2]:  # keep the last two
             shutil.rmtree(old, ignore_errors=True)
+        barrier()
         return d
 
     def resume_candidates(self) -> list[Path]:
@@ -604,10 +673,16 @@ class Trainer:
         self.gen.set_state(state["gen"])
         self.np_rng.bit_generator.state = state["np_rng"]
         self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
+        if self.rank > 0:
+            mine = torch.load(d / f"rank{self.rank}_state.pt", weights_only=False)
+            self.gen.set_state(mine["gen"])
+            self.probe = Probe.from_state(mine["probe"]) if mine.get("probe") else None
         return True
 
     # ------------------------------------------------------------------ run
     def log(self, metrics: dict) -> None:
+        if self.rank > 0:
+            return
         with open(self.out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(metrics) + "\n")
         if self.cfg.tensorboard:
@@ -629,14 +704,15 @@ class Trainer:
             console.print(f"resumed {self.out} at iteration {self.iteration}")
             # drop log lines of iterations after the checkpoint (an interrupted iteration)
             path = self.out / "metrics.jsonl"
-            if path.exists():
+            if path.exists() and self.rank == 0:
                 lines = [l for l in path.read_text().splitlines() if l and json.loads(l)["iteration"] < self.iteration]
                 path.write_text("".join(l + "\n" for l in lines))
         elif (self.out / "latest").exists():
             raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
-        else:
+        elif self.rank == 0:
             (self.out / "metrics.jsonl").unlink(missing_ok=True)
             (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
+        barrier()
         history = []
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -655,7 +731,8 @@ class Trainer:
                     self.save()
                     self.log(m)
                 history.append(m)
-                self._report(bar, task, m, console)
+                if self.rank == 0:
+                    self._report(bar, task, m, console)
         bar.stop()
         return history
 
