@@ -52,7 +52,7 @@ fi
 
 # 4. The project with pinned dependencies; torch is a range that the installed torch satisfies.
 log "installing mosar and its pinned dependencies"
-"$VPY" -m pip install -q --disable-pip-version-check -e ".[dev,serve,gym]"
+"$VPY" -m pip install -q --disable-pip-version-check -e ".[dev,serve,gym,ray]"
 # openpi's client, for the tests that drive `mosar serve` with it: --no-deps, since it pins numpy<2
 # (it runs on numpy 2) and dm-tree (only for its ActionChunkBroker)
 "$VPY" -c "import openpi_client" >/dev/null 2>&1 || \

@@ -59,6 +59,8 @@ class TrainConfig:
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
+    env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
+    ray_address: str = "local"  # env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT
     threads: int = 0  # torch threads (0: default)
     advantage_control: str = "none"  # diagnostics: none | negate | random (actor advantages replaced; must not help)
     controller: str = "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
@@ -109,6 +111,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 1 <= self.stochastic_window <= self.num_denoise_steps:
             raise ValueError(f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}")
+        if self.env_backend not in ("subproc", "ray"):
+            raise ValueError(f"unknown env_backend {self.env_backend!r}; use subproc or ray")
         for name in ("eta_0", "value_lr", "baseline_lr", "noise_level"):
             v = getattr(self, name)
             if not v > 0:

@@ -157,8 +157,12 @@ class Trainer:
                 specs.append(EnvSpec(task, index, False, cfg.seed))
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.H)
-        self.envs = envs or make_envs([specs[i] for i in self.own], self.env_config, seed=cfg.seed,
-                                      num_workers=cfg.workers or None)
+        mine = [specs[i] for i in self.own]
+        if envs is None and cfg.env_backend == "ray":
+            from mosar.envs.ray_envs import RayEnvs  # optional extra
+
+            envs = RayEnvs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address)
+        self.envs = envs or make_envs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
         self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
@@ -656,8 +660,9 @@ class Trainer:
             raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
         if problems:
             Console(stderr=True).print(f"[yellow]resuming from {d.name} instead[/]")
-        mine = self.cfg.to_dict() | {"resume": None, "workers": None, "threads": None, "iterations": None}
-        theirs = state["config"] | {"resume": None, "workers": None, "threads": None, "iterations": None}
+        free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None}
+        mine = self.cfg.to_dict() | free  # free: may change on resume
+        theirs = state["config"] | free
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
