@@ -7,12 +7,19 @@ benchmark (LIBERO-PRO) implements the same four members.
 
 A finished env (success or time limit) stays finished until it is reset: ``step_chunk`` skips it
 and reports ``executed = 0``, which is what fixed-length rollouts with one episode per env need.
+
+``SubprocEnvs`` survives its workers: one that dies (killed, crashed) or stays silent past
+``timeout`` seconds is restarted, its envs rebuilt, reset to the same episodes and replayed through
+the action chunks they have executed since that reset (MuJoCo is deterministic), so the rollout goes
+on exactly as it would have. Workers ignore SIGINT: Ctrl-C reaches the parent, which stops cleanly.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import sys
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
@@ -165,6 +172,7 @@ class SerialEnvs:
 
 def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - runs in a child process
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
         group = _EnvGroup(specs, config, seed, render)
         conn.send(("ok", None))
@@ -190,67 +198,128 @@ def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - ru
             conn.send(("error", f"{type(err).__name__}: {err}"))
 
 
-class SubprocEnvs:
-    """Envs spread round-robin-free (contiguous blocks) over ``num_workers`` processes."""
+class WorkerLost(RuntimeError):
+    """An env worker died or stayed silent; ``SubprocEnvs`` restarts and replays it."""
 
-    def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None) -> None:
+
+class SubprocEnvs:
+    """Envs spread in contiguous blocks over ``num_workers`` processes; a lost worker is restarted and
+    replayed (see the module docstring). ``timeout``: seconds a worker may take for one command."""
+
+    def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None,
+                 timeout: float = 300.0, max_restarts: int = 3) -> None:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
+        self.config, self.seed, self.render, self.timeout, self.max_restarts = config, seed, render, timeout, max_restarts
+        self.restarts = 0  # workers restarted so far (logged by callers that care)
         workers = max(1, min(num_workers or os.cpu_count() or 1, self.num_envs))
-        bounds = np.linspace(0, self.num_envs, workers + 1).astype(int)
-        self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        self._slices = self._split(workers)
         # spawn, not fork: a forked child inherits the parent's GL (EGL) state, which hangs it when
         # the parent has rendered. Scripts that build SubprocEnvs need the usual __main__ guard.
-        ctx = mp.get_context("spawn")
-        self._conns, self._procs = [], []
-        for sl in self._slices:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, self.specs[sl], config, seed, render), daemon=True)
-            proc.start()
-            self._conns.append(parent)
-            self._procs.append(proc)
-        for conn in self._conns:
-            self._recv(conn)
+        self._ctx = mp.get_context("spawn")
+        self._conns: list = [None] * workers
+        self._procs: list = [None] * workers
+        self._history: list[list] = [[] for _ in range(workers)]  # per worker: the reset, then the chunks since
+        self._episodes: list[int | None] = [None] * workers  # the episode number of each worker's last reset
+        for w in range(workers):
+            self._start(w)
+        for w in range(workers):
+            self._recv(w)
 
-    @staticmethod
-    def _recv(conn):
+    def _split(self, workers: int) -> list[slice]:
+        bounds = np.linspace(0, self.num_envs, workers + 1).astype(int)
+        return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def _start(self, w: int) -> None:
+        parent, child = self._ctx.Pipe()
+        proc = self._ctx.Process(target=_worker, args=(child, self.specs[self._slices[w]], self.config, self.seed, self.render),
+                                 daemon=True)
+        proc.start()
+        child.close()
+        self._conns[w], self._procs[w] = parent, proc
+
+    def _recv(self, w: int):
+        conn = self._conns[w]
         try:
+            if not conn.poll(self.timeout):
+                raise WorkerLost(f"env worker {w} was silent for {self.timeout:.0f} s")
             status, payload = conn.recv()
-        except EOFError:
-            raise RuntimeError("an env worker process exited unexpectedly (see its traceback above)") from None
+        except (EOFError, OSError, ConnectionError):
+            raise WorkerLost(f"env worker {w} (pid {self._procs[w].pid}) exited unexpectedly") from None
         if status != "ok":
             raise RuntimeError(f"env worker failed: {payload}")
         return payload
+
+    def _send(self, w: int, message) -> None:
+        try:
+            self._conns[w].send(message)
+        except (BrokenPipeError, OSError, ConnectionError):
+            pass  # the reply's absence reports it
+
+    def _restart(self, w: int, why: str) -> None:
+        """Replace worker ``w`` by a fresh one in the state it had before its last command."""
+        self.restarts += 1
+        if self.restarts > self.max_restarts:
+            raise RuntimeError(f"{why}; gave up after {self.max_restarts} restarts")
+        print(f"mosar: {why}; restarting it and replaying its {len(self._history[w])} commands", file=sys.stderr)
+        proc = self._procs[w]
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=5)
+        self._start(w)
+        self._recv(w)
+        for message in self._history[w]:
+            self._send(w, message)
+            self._recv(w)
+
+    def _call(self, build_message) -> list:
+        """Send each worker its command, collect the replies in order; a lost worker is restarted,
+        replayed and asked again."""
+        messages = [build_message(w, sl) for w, sl in enumerate(self._slices)]
+        for w, m in enumerate(messages):
+            self._send(w, m)
+        replies = []
+        for w, m in enumerate(messages):
+            while True:
+                try:
+                    replies.append(self._recv(w))
+                    break
+                except WorkerLost as lost:
+                    self._restart(w, str(lost))
+                    self._send(w, m)
+            if m[0] == "step":
+                self._history[w].append(m)
+        return replies
 
     def reconfigure(self, specs: Sequence[EnvSpec]) -> None:
         """Replace the envs by ``specs`` in the running workers (no process start-up)."""
         self.specs = list(specs)
         self.num_envs = len(self.specs)
-        bounds = np.linspace(0, self.num_envs, len(self._conns) + 1).astype(int)
-        self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
-        for conn, sl in zip(self._conns, self._slices):
-            conn.send(("build", self.specs[sl]))
-        for conn in self._conns:
-            self._recv(conn)
+        self._slices = self._split(len(self._conns))
+        self._history = [[] for _ in self._conns]  # a worker replaced during the build needs no replay
+        self._episodes = [None] * len(self._conns)
+        self._call(lambda w, sl: ("build", self.specs[sl]))
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
-        for conn, sl in zip(self._conns, self._slices):
-            conn.send(("reset", (instr[sl], episode)))
-        items = [o for conn in self._conns for o in self._recv(conn)]
-        return stack_obs(items)
+        # the episode number each worker's envs will start, so a replacement worker reproduces it
+        nxt = [episode if episode is not None else (0 if e is None else e + 1) for e in self._episodes]
+        replies = self._call(lambda w, sl: ("reset", (instr[sl], nxt[w])))
+        self._episodes = nxt
+        self._history = [[("reset", (instr[sl], nxt[w]))] for w, sl in enumerate(self._slices)]
+        return stack_obs([o for items in replies for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
         a = _check_actions(actions, self.num_envs)
-        for conn, sl in zip(self._conns, self._slices):
-            conn.send(("step", a[sl]))
-        return _collate([r for conn in self._conns for r in self._recv(conn)])
+        replies = self._call(lambda w, sl: ("step", a[sl]))
+        return _collate([r for items in replies for r in items])
 
     def close(self) -> None:
         for conn in self._conns:
             try:
                 conn.send(("close", None))
-                conn.recv()
+                if conn.poll(5):
+                    conn.recv()
             except (EOFError, BrokenPipeError, OSError):
                 pass
         for proc in self._procs:
