@@ -10,7 +10,7 @@ import torch
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.policy import sample_actions
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import load_policy, save_policy
+from mosar.policy.checkpoint import load_policy, save_policy, write_checksums
 
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
 
@@ -146,11 +146,13 @@ def test_loading_another_architecture_fails_clearly(policy, tmp_path):
     cfg = json.loads((d / "config.json").read_text())
     cfg["architecture"] = "pi05-droid"
     (d / "config.json").write_text(json.dumps(cfg))
+    write_checksums(d)  # a well-formed checkpoint of another architecture, not a corrupted one
     with pytest.raises(ValueError, match="architecture 'pi05-droid'"):
         load_policy(d)
     cfg["architecture"] = "mosar-builtin-vla/1"
     cfg["config"]["width"] = 128
     (d / "config.json").write_text(json.dumps(cfg))
+    write_checksums(d)
     with pytest.raises(ValueError, match="does not match"):
         load_policy(d)
     with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
