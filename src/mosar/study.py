@@ -121,7 +121,7 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     console = Console()
     if not report_only:
         _run(root, sz, names, protocols, base, prompts, workers, progress, console)
-    result = build_report(root, names, protocols)
+    result = build_report(root, None, protocols)  # every method evaluated under out/, whichever run made it
     console.print(f"study -> {root}/study.md, study.json")
     return result
 
