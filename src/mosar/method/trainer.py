@@ -660,7 +660,8 @@ class Trainer:
             raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
         if problems:
             Console(stderr=True).print(f"[yellow]resuming from {d.name} instead[/]")
-        free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None}
+        free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None,
+                "out": None}  # a run directory may be moved
         mine = self.cfg.to_dict() | free  # free: may change on resume
         theirs = state["config"] | free
         if mine != theirs:
