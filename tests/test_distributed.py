@@ -77,13 +77,6 @@ def _run(world, cfg, tmp_path, tag):
     return out
 
 
-@pytest.fixture(scope="module")
-def tiny_base(tmp_path_factory):
-    torch.manual_seed(0)
-    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
-    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
-
-
 @pytest.mark.parametrize("method", ["mosar", "grpo"])
 def test_two_gloo_ranks_keep_identical_parameters_and_aggregate_metrics(tiny_base, tmp_path, method):
     cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, method=method, iterations=2)

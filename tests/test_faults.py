@@ -19,13 +19,6 @@ from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, save_policy, verify_checkpoint
 
 
-@pytest.fixture(scope="module")
-def tiny_base(tmp_path_factory):
-    torch.manual_seed(0)
-    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
-    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
-
-
 def _flip_byte(path, offset=-100):
     data = bytearray(path.read_bytes())
     data[offset] ^= 0xFF

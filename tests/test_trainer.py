@@ -13,13 +13,6 @@ from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 
 
-@pytest.fixture(scope="module")
-def tiny_base(tmp_path_factory):
-    torch.manual_seed(0)
-    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
-    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
-
-
 def _cfg(base, tmp_path, **kw):
     return replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / "run"), threads=1, **kw)
 

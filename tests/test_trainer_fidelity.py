@@ -20,13 +20,6 @@ from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
 
 
-@pytest.fixture(scope="module")
-def tiny_base(tmp_path_factory):
-    torch.manual_seed(0)
-    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
-    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
-
-
 @pytest.fixture()
 def make(tiny_base, tmp_path):
     made = []

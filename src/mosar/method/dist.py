@@ -12,6 +12,8 @@ import os
 import torch
 import torch.distributed as dist
 
+from mosar.rl.advantages import normalize_advantages
+
 
 def init_from_env() -> tuple[int, int]:
     """Join the process group torchrun describes (WORLD_SIZE > 1); returns (rank, world size)."""
@@ -86,8 +88,6 @@ def average_gradients(params: list[torch.nn.Parameter]) -> None:
 def normalize_over_ranks(advantages: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """``(A - mean) / (std + eps)`` with the mean and unbiased std of B over every rank's samples
     (the single-process ``normalize_advantages`` when there is one rank)."""
-    from mosar.rl.advantages import normalize_advantages
-
     if world_size() == 1:
         return normalize_advantages(advantages, eps)
     a = advantages.to(torch.float64)
