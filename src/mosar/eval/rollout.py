@@ -95,9 +95,22 @@ def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: 
     return actions.float().clamp(-1, 1).cpu().numpy()
 
 
+def executed_steps(policy, override: int | None = None) -> int:
+    """How many steps of each chunk run before the policy re-plans (the open-loop horizon): the
+    override, else the policy's own (``open_loop_steps``), else the whole chunk H."""
+    h = int(policy.chunk_horizon)
+    k = int(override) if override else int(getattr(policy, "open_loop_steps", h) or h)
+    if not 1 <= k <= h:
+        raise ValueError(f"open-loop steps must be in [1, H={h}], got {k}")
+    return k
+
+
 def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,
-                 wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None) -> list[EpisodeResult]:
-    """Run every request once, ``wave`` envs at a time; returns results in request order."""
+                 wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None,
+                 open_loop_steps: int | None = None) -> list[EpisodeResult]:
+    """Run every request once, ``wave`` envs at a time; returns results in request order. Each chunk's
+    first ``open_loop_steps`` actions (default: the policy's, see :func:`executed_steps`) are executed,
+    then the policy re-plans."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mosar.envs.scenes import get_task
@@ -111,6 +124,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     env_config = env_config or EnvConfig(image_size=policy.cfg.image_size)
     if env_config.image_size != policy.cfg.image_size:
         raise ValueError(f"env image size {env_config.image_size} != policy image size {policy.cfg.image_size}")
+    k_exec = executed_steps(policy, open_loop_steps)
     policy.eval()
     results: list[EpisodeResult | None] = [None] * len(requests)
     own = backend is None
@@ -132,7 +146,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
                 acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx)
-                step = backend.step_chunk(acts)
+                step = backend.step_chunk(np.ascontiguousarray(acts[:, :k_exec]))
                 obs = step.obs
                 for i in idx:
                     if step.terminated[i] or step.truncated[i]:

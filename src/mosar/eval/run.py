@@ -59,18 +59,20 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
              progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
-             seeds: Sequence[int] | None = None, server: str | None = None, device: str = "cpu") -> dict:
+             seeds: Sequence[int] | None = None, server: str | None = None, device: str = "cpu",
+             open_loop_steps: int | None = None) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
     metadata), else Table A1's N; ``time_limit`` (control steps) to the suite's default. With
     ``server`` (``ws://HOST:PORT``) the policy is the one behind that openpi-protocol server and
     ``checkpoint`` is only a label (N is the server's). ``device``: auto | cpu | cuda[:i] for the
-    policy (bf16 autocast on CUDA)."""
+    policy (bf16 autocast on CUDA). ``open_loop_steps``: steps of each chunk executed before
+    re-planning (default: the policy's own, see ``mosar.eval.rollout.executed_steps``)."""
     from rich.console import Console
 
     from mosar.envs.tools import write_json_atomic
-    from mosar.eval.rollout import run_episodes
+    from mosar.eval.rollout import executed_steps, run_episodes
     from mosar.policy.checkpoint import load_policy
 
     for p in protocols:
@@ -88,6 +90,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     else:
         policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
+    k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
@@ -104,7 +107,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             preqs = [r for r in todo if r.protocol == proto]
             if backend is None:
                 backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
-            results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend)
+            results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
+                                   open_loop_steps=k_exec)
             rows += [r.row() for r in results]
             write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
     finally:
@@ -113,7 +117,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         if server:
             policy.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0,
-               "num_steps": num_steps, "time_limit": env_config.time_limit}
+               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
     Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")

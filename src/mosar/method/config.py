@@ -138,7 +138,11 @@ class TrainConfig:
 PAPER_ROBOLAB_TRAIN = TrainConfig()
 
 #: Scaled for a 2-core CPU; every change from Table A1 is listed with the measurement behind it.
-#: - 16 envs per task (teacher 8, students 3 + 3 + 2), 19 chunks of H = 8, 4 epochs x 2 minibatches.
+#: - 16 envs per task (teacher 8, students 3 + 3 + 2), 38 chunks of H = 8, 4 epochs x 2 minibatches. The packaged
+#:   base executes 4 steps of each chunk before re-planning (its open_loop_steps; the paper's REALM runs use an
+#:   open-loop horizon of 8 for H = 50), so 38 chunks cover the suite's 150-step episodes. Measured on base v4
+#:   (same layouts, deterministic sampler): teacher prompts 45.0 -> 55.6 % (160 episodes), training prompts
+#:   34.1 -> 45.6 % (320 episodes) from executing 4 instead of 8 steps; 2 steps gave 55.6 % on the teacher.
 #:   8 episodes per condition give tau_lo = 0.15 by the App. A.2 rule (tau_lo_from_budget), tau_hi = 3 tau_lo.
 #: - eta_0 = 2e-6 (Table A1: 2.5e-6), baselines at 2 eta_0 (the paper's 2 : 1). Measured (PPO, MustardInRightBin,
 #:   32 envs): at 1e-5 rollout success fell 0.81 -> 0.34 in 6 iterations; at 2e-6 with random advantages it fell
@@ -153,7 +157,7 @@ PAPER_ROBOLAB_TRAIN = TrainConfig()
 #: - value_detach: the value loss trains the value head only (through the shared prefix it cost the base 6
 #:   points on unseen prompts in 6 iterations, README).
 CPU_TRAIN = replace(
-    TrainConfig(), envs_per_task=16, teacher_envs_per_task=8, student_env_split=(3, 3, 2), episode_chunks=19, epochs=4,
+    TrainConfig(), envs_per_task=16, teacher_envs_per_task=8, student_env_split=(3, 3, 2), episode_chunks=38, epochs=4,
     eta_0=2e-6, value_lr=1e-4, baseline_lr=4e-6, iterations=12, value_detach=True, freeze=("prefix",),
     controller="drift", drift_target=1e-4,
     gate=replace(_P.gate, tau_lo=tau_lo_from_budget(8), tau_hi=round(3 * tau_lo_from_budget(8), 2)),

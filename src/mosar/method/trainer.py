@@ -23,6 +23,7 @@ from torch import Tensor
 
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
+from mosar.eval.rollout import executed_steps
 from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
@@ -156,7 +157,8 @@ class Trainer:
                 index = j // cfg.grpo_group_size if cfg.method == "grpo" else j
                 specs.append(EnvSpec(task, index, False, cfg.seed))
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
-        self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.H)
+        self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
+        self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
             from mosar.envs.ray_envs import RayEnvs  # optional extra
@@ -301,7 +303,7 @@ class Trainer:
                 raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
             acts = np.zeros((n_env, self.H, self.D))
             acts[idx] = hs.actions.clamp(-1, 1).numpy()
-            step = self.envs.step_chunk(acts)
+            step = self.envs.step_chunk(np.ascontiguousarray(acts[:, : self.k_exec]))
             obs = step.obs
             for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
                              ("logp", hs.logp), ("value", v)):

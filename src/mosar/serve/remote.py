@@ -32,6 +32,7 @@ class RemotePolicy:
             raise ValueError(f"server {uri} sent metadata without {missing}: {self.metadata!r}")
         self.chunk_horizon = int(self.metadata["chunk_horizon"])
         self.action_dim = int(self.metadata["action_dim"])
+        self.open_loop_steps = int(self.metadata.get("open_loop_steps", self.chunk_horizon))
         self.cfg = SimpleNamespace(cameras=tuple(self.metadata["cameras"]), image_size=int(self.metadata["image_size"]))
         self.send_noise = send_noise
 

@@ -46,6 +46,7 @@ def policy_metadata(policy, checkpoint: str, num_steps: int) -> dict:
     """What a client needs to know to build observations and read actions."""
     return {"policy": getattr(policy, "architecture", type(policy).__name__), "checkpoint": str(checkpoint),
             "chunk_horizon": int(policy.chunk_horizon), "action_dim": int(policy.action_dim),
+            "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
             "cameras": list(policy.cfg.cameras), "image_size": int(policy.cfg.image_size),
             "state_dim": int(policy.cfg.state_dim), "num_steps": int(num_steps), "action_convention": ACTION_CONVENTION,
             "observation_keys": [*policy.cfg.cameras, "state", "prompt"], "optional_keys": ["noise", "noise_seed"]}

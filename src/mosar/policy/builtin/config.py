@@ -24,6 +24,9 @@ class BuiltinVLAConfig:
     lora_rank: int = 16  # LoRA on the language model's attention and MLP projections
     lora_alpha: float = 16.0  # scale alpha / rank = 1 (Table A1: scale 1)
     text_model: str = "all-MiniLM-L6-v2"
+    #: steps of a chunk executed before re-planning (the paper's open-loop horizon; 0: all H). Not
+    #: architecture: it decides how rollouts and evaluation run the policy.
+    open_loop_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.width % self.heads:
@@ -31,6 +34,8 @@ class BuiltinVLAConfig:
         for name in ("chunk_horizon", "action_dim", "state_dim", "prefix_layers", "expert_layers", "lora_rank"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.open_loop_steps <= self.chunk_horizon:
+            raise ValueError(f"open_loop_steps must be in [1, H={self.chunk_horizon}] (or 0 for H), got {self.open_loop_steps}")
         if self.image_size % 8:
             raise ValueError(f"image_size must be a multiple of 8, got {self.image_size}")
 

@@ -118,6 +118,7 @@ class BuiltinVLA(nn.Module):
         self.cfg = cfg = cfg or BuiltinVLAConfig()
         d = cfg.width
         self.chunk_horizon, self.action_dim = cfg.chunk_horizon, cfg.action_dim
+        self.open_loop_steps = cfg.open_loop_steps or cfg.chunk_horizon  # executed before re-planning
         self.vision = VisionEncoder(cfg)
         self.text = TextEncoder(cfg.lora_rank, cfg.lora_alpha, cfg.max_text_tokens)
         self.text_proj = nn.Linear(self.text.hidden, d)
