@@ -85,8 +85,12 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     _atomic_bytes(d / WEIGHTS, save(policy_state(policy)))
     meta = {"mosar_version": __version__, "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **(metadata or {})}
     _atomic_bytes(d / META, json.dumps(meta, indent=2, default=str).encode())
-    _atomic_bytes(d / CONFIG, json.dumps({"architecture": ARCHITECTURE, "config": policy.cfg.to_dict()}, indent=2).encode())
-    write_checksums(d, [WEIGHTS, CONFIG, META])
+    arch = getattr(policy, "architecture", ARCHITECTURE)
+    _atomic_bytes(d / CONFIG, json.dumps({"architecture": arch, "config": policy.cfg.to_dict()}, indent=2).encode())
+    extra = policy.extra_files() if hasattr(policy, "extra_files") else {}  # e.g. pi0.5's tokenizer.json
+    for name, data in extra.items():
+        _atomic_bytes(d / name, data)
+    write_checksums(d, [WEIGHTS, CONFIG, META, *extra])
     return d
 
 
@@ -111,7 +115,7 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     clear errors for a missing path or another architecture."""
     from safetensors.torch import load_file
 
-    from mosar.policy.builtin import ARCHITECTURE, BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy import builtin, pi05
 
     d = resolve_checkpoint(directory)
     if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
@@ -119,9 +123,13 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     verify_checkpoint(d)
     info = json.loads((d / CONFIG).read_text())
     arch = info.get("architecture")
-    if arch != ARCHITECTURE:
-        raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads {ARCHITECTURE!r}")
-    policy = BuiltinVLA(BuiltinVLAConfig.from_dict(info["config"]))
+    if arch == builtin.ARCHITECTURE:
+        policy = builtin.BuiltinVLA(builtin.BuiltinVLAConfig.from_dict(info["config"]))
+    elif arch == pi05.ARCHITECTURE:
+        policy = pi05.Pi05Policy(pi05.Pi05Config.from_dict(info["config"]), tokenizer=d)
+    else:
+        raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
+                         f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}")
     state = load_file(str(d / WEIGHTS), device=map_location)
     expected = policy_state(policy)
     missing = sorted(set(expected) - set(state))

@@ -35,9 +35,19 @@ class Prefix:
         return Prefix(self.tokens.detach(), self.mask, self.pooled.detach())
 
     def repeat(self, times: int) -> "Prefix":
-        """The batch repeated ``times`` times along dim 0 (sample j of copy c is row c * B + j);
-        the expert's key/value cache is rebuilt on first use."""
-        return Prefix(self.tokens.repeat(times, 1, 1), self.mask.repeat(times, 1), self.pooled.repeat(times, 1))
+        """The batch repeated ``times`` times along dim 0 (sample j of copy c is row c * B + j),
+        cached tensors (e.g. a transformer's per-layer keys / values) with it."""
+        return Prefix(self.tokens.repeat(times, 1, 1), self.mask.repeat(times, 1), self.pooled.repeat(times, 1),
+                      {k: _repeat_batch(v, times) for k, v in self.cache.items()})
+
+
+def _repeat_batch(value, times: int):
+    """``value`` (a tensor, or lists / tuples of them) repeated ``times`` times along dim 0."""
+    if isinstance(value, Tensor):
+        return value.repeat(times, *([1] * (value.dim() - 1)))
+    if isinstance(value, (list, tuple)):
+        return type(value)(_repeat_batch(v, times) for v in value)
+    return value
 
 
 class Policy(Protocol):
