@@ -188,3 +188,42 @@ def test_one_mosar_iteration_of_a_tiny_pi05_on_the_embedded_suite(tokenizer_dir,
     assert any(".lora_" in n for n in moved) and any("gemma_expert" in n for n in moved)
     assert not any("vision_tower" in n or ("language_model" in n and ".lora_" not in n) for n in moved)
     assert isinstance(load_policy(tmp_path / "run"), Pi05Policy)  # the run's checkpoint is a pi0.5 again
+
+
+def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path):
+    from safetensors.torch import save_file
+
+    from mosar.cli import main
+    from mosar.serve import PolicyServer
+
+    # a random tiny pi0.5 as a MOSAR checkpoint
+    assert main(["pi05", "--out", str(tmp_path / "ck"), "--tokenizer", str(tokenizer_dir), "--size", "tiny",
+                 "--open-loop-steps", "4"]) == 0
+    ck = load_policy(tmp_path / "ck")
+    assert isinstance(ck, Pi05Policy) and ck.open_loop_steps == 4 and ck.cfg.image_size == 32  # tiny's own size
+    # LeRobot-format weights in a directory, imported by `mosar train --policy pi05`
+    lerobot = tmp_path / "lerobot"
+    lerobot.mkdir()
+    save_file(lerobot_state_dict(_randomised(tokenizer_dir, seed=3)), str(lerobot / "model.safetensors"))
+    (lerobot / "config.json").write_text(json.dumps({"type": "pi05", "chunk_size": 8, "max_action_dim": 8}))
+    out = tmp_path / "run"
+    args = ["train", "--preset", "smoke", "--policy", "pi05", "--pi05-size", "tiny", "--tokenizer", str(tokenizer_dir),
+            "--checkpoint", str(lerobot), "--out", str(out), "--iterations", "1", "--threads", "1", "--method", "ppo"]
+    assert main(args) == 0
+    assert (out / "pi05_base" / "tokenizer.json").exists() and (out / "latest").read_text() == "iter_0001"
+    trained = load_policy(out)
+    imported = load_policy(out / "pi05_base")
+    assert isinstance(trained, Pi05Policy)
+    src = _randomised(tokenizer_dir, seed=3)
+    assert torch.equal(imported.model.time_mlp_in.weight, src.model.time_mlp_in.weight)
+    assert main(["train", "--policy", "pi05", "--checkpoint", str(lerobot), "--out", str(tmp_path / "r2")]) == 2  # no tokenizer
+    # served over openpi's protocol like any MOSAR policy
+    with PolicyServer(trained, checkpoint=str(out), port=0, num_steps=3) as server:
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+        client = WebsocketClientPolicy("127.0.0.1", server.port)
+        assert client.get_server_metadata()["policy"] == "mosar-pi05/1"
+        rng = np.random.default_rng(0)
+        obs = {"external": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), "wrist": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+               "state": np.zeros(6, np.float32), "prompt": "put the sauce in the crate"}
+        assert client.infer(obs)["actions"].shape == (8, 5)

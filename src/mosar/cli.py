@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
+from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
@@ -188,14 +189,57 @@ def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"]
     return 0
 
 
+def pi05_cmd(out: str, tokenizer: str, size: Literal["pi05", "tiny"] = "pi05", lerobot: str = "", seed: int = 0,
+             action_dim: int | None = None, state_dim: int | None = None, image_size: int | None = None,
+             open_loop_steps: int | None = None, chunk_horizon: int | None = None) -> int:
+    """Make a MOSAR pi0.5 checkpoint: --lerobot DIR imports LeRobot's pi05 model.safetensors (+ config.json);
+    without it the weights are random (CPU checks of the pipeline with --size tiny). --tokenizer DIR holds
+    tokenizer.json (PaliGemma's for real weights). The env-facing sizes default to the embedded suite's (64 px; tiny: 32)."""
+    from mosar.policy.pi05.convert import make_pi05_checkpoint
+
+    given = dict(action_dim=action_dim, state_dim=state_dim, image_size=image_size, open_loop_steps=open_loop_steps,
+                 chunk_horizon=chunk_horizon)
+    kw = {k: v for k, v in given.items() if v is not None}  # the rest: the size's own
+    d = make_pi05_checkpoint(out, tokenizer, size, lerobot or None, seed, **kw)
+    print(f"pi0.5 checkpoint ({size}, {'LeRobot weights' if lerobot else 'random'}) -> {d}")
+    return 0
+
+
 def _train_placeholder() -> int:
     """Post-train with MOSAR or a baseline: mosar train [--preset cpu|smoke|paper-robolab] [--method ...] (see mosar train --help)."""
     return 0
 
 
 COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
-            "pretrain": _pretrain, "calibrate": calibrate,
+            "pretrain": _pretrain, "calibrate": calibrate, "pi05": pi05_cmd,
             "train": _train_placeholder, "eval": eval_cmd, "serve": serve_cmd, "report": report_cmd, "demo": demo_cmd, "study": study_cmd}
+
+
+def _pop_option(args: list[str], flag: str, default: str) -> str:
+    """Remove ``flag VALUE`` from ``args`` and return VALUE (or ``default``)."""
+    if flag not in args:
+        return default
+    i = args.index(flag)
+    if i + 1 >= len(args):
+        raise ValueError(f"{flag} needs a value")
+    value = args[i + 1]
+    del args[i : i + 2]
+    return value
+
+
+def _pi05_train_config(cfg, tokenizer: str, size: str):
+    """``--policy pi05``: a MOSAR pi0.5 checkpoint is used as it is; a LeRobot pi05 directory is
+    imported once into ``OUT/pi05_base`` (with ``--tokenizer``) and training starts from there."""
+    from mosar.policy.pi05.convert import is_mosar_checkpoint, make_pi05_checkpoint
+
+    if is_mosar_checkpoint(cfg.checkpoint):
+        return cfg
+    if not tokenizer:
+        raise ValueError(f"--checkpoint {cfg.checkpoint!r} is not a MOSAR checkpoint; importing LeRobot pi05 weights needs --tokenizer DIR")
+    target = Path(cfg.out) / "pi05_base"
+    if not is_mosar_checkpoint(target):
+        make_pi05_checkpoint(target, tokenizer, size, cfg.checkpoint)
+    return replace(cfg, checkpoint=str(target))
 
 
 def train_main(argv: list[str]) -> int:
@@ -211,9 +255,17 @@ def train_main(argv: list[str]) -> int:
             raise ValueError(f"--preset needs a value: {', '.join(PRESETS)}")
         preset = args[i + 1]
         del args[i : i + 2]
+    policy_kind = _pop_option(args, "--policy", "builtin")
+    tokenizer = _pop_option(args, "--tokenizer", "")
+    pi05_size = _pop_option(args, "--pi05-size", "pi05")
+    if policy_kind not in ("builtin", "pi05"):
+        raise ValueError(f"unknown --policy {policy_kind!r}; policies: builtin, pi05")
     default = train_preset(preset)
     cfg = tyro.cli(TrainConfig, default=default, args=args, prog="mosar train",
-                   description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}).")
+                   description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}; "
+                               "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).")
+    if policy_kind == "pi05":
+        cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
     from mosar.method.trainer import NonFiniteLoss, Trainer, TrainingInterrupted
 
     trainer = Trainer(cfg)
