@@ -1,8 +1,8 @@
 """LeRobot's pi05 state-dict names <-> this port's.
 
 LeRobot's ``PI05Policy`` keeps the model under ``model.``, the SigLIP encoder under
-``vision_tower.vision_model.`` (transformers 4.x naming; transformers 5 flattens it to
-``vision_tower.``) and plain linear weights where this port has peft's LoRA wrappers
+``vision_tower.vision_model.`` in its published files (recent transformers flatten it to
+``vision_tower.``, as LeRobot's model then holds it; both load) and plain linear weights where this port has peft's LoRA wrappers
 (``q_proj.base_layer.weight``). Its ``lm_head`` weights are copies of the token embedding (PaliGemma)
 or unused (the expert) and are not needed. The value head is MOSAR's own and not in LeRobot's files.
 
@@ -21,12 +21,15 @@ _EMBED = "model.paligemma_with_expert.paligemma.model.language_model.embed_token
 _LM_HEAD = "model.paligemma_with_expert.paligemma.lm_head.weight"
 
 
-def to_lerobot_name(ours: str) -> str:
-    """Our parameter name -> LeRobot's (LoRA factors have none: they are merged on export)."""
-    return ours.replace(".base_layer.", ".").replace(_VISION_OURS, _VISION_LEROBOT)
+def to_lerobot_name(ours: str, flat_vision: bool = False) -> str:
+    """Our parameter name -> LeRobot's (LoRA factors have none: they are merged on export).
+    ``flat_vision``: SigLIP under ``vision_tower.`` as LeRobot's model holds it on recent transformers,
+    instead of the ``vision_tower.vision_model.`` of its published files."""
+    name = ours.replace(".base_layer.", ".")
+    return name if flat_vision else name.replace(_VISION_OURS, _VISION_LEROBOT)
 
 
-def lerobot_state_dict(policy) -> dict[str, Tensor]:
+def lerobot_state_dict(policy, flat_vision: bool = False) -> dict[str, Tensor]:
     """The policy's weights under LeRobot's names, LoRA merged, without the value head."""
     state = policy.state_dict()
     scaling = policy.cfg.lora_alpha / policy.cfg.lora_rank
@@ -39,7 +42,7 @@ def lerobot_state_dict(policy) -> dict[str, Tensor]:
             stem = name[: -len(".base_layer.weight")]
             a, b = state[f"{stem}.lora_A.default.weight"], state[f"{stem}.lora_B.default.weight"]
             value = (value.float() + scaling * (b.float() @ a.float())).to(value.dtype)
-        out[to_lerobot_name(name)] = value.contiguous()
+        out[to_lerobot_name(name, flat_vision)] = value.contiguous()
     return out
 
 
@@ -51,10 +54,10 @@ def load_lerobot_state_dict(policy, state: dict[str, Tensor], strict: bool = Tru
     if _EMBED not in state and _LM_HEAD in state:  # checkpoints that store only the tied lm_head
         state[_EMBED] = state[_LM_HEAD]
     ours = policy.state_dict()
-    by_lerobot = {to_lerobot_name(n): n for n in ours if n.startswith("model.") and ".lora_" not in n}
+    by_lerobot = {to_lerobot_name(n, flat_vision=True): n for n in ours if n.startswith("model.") and ".lora_" not in n}
     load, unexpected, bad_shape = {}, [], []
     for name, value in state.items():
-        target = by_lerobot.get(name)
+        target = by_lerobot.get(name.replace(_VISION_LEROBOT, _VISION_OURS))  # either SigLIP naming
         if target is None:
             if not name.endswith(_IGNORED_SUFFIXES):
                 unexpected.append(name)

@@ -256,10 +256,13 @@ class Pi05Policy(nn.Module):
         if len(prompts) != b:
             raise ValueError(f"need one prompt per sample ({b}), got {len(prompts)}")
         ids, mask = self.tokenize(state, prompts)
-        ids, mask = ids.to(vision.device), mask.to(vision.device)
+        return self.embed_tokens(vision, ids.to(vision.device), mask.to(vision.device))
+
+    def embed_tokens(self, vision: Tensor, ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Prefix embeddings and validity from vision tokens and ready token ids ``(B, T)``."""
         lang = self.model.paligemma_with_expert.vlm.embed_tokens(ids)  # scaled by sqrt(width) in transformers' Gemma
         tokens = torch.cat([vision.to(lang.dtype), lang], dim=1)
-        pad = torch.cat([torch.ones(vision.shape[:2], dtype=torch.bool, device=vision.device), mask], dim=1)
+        pad = torch.cat([torch.ones(vision.shape[:2], dtype=torch.bool, device=vision.device), mask.bool()], dim=1)
         return tokens, pad
 
     def _suffix(self, x_t: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
@@ -280,7 +283,10 @@ class Pi05Policy(nn.Module):
     def encode_prefix(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Prefix:
         """The prefix through the VLM once: every layer's rotated keys / values are cached for the
         expert; the final-normed output's mean over valid tokens feeds the value head."""
-        tokens, pad = self._prefix_embeddings(vision, state, prompts)
+        return self.prefix_from_embeddings(*self._prefix_embeddings(vision, state, prompts))
+
+    def prefix_from_embeddings(self, tokens: Tensor, pad: Tensor) -> Prefix:
+        """:meth:`encode_prefix` after tokenisation (also for ready token ids, via :meth:`embed_tokens`)."""
         vlm = self.model.paligemma_with_expert.vlm
         pos = torch.cumsum(pad.long(), dim=1) - 1
         cos, sin = vlm.rotary_emb(tokens, pos)
