@@ -16,6 +16,7 @@ import torch
 
 from mosar.envs.scenes import TASKS
 from mosar.policy.checkpoint import resolve_checkpoint
+from mosar.policy.device import autocast, resolve_device
 from mosar.recovery import collect_recovery_job
 
 
@@ -42,6 +43,7 @@ class PretrainConfig:
     image_size: int = 64
     chunk_horizon: int = 8
     threads: int = 0  # torch threads (0: leave torch's default)
+    device: str = "cpu"  # auto | cpu | cuda[:i] for the policy's training steps (bf16 autocast on CUDA, loss in fp32)
     init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
     specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
@@ -218,6 +220,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     console = Console()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    dev = resolve_device(cfg.device)  # an unusable device fails before the demonstrations are collected
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -243,6 +246,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         console.print(f"starting from {cfg.init}")
     else:
         policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
+    policy = policy.to(dev)
     policy.set_mode("pretrain")
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
@@ -251,8 +255,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     state_path = out / "pretrain_state.pt"
     step, history = 0, []
     if state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        free = ("out", "workers", "threads", "steps", "checkpoint_every")  # may change on resume (steps: extend a run)
+        st = torch.load(state_path, weights_only=False, map_location=dev)
+        free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
         mine = {k: v for k, v in asdict(cfg).items() if k not in free}
         theirs = {k: v for k, v in st["config"].items() if k not in free}
         if mine != theirs:
@@ -281,10 +285,14 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             t = sample_distill_time(actions.shape[0], gen)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * sched(step)
-            prefix = policy.encode_prefix(policy.encode_vision(images), sta[idx], prompts)
-            if cfg.flow_samples > 1:
-                prefix = prefix.repeat(cfg.flow_samples)
-            loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()
+            if dev.type != "cpu":
+                images = {k: v.to(dev, non_blocking=True) for k, v in images.items()}
+                actions, noise, t = actions.to(dev), noise.to(dev), t.to(dev)
+            with autocast(dev):
+                prefix = policy.encode_prefix(policy.encode_vision(images), sta[idx].to(dev), prompts)
+                if cfg.flow_samples > 1:
+                    prefix = prefix.repeat(cfg.flow_samples)
+                loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()  # fp32
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite pretraining loss at step {step}; last checkpoint kept in {state_path}")
             opt.zero_grad(set_to_none=True)

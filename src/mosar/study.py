@@ -28,6 +28,7 @@ import numpy as np
 
 from mosar.data import INSTRUCTION_LEVELS
 from mosar.envs.outcomes import OUTCOMES
+from mosar.policy.device import resolve_device
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
@@ -104,8 +105,10 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
 
 
 def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
-          prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True) -> dict:
-    """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content."""
+          prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True,
+          device: str = "cpu") -> dict:
+    """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
+    ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there."""
     from rich.console import Console
 
     if size not in SIZES:
@@ -120,14 +123,15 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
         load_prompt_file(prompts)  # a bad prompt file fails before any training
     console = Console()
     if not report_only:
-        _run(root, sz, names, protocols, base, prompts, workers, progress, console)
+        resolve_device(device)  # an unusable device fails before any training
+        _run(root, sz, names, protocols, base, prompts, workers, progress, console, device)
     result = build_report(root, None, protocols)  # every method evaluated under out/, whichever run made it
     console.print(f"study -> {root}/study.md, study.json")
     return result
 
 
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
-         workers: int | None, progress: bool, console) -> None:
+         workers: int | None, progress: bool, console, device: str = "cpu") -> None:
     from mosar.demo import packaged_base
     from mosar.eval.run import evaluate
     from mosar.method.config import train_preset
@@ -148,9 +152,10 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
         method, ablation = METHODS[m]
         kw = {"iterations": sz.iterations} if sz.iterations else {}
         configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=tasks,
-                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, **kw)
+                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
+                                  **kw)
     eval_kw = dict(trials=sz.trials, reps=sz.reps, prompts=prompts, workers=workers, tasks=tasks, progress=progress,
-                   time_limit=sz.time_limit, seeds=sz.eval_seeds)
+                   time_limit=sz.time_limit, seeds=sz.eval_seeds, device=device)
     t0 = time.perf_counter()
     console.print(f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations")
     evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)

@@ -140,7 +140,8 @@ def hybrid_sample(
         raise ValueError(f"stochastic_window must be in [1, {num_steps}], got {stochastic_window}")
     batch = x1.shape[0]
     delta = 1.0 / num_steps
-    step_index = torch.randint(0, stochastic_window, (batch,), generator=generator, device=x1.device)
+    draw = generator.device if generator is not None else x1.device  # a CPU generator serves a GPU chain too
+    step_index = torch.randint(0, stochastic_window, (batch,), generator=generator, device=draw).to(x1.device)
     x = x1
     x_before = torch.zeros_like(x1, dtype=torch.float32)
     x_after = torch.zeros_like(x1, dtype=torch.float32)
@@ -154,7 +155,7 @@ def hybrid_sample(
         if chosen.any():
             idx = chosen.nonzero(as_tuple=True)[0]
             mean, std = sde_mean_std(x[idx], v[idx], t_vec[idx], delta, noise_level)
-            xi = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=torch.float32)
+            xi = torch.randn(mean.shape, generator=generator, device=draw, dtype=torch.float32).to(mean.device)
             sampled = mean + std.reshape(-1, *([1] * (mean.dim() - 1))) * xi
             logp[idx] = gaussian_logprob(sampled, mean, std)
             x_before[idx] = x[idx].to(torch.float32)

@@ -62,6 +62,7 @@ class TrainConfig:
     env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
     ray_address: str = "local"  # env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT
     threads: int = 0  # torch threads (0: default)
+    device: str = "cpu"  # auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)
     advantage_control: str = "none"  # diagnostics: none | negate | random (actor advantages replaced; must not help)
     controller: str = "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
     drift_target: float = 1e-4  # controller == drift: target mean squared change of the Euler chunk per iteration

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from mosar.flow.sampling import euler_sample
+from mosar.policy.device import autocast
 
 
 @dataclass
@@ -44,12 +45,13 @@ class Probe:
             names += [name] * len(take)
         ix = torch.tensor(idx)
         return cls(batch.vision[ix].clone(), batch.state[ix].clone(), [batch.prompts[i] for i in idx], names,
-                   torch.randn((len(idx), horizon, dim), generator=g))
+                   torch.randn((len(idx), horizon, dim), generator=g).to(batch.vision.device))
 
     @torch.no_grad()
     def actions(self, policy, num_steps: int) -> Tensor:
-        prefix = policy.encode_prefix(self.vision, self.state, self.prompts)
-        return euler_sample(lambda x, t: policy.velocity(prefix, x, t), self.x1, num_steps)
+        with autocast(self.x1.device):
+            prefix = policy.encode_prefix(self.vision, self.state, self.prompts)
+            return euler_sample(lambda x, t: policy.velocity(prefix, x, t), self.x1, num_steps).float()
 
     def measure(self, policy, num_steps: int) -> dict[str, float]:
         """``drift``: mean squared change of the Euler chunk since the last call (per iteration);
@@ -60,7 +62,7 @@ class Probe:
         out = {"drift": action_drift(a, self.reference), "drift_total": action_drift(a, self.initial)}
         per = ((a - self.reference) ** 2).mean(dim=(1, 2))
         for name in dict.fromkeys(self.cells):
-            m = torch.tensor([c == name for c in self.cells])
+            m = torch.tensor([c == name for c in self.cells], device=per.device)
             out[f"drift/{name}"] = float(per[m].mean())
         self.reference = a
         return out

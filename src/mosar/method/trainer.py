@@ -32,6 +32,7 @@ from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, a
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
+from mosar.policy.device import autocast, resolve_device
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
@@ -132,14 +133,15 @@ class Trainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.out = Path(cfg.out)
-        self.policy = load_policy(cfg.checkpoint)
+        self.device = resolve_device(cfg.device)  # an unusable device fails here, before any rollout
+        self.policy = load_policy(cfg.checkpoint).to(self.device)
         self.policy.set_mode("posttrain")
         for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
             for p in self.policy.parameter_groups()[g]:
                 p.requires_grad_(False)
         self.frozen_teacher = None
         if cfg.method in ("opsd-s", "opsd-m"):
-            self.frozen_teacher = load_policy(cfg.checkpoint)
+            self.frozen_teacher = load_policy(cfg.checkpoint).to(self.device)
             self.frozen_teacher.requires_grad_(False)
             self.frozen_teacher.eval()
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
@@ -290,19 +292,21 @@ class Trainer:
         values = np.zeros((L, n_env), np.float32)
         final_value = np.zeros(n_env, np.float32)
         success = np.zeros(n_env, bool)
+        dev = self.device
         for c in range(L):
             idx = np.nonzero(active)[0]
-            images, state = obs_to_torch(obs, pol.cfg.cameras, idx)
-            vision = pol.encode_vision(images)
+            images, state = self._to_device(*obs_to_torch(obs, pol.cfg.cameras, idx))
             prompts = [plans[i].prompt for i in idx]
-            prefix = pol.encode_prefix(vision, state, prompts)
-            v = pol.value(prefix) if cfg.uses_value else torch.zeros(len(idx))
-            x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
-            hs = sample_actions_hybrid(pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen)
+            x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(dev)
+            with autocast(dev):
+                vision = pol.encode_vision(images)
+                prefix = pol.encode_prefix(vision, state, prompts)
+                v = pol.value(prefix).float() if cfg.uses_value else torch.zeros(len(idx), device=dev)
+                hs = sample_actions_hybrid(pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen)
             if not torch.isfinite(hs.actions).all():
                 raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
             acts = np.zeros((n_env, self.H, self.D))
-            acts[idx] = hs.actions.clamp(-1, 1).numpy()
+            acts[idx] = hs.actions.float().clamp(-1, 1).cpu().numpy()
             step = self.envs.step_chunk(np.ascontiguousarray(acts[:, : self.k_exec]))
             obs = step.obs
             for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
@@ -311,7 +315,7 @@ class Trainer:
             rec["env"].append(torch.as_tensor(idx))
             rec["chunk"].append(torch.full((len(idx),), c))
             valid[c, idx] = True
-            values[c, idx] = v.numpy()
+            values[c, idx] = v.cpu().numpy()
             rewards[c, idx] = step.reward[idx]
             term[c, idx] = step.terminated[idx]
             trunc[c, idx] = step.truncated[idx] | (c == L - 1) & ~step.terminated[idx]
@@ -319,14 +323,22 @@ class Trainer:
             done_now = idx[term[c, idx] | trunc[c, idx]]
             boot = done_now[trunc[c, done_now]]
             if len(boot) and cfg.uses_value:  # value of the final observation after a time-limit truncation
-                im, st = obs_to_torch(obs, pol.cfg.cameras, boot)
-                final_value[boot] = pol.value(pol.encode_prefix(pol.encode_vision(im), st, [plans[i].prompt for i in boot])).numpy()
+                im, st = self._to_device(*obs_to_torch(obs, pol.cfg.cameras, boot))
+                with autocast(dev):
+                    fv = pol.value(pol.encode_prefix(pol.encode_vision(im), st, [plans[i].prompt for i in boot]))
+                final_value[boot] = fv.float().cpu().numpy()
             active[done_now] = False
             if not active.any():
                 break
         data = {k: torch.cat(v) for k, v in rec.items()}
         return data | {"rewards": rewards, "term": term, "trunc": trunc, "valid": valid, "values": values,
                        "final_value": final_value, "success": success}
+
+    def _to_device(self, images: dict, state: Tensor) -> tuple[dict, Tensor]:
+        """One transfer in per chunk (nothing on the CPU)."""
+        if self.device.type == "cpu":
+            return images, state
+        return {c: v.to(self.device, non_blocking=True) for c, v in images.items()}, state.to(self.device, non_blocking=True)
 
     def build_batch(self, raw: dict, plans: list[EnvPlan]) -> Batch:
         """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""
@@ -357,8 +369,10 @@ class Trainer:
             actor_adv = torch.randn(actor_adv.shape, generator=self.gen)
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
+        dev = self.device
         return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
-                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["logp"], raw["value"], returns, actor_adv, raw["env"])
+                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["logp"], raw["value"], returns.to(dev),
+                     actor_adv.to(dev), raw["env"])
 
     # ------------------------------------------------------------------ gate
     def update_gate(self, raw: dict, plans: list[EnvPlan]) -> dict[int, float]:
@@ -411,14 +425,16 @@ class Trainer:
     def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
         """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S)."""
         cfg = self.cfg
-        prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()])
-        logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
+        with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
+            prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()])
+            logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
+            vprefix = prefix.detach() if cfg.value_detach else prefix
+            value = self.policy.value(vprefix).float() if cfg.uses_value else None
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
         loss = actor.loss.mean()
-        vloss = torch.zeros(())
+        vloss = torch.zeros((), device=self.device)
         if cfg.uses_value:
-            vprefix = prefix.detach() if cfg.value_detach else prefix
-            vloss = clipped_value_loss(self.policy.value(vprefix), b.value[mb], b.returns[mb], cfg.value_clip).mean()
+            vloss = clipped_value_loss(value, b.value[mb], b.returns[mb], cfg.value_clip).mean()
             loss = loss + cfg.value_loss_coef * vloss
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")
@@ -440,9 +456,10 @@ class Trainer:
         prompt, at the current parameters (theta_{i+1/2}); OPSD uses the frozen initial policy."""
         policy = self.frozen_teacher or self.policy
         prompts = [teachers[int(b.task[i])] for i in idx.tolist()]
-        _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
-        x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen)
-        return euler_sample(field_fn, x1, self.cfg.num_denoise_steps)
+        x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(self.device)
+        with autocast(self.device):
+            _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
+            return euler_sample(field_fn, x1, self.cfg.num_denoise_steps).float()
 
     def distill_objective(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> tuple[Tensor, Tensor]:
         """Eq. 9 on a minibatch's student samples ``idx``: ``sum_z w_k(z) l_D(z) / |B~_S|``, the sum
@@ -451,13 +468,16 @@ class Trainer:
         w = torch.tensor([weights[int(k)] for k in b.task[idx]], dtype=torch.float32)
         keep = w > 0  # the gradient comes only from samples of tasks with w_k > 0
         n_students = len(idx)
-        idx, w, targets = idx[keep], w[keep], targets[keep]
-        _, field_fn = self._velocity(self.policy, b.vision[idx], b.state[idx], [b.prompts[i] for i in idx.tolist()])
-        eps = torch.randn(targets.shape, generator=self.gen)
-        t = sample_distill_time(len(idx), self.gen)
-        per = distillation_loss(field_fn, targets, eps, t)
+        idx, w, targets = idx[keep], w[keep], targets[keep.to(targets.device)]
+        dev = self.device
+        eps = torch.randn(targets.shape, generator=self.gen).to(dev)
+        t = sample_distill_time(len(idx), self.gen).to(dev)
+        with autocast(dev):
+            _, field_fn = self._velocity(self.policy, b.vision[idx], b.state[idx], [b.prompts[i] for i in idx.tolist()])
+            per = distillation_loss(field_fn, targets, eps, t)  # fp32
+        keep = keep.to(dev)
         per_all = per.new_zeros(n_students).masked_scatter(keep, per)  # zero-weight samples: no forward, no gradient
-        w_all = torch.zeros(n_students).masked_scatter(keep, w)
+        w_all = torch.zeros(n_students, device=dev).masked_scatter(keep, w.to(dev))
         return weighted_distillation_objective(per_all, w_all), per
 
     def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
