@@ -64,3 +64,33 @@ def test_training_on_ray_gives_the_subproc_metrics(tmp_path):
     assert repr(runs[0]) == repr(runs[1])
     with pytest.raises(ValueError, match="unknown env_backend 'slurm'"):
         replace(SMOKE_TRAIN, env_backend="slurm")
+
+
+def test_a_killed_actor_is_replaced_and_replayed():
+    """Kill an env actor between two chunks of an episode: the run goes on with the observations an
+    uninterrupted run has."""
+    specs = [EnvSpec("MustardInRightBin", i) for i in range(2)] + [EnvSpec("SauceBottlesCrate", i) for i in range(2)]
+    cfg = EnvConfig(image_size=32)
+    rng = np.random.default_rng(1)
+    acts = [rng.uniform(-1, 1, (4, 3, 5)) for _ in range(4)]
+
+    def roll(kill_at=None):
+        envs = RayEnvs(specs, cfg, seed=3, num_workers=2)
+        try:
+            envs.reset()
+            envs.reset()  # the second episode: a replacement must start it, not the first
+            out = []
+            for c, a in enumerate(acts):
+                if c == kill_at:
+                    ray.kill(envs._actors[0])
+                step = envs.step_chunk(a)
+                out.append((step.obs["external"].copy(), step.obs["state"].copy()))
+            return out, envs.restarts
+        finally:
+            envs.close()
+
+    clean, r0 = roll()
+    hurt, r1 = roll(kill_at=2)
+    assert (r0, r1) == (0, 1)
+    for (a_img, a_st), (b_img, b_st) in zip(clean, hurt):
+        assert np.array_equal(a_img, b_img) and np.allclose(a_st, b_st)

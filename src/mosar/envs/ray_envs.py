@@ -7,11 +7,17 @@ as a ``SubprocEnvs`` worker does, so the same seeds give the same layouts and re
     mosar train --env-backend ray --ray-address auto ...
 
 ``address``: ``auto`` joins a running cluster, ``HOST:PORT`` a given one, ``local`` (or empty) starts a
-private Ray on this machine."""
+private Ray on this machine.
+
+A lost actor (its process or its machine died, or it was silent past ``timeout``) is replaced by a
+fresh one that is reset to the same episode and replayed through the chunks it had executed, then
+asked again — as ``SubprocEnvs`` does with its workers — so a run goes on with the results it would
+have had; after ``max_restarts`` replacements the run stops with the reason."""
 
 from __future__ import annotations
 
 import os
+import sys
 from typing import Sequence
 
 import numpy as np
@@ -60,7 +66,8 @@ class RayEnvs:
     """Envs over ``num_workers`` Ray actors (default: one per CPU the cluster has, at most one per env)."""
 
     def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True,
-                 num_workers: int | None = None, address: str = "local", cpus_per_actor: float = 1.0) -> None:
+                 num_workers: int | None = None, address: str = "local", cpus_per_actor: float = 1.0,
+                 timeout: float = 300.0, max_restarts: int = 3) -> None:
         import ray
 
         connect(address)
@@ -68,31 +75,73 @@ class RayEnvs:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
         self._args = (config, seed, render)
+        self.timeout, self.max_restarts, self.restarts = timeout, max_restarts, 0
         total = int(ray.cluster_resources().get("CPU", 1))
         workers = max(1, min(num_workers or total, self.num_envs))
         self._slices = self._split(workers)
-        actor = ray.remote(num_cpus=min(cpus_per_actor, total / workers))(_EnvActor)
-        self._actors = [actor.remote(self.specs[sl], *self._args) for sl in self._slices]
+        self._actor_cls = ray.remote(num_cpus=min(cpus_per_actor, total / workers))(_EnvActor)
+        self._actors = [self._actor_cls.remote(self.specs[sl], *self._args) for sl in self._slices]
+        self._history: list[list] = [[] for _ in self._actors]  # per actor: the reset, then the chunks since
+        self._episodes: list[int | None] = [None] * len(self._actors)
         ray.get([a.ping.remote() for a in self._actors])  # construction errors surface here
 
     def _split(self, workers: int) -> list[slice]:
         bounds = np.linspace(0, self.num_envs, workers + 1).astype(int)
         return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
 
+    def _restart(self, i: int, why: str) -> None:
+        """Replace actor ``i`` by a fresh one in the state it had before its last call."""
+        self.restarts += 1
+        if self.restarts > self.max_restarts:
+            raise RuntimeError(f"{why}; gave up after {self.max_restarts} restarts")
+        print(f"mosar: {why}; restarting it and replaying its {len(self._history[i])} calls", file=sys.stderr)
+        try:
+            self._ray.kill(self._actors[i])
+        except Exception:  # noqa: BLE001 -- it may be gone already
+            pass
+        self._actors[i] = self._actor_cls.remote(self.specs[self._slices[i]], *self._args)
+        for method, args in self._history[i]:
+            self._ray.get(getattr(self._actors[i], method).remote(*args), timeout=self.timeout)
+
+    def _call(self, method: str, args_for) -> list:
+        """``method(*args_for(i, slice))`` on every actor, replies in order; a lost actor is replaced,
+        replayed and asked again."""
+        lost = (self._ray.exceptions.RayActorError, self._ray.exceptions.GetTimeoutError)
+        calls = [args_for(i, sl) for i, sl in enumerate(self._slices)]
+        refs = [getattr(a, method).remote(*args) for a, args in zip(self._actors, calls)]
+        out = []
+        for i, (ref, args) in enumerate(zip(refs, calls)):
+            while True:
+                try:
+                    out.append(self._ray.get(ref, timeout=self.timeout))
+                    break
+                except lost as err:
+                    self._restart(i, f"env actor {i} lost ({type(err).__name__})")
+                    ref = getattr(self._actors[i], method).remote(*args)
+            if method == "step_chunk":
+                self._history[i].append((method, args))
+        return out
+
     def reconfigure(self, specs: Sequence[EnvSpec]) -> None:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
         self._slices = self._split(len(self._actors))
-        self._ray.get([a.rebuild.remote(self.specs[sl], *self._args) for a, sl in zip(self._actors, self._slices)])
+        self._history = [[] for _ in self._actors]  # a replacement made during the build needs no replay
+        self._episodes = [None] * len(self._actors)
+        self._call("rebuild", lambda i, sl: (self.specs[sl], *self._args))
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
-        parts = self._ray.get([a.reset.remote(instr[sl], episode) for a, sl in zip(self._actors, self._slices)])
+        # the episode number each actor's envs will start, so a replacement reproduces it
+        nxt = [episode if episode is not None else (0 if e is None else e + 1) for e in self._episodes]
+        parts = self._call("reset", lambda i, sl: (instr[sl], nxt[i]))
+        self._episodes = nxt
+        self._history = [[("reset", (instr[sl], nxt[i]))] for i, sl in enumerate(self._slices)]
         return stack_obs([o for items in parts for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
         a = _check_actions(actions, self.num_envs)
-        parts = self._ray.get([act.step_chunk.remote(a[sl]) for act, sl in zip(self._actors, self._slices)])
+        parts = self._call("step_chunk", lambda i, sl: (a[sl],))
         return _collate([r for items in parts for r in items])
 
     def close(self) -> None:
