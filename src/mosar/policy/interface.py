@@ -65,6 +65,24 @@ class Policy(Protocol):
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]: ...
 
 
+class GroupModes:
+    """``set_mode`` / ``trainable_parameters`` from a policy's ``parameter_groups()`` and its
+    ``TRAINABLE`` table (mode -> the groups that train in it)."""
+
+    TRAINABLE: dict[str, tuple[str, ...]] = {}
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in self.TRAINABLE:
+            raise ValueError(f"unknown mode {mode!r}; modes: {', '.join(self.TRAINABLE)}")
+        self.mode = mode
+        for name, params in self.parameter_groups().items():
+            for p in params:
+                p.requires_grad_(name in self.TRAINABLE[mode])
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+
 def sample_actions(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int) -> Tensor:
     """Deterministic chunk ``a = pi(o, p; x_1)`` by the Euler sampler (Eq. A1)."""
     return euler_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps)

@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from mosar.policy.builtin.config import BuiltinVLAConfig
 from mosar.policy.builtin.text import TextEncoder
-from mosar.policy.interface import Prefix
+from mosar.policy.interface import GroupModes, Prefix
 
 ARCHITECTURE = "mosar-builtin-vla/1"
 
@@ -110,7 +110,7 @@ class ExpertLayer(nn.Module):
         return x + self.mlp(self.ln3(x))
 
 
-class BuiltinVLA(nn.Module):
+class BuiltinVLA(GroupModes, nn.Module):
     """The built-in VLA; implements :class:`mosar.policy.interface.Policy`."""
 
     def __init__(self, cfg: BuiltinVLAConfig | None = None) -> None:
@@ -150,23 +150,13 @@ class BuiltinVLA(nn.Module):
             "value": list(self.value_head.parameters()),
         }
 
+    #: ``pretrain``: vision, prefix and expert train (MiniLM and its inert LoRA frozen); ``posttrain``:
+    #: LoRA, prefix, expert and value head train, vision and MiniLM frozen (``GroupModes.set_mode``).
     TRAINABLE = {
         "pretrain": ("vision", "prefix", "expert"),
         "posttrain": ("language_lora", "prefix", "expert", "value"),
     }
 
-    def set_mode(self, mode: str) -> None:
-        """``pretrain``: vision, prefix and expert train (MiniLM and its inert LoRA frozen).
-        ``posttrain``: LoRA, prefix, expert and value head train; vision and MiniLM are frozen."""
-        if mode not in self.TRAINABLE:
-            raise ValueError(f"unknown mode {mode!r}; modes: {', '.join(self.TRAINABLE)}")
-        self.mode = mode
-        for name, params in self.parameter_groups().items():
-            for p in params:
-                p.requires_grad_(name in self.TRAINABLE[mode])
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
 
     # ---- the policy interface
     def encode_vision(self, images: dict[str, Tensor]) -> Tensor:

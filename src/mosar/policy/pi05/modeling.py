@@ -30,7 +30,7 @@ from transformers import GemmaConfig, PaliGemmaConfig
 from transformers.models.gemma.modeling_gemma import GemmaModel, apply_rotary_pos_emb
 from transformers.models.paligemma.modeling_paligemma import PaliGemmaModel
 
-from mosar.policy.interface import Prefix
+from mosar.policy.interface import GroupModes, Prefix
 from mosar.policy.pi05.config import Pi05Config
 from mosar.policy.pi05.prompt import TOKENIZER_FILE, discretize_state, format_prompt, load_tokenizer
 
@@ -166,7 +166,7 @@ class _Pi05Core(nn.Module):
         self.time_mlp_out = nn.Linear(w, w)
 
 
-class Pi05Policy(nn.Module):
+class Pi05Policy(GroupModes, nn.Module):
     """pi0.5 implementing :class:`mosar.policy.interface.Policy`. ``tokenizer``: a directory or file
     holding ``tokenizer.json`` (PaliGemma's for real weights)."""
 
@@ -206,17 +206,6 @@ class Pi05Policy(nn.Module):
         "pretrain": ("vision", "language_base", "expert"),  # openpi's full fine-tuning
         "posttrain": ("language_lora", "expert", "value"),  # Table A1: vision frozen, VLM LoRA, expert full
     }
-
-    def set_mode(self, mode: str) -> None:
-        if mode not in self.TRAINABLE:
-            raise ValueError(f"unknown mode {mode!r}; modes: {', '.join(self.TRAINABLE)}")
-        self.mode = mode
-        for name, params in self.parameter_groups().items():
-            for p in params:
-                p.requires_grad_(name in self.TRAINABLE[mode])
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
 
     # ---- inputs
     def encode_vision(self, images: dict[str, Tensor]) -> Tensor:
