@@ -222,7 +222,8 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
         from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
         client = WebsocketClientPolicy("127.0.0.1", server.port)
-        assert client.get_server_metadata()["policy"] == "mosar-pi05/1"
+        meta = client.get_server_metadata()
+        assert meta["policy"] == "mosar-pi05/1" and meta["open_loop_steps"] == 8 and meta["chunk_horizon"] == 8
         rng = np.random.default_rng(0)
         obs = {"external": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), "wrist": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
                "state": np.zeros(6, np.float32), "prompt": "put the sauce in the crate"}
