@@ -23,10 +23,10 @@ FRAME_KEYS = ("external", "wrist", "state", "action")
 
 def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator: torch.Generator,
                      num_steps: int) -> dict | None:
-    """One episode: ``policy`` acts (whole chunks) until control step ``takeover``, then ``expert``.
+    """One episode: ``policy`` acts (its open-loop steps of each chunk) until control step ``takeover``, then ``expert``.
     Returns the expert's frames from the takeover on, or None when the episode did not end in
     success after the takeover."""
-    from mosar.eval.rollout import policy_actions
+    from mosar.eval.rollout import executed_steps, policy_actions
 
     obs = env.reset(instruction=prompt)
     ep: dict[str, list] = {k: [] for k in FRAME_KEYS}
@@ -41,7 +41,7 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
         else:
             if not chunk:
                 batch = {k: obs[k][None] for k in ("external", "wrist", "state")}
-                chunk = list(policy_actions(policy, batch, [prompt], [generator], num_steps)[0])
+                chunk = list(policy_actions(policy, batch, [prompt], [generator], num_steps)[0][: executed_steps(policy)])
             action = chunk.pop(0)
         obs, _, term, trunc, _ = env.step(action)
         step += 1
