@@ -248,14 +248,8 @@ def train_main(argv: list[str]) -> int:
     defaults, every TrainConfig field is overridable."""
     from mosar.method.config import PRESETS, TrainConfig, train_preset
 
-    preset = "cpu"
     args = list(argv)
-    if "--preset" in args:
-        i = args.index("--preset")
-        if i + 1 >= len(args):
-            raise ValueError(f"--preset needs a value: {', '.join(PRESETS)}")
-        preset = args[i + 1]
-        del args[i : i + 2]
+    preset = _pop_option(args, "--preset", "cpu")
     policy_kind = _pop_option(args, "--policy", "builtin")
     tokenizer = _pop_option(args, "--tokenizer", "")
     pi05_size = _pop_option(args, "--pi05-size", "pi05")

@@ -16,7 +16,7 @@ import torch
 
 from mosar.envs.scenes import TASKS
 from mosar.policy.checkpoint import resolve_checkpoint
-from mosar.policy.device import autocast, resolve_device
+from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.recovery import collect_recovery_job
 
 
@@ -285,11 +285,9 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             t = sample_distill_time(actions.shape[0], gen)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * sched(step)
-            if dev.type != "cpu":
-                images = {k: v.to(dev, non_blocking=True) for k, v in images.items()}
-                actions, noise, t = actions.to(dev), noise.to(dev), t.to(dev)
+            images, state, actions, noise, t = to_device(images, sta[idx], actions, noise, t, device=dev)
             with autocast(dev):
-                prefix = policy.encode_prefix(policy.encode_vision(images), sta[idx].to(dev), prompts)
+                prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
                 if cfg.flow_samples > 1:
                     prefix = prefix.repeat(cfg.flow_samples)
                 loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()  # fp32

@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mosar.envs.vector import BatchStep, EnvSpec, _check_actions, _collate, _EnvGroup, _instructions, stack_obs
+from mosar.envs.vector import BatchStep, EnvSpec, _check_actions, _collate, _EnvGroup, _instructions, next_episodes, stack_obs
 
 
 class _EnvActor:
@@ -132,8 +132,7 @@ class RayEnvs:
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
-        # the episode number each actor's envs will start, so a replacement reproduces it
-        nxt = [episode if episode is not None else (0 if e is None else e + 1) for e in self._episodes]
+        nxt = next_episodes(self._episodes, episode)
         parts = self._call("reset", lambda i, sl: (instr[sl], nxt[i]))
         self._episodes = nxt
         self._history = [[("reset", (instr[sl], nxt[i]))] for i, sl in enumerate(self._slices)]

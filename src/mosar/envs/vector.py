@@ -134,6 +134,12 @@ def _check_actions(actions: np.ndarray, n: int) -> np.ndarray:
     return a
 
 
+def next_episodes(last: Sequence[int | None], episode: int | None) -> list[int]:
+    """The episode number each worker's envs start at a reset: ``episode`` when given, else one past
+    the last (0 at first), so a replacement worker reproduces the same episode."""
+    return [episode if episode is not None else (0 if e is None else e + 1) for e in last]
+
+
 def _instructions(instructions: Sequence[str] | None, n: int) -> list[str | None]:
     if instructions is None:
         return [None] * n
@@ -302,8 +308,7 @@ class SubprocEnvs:
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
-        # the episode number each worker's envs will start, so a replacement worker reproduces it
-        nxt = [episode if episode is not None else (0 if e is None else e + 1) for e in self._episodes]
+        nxt = next_episodes(self._episodes, episode)
         replies = self._call(lambda w, sl: ("reset", (instr[sl], nxt[w])))
         self._episodes = nxt
         self._history = [[("reset", (instr[sl], nxt[w]))] for w, sl in enumerate(self._slices)]

@@ -9,7 +9,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from mosar.policy.device import autocast, policy_device
+from mosar.policy.device import autocast, policy_device, to_device
 
 
 @dataclass(frozen=True)
@@ -85,10 +85,7 @@ def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: 
         sel = slice(None) if index is None else index
         return policy.remote_actions({k: obs[k][sel] for k in (*policy.cfg.cameras, "state")}, prompts, noise.numpy())
     device = policy_device(policy)
-    images, state = obs_to_torch(obs, policy.cfg.cameras, index)
-    if device.type != "cpu":  # one transfer in, one out per chunk
-        images = {c: v.to(device, non_blocking=True) for c, v in images.items()}
-        state, noise = state.to(device, non_blocking=True), noise.to(device, non_blocking=True)
+    images, state, noise = to_device(*obs_to_torch(obs, policy.cfg.cameras, index), noise, device=device)  # one transfer in
     with autocast(device):
         prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
         actions = sample_actions(policy, prefix, noise, num_steps)

@@ -32,7 +32,7 @@ from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, a
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
-from mosar.policy.device import autocast, resolve_device
+from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
@@ -295,7 +295,7 @@ class Trainer:
         dev = self.device
         for c in range(L):
             idx = np.nonzero(active)[0]
-            images, state = self._to_device(*obs_to_torch(obs, pol.cfg.cameras, idx))
+            images, state = to_device(*obs_to_torch(obs, pol.cfg.cameras, idx), device=dev)  # one transfer in per chunk
             prompts = [plans[i].prompt for i in idx]
             x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(dev)
             with autocast(dev):
@@ -323,7 +323,7 @@ class Trainer:
             done_now = idx[term[c, idx] | trunc[c, idx]]
             boot = done_now[trunc[c, done_now]]
             if len(boot) and cfg.uses_value:  # value of the final observation after a time-limit truncation
-                im, st = self._to_device(*obs_to_torch(obs, pol.cfg.cameras, boot))
+                im, st = to_device(*obs_to_torch(obs, pol.cfg.cameras, boot), device=dev)
                 with autocast(dev):
                     fv = pol.value(pol.encode_prefix(pol.encode_vision(im), st, [plans[i].prompt for i in boot]))
                 final_value[boot] = fv.float().cpu().numpy()
@@ -333,12 +333,6 @@ class Trainer:
         data = {k: torch.cat(v) for k, v in rec.items()}
         return data | {"rewards": rewards, "term": term, "trunc": trunc, "valid": valid, "values": values,
                        "final_value": final_value, "success": success}
-
-    def _to_device(self, images: dict, state: Tensor) -> tuple[dict, Tensor]:
-        """One transfer in per chunk (nothing on the CPU)."""
-        if self.device.type == "cpu":
-            return images, state
-        return {c: v.to(self.device, non_blocking=True) for c, v in images.items()}, state.to(self.device, non_blocking=True)
 
     def build_batch(self, raw: dict, plans: list[EnvPlan]) -> Batch:
         """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""

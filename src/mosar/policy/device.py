@@ -34,6 +34,14 @@ def policy_device(policy) -> torch.device:
     return next(iter(params()), torch.zeros(())).device
 
 
+def to_device(images: dict, *tensors: torch.Tensor, device: torch.device) -> tuple:
+    """Camera images (a dict) and further tensors on ``device``: one non-blocking transfer each, nothing
+    at all on the CPU. Returns ``(images, *tensors)``."""
+    if device.type == "cpu":
+        return (images, *tensors)
+    return ({c: v.to(device, non_blocking=True) for c, v in images.items()}, *(t.to(device, non_blocking=True) for t in tensors))
+
+
 def autocast(device: torch.device):
     """bf16 autocast on CUDA (App. B.3: log-probabilities and losses are computed in fp32 after it);
     nothing on the CPU, so CPU runs stay bit-identical."""

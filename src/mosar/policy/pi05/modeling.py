@@ -212,6 +212,8 @@ class Pi05Policy(GroupModes, nn.Module):
         """uint8 ``(B, S, S, 3)`` per camera -> SigLIP tokens projected to the VLM width,
         ``(B, cameras * patches, W)``; images are resized to the SigLIP size and scaled to [-1, 1]."""
         pg = self.model.paligemma_with_expert.paligemma.model
+        dtype = pg.vision_tower.embeddings.patch_embedding.weight.dtype
+        size = self.cfg.vision_image_size
         out = []
         for cam in self.cfg.cameras:
             if cam not in images:
@@ -220,11 +222,9 @@ class Pi05Policy(GroupModes, nn.Module):
             if img.dim() != 4 or img.shape[-1] != 3:
                 raise ValueError(f"camera {cam!r} images must be (B, S, S, 3), got {tuple(img.shape)}")
             x = img.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
-            size = self.cfg.vision_image_size
             if x.shape[-2:] != (size, size):
                 x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
-            w = pg.vision_tower.embeddings.patch_embedding.weight
-            feats = pg.vision_tower(pixel_values=x.to(w.dtype)).last_hidden_state
+            feats = pg.vision_tower(pixel_values=x.to(dtype)).last_hidden_state
             out.append(pg.multi_modal_projector(feats))
         return torch.cat(out, dim=1)
 
