@@ -199,3 +199,37 @@ def test_drift_controller_steers_s_by_the_measured_drift(make):
     m = tr.iteration_step()
     expected = controller_update(1.0, m["drift"], 1e-3, tr.cfg.controller_max_factor, tr.cfg.scale_min, tr.cfg.scale_max)
     assert tr.scale == pytest.approx(expected) and tr.scale != 1.0
+
+
+def _group_copy(tr, g):
+    return [p.detach().clone() for p in tr.policy.parameter_groups()[g]]
+
+
+def _same(before, tr, g):
+    return all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()[g]))
+
+
+def test_rl_freeze_keeps_the_expert_out_of_the_rl_step_only(make):
+    ppo = make(method="ppo", rl_freeze=("expert",), iterations=1)
+    expert, lora = _group_copy(ppo, "expert"), _group_copy(ppo, "language_lora")
+    ppo.iteration_step()
+    assert _same(expert, ppo, "expert") and not _same(lora, ppo, "language_lora")
+
+    tr = make(rl_freeze=("expert",), ablation="no-task-weights", iterations=1)  # MOSAR: distillation still trains the expert
+    _, teachers, _, weights, batch = tr.collect()
+    expert, lora = _group_copy(tr, "expert"), _group_copy(tr, "language_lora")
+    mb = torch.arange(len(batch))
+    tr.rl_step(batch, mb, first=True)
+    assert _same(expert, tr, "expert") and not _same(lora, tr, "language_lora")
+    students = torch.tensor([i for i in range(len(batch)) if batch.prompts[i] != teachers[int(batch.task[i])]])
+    tr.distill_step(batch, students, tr.teacher_targets(batch, students, teachers), {k: 1.0 for k in weights})
+    assert not _same(expert, tr, "expert")
+
+
+def test_rl_freeze_is_validated():
+    with pytest.raises(ValueError, match="'vision'"):
+        replace(SMOKE_TRAIN, rl_freeze=("vision",))
+    with pytest.raises(ValueError, match="no policy parameter"):
+        replace(SMOKE_TRAIN, freeze=("prefix",), rl_freeze=("expert", "language_lora"))
+    with pytest.raises(ValueError, match="shared-optimizer"):
+        replace(SMOKE_TRAIN, ablation="shared-optimizer", rl_freeze=("expert",))

@@ -44,7 +44,14 @@ METHODS = {
     "mosar-shared-optimizer": ("mosar", "shared-optimizer"),
     "mosar-no-task-weights": ("mosar", "no-task-weights"),
     "mosar-no-rl": ("mosar", "no-rl"),
+    "ppo-rl-lora": ("ppo", "none"),
+    "mosar-rl-lora": ("mosar", "none"),
 }
+#: Variants beyond the paper: label -> TrainConfig overrides. ``-rl-lora``: the RL step adapts the language LoRA
+#: only (rl_freeze = expert; MOSAR's distillation still trains LoRA + expert). Measured on the cpu study's runs
+#: (benchmarks/group_swap.py): base + the PPO run's action expert alone loses 22 points on unseen tasks, base + its
+#: LoRA alone 2.8 (|t| < 1); the variants are trained at the core methods' seeds to see whether that holds in training.
+VARIANTS = {"ppo-rl-lora": {"rl_freeze": ("expert",)}, "mosar-rl-lora": {"rl_freeze": ("expert",)}}
 CORE = ("base", "ppo", "opsd-s", "mosar")
 ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
 PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
@@ -80,7 +87,7 @@ def plan_runs(size: StudySize, methods: Sequence[str]) -> list[tuple[str, int]]:
     for m in methods:
         if m == "base":
             continue
-        for s in size.seeds if m in CORE else size.extra_seeds:
+        for s in size.seeds if m in CORE or m in VARIANTS else size.extra_seeds:
             runs.append((m, s))
     return runs
 
@@ -93,7 +100,7 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
         if m == "core":
             out += CORE
         elif m == "all":
-            out += list(METHODS)
+            out += [m for m in METHODS if m not in VARIANTS]  # the paper's methods and ablations
         elif m in METHODS:
             out.append(m)
         else:
@@ -150,7 +157,7 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     configs = {}
     for m, s in runs:  # validate every configuration before training any
         method, ablation = METHODS[m]
-        kw = {"iterations": sz.iterations} if sz.iterations else {}
+        kw = ({"iterations": sz.iterations} if sz.iterations else {}) | VARIANTS.get(m, {})
         configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=tasks,
                                   out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
                                   **kw)

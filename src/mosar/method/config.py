@@ -53,6 +53,7 @@ class TrainConfig:
     value_lr: float = _P.value_lr
     value_loss_coef: float = _P.value_loss_coef
     freeze: tuple[str, ...] = ()  # policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)
+    rl_freeze: tuple[str, ...] = ()  # groups the RL step leaves alone (its AdamW omits them); distillation still trains them
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
@@ -78,6 +79,13 @@ class TrainConfig:
         for g in self.freeze:
             if g not in ("language_lora", "prefix", "expert"):
                 raise ValueError(f"cannot freeze {g!r}; post-trained groups: language_lora, prefix, expert")
+        for g in self.rl_freeze:
+            if g not in ("language_lora", "prefix", "expert"):
+                raise ValueError(f"cannot keep {g!r} out of the RL step; post-trained groups: language_lora, prefix, expert")
+        if self.uses_rl and {"language_lora", "prefix", "expert"} <= set(self.freeze) | set(self.rl_freeze):
+            raise ValueError(f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train")
+        if self.ablation == "shared-optimizer" and self.rl_freeze:
+            raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
         if self.advantage_control not in ("none", "negate", "random"):
             raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random")
         if self.controller not in ("clip", "drift"):

@@ -194,7 +194,8 @@ class Trainer:
         cfg = self.cfg
         pol, val = self._groups()
         adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
-        rl_groups = [{"params": pol, "lr_scale": 1.0}]
+        kept_out = {id(p) for g in cfg.rl_freeze for p in self.policy.parameter_groups()[g]}
+        rl_groups = [{"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}]  # rl_freeze: not moved by U_R
         if cfg.uses_value:
             rl_groups.append({"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)})
         self.opt_r = self.opt_d = None
@@ -436,7 +437,7 @@ class Trainer:
         if first and dev > cfg.ratio_tolerance:
             raise RuntimeError(f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
                                f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy")
-        self.opt_r.zero_grad(set_to_none=True)
+        self.policy.zero_grad(set_to_none=True)  # also the rl_freeze groups, whose gradient U_R leaves unused
         loss.backward()
         average_gradients(self._params(self.opt_r))
         set_lr(self.opt_r, self.rates["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
@@ -679,7 +680,7 @@ class Trainer:
         free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None,
                 "out": None}  # a run directory may be moved
         mine = self.cfg.to_dict() | free  # free: may change on resume
-        theirs = state["config"] | free
+        theirs = TrainConfig().to_dict() | state["config"] | free  # a field added later had its default then
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
