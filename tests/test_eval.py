@@ -102,9 +102,11 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     assert len(rows) == 4 and list(rows[0]) == COLUMNS
     assert s["protocols"]["prompts"]["episodes"] == 4
     assert (tmp_path / "ev" / "report.md").exists()
-    # a second call finds the finished protocol in episodes.csv and runs nothing again
+    # a second call finds the finished protocol in episodes.csv, runs nothing again and keeps the time it took
+    written = (tmp_path / "ev" / "episodes.csv").stat().st_mtime_ns
     s2 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
-    assert s2["episodes"] == 4 and s2["seconds"] < s["seconds"]
+    assert s2["episodes"] == 4 and (tmp_path / "ev" / "episodes.csv").stat().st_mtime_ns == written
+    assert s2["seconds"] >= s["seconds"]
 
 
 def test_episode_noise_does_not_depend_on_the_batch():

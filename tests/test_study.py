@@ -9,7 +9,7 @@ import torch
 
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
-from mosar.study import CORE, build_report, plan_runs, pooled_rates, resolve_methods, study, SIZES
+from mosar.study import CORE, build_report, plan_runs, pooled_rates, resolve_methods, run_configs, study, SIZES
 
 
 def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
@@ -55,3 +55,14 @@ def test_methods_and_sizes_are_validated():
         study("x", "huge")
     runs = plan_runs(SIZES["cpu"], resolve_methods("all"))
     assert ("mosar", 1) in runs and ("grpo", 0) in runs and ("grpo", 1) not in runs
+
+
+def test_variants_train_at_the_core_seeds_with_their_overrides(tmp_path):
+    assert "ppo-rl-lora" not in resolve_methods("all")  # "all": the paper's methods and ablations
+    names = resolve_methods(["core", "mosar-rl-lora", "ppo-rl-lora"])
+    runs = plan_runs(SIZES["cpu"], names)
+    assert ("mosar-rl-lora", 1) in runs and ("ppo-rl-lora", 1) in runs
+    configs = run_configs(SIZES["cpu"], runs, "base", tmp_path)
+    assert configs[("mosar-rl-lora", 0)].rl_freeze == ("expert",) and configs[("mosar-rl-lora", 0)].method == "mosar"
+    assert configs[("ppo-rl-lora", 1)].rl_freeze == ("expert",) and configs[("ppo-rl-lora", 1)].method == "ppo"
+    assert configs[("mosar", 0)].rl_freeze == () and configs[("mosar", 0)].out.endswith("mosar_s0")

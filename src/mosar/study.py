@@ -28,6 +28,7 @@ import numpy as np
 
 from mosar.data import INSTRUCTION_LEVELS
 from mosar.envs.outcomes import OUTCOMES
+from mosar.method.config import TrainConfig, train_preset
 from mosar.policy.device import resolve_device
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
@@ -137,11 +138,24 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     return result
 
 
+def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root: Path, workers: int | None = None,
+                device: str = "cpu") -> dict[tuple[str, int], TrainConfig]:
+    """The TrainConfig of each (method, seed): the size's preset, the method, its ablation or variant overrides."""
+    preset = train_preset(sz.preset)
+    configs = {}
+    for m, s in runs:
+        method, ablation = METHODS[m]
+        kw = ({"iterations": sz.iterations} if sz.iterations else {}) | VARIANTS.get(m, {})
+        configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
+                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
+                                  **kw)
+    return configs
+
+
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
     from mosar.demo import packaged_base
     from mosar.eval.run import evaluate
-    from mosar.method.config import train_preset
     from mosar.method.trainer import Trainer
     from mosar.policy.checkpoint import load_policy
 
@@ -154,13 +168,7 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     preset = train_preset(sz.preset)
     tasks = sz.tasks or preset.tasks
     runs = plan_runs(sz, names)
-    configs = {}
-    for m, s in runs:  # validate every configuration before training any
-        method, ablation = METHODS[m]
-        kw = ({"iterations": sz.iterations} if sz.iterations else {}) | VARIANTS.get(m, {})
-        configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=tasks,
-                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
-                                  **kw)
+    configs = run_configs(sz, runs, base, root, workers, device)  # every configuration validated before training any
     eval_kw = dict(trials=sz.trials, reps=sz.reps, prompts=prompts, workers=workers, tasks=tasks, progress=progress,
                    time_limit=sz.time_limit, seeds=sz.eval_seeds, device=device)
     t0 = time.perf_counter()
@@ -311,6 +319,10 @@ def study_markdown(result: dict, evals: dict, names: Sequence[str], protocols: S
                 ci = e[f"ci_vs_{ref}"]
                 cells.append(f"{_signed(e[f'diff_vs_{ref}'])} (t {_t(e[f't_vs_{ref}'])}, {w}/{lo}, [{_signed(ci[0])}, {_signed(ci[1])}])")
             L.append(f"| {m} | " + " | ".join(cells) + " |")
+    if any(m in VARIANTS for m in names):
+        L += ["", "Variants beyond the paper: " + "; ".join(f"`{m}` = {METHODS[m][0]} with "
+              + ", ".join(f"{k} = {v}" for k, v in VARIANTS[m].items()) for m in names if m in VARIANTS)
+              + " (the RL step leaves those groups alone; distillation still trains them)."]
     L += ["", "Trained / unseen prompts pair over prompts; OOD, goal swap and distractors over episodes (same layout and instruction).",
           "A difference with |t| < 2 is noise."]
     if "trained" in protocols and "unseen" in protocols:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Sequence
@@ -100,6 +101,9 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         rows = [r for r in read_episodes(path) if r["protocol"] in protocols]
         done_protocols = {r["protocol"] for r in rows}
     todo = [r for r in reqs if r.protocol not in done_protocols]
+    before = 0.0  # seconds spent on the kept episodes by the calls before this one
+    if rows and (out_dir / "summary.json").exists():
+        before = float(json.loads((out_dir / "summary.json").read_text()).get("seconds", 0.0))
     t0 = time.perf_counter()
     backend = None  # one set of env workers for every protocol (reconfigured per wave)
     try:
@@ -116,7 +120,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             backend.close()
         if server:
             policy.close()
-    summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": time.perf_counter() - t0,
+    summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
                "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
