@@ -57,12 +57,10 @@ def test_methods_and_sizes_are_validated():
     assert ("mosar", 1) in runs and ("grpo", 0) in runs and ("grpo", 1) not in runs
 
 
-def test_variants_train_at_the_core_seeds_with_their_overrides(tmp_path):
-    assert "ppo-rl-lora" not in resolve_methods("all")  # "all": the paper's methods and ablations
-    names = resolve_methods(["core", "mosar-rl-lora", "ppo-rl-lora"])
-    runs = plan_runs(SIZES["cpu"], names)
-    assert ("mosar-rl-lora", 1) in runs and ("ppo-rl-lora", 1) in runs
+def test_run_configs_carry_method_ablation_and_seed(tmp_path):
+    runs = plan_runs(SIZES["cpu"], resolve_methods(["core", "mosar-no-rl"]))
+    assert ("mosar-no-rl", 0) in runs and ("mosar-no-rl", 1) not in runs  # the other methods: one seed at this size
     configs = run_configs(SIZES["cpu"], runs, "base", tmp_path)
-    assert configs[("mosar-rl-lora", 0)].rl_freeze == ("expert",) and configs[("mosar-rl-lora", 0)].method == "mosar"
-    assert configs[("ppo-rl-lora", 1)].rl_freeze == ("expert",) and configs[("ppo-rl-lora", 1)].method == "ppo"
-    assert configs[("mosar", 0)].rl_freeze == () and configs[("mosar", 0)].out.endswith("mosar_s0")
+    c = configs[("mosar-no-rl", 0)]
+    assert (c.method, c.ablation, c.seed, c.checkpoint) == ("mosar", "no-rl", 0, "base") and c.out.endswith("mosar-no-rl_s0")
+    assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard

@@ -45,14 +45,7 @@ METHODS = {
     "mosar-shared-optimizer": ("mosar", "shared-optimizer"),
     "mosar-no-task-weights": ("mosar", "no-task-weights"),
     "mosar-no-rl": ("mosar", "no-rl"),
-    "ppo-rl-lora": ("ppo", "none"),
-    "mosar-rl-lora": ("mosar", "none"),
 }
-#: Variants beyond the paper: label -> TrainConfig overrides. ``-rl-lora``: the RL step adapts the language LoRA
-#: only (rl_freeze = expert; MOSAR's distillation still trains LoRA + expert). Measured on the cpu study's runs
-#: (benchmarks/group_swap.py): base + the PPO run's action expert alone loses 22 points on unseen tasks, base + its
-#: LoRA alone 2.8 (|t| < 1); the variants are trained at the core methods' seeds to see whether that holds in training.
-VARIANTS = {"ppo-rl-lora": {"rl_freeze": ("expert",)}, "mosar-rl-lora": {"rl_freeze": ("expert",)}}
 CORE = ("base", "ppo", "opsd-s", "mosar")
 ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
 PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
@@ -88,7 +81,7 @@ def plan_runs(size: StudySize, methods: Sequence[str]) -> list[tuple[str, int]]:
     for m in methods:
         if m == "base":
             continue
-        for s in size.seeds if m in CORE or m in VARIANTS else size.extra_seeds:
+        for s in size.seeds if m in CORE else size.extra_seeds:
             runs.append((m, s))
     return runs
 
@@ -101,7 +94,7 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
         if m == "core":
             out += CORE
         elif m == "all":
-            out += [m for m in METHODS if m not in VARIANTS]  # the paper's methods and ablations
+            out += list(METHODS)
         elif m in METHODS:
             out.append(m)
         else:
@@ -140,12 +133,12 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
 
 def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root: Path, workers: int | None = None,
                 device: str = "cpu") -> dict[tuple[str, int], TrainConfig]:
-    """The TrainConfig of each (method, seed): the size's preset, the method, its ablation or variant overrides."""
+    """The TrainConfig of each (method, seed): the size's preset with the method, its ablation and the seed."""
     preset = train_preset(sz.preset)
     configs = {}
     for m, s in runs:
         method, ablation = METHODS[m]
-        kw = ({"iterations": sz.iterations} if sz.iterations else {}) | VARIANTS.get(m, {})
+        kw = {"iterations": sz.iterations} if sz.iterations else {}
         configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
                                   out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
                                   **kw)
@@ -319,10 +312,6 @@ def study_markdown(result: dict, evals: dict, names: Sequence[str], protocols: S
                 ci = e[f"ci_vs_{ref}"]
                 cells.append(f"{_signed(e[f'diff_vs_{ref}'])} (t {_t(e[f't_vs_{ref}'])}, {w}/{lo}, [{_signed(ci[0])}, {_signed(ci[1])}])")
             L.append(f"| {m} | " + " | ".join(cells) + " |")
-    if any(m in VARIANTS for m in names):
-        L += ["", "Variants beyond the paper: " + "; ".join(f"`{m}` = {METHODS[m][0]} with "
-              + ", ".join(f"{k} = {v}" for k, v in VARIANTS[m].items()) for m in names if m in VARIANTS)
-              + " (the RL step leaves those groups alone; distillation still trains them)."]
     L += ["", "Trained / unseen prompts pair over prompts; OOD, goal swap and distractors over episodes (same layout and instruction).",
           "A difference with |t| < 2 is noise."]
     if "trained" in protocols and "unseen" in protocols:
