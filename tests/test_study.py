@@ -4,6 +4,8 @@ re-derives every number from the episode files."""
 import json
 import shutil
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -64,3 +66,5 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     c = configs[("mosar-no-rl", 0)]
     assert (c.method, c.ablation, c.seed, c.checkpoint) == ("mosar", "no-rl", 0, "base") and c.out.endswith("mosar-no-rl_s0")
     assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard
+    more = plan_runs(replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"]))  # mosar study --extra-seeds 0 1
+    assert ("mosar-no-rl", 1) in more and ("mosar", 1) in more

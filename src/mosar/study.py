@@ -107,14 +107,17 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
 
 def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
           prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True,
-          device: str = "cpu") -> dict:
+          device: str = "cpu", extra_seeds: Sequence[int] | None = None) -> dict:
     """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
-    ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there."""
+    ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there; ``extra_seeds``
+    replaces the size's training seeds of the non-core methods."""
     from rich.console import Console
 
     if size not in SIZES:
         raise ValueError(f"unknown study size {size!r}; sizes: {', '.join(SIZES)}")
     sz = SIZES[size]
+    if extra_seeds is not None:
+        sz = replace(sz, extra_seeds=tuple(int(x) for x in extra_seeds))
     names = resolve_methods(methods)
     root = Path(out)
     protocols = PROTOCOLS + (("prompts",) if prompts else ())
@@ -183,7 +186,13 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     manifest = {"size": sz.__dict__, "methods": names, "protocols": list(protocols), "base": base, "preset": sz.preset,
                 "runs": [f"{m}_s{s}" for m, s in runs], "seconds": time.perf_counter() - t0}
     root.mkdir(parents=True, exist_ok=True)
-    (root / "manifest.json").write_text(json.dumps(manifest, indent=2, default=list))
+    path = root / "manifest.json"
+    if path.exists():  # a later call (more methods or seeds) adds to what the earlier ones ran
+        before = json.loads(path.read_text())
+        for k in ("methods", "runs"):
+            manifest[k] = list(dict.fromkeys([*before.get(k, []), *manifest[k]]))
+        manifest["seconds"] += float(before.get("seconds", 0.0))
+    path.write_text(json.dumps(manifest, indent=2, default=list))
 
 
 # ---------------------------------------------------------------------------------------------- report
