@@ -10,6 +10,7 @@ from mosar.method.gate import GateConfig, tau_lo_from_budget
 
 METHODS = ("mosar", "ppo", "grpo", "opsd-s", "opsd-m")
 ABLATIONS = ("none", "shared-optimizer", "no-task-weights", "no-rl")
+POSTTRAINED_GROUPS = ("language_lora", "prefix", "expert")  # policy groups that freeze / rl_freeze may name
 _P = PAPER_ROBOLAB
 
 
@@ -76,13 +77,11 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
-        for g in self.freeze:
-            if g not in ("language_lora", "prefix", "expert"):
-                raise ValueError(f"cannot freeze {g!r}; post-trained groups: language_lora, prefix, expert")
-        for g in self.rl_freeze:
-            if g not in ("language_lora", "prefix", "expert"):
-                raise ValueError(f"cannot keep {g!r} out of the RL step; post-trained groups: language_lora, prefix, expert")
-        if self.uses_rl and {"language_lora", "prefix", "expert"} <= set(self.freeze) | set(self.rl_freeze):
+        for field, what in (("freeze", "freeze"), ("rl_freeze", "keep out of the RL step")):
+            for g in getattr(self, field):
+                if g not in POSTTRAINED_GROUPS:
+                    raise ValueError(f"cannot {what} {g!r}; post-trained groups: {', '.join(POSTTRAINED_GROUPS)}")
+        if self.uses_rl and set(POSTTRAINED_GROUPS) <= set(self.freeze) | set(self.rl_freeze):
             raise ValueError(f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train")
         if self.ablation == "shared-optimizer" and self.rl_freeze:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
