@@ -55,7 +55,7 @@ def test_same_prompt_encoded_once_and_cached_until_lora_changes(policy):
         with torch.no_grad():
             policy.text(["a b", "c d", "a b", "a b"])
             policy.text(["a b"])
-        assert calls == [["a b", "c d"]]  # each unique prompt once, then from the cache
+        assert calls == [["a b"], ["c d"]]  # each unique prompt once (alone), then from the cache
         lora = policy.text.lora_parameters()[0]
         with torch.no_grad():
             lora.add_(0.0)  # an in-place update (as an optimizer step) invalidates the cache
@@ -236,3 +236,19 @@ def test_value_on_a_detached_prefix_trains_only_the_value_head(policy):
     for name in ("prefix", "language_lora", "expert"):
         assert all(p.grad is None for p in groups[name]), name
     policy.zero_grad(set_to_none=True)
+
+
+def test_a_prompts_encoding_does_not_depend_on_what_was_encoded_with_it(policy):
+    """The cached embedding of a prompt is a function of the prompt and the weights only, not of the
+    other prompts that missed the cache with it (padding changes the floating-point bits). Otherwise a
+    resumed run, whose cache starts empty, does not reproduce the uninterrupted one."""
+    p = "put the mustard in the right bin"
+    others = ["grab the small bottle of salad dressing and place it inside the crate on the left side", "a b"]
+    with torch.no_grad():
+        policy.text._cache.clear()
+        alone, mask_alone = policy.text([p])
+        policy.text._cache.clear()
+        together, mask_together = policy.text(others + [p])
+    n = int(mask_alone[0].sum())
+    assert torch.equal(mask_together[-1, :n], mask_alone[0, :n]) and not mask_together[-1, n:].any()
+    assert torch.equal(together[-1, :n], alone[0, :n])

@@ -75,18 +75,18 @@ class TextEncoder(nn.Module):
 
     def _cached(self, unique: list[str]) -> tuple[Tensor, Tensor]:
         """No-grad encoding with a per-prompt cache, valid while the LoRA weights are unchanged
-        (keyed on the tensors' in-place version counters, which an optimizer step bumps)."""
+        (keyed on the tensors' in-place version counters, which an optimizer step bumps). Each prompt is
+        encoded alone, so its features depend on the prompt and the weights only, not on which prompts
+        missed the cache with it: a resumed run (empty cache) reproduces the uninterrupted one."""
         key = tuple(p._version for p in self.lora_parameters())
         if key != self._cache_key:
             self._cache.clear()
             self._cache_key = key
-        missing = [p for p in unique if p not in self._cache]
-        if missing:
-            with torch.no_grad():
-                feats, mask = self._encode(missing)
-            for i, p in enumerate(missing):
-                n = int(mask[i].sum())
-                self._cache[p] = (feats[i, :n].clone(), mask[i, :n].clone())
+        for p in unique:
+            if p not in self._cache:  # one prompt per call: batched with others, padding would change its bits
+                with torch.no_grad():
+                    feats, mask = self._encode([p])
+                self._cache[p] = (feats[0].clone(), mask[0].clone())
         length = max(self._cache[p][0].shape[0] for p in unique)
         device = self._cache[unique[0]][0].device
         feats = torch.zeros(len(unique), length, self.hidden, device=device)
