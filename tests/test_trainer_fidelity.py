@@ -233,3 +233,29 @@ def test_rl_freeze_is_validated():
         replace(SMOKE_TRAIN, freeze=("prefix",), rl_freeze=("expert", "language_lora"))
     with pytest.raises(ValueError, match="shared-optimizer"):
         replace(SMOKE_TRAIN, ablation="shared-optimizer", rl_freeze=("expert",))
+
+
+@pytest.mark.parametrize("opsd_teacher", ["frozen", "current"])
+def test_opsd_teacher_is_the_frozen_base_or_the_current_policy(make, opsd_teacher):
+    """OPSD-S relabels with the frozen base (the paper's baseline) or, with ``opsd_teacher='current'``,
+    with sg[pi_theta] (Eq. 1): after the policy moves, the first targets stay put, the second follow."""
+    tr = make(method="opsd-s", iterations=1, opsd_teacher=opsd_teacher)
+    _, teachers, _, _, batch = tr.collect()
+    idx = torch.arange(min(4, len(batch)))
+
+    def targets():
+        g = tr.gen.get_state()
+        out = tr.teacher_targets(batch, idx, teachers)
+        tr.gen.set_state(g)
+        return out
+
+    before = targets()
+    with torch.no_grad():
+        for p in tr.policy.expert.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    moved = (targets() - before).abs().max().item()
+    assert (moved == 0.0) if opsd_teacher == "frozen" else (moved > 1e-4)
+    with pytest.raises(ValueError, match="opsd_teacher"):
+        replace(SMOKE_TRAIN, method="mosar", opsd_teacher="current")
+    with pytest.raises(ValueError, match="opsd_teacher"):
+        replace(SMOKE_TRAIN, method="opsd-s", opsd_teacher="ema")
