@@ -55,6 +55,8 @@ def test_methods_and_sizes_are_validated():
         resolve_methods(["dpo"])
     with pytest.raises(ValueError, match="unknown study size"):
         study("x", "huge")
+    with pytest.raises(ValueError, match="unknown training task 'RubiksCubeOrBanana'"):
+        study("x", "cpu", tasks=["SauceBottlesCrate", "RubiksCubeOrBanana"])  # an unseen task is not trained on
     runs = plan_runs(SIZES["cpu"], resolve_methods("all"))
     assert ("mosar", 1) in runs and ("grpo", 0) in runs and ("grpo", 1) not in runs
 
@@ -68,3 +70,5 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard
     more = plan_runs(replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"]))  # mosar study --extra-seeds 0 1
     assert ("mosar-no-rl", 1) in more and ("mosar", 1) in more
+    two = run_configs(replace(SIZES["cpu"], tasks=("SauceBottlesCrate", "MustardInRightBin")), [("mosar", 0)], "base", tmp_path)
+    assert two[("mosar", 0)].tasks == ("SauceBottlesCrate", "MustardInRightBin")  # mosar study --tasks A B

@@ -30,7 +30,7 @@ from mosar.data import INSTRUCTION_LEVELS
 from mosar.envs.outcomes import OUTCOMES
 from mosar.method.config import TrainConfig, train_preset
 from mosar.policy.device import resolve_device
-from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS
+from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TRAINING_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
 
@@ -107,10 +107,11 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
 
 def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
           prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True,
-          device: str = "cpu", extra_seeds: Sequence[int] | None = None) -> dict:
+          device: str = "cpu", extra_seeds: Sequence[int] | None = None, tasks: Sequence[str] | None = None) -> dict:
     """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
     ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there; ``extra_seeds``
-    replaces the size's training seeds of the non-core methods."""
+    replaces the size's training seeds of the non-core methods; ``tasks`` the training tasks (trained and
+    unseen prompts are evaluated on these)."""
     from rich.console import Console
 
     if size not in SIZES:
@@ -118,6 +119,11 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     sz = SIZES[size]
     if extra_seeds is not None:
         sz = replace(sz, extra_seeds=tuple(int(x) for x in extra_seeds))
+    if tasks is not None:
+        for t in tasks:
+            if t not in TRAINING_TASKS:
+                raise ValueError(f"unknown training task {t!r}; training tasks: {', '.join(TRAINING_TASKS)}")
+        sz = replace(sz, tasks=tuple(tasks))
     names = resolve_methods(methods)
     root = Path(out)
     protocols = PROTOCOLS + (("prompts",) if prompts else ())
