@@ -8,7 +8,7 @@ import torch
 
 from mosar.flow import (
     distillation_loss, euler_sample, gaussian_logprob, hybrid_sample, interpolate, sample_distill_time, sde_mean_std,
-    sde_sigma, step_times, transition_logprob, weighted_distillation_objective,
+    sde_sigma, step_times, transition_logprob, velocity_distillation_loss, weighted_distillation_objective,
 )
 
 
@@ -198,6 +198,38 @@ def test_distillation_loss_matches_hand_computation_and_holds_target_constant():
     loss.sum().backward()
     assert a_t.grad is None  # the teacher action is a constant
     assert lin.weight.grad is not None
+
+
+def test_velocity_distillation_is_the_per_step_kernel_kl_up_to_a_constant_and_vanishes_at_the_teacher():
+    """l_V against an independent computation: the KL between the Euler-Maruyama kernels (Eq. A2) of the
+    teacher's and the student's fields at the same x_t, via torch.distributions, is c(t) * HD * l_V with
+    one c(t) for every pair of fields; and where the fields agree l_V and its gradient are zero while
+    Eq. 2's are not."""
+    torch.manual_seed(0)
+    H, D, B, delta, nu = 5, 3, 4, 0.1, 0.5
+    a_t, eps = torch.randn(B, H, D), torch.randn(B, H, D)
+    t = torch.full((B,), 0.7)
+    ratios = []
+    for _ in range(3):
+        ws, wt = torch.randn(D, D), torch.randn(D, D)
+        student, teacher = (lambda x, t, w=ws: x @ w), (lambda x, t, w=wt: x @ w)
+        l_v = velocity_distillation_loss(student, teacher, a_t, eps, t)
+        x_t = interpolate(a_t, eps, t)
+        m_s, sd = sde_mean_std(x_t, student(x_t, t), t, delta, nu)
+        m_t, _ = sde_mean_std(x_t, teacher(x_t, t), t, delta, nu)
+        sd = sd.reshape(-1, 1, 1).expand_as(m_s)
+        kl = torch.distributions.kl_divergence(torch.distributions.Normal(m_t, sd), torch.distributions.Normal(m_s, sd)).sum((-2, -1))
+        ratios.append(kl / (H * D * l_v))
+    ratios = torch.stack(ratios)
+    assert torch.allclose(ratios, ratios[0:1].expand_as(ratios), rtol=1e-4)
+    lin = torch.nn.Linear(D, D)
+    field = lambda x, t: lin(x)
+    same = velocity_distillation_loss(field, field, a_t, eps, t)
+    same.sum().backward()
+    assert torch.equal(same, torch.zeros(B)) and all(torch.equal(p.grad, torch.zeros_like(p)) for p in lin.parameters())
+    lin.zero_grad()
+    distillation_loss(field, euler_sample(field, torch.randn(B, H, D), 4).detach(), eps, t).sum().backward()
+    assert lin.weight.grad.abs().sum() > 0  # Eq. 2 toward the field's own Euler sample still pulls it
 
 
 def test_weighted_objective_eq9():

@@ -91,6 +91,36 @@ def test_eq9_is_normalised_by_all_student_samples(make):
     torch.testing.assert_close(loss, 2.0 * per.sum() / len(idx))
 
 
+def test_velocity_distillation_matches_the_teacher_prompts_field_at_the_same_points(make):
+    """distill_loss='velocity': l_D compares the student prompt's field with the teacher prompt's (current
+    parameters) at Eq. 2's points: an independent recomputation agrees, and a student sample relabelled
+    with the teacher prompt itself has loss exactly 0."""
+    tr = make(ablation="no-task-weights", iterations=1, distill_loss="velocity")
+    _, teachers, _, _, batch = tr.collect()
+    idx = torch.nonzero(batch.is_student).flatten()
+    targets = tr.teacher_targets(batch, idx, teachers)
+    weights = {0: 1.0, 1: 1.0}
+    g = tr.gen.get_state()
+    loss, per = tr.distill_objective(batch, idx, targets, weights, teachers)
+    tr.gen.set_state(g)
+    eps = torch.randn((len(idx), tr.H, tr.D), generator=tr.gen)
+    t = sample_distill_time(len(idx), tr.gen)
+    pol = tr.policy
+    x_t = t.reshape(-1, 1, 1) * eps + (1 - t.reshape(-1, 1, 1)) * targets
+    with torch.no_grad():
+        v_s = pol.velocity(pol.encode_prefix(batch.vision[idx], batch.state[idx], [batch.prompts[i] for i in idx.tolist()]), x_t, t)
+        v_t = pol.velocity(pol.encode_prefix(batch.vision[idx], batch.state[idx], [teachers[int(k)] for k in batch.task[idx]]), x_t, t)
+    torch.testing.assert_close(per, (v_s - v_t).pow(2).flatten(1).mean(-1))
+    assert per.min() > 0
+    for i in idx.tolist():
+        batch.prompts[i] = teachers[int(batch.task[i])]
+    tr.gen.set_state(g)
+    _, same = tr.distill_objective(batch, idx, targets, weights, teachers)
+    assert torch.equal(same, torch.zeros_like(same))
+    with pytest.raises(ValueError, match="teacher prompts"):
+        tr.distill_objective(batch, idx, targets, weights)
+
+
 def test_controller_sets_the_next_iterations_rl_rate(make, step_rates):
     tr = make(iterations=2, controller="clip")
     m0 = tr.iteration_step()

@@ -1,5 +1,5 @@
-"""On-policy self-distillation loss for flow policies (Eq. 2) and its task-weighted batch
-objective (Eq. 9)."""
+"""On-policy self-distillation loss for flow policies (Eq. 2), the velocity-matching form of the per-step
+KL it stands in for, and the task-weighted batch objective (Eq. 9)."""
 
 from __future__ import annotations
 
@@ -41,6 +41,28 @@ def distillation_loss(
     v = velocity_fn(x_t, t)
     err = (v.to(torch.float32) - flow_target(a_t, noise).to(torch.float32)).pow(2)
     return err.flatten(1).mean(-1)  # mean over H x D == sum / (H D)
+
+
+def velocity_distillation_loss(
+    student_fn: VelocityFn, teacher_fn: VelocityFn, teacher_actions: Tensor, noise: Tensor, t: Tensor
+) -> Tensor:
+    """Per-sample velocity-matching distillation loss: the per-step KL that Eq. 2 is a surrogate for.
+
+    Sec. 4.1 ("Self-distillation for flow policies"): with the sampler's Gaussian transitions (App. B.1)
+    the per-step KL between the teacher's and the student's kernels reduces to a squared error between
+    their means, and at one point ``x_t`` both means are the same affine function of the velocity. So
+    ``l_V = 1/(HD) * || v(x_t, t | o, p_S) - sg[v(x_t, t | o, p_T)] ||^2`` with
+    ``x_t = t eps + (1 - t) a_T`` (Eq. 2's points). Unlike Eq. 2 it is exactly zero, with zero
+    gradient, where the student's field equals the teacher's: it moves the student prompt's field
+    towards the teacher prompt's, and does not fit the field to its own Euler samples.
+    ``teacher_fn`` is evaluated without gradient. Returns ``(B,)`` float32.
+    """
+    a_t = teacher_actions.detach()
+    x_t = interpolate(a_t, noise, t)
+    with torch.no_grad():
+        v_teacher = teacher_fn(x_t, t).to(torch.float32)
+    err = (student_fn(x_t, t).to(torch.float32) - v_teacher).pow(2)
+    return err.flatten(1).mean(-1)
 
 
 def weighted_distillation_objective(per_sample_loss: Tensor, sample_weights: Tensor) -> Tensor:

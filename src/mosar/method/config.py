@@ -57,6 +57,7 @@ class TrainConfig:
     rl_freeze: tuple[str, ...] = ()  # groups the RL step leaves alone (its AdamW omits them); distillation still trains them
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
+    distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
     opsd_teacher: str = "frozen"  # OPSD-S / OPSD-M teacher: frozen (the base, as the paper's baselines) | current (sg[pi_theta], Eq. 1)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
@@ -92,6 +93,8 @@ class TrainConfig:
             raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
         if not self.drift_target > 0:
             raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
+        if self.distill_loss not in ("flow", "velocity"):
+            raise ValueError(f"unknown distill_loss {self.distill_loss!r}; choices: flow, velocity")
         if self.opsd_teacher not in ("frozen", "current"):
             raise ValueError(f"unknown opsd_teacher {self.opsd_teacher!r}; choices: frozen, current")
         if self.opsd_teacher != "frozen" and self.method not in ("opsd-s", "opsd-m"):

@@ -24,7 +24,7 @@ from torch import Tensor
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
 from mosar.eval.rollout import executed_steps
-from mosar.flow.distill import distillation_loss, sample_distill_time, weighted_distillation_objective
+from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
@@ -457,10 +457,13 @@ class Trainer:
             _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
             return euler_sample(field_fn, x1, self.cfg.num_denoise_steps).float()
 
-    def distill_objective(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> tuple[Tensor, Tensor]:
+    def distill_objective(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float],
+                          teachers: dict[int, str] | None = None) -> tuple[Tensor, Tensor]:
         """Eq. 9 on a minibatch's student samples ``idx``: ``sum_z w_k(z) l_D(z) / |B~_S|``, the sum
         over the samples of tasks with w_k > 0 and the normalisation over *all* student samples of
-        the minibatch. Returns the objective and the per-sample losses of the kept samples."""
+        the minibatch. Returns the objective and the per-sample losses of the kept samples.
+        ``distill_loss == "velocity"`` takes l_D from ``velocity_distillation_loss``, which needs the
+        task's teacher prompts ``teachers``."""
         w = torch.tensor([weights[int(k)] for k in b.task[idx]], dtype=torch.float32)
         keep = w > 0  # the gradient comes only from samples of tasks with w_k > 0
         n_students = len(idx)
@@ -470,15 +473,24 @@ class Trainer:
         t = sample_distill_time(len(idx), self.gen).to(dev)
         with autocast(dev):
             _, field_fn = self._velocity(self.policy, b.vision[idx], b.state[idx], [b.prompts[i] for i in idx.tolist()])
-            per = distillation_loss(field_fn, targets, eps, t)  # fp32
+            if self.cfg.distill_loss == "velocity":
+                if teachers is None:
+                    raise ValueError("distill_loss 'velocity' needs the teacher prompts")
+                with torch.no_grad():  # the teacher's field at the same points: sg[v(x_t, t | o, p_T)]
+                    _, teacher_fn = self._velocity(self.frozen_teacher or self.policy, b.vision[idx], b.state[idx],
+                                                   [teachers[int(b.task[i])] for i in idx.tolist()])
+                per = velocity_distillation_loss(field_fn, teacher_fn, targets, eps, t)  # fp32
+            else:
+                per = distillation_loss(field_fn, targets, eps, t)  # fp32
         keep = keep.to(dev)
         per_all = per.new_zeros(n_students).masked_scatter(keep, per)  # zero-weight samples: no forward, no gradient
         w_all = torch.zeros(n_students, device=dev).masked_scatter(keep, w.to(dev))
         return weighted_distillation_objective(per_all, w_all), per
 
-    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float]) -> dict:
+    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float],
+                     teachers: dict[int, str] | None = None) -> dict:
         """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
-        loss, per = self.distill_objective(b, idx, targets, weights)
+        loss, per = self.distill_objective(b, idx, targets, weights, teachers)
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite distillation loss at iteration {self.iteration}")
         self.opt_d.zero_grad(set_to_none=True)
@@ -550,7 +562,7 @@ class Trainer:
                         self.events.append(("targets", self.iteration, mb_count))
                         times["teacher_targets"] += time.perf_counter() - t1
                         t1 = time.perf_counter()
-                        for k, v in self.distill_step(batch, stud, targets, weights).items():
+                        for k, v in self.distill_step(batch, stud, targets, weights, teachers).items():
                             logs.setdefault(k, []).append(v)
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
