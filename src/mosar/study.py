@@ -46,6 +46,13 @@ METHODS = {
     "mosar-no-task-weights": ("mosar", "no-task-weights"),
     "mosar-no-rl": ("mosar", "no-rl"),
 }
+#: variants outside the paper's tables (not in --methods all): label -> (method, ablation, TrainConfig overrides)
+VARIANTS = {
+    "mosar-velocity": ("mosar", "none", {"distill_loss": "velocity"}),
+    "mosar-velocity-no-rl": ("mosar", "no-rl", {"distill_loss": "velocity"}),
+    "opsd-s-current": ("opsd-s", "none", {"opsd_teacher": "current"}),
+    "opsd-s-current-velocity": ("opsd-s", "none", {"opsd_teacher": "current", "distill_loss": "velocity"}),
+}
 CORE = ("base", "ppo", "opsd-s", "mosar")
 ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
 PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
@@ -95,10 +102,10 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
             out += CORE
         elif m == "all":
             out += list(METHODS)
-        elif m in METHODS:
+        elif m in METHODS or m in VARIANTS:
             out.append(m)
         else:
-            raise ValueError(f"unknown study method {m!r}; methods: core, all, {', '.join(METHODS)}")
+            raise ValueError(f"unknown study method {m!r}; methods: core, all, {', '.join([*METHODS, *VARIANTS])}")
     out = list(dict.fromkeys(["base", *out]))
     if "mosar" not in out:
         out.append("mosar")  # every method is compared against MOSAR
@@ -142,15 +149,16 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
 
 def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root: Path, workers: int | None = None,
                 device: str = "cpu") -> dict[tuple[str, int], TrainConfig]:
-    """The TrainConfig of each (method, seed): the size's preset with the method, its ablation and the seed."""
+    """The TrainConfig of each (method, seed): the size's preset with the method, its ablation (and a variant's
+    overrides) and the seed."""
     preset = train_preset(sz.preset)
     configs = {}
     for m, s in runs:
-        method, ablation = METHODS[m]
+        method, ablation, overrides = VARIANTS[m] if m in VARIANTS else (*METHODS[m], {})
         kw = {"iterations": sz.iterations} if sz.iterations else {}
         configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
                                   out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
-                                  **kw)
+                                  **kw, **overrides)
     return configs
 
 
@@ -215,7 +223,7 @@ def _evals(root: Path) -> dict[str, dict[int | None, list[dict]]]:
             out.setdefault("base", {})[None] = read_episodes(d / "episodes.csv")
             continue
         m, _, s = d.name.rpartition("_s")
-        if m in METHODS and s.isdigit():
+        if (m in METHODS or m in VARIANTS) and s.isdigit():
             out.setdefault(m, {})[int(s)] = read_episodes(d / "episodes.csv")
     return out
 
@@ -248,7 +256,7 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
     evals = _evals(root)
     if "base" not in evals:
         raise FileNotFoundError(f"no base evaluation under {str(root / 'eval' / 'base')!r}")
-    names = [n for n in (names or METHODS) if n in evals]
+    names = [n for n in (names or [*METHODS, *VARIANTS]) if n in evals]
     protocols = [p for p in protocols if any(r["protocol"] == p for rows in evals["base"].values() for r in rows)]
     rates = {m: {p: pooled_rates(evals[m], p) for p in protocols} for m in names}
     result: dict = {}
