@@ -37,6 +37,8 @@ def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
     shutil.rmtree(out / "runs")
     (out / "study.json").unlink()
     again = study(str(out), "quick", "core", report_only=True, progress=False)
+    study(str(out), "quick", "core", base=base, workers=1, progress=False)  # as a fresh clone of committed results:
+    assert not (out / "runs").exists()  # every run already evaluated, so nothing retrains
     strip = lambda r: json.loads(json.dumps({m: {p: {k: v for k, v in e.items() if k != "train_seconds_per_run"} for p, e in d.items()}
                                              for m, d in r.items()}))
     assert strip(again) == strip(result)

@@ -162,6 +162,14 @@ def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root:
     return configs
 
 
+def evaluated(eval_dir: Path, protocols: Sequence[str]) -> bool:
+    """Whether a run's evaluation is complete: its training log is there and its episodes cover every protocol."""
+    path = eval_dir / "episodes.csv"
+    if not (path.exists() and (eval_dir / "train_metrics.jsonl").exists()):
+        return False
+    return set(protocols) <= {r["protocol"] for r in read_episodes(path)}
+
+
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
     from mosar.demo import packaged_base
@@ -185,7 +193,10 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     console.print(f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations")
     evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)
     for (m, s), cfg in configs.items():
-        run_dir = Path(cfg.out)
+        run_dir, eval_dir = Path(cfg.out), root / "eval" / f"{m}_s{s}"
+        if evaluated(eval_dir, protocols):  # e.g. a fresh clone of committed results: runs/ is not in git
+            console.print(f"[bold]skip[/] {m} seed {s}: {eval_dir} already holds its training log and every protocol")
+            continue
         cfg = replace(cfg, resume=(run_dir / "latest").exists())
         console.print(f"[bold]train[/] {m} seed {s} -> {run_dir}")
         trainer = Trainer(cfg, progress=progress)
@@ -193,9 +204,9 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
             trainer.run()
         finally:
             trainer.close()
-        evaluate(str(run_dir), protocols, str(root / "eval" / f"{m}_s{s}"), **eval_kw)
+        evaluate(str(run_dir), protocols, str(eval_dir), **eval_kw)
         # the training log travels with the evaluation (runs/ holds checkpoints and stays out of git)
-        shutil.copyfile(run_dir / "metrics.jsonl", root / "eval" / f"{m}_s{s}" / "train_metrics.jsonl")
+        shutil.copyfile(run_dir / "metrics.jsonl", eval_dir / "train_metrics.jsonl")
         console.print(f"  done {m} seed {s} ({(time.perf_counter() - t0) / 60:.1f} min so far)")
     manifest = {"size": sz.__dict__, "methods": names, "protocols": list(protocols), "base": base, "preset": sz.preset,
                 "runs": [f"{m}_s{s}" for m, s in runs], "seconds": time.perf_counter() - t0}
