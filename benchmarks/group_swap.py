@@ -22,7 +22,7 @@ from mosar.demo import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import compare, per_prompt_rates  # noqa: E402
 from mosar.policy.checkpoint import load_policy, save_policy  # noqa: E402
-from mosar.study import _key  # noqa: E402
+from mosar.study import pairing_key  # noqa: E402
 
 
 def swapped(base: str, run: str, group: str, out: Path) -> Path:
@@ -38,7 +38,7 @@ def swapped(base: str, run: str, group: str, out: Path) -> Path:
 
 def rates(episodes: Path, protocol: str) -> dict:
     rows = [r | {"success": float(r["success"])} for r in csv.DictReader(episodes.open()) if r["protocol"] == protocol]
-    return per_prompt_rates(rows, _key(protocol))
+    return per_prompt_rates(rows, pairing_key(protocol))
 
 
 def main() -> None:

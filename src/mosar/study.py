@@ -239,13 +239,14 @@ def _evals(root: Path) -> dict[str, dict[int | None, list[dict]]]:
     return out
 
 
-def _key(protocol: str) -> tuple[str, ...]:
+def pairing_key(protocol: str) -> tuple[str, ...]:
+    """The columns an episode is paired on: (task, prompt) for the prompt-level protocols, else the episode."""
     return ("task", "prompt") if protocol in PROMPT_LEVEL else ("task", "prompt", "seed", "layout")
 
 
 def pooled_rates(rows_by_seed: dict, protocol: str) -> dict[tuple, float]:
     """Per prompt (or episode) success averaged over the training seeds."""
-    per_seed = [per_prompt_rates([r for r in rows if r["protocol"] == protocol], _key(protocol)) for rows in rows_by_seed.values()]
+    per_seed = [per_prompt_rates([r for r in rows if r["protocol"] == protocol], pairing_key(protocol)) for rows in rows_by_seed.values()]
     per_seed = [p for p in per_seed if p]
     if not per_seed:
         return {}
