@@ -11,7 +11,7 @@ import torch
 
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
-from mosar.study import CORE, build_report, plan_runs, pooled_rates, resolve_methods, run_configs, study, SIZES
+from mosar.study import CORE, SIZES, build_report, evaluated, plan_runs, pooled_rates, resolve_methods, run_configs, study
 
 
 def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
@@ -78,3 +78,13 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill_loss) == ("mosar", "velocity")
     assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].opsd_teacher) == ("opsd-s", "current")
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")
+
+
+def test_a_run_counts_as_evaluated_only_with_its_log_and_every_protocol(tmp_path):
+    d = tmp_path / "eval" / "mosar_s0"
+    d.mkdir(parents=True)
+    (d / "episodes.csv").write_text("protocol,task,success,steps\nood,A,1,10\nunseen,B,0,150\n")
+    assert not evaluated(d, ("ood", "unseen"))  # no training log
+    (d / "train_metrics.jsonl").write_text("{}\n")
+    assert evaluated(d, ("ood", "unseen")) and not evaluated(d, ("ood", "unseen", "distractors"))
+    assert not evaluated(tmp_path / "eval" / "ppo_s0", ("ood",))
