@@ -573,7 +573,7 @@ class Trainer:
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:
-            metrics["first_minibatch_ratio_dev"] = logs["ratio_dev"][0]
+            metrics["first_minibatch_ratio_dev"] = -all_reduce_min(-logs["ratio_dev"][0])  # the worst rank's
         metrics.update({f"update_norm/{k}": v for k, v in update_norms(before, groups).items()})
         if self.probe is not None:  # per-cell drift from this rank's probe; the totals averaged over ranks
             drift = self.probe.measure(self.policy, cfg.num_denoise_steps)

@@ -66,7 +66,7 @@ class TextEncoder(nn.Module):
                 raise ValueError(f"prompts must be non-empty strings, got {p!r}")
         unique = list(dict.fromkeys(prompts))
         grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.lora_parameters())
-        if grad:
+        if grad:  # one padded batch (2.4x faster than one call per prompt); its bits may differ from the cache's
             feats, mask = self._encode(unique)
         else:
             feats, mask = self._cached(unique)
@@ -87,12 +87,10 @@ class TextEncoder(nn.Module):
                 with torch.no_grad():
                     feats, mask = self._encode([p])
                 self._cache[p] = (feats[0].clone(), mask[0].clone())
-        length = max(self._cache[p][0].shape[0] for p in unique)
-        device = self._cache[unique[0]][0].device
-        feats = torch.zeros(len(unique), length, self.hidden, device=device)
-        mask = torch.zeros(len(unique), length, dtype=torch.bool, device=device)
-        for i, p in enumerate(unique):
-            f, m = self._cache[p]
-            feats[i, : f.shape[0]] = f
-            mask[i, : m.shape[0]] = m
-        return feats, mask
+        return self._stack([self._cache[p][0] for p in unique], [self._cache[p][1] for p in unique])
+
+    def _stack(self, feats: list[Tensor], masks: list[Tensor]) -> tuple[Tensor, Tensor]:
+        """Per-prompt features ``(L_i, 384)`` and masks, zero-padded to ``(B, max L_i, 384)``."""
+        length = max(f.shape[0] for f in feats)
+        pad = lambda x: torch.nn.functional.pad(x, (0, 0) * (x.dim() - 1) + (0, length - x.shape[0]))  # noqa: E731
+        return torch.stack([pad(f) for f in feats]), torch.stack([pad(m) for m in masks])
