@@ -53,6 +53,8 @@ VARIANTS = {
     "opsd-s-current": ("opsd-s", "none", {"opsd_teacher": "current"}),
     "opsd-s-current-velocity": ("opsd-s", "none", {"opsd_teacher": "current", "distill_loss": "velocity"}),
 }
+#: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
+LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}
 CORE = ("base", "ppo", "opsd-s", "mosar")
 ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
 PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
@@ -102,10 +104,10 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
             out += CORE
         elif m == "all":
             out += list(METHODS)
-        elif m in METHODS or m in VARIANTS:
+        elif m in LABELS:
             out.append(m)
         else:
-            raise ValueError(f"unknown study method {m!r}; methods: core, all, {', '.join([*METHODS, *VARIANTS])}")
+            raise ValueError(f"unknown study method {m!r}; methods: core, all, {', '.join(LABELS)}")
     out = list(dict.fromkeys(["base", *out]))
     if "mosar" not in out:
         out.append("mosar")  # every method is compared against MOSAR
@@ -154,7 +156,7 @@ def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root:
     preset = train_preset(sz.preset)
     configs = {}
     for m, s in runs:
-        method, ablation, overrides = VARIANTS[m] if m in VARIANTS else (*METHODS[m], {})
+        method, ablation, overrides = LABELS[m]
         kw = {"iterations": sz.iterations} if sz.iterations else {}
         configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
                                   out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
@@ -234,7 +236,7 @@ def _evals(root: Path) -> dict[str, dict[int | None, list[dict]]]:
             out.setdefault("base", {})[None] = read_episodes(d / "episodes.csv")
             continue
         m, _, s = d.name.rpartition("_s")
-        if (m in METHODS or m in VARIANTS) and s.isdigit():
+        if m in LABELS and s.isdigit():
             out.setdefault(m, {})[int(s)] = read_episodes(d / "episodes.csv")
     return out
 
@@ -268,7 +270,7 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
     evals = _evals(root)
     if "base" not in evals:
         raise FileNotFoundError(f"no base evaluation under {str(root / 'eval' / 'base')!r}")
-    names = [n for n in (names or [*METHODS, *VARIANTS]) if n in evals]
+    names = [n for n in (names or LABELS) if n in evals]
     protocols = [p for p in protocols if any(r["protocol"] == p for rows in evals["base"].values() for r in rows)]
     rates = {m: {p: pooled_rates(evals[m], p) for p in protocols} for m in names}
     result: dict = {}
