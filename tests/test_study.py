@@ -76,7 +76,7 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert two[("mosar", 0)].tasks == ("SauceBottlesCrate", "MustardInRightBin")  # mosar study --tasks A B
     v = run_configs(SIZES["cpu"], [("mosar-velocity", 0), ("opsd-s-current", 0)], "base", tmp_path)
     assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill_loss) == ("mosar", "velocity")
-    assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].opsd_teacher) == ("opsd-s", "current")
+    assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].teacher) == ("opsd-s", "current")
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")
 
 

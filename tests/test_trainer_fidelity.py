@@ -265,11 +265,12 @@ def test_rl_freeze_is_validated():
         replace(SMOKE_TRAIN, ablation="shared-optimizer", rl_freeze=("expert",))
 
 
-@pytest.mark.parametrize("opsd_teacher", ["frozen", "current"])
-def test_opsd_teacher_is_the_frozen_base_or_the_current_policy(make, opsd_teacher):
-    """OPSD-S relabels with the frozen base (the paper's baseline) or, with ``opsd_teacher='current'``,
-    with sg[pi_theta] (Eq. 1): after the policy moves, the first targets stay put, the second follow."""
-    tr = make(method="opsd-s", iterations=1, opsd_teacher=opsd_teacher)
+@pytest.mark.parametrize("method,teacher,frozen", [("opsd-s", "auto", True), ("opsd-s", "current", False),
+                                                    ("mosar", "auto", False), ("mosar", "frozen", True)])
+def test_the_teacher_is_the_frozen_base_or_the_current_policy(make, method, teacher, frozen):
+    """OPSD-S relabels with the frozen base (the paper's baseline), MOSAR with sg[pi_theta] (Eq. 1);
+    ``teacher`` swaps either: after the policy moves, frozen targets stay put, current ones follow."""
+    tr = make(method=method, iterations=1, teacher=teacher)
     _, teachers, _, _, batch = tr.collect()
     idx = torch.arange(min(4, len(batch)))
 
@@ -284,8 +285,8 @@ def test_opsd_teacher_is_the_frozen_base_or_the_current_policy(make, opsd_teache
         for p in tr.policy.expert.parameters():
             p.add_(0.05 * torch.randn_like(p))
     moved = (targets() - before).abs().max().item()
-    assert (moved == 0.0) if opsd_teacher == "frozen" else (moved > 1e-4)
-    with pytest.raises(ValueError, match="opsd_teacher"):
-        replace(SMOKE_TRAIN, method="mosar", opsd_teacher="current")
-    with pytest.raises(ValueError, match="opsd_teacher"):
-        replace(SMOKE_TRAIN, method="opsd-s", opsd_teacher="ema")
+    assert (moved == 0.0) if frozen else (moved > 1e-4)
+    with pytest.raises(ValueError, match="teacher 'frozen' applies to the distilling methods"):
+        replace(SMOKE_TRAIN, method="ppo", teacher="frozen")
+    with pytest.raises(ValueError, match="unknown teacher 'ema'"):
+        replace(SMOKE_TRAIN, method="opsd-s", teacher="ema")

@@ -50,8 +50,9 @@ METHODS = {
 VARIANTS = {
     "mosar-velocity": ("mosar", "none", {"distill_loss": "velocity"}),
     "mosar-velocity-no-rl": ("mosar", "no-rl", {"distill_loss": "velocity"}),
-    "opsd-s-current": ("opsd-s", "none", {"opsd_teacher": "current"}),
-    "opsd-s-current-velocity": ("opsd-s", "none", {"opsd_teacher": "current", "distill_loss": "velocity"}),
+    "opsd-s-current": ("opsd-s", "none", {"teacher": "current"}),
+    "mosar-frozen-teacher": ("mosar", "none", {"teacher": "frozen"}),
+    "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
 }
 #: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
 LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}

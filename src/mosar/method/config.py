@@ -58,7 +58,7 @@ class TrainConfig:
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
     distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
-    opsd_teacher: str = "frozen"  # OPSD-S / OPSD-M teacher: frozen (the base, as the paper's baselines) | current (sg[pi_theta], Eq. 1)
+    teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -95,10 +95,10 @@ class TrainConfig:
             raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
         if self.distill_loss not in ("flow", "velocity"):
             raise ValueError(f"unknown distill_loss {self.distill_loss!r}; choices: flow, velocity")
-        if self.opsd_teacher not in ("frozen", "current"):
-            raise ValueError(f"unknown opsd_teacher {self.opsd_teacher!r}; choices: frozen, current")
-        if self.opsd_teacher != "frozen" and self.method not in ("opsd-s", "opsd-m"):
-            raise ValueError(f"opsd_teacher applies to methods opsd-s and opsd-m, not {self.method!r} (MOSAR's teacher is the current policy)")
+        if self.teacher not in ("auto", "frozen", "current"):
+            raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current")
+        if self.teacher != "auto" and self.method not in ("opsd-s", "opsd-m", "mosar"):
+            raise ValueError(f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
@@ -141,6 +141,12 @@ class TrainConfig:
     @property
     def uses_distillation(self) -> bool:
         return self.method in ("mosar", "opsd-s", "opsd-m")
+
+    @property
+    def frozen_teacher(self) -> bool:
+        """Whether the teacher targets come from the frozen base rather than the current policy (sg[pi_theta],
+        Eq. 1). The paper's OPSD baselines distill the frozen base; MOSAR, the current policy."""
+        return self.uses_distillation and (self.teacher == "frozen" or (self.teacher == "auto" and self.method != "mosar"))
 
     @property
     def uses_value(self) -> bool:

@@ -140,7 +140,7 @@ class Trainer:
             for p in self.policy.parameter_groups()[g]:
                 p.requires_grad_(False)
         self.frozen_teacher = None
-        if cfg.method in ("opsd-s", "opsd-m") and cfg.opsd_teacher == "frozen":
+        if cfg.frozen_teacher:
             self.frozen_teacher = load_policy(cfg.checkpoint).to(self.device)
             self.frozen_teacher.requires_grad_(False)
             self.frozen_teacher.eval()
@@ -448,8 +448,8 @@ class Trainer:
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
         """a_T = sg[pi(o, p_T; x_1)], fresh x_1, deterministic sampler, under the task's teacher
-        prompt, at the current parameters (theta_{i+1/2}); OPSD uses the frozen initial policy (unless
-        ``opsd_teacher == "current"``: Eq. 1's sg[pi_theta])."""
+        prompt, at the current parameters (theta_{i+1/2}) for MOSAR, the frozen initial policy for OPSD
+        (``teacher`` frozen / current overrides either)."""
         policy = self.frozen_teacher or self.policy
         prompts = [teachers[int(b.task[i])] for i in idx.tolist()]
         x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(self.device)
