@@ -52,6 +52,7 @@ VARIANTS = {
     "mosar-velocity-no-rl": ("mosar", "no-rl", {"distill_loss": "velocity"}),
     "opsd-s-current": ("opsd-s", "none", {"teacher": "current"}),
     "mosar-frozen-teacher": ("mosar", "none", {"teacher": "frozen"}),
+    "mosar-no-rl-frozen-teacher": ("mosar", "no-rl", {"teacher": "frozen"}),
     "mosar-scale-max-1": ("mosar", "none", {"scale_max": 1.0}),  # the controller's s capped at 1: eta_R <= eta_0
     "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
 }
