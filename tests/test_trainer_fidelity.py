@@ -13,7 +13,7 @@ from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample
 from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN
-from mosar.method.trainer import Trainer
+from mosar.method.trainer import Trainer, legacy_config
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.rl.advantages import grpo_advantages
@@ -290,3 +290,12 @@ def test_the_teacher_is_the_frozen_base_or_the_current_policy(make, method, teac
         replace(SMOKE_TRAIN, method="ppo", teacher="frozen")
     with pytest.raises(ValueError, match="unknown teacher 'ema'"):
         replace(SMOKE_TRAIN, method="opsd-s", teacher="ema")
+
+
+def test_a_checkpoint_written_with_opsd_teacher_resumes_under_teacher():
+    """Checkpoints from before the rename carry ``opsd_teacher``; frozen meant what ``auto`` means for OPSD."""
+    old = {**SMOKE_TRAIN.to_dict(), "method": "opsd-s"}
+    del old["teacher"]
+    frozen, current = legacy_config({**old, "opsd_teacher": "frozen"}), legacy_config({**old, "opsd_teacher": "current"})
+    assert frozen == {**old, "teacher": "auto"} and current["teacher"] == "current" and "opsd_teacher" not in current
+    assert legacy_config(SMOKE_TRAIN.to_dict()) == SMOKE_TRAIN.to_dict()

@@ -120,6 +120,15 @@ class Batch:
         return self.task.shape[0]
 
 
+def legacy_config(saved: dict) -> dict:
+    """A checkpoint's configuration in today's field names: ``opsd_teacher`` (frozen | current, OPSD only)
+    became ``teacher`` (auto | frozen | current), its default ``frozen`` being what ``auto`` means for OPSD."""
+    saved = dict(saved)
+    if "opsd_teacher" in saved:
+        old = saved.pop("opsd_teacher")
+        saved.setdefault("teacher", "auto" if old == "frozen" else old)
+    return saved
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
         from mosar.envs.tabletop import EnvConfig
@@ -693,9 +702,9 @@ class Trainer:
         free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None,
                 "out": None}  # a run directory may be moved
         mine = self.cfg.to_dict() | free  # free: may change on resume
-        theirs = TrainConfig().to_dict() | state["config"] | free  # a field added later had its default then
+        theirs = TrainConfig().to_dict() | legacy_config(state["config"]) | free  # a field added later had its default then
         if mine != theirs:
-            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
             raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
         self.policy.load_state_dict(load_file(str(d / "model.safetensors")), strict=False)
         self._build_optimizers()
