@@ -16,23 +16,21 @@ from pathlib import Path
 import numpy as np
 
 from mosar.envs.outcomes import OUTCOMES
-from mosar.eval.stats import compare, per_prompt_rates
+from mosar.eval.stats import compare
 from mosar.eval.summary import read_episodes
-from mosar.study import pairing_key
+from mosar.study import pooled_rates
 
 EPISODE = ("task", "prompt", "seed", "layout")
 
 
 def outcome_rates(rows: list[dict], protocol: str, outcome: str) -> dict[tuple, float]:
-    """Per prompt (or episode, by the study's pairing) share of episodes that ended in ``outcome``."""
-    marked = [{**r, "success": int(r["outcome"] == outcome)} for r in rows if r["protocol"] == protocol]
-    return per_prompt_rates(marked, pairing_key(protocol))
+    """Per prompt (or episode, by the study's pairing) share of one run's episodes that ended in ``outcome``."""
+    return pooled([rows], protocol, outcome)
 
 
 def pooled(runs: list[list[dict]], protocol: str, outcome: str) -> dict[tuple, float]:
-    per = [outcome_rates(rows, protocol, outcome) for rows in runs]
-    common = set.intersection(*(set(p) for p in per))
-    return {k: float(np.mean([p[k] for p in per])) for k in common}
+    """The share of ``outcome`` pooled over runs (training seeds) as the study pools success."""
+    return pooled_rates({i: [{**r, "success": int(r["outcome"] == outcome)} for r in rows] for i, rows in enumerate(runs)}, protocol)
 
 
 def transitions(base: list[dict], runs: list[list[dict]], protocol: str) -> Counter:

@@ -12,8 +12,8 @@ import mosar.method.trainer as trainer_mod
 from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample
-from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN
-from mosar.method.trainer import Trainer, legacy_config
+from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, legacy_config
+from mosar.method.trainer import Trainer
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.rl.advantages import grpo_advantages

@@ -195,6 +195,16 @@ SMOKE_TRAIN = replace(
 PRESETS = {"paper-robolab": PAPER_ROBOLAB_TRAIN, "cpu": CPU_TRAIN, "smoke": SMOKE_TRAIN}
 
 
+def legacy_config(saved: dict) -> dict:
+    """A checkpoint's configuration in today's field names: ``opsd_teacher`` (frozen | current, OPSD only)
+    became ``teacher`` (auto | frozen | current), its default ``frozen`` being what ``auto`` means for OPSD."""
+    saved = dict(saved)
+    if "opsd_teacher" in saved:
+        old = saved.pop("opsd_teacher")
+        saved.setdefault("teacher", "auto" if old == "frozen" else old)
+    return saved
+
+
 def train_preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")

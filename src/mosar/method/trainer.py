@@ -26,7 +26,7 @@ from mosar.envs.scenes import TASKS
 from mosar.eval.rollout import executed_steps
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
-from mosar.method.config import TrainConfig
+from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
                                normalize_over_ranks)
 from mosar.method.drift import Probe, snapshot, update_norms
@@ -119,15 +119,6 @@ class Batch:
     def __len__(self) -> int:
         return self.task.shape[0]
 
-
-def legacy_config(saved: dict) -> dict:
-    """A checkpoint's configuration in today's field names: ``opsd_teacher`` (frozen | current, OPSD only)
-    became ``teacher`` (auto | frozen | current), its default ``frozen`` being what ``auto`` means for OPSD."""
-    saved = dict(saved)
-    if "opsd_teacher" in saved:
-        old = saved.pop("opsd_teacher")
-        saved.setdefault("teacher", "auto" if old == "frozen" else old)
-    return saved
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
