@@ -72,6 +72,8 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard
     more = plan_runs(replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"]))  # mosar study --extra-seeds 0 1
     assert ("mosar-no-rl", 1) in more and ("mosar", 1) in more
+    later = plan_runs(replace(SIZES["cpu"], seeds=(2, 3)), resolve_methods(["ppo"]))  # mosar study --seeds 2 3
+    assert later == [("ppo", 2), ("ppo", 3), ("mosar", 2), ("mosar", 3)]
     two = run_configs(replace(SIZES["cpu"], tasks=("SauceBottlesCrate", "MustardInRightBin")), [("mosar", 0)], "base", tmp_path)
     assert two[("mosar", 0)].tasks == ("SauceBottlesCrate", "MustardInRightBin")  # mosar study --tasks A B
     v = run_configs(SIZES["cpu"], [("mosar-velocity", 0), ("opsd-s-current", 0)], "base", tmp_path)

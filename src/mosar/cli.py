@@ -180,16 +180,18 @@ def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | 
 
 def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"] = "cpu", methods: tuple[str, ...] = ("core",),
               base: str | None = None, prompts: str | None = None, workers: int = 0, report_only: bool = False,
-              device: str = "cpu", extra_seeds: tuple[int, ...] = (), tasks: tuple[str, ...] = ()) -> int:
+              device: str = "cpu", extra_seeds: tuple[int, ...] = (), tasks: tuple[str, ...] = (),
+              seeds: tuple[int, ...] = ()) -> int:
     """Every method at one budget and several training seeds, evaluated on the same episodes: Tables 1-4 and 7,
     paired statistics against base and MOSAR, outcomes, plots (--methods core | all | NAME ...; --report-only
     rebuilds study.json and study.md from the episode files; --extra-seeds 0 1: training seeds of the
-    non-core methods instead of the size's; --tasks A B: train, and evaluate the trained / unseen prompts, on
+    non-core methods instead of the size's; --seeds 2 3: those of the core methods (base, PPO, OPSD-S,
+    MOSAR); --tasks A B: train, and evaluate the trained / unseen prompts, on
     these training tasks instead of the size's)."""
     from mosar.study import study
 
     study(out, size, methods, base, prompts, workers or None, report_only, device=device, extra_seeds=extra_seeds or None,
-          tasks=tasks or None)
+          tasks=tasks or None, seeds=seeds or None)
     return 0
 
 

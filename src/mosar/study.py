@@ -119,10 +119,11 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
 
 def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
           prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True,
-          device: str = "cpu", extra_seeds: Sequence[int] | None = None, tasks: Sequence[str] | None = None) -> dict:
+          device: str = "cpu", extra_seeds: Sequence[int] | None = None, tasks: Sequence[str] | None = None,
+          seeds: Sequence[int] | None = None) -> dict:
     """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
     ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there; ``extra_seeds``
-    replaces the size's training seeds of the non-core methods; ``tasks`` the training tasks (trained and
+    replaces the size's training seeds of the non-core methods, ``seeds`` those of the core ones; ``tasks`` the training tasks (trained and
     unseen prompts are evaluated on these)."""
     from rich.console import Console
 
@@ -131,6 +132,8 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     sz = SIZES[size]
     if extra_seeds is not None:
         sz = replace(sz, extra_seeds=tuple(int(x) for x in extra_seeds))
+    if seeds is not None:
+        sz = replace(sz, seeds=tuple(int(x) for x in seeds))
     if tasks is not None:
         for t in tasks:
             if t not in TRAINING_TASKS:
