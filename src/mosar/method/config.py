@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
@@ -59,6 +60,7 @@ class TrainConfig:
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
     distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
     teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current
+    rl_anchor: float = 0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -99,6 +101,11 @@ class TrainConfig:
             raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current")
         if self.teacher != "auto" and self.method not in ("opsd-s", "opsd-m", "mosar"):
             raise ValueError(f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}")
+        if not (self.rl_anchor >= 0 and math.isfinite(self.rl_anchor)):
+            raise ValueError(f"rl_anchor must be a finite number >= 0, got {self.rl_anchor}")
+        if self.rl_anchor > 0 and not self.uses_rl:
+            raise ValueError(f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
+                             f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":

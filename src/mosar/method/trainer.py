@@ -110,6 +110,7 @@ class Batch:
     x_t: Tensor
     x_next: Tensor
     t: Tensor
+    actions: Tensor  # the chunk the sampler returned (before clamping), (B, H, D)
     logp: Tensor
     value: Tensor
     returns: Tensor
@@ -139,11 +140,12 @@ class Trainer:
         for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
             for p in self.policy.parameter_groups()[g]:
                 p.requires_grad_(False)
-        self.frozen_teacher = None
-        if cfg.frozen_teacher:
-            self.frozen_teacher = load_policy(cfg.checkpoint).to(self.device)
-            self.frozen_teacher.requires_grad_(False)
-            self.frozen_teacher.eval()
+        self.reference = None  # the frozen base: the OPSD teacher, and the RL step's anchor (rl_anchor > 0)
+        if cfg.frozen_teacher or cfg.rl_anchor > 0:
+            self.reference = load_policy(cfg.checkpoint).to(self.device)
+            self.reference.requires_grad_(False)
+            self.reference.eval()
+        self.frozen_teacher = self.reference if cfg.frozen_teacher else None
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
         self.gate = TaskGate(cfg.gate)
@@ -285,7 +287,7 @@ class Trainer:
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
         n_env, L = self.num_envs, cfg.episode_chunks
         active = np.ones(n_env, dtype=bool)
-        rec: dict[str, list] = {k: [] for k in ("vision", "state", "x_t", "x_next", "t", "logp", "value", "env", "chunk")}
+        rec: dict[str, list] = {k: [] for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk")}
         rewards = np.zeros((L, n_env), np.float32)
         term = np.zeros((L, n_env), bool)
         trunc = np.zeros((L, n_env), bool)
@@ -311,7 +313,7 @@ class Trainer:
             step = self.envs.step_chunk(np.ascontiguousarray(acts[:, : self.k_exec]))
             obs = step.obs
             for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
-                             ("logp", hs.logp), ("value", v)):
+                             ("actions", hs.actions.float()), ("logp", hs.logp), ("value", v)):
                 rec[key].append(val)
             rec["env"].append(torch.as_tensor(idx))
             rec["chunk"].append(torch.full((len(idx),), c))
@@ -366,7 +368,7 @@ class Trainer:
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         dev = self.device
         return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
-                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["logp"], raw["value"], returns.to(dev),
+                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["actions"], raw["logp"], raw["value"], returns.to(dev),
                      actor_adv.to(dev), raw["env"])
 
     # ------------------------------------------------------------------ gate
@@ -418,15 +420,31 @@ class Trainer:
         return prefix, (lambda x, t: policy.velocity(prefix, x, t))
 
     def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
-        """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S)."""
+        """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S); with
+        ``rl_anchor`` = beta > 0, plus beta times the per-step KL of the policy's denoising kernels to the
+        frozen base's under the sample's own prompt (``velocity_distillation_loss`` at flow-path points of
+        the sampled chunk; the KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step
+        does not have)."""
         cfg = self.cfg
+        prompts = [b.prompts[i] for i in mb.tolist()]
         with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
-            prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()])
+            prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
             logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
+            if cfg.rl_anchor > 0:
+                actions = b.actions[mb]
+                eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
+                t = sample_distill_time(len(mb), self.gen).to(self.device)
+                with torch.no_grad():
+                    _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
+                anchor = velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
         loss = actor.loss.mean()
+        logs = {}
+        if cfg.rl_anchor > 0:
+            loss = loss + cfg.rl_anchor * anchor
+            logs["anchor_loss"] = float(anchor.detach())
         vloss = torch.zeros((), device=self.device)
         if cfg.uses_value:
             vloss = clipped_value_loss(value, b.value[mb], b.returns[mb], cfg.value_clip).mean()
@@ -443,7 +461,7 @@ class Trainer:
         set_lr(self.opt_r, self.rates["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
-                "approx_kl": float(actor.approx_kl), "ratio_dev": dev}
+                "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
@@ -603,7 +621,7 @@ class Trainer:
         self.iteration += 1
         return metrics
 
-    LOG_KEYS = ("actor_loss", "value_loss", "clip_fraction", "approx_kl", "ratio_dev", "distill_loss", "distill_objective")
+    LOG_KEYS = ("actor_loss", "value_loss", "clip_fraction", "approx_kl", "ratio_dev", "anchor_loss", "distill_loss", "distill_objective")
 
     def _mean_logs(self, logs: dict[str, list]) -> dict[str, float]:
         """Per-minibatch logs averaged over minibatches (and ranks: a rank may have no entry of a key,

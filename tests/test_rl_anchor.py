@@ -1,0 +1,75 @@
+"""The RL step's optional anchor (``rl_anchor`` = beta): beta times the per-step KL of the policy's denoising
+kernels to the frozen base's, under each sample's own prompt. Not in the paper; off (0) by default."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from mosar.flow.distill import sample_distill_time
+from mosar.flow.sampling import interpolate
+from mosar.method.config import SMOKE_TRAIN, TrainConfig
+from mosar.method.trainer import Trainer
+
+
+@pytest.fixture()
+def make(tiny_base, tmp_path):
+    made = []
+
+    def _make(**kw):
+        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
+        made.append(tr)
+        return tr
+
+    yield _make
+    for tr in made:
+        tr.close()
+
+
+@pytest.mark.parametrize("kw, match", [({"rl_anchor": -1.0}, "rl_anchor must be a finite number >= 0, got -1.0"),
+                                       ({"rl_anchor": float("nan")}, "got nan"),
+                                       ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
+                                       ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take")])
+def test_bad_anchor_is_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**kw)
+
+
+def _independent_anchor(tr, batch, mb, eps, t):
+    """mean over the minibatch of 1/(HD) ||v_theta(x_t, t | o, p) - v_base(x_t, t | o, p)||^2, x_t = t eps + (1 - t) a."""
+    prompts = [batch.prompts[i] for i in mb.tolist()]
+    x_t = interpolate(batch.actions[mb], eps, t)
+    with torch.no_grad():
+        v = {}
+        for name, pol in (("policy", tr.policy), ("base", tr.reference)):
+            prefix = pol.encode_prefix(batch.vision[mb], batch.state[mb], prompts)
+            v[name] = pol.velocity(prefix, x_t, t)
+    return float((v["policy"] - v["base"]).pow(2).flatten(1).mean(-1).mean())
+
+
+def test_anchor_is_the_velocity_kl_to_the_frozen_base_under_the_own_prompt(make):
+    tr = make(method="ppo", rl_anchor=3.0)
+    _, _, _, _, batch = tr.collect()
+    mb = torch.arange(len(batch))
+    assert tr.rl_step(batch, mb, first=True)["anchor_loss"] < 1e-10  # the policy is the base: no KL
+    with torch.no_grad():  # move the policy off the base
+        for p in tr.policy.expert.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
+    gen = torch.Generator()
+    gen.set_state(tr.gen.get_state())  # the draws rl_step makes next
+    eps = torch.randn(batch.actions[mb].shape, generator=gen)
+    t = sample_distill_time(len(mb), gen)
+    expected = _independent_anchor(tr, batch, mb, eps, t)
+    assert expected > 1e-6
+    assert tr.rl_step(batch, mb, first=False)["anchor_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_anchor_holds_the_policy_near_the_base(make):
+    """Random advantages at a high rate carry the deterministic chunk away from the base's (the probe's
+    drift_total); the anchor pulls it back."""
+    far = {}
+    for beta in (0.0, 100.0):
+        tr = make(method="ppo", rl_anchor=beta, advantage_control="random", baseline_lr=1e-3, epochs=6, iterations=3,
+                  cosine_floor=1.0)
+        far[beta] = [tr.iteration_step()["drift_total"] for _ in range(3)]
+    assert far[100.0][-1] < 0.2 * far[0.0][-1], far
