@@ -6,6 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from mosar.envs.scenes import TASKS
 from mosar.flow.distill import sample_distill_time
 from mosar.flow.sampling import interpolate
 from mosar.method.config import SMOKE_TRAIN, TrainConfig
@@ -29,15 +30,15 @@ def make(tiny_base, tmp_path):
 @pytest.mark.parametrize("kw, match", [({"rl_anchor": -1.0}, "rl_anchor must be a finite number >= 0, got -1.0"),
                                        ({"rl_anchor": float("nan")}, "got nan"),
                                        ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
-                                       ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take")])
+                                       ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take"),
+                                       ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'")])
 def test_bad_anchor_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)
 
 
-def _independent_anchor(tr, batch, mb, eps, t):
+def _independent_anchor(tr, batch, mb, eps, t, prompts):
     """mean over the minibatch of 1/(HD) ||v_theta(x_t, t | o, p) - v_base(x_t, t | o, p)||^2, x_t = t eps + (1 - t) a."""
-    prompts = [batch.prompts[i] for i in mb.tolist()]
     x_t = interpolate(batch.actions[mb], eps, t)
     with torch.no_grad():
         v = {}
@@ -47,8 +48,9 @@ def _independent_anchor(tr, batch, mb, eps, t):
     return float((v["policy"] - v["base"]).pow(2).flatten(1).mean(-1).mean())
 
 
-def test_anchor_is_the_velocity_kl_to_the_frozen_base_under_the_own_prompt(make):
-    tr = make(method="ppo", rl_anchor=3.0)
+@pytest.mark.parametrize("method, anchor_prompt", [("ppo", "own"), ("mosar", "own"), ("mosar", "teacher")])
+def test_anchor_is_the_velocity_kl_to_the_frozen_base(make, method, anchor_prompt):
+    tr = make(method=method, rl_anchor=3.0, anchor_prompt=anchor_prompt)
     _, _, _, _, batch = tr.collect()
     mb = torch.arange(len(batch))
     assert tr.rl_step(batch, mb, first=True)["anchor_loss"] < 1e-10  # the policy is the base: no KL
@@ -59,8 +61,11 @@ def test_anchor_is_the_velocity_kl_to_the_frozen_base_under_the_own_prompt(make)
     gen.set_state(tr.gen.get_state())  # the draws rl_step makes next
     eps = torch.randn(batch.actions[mb].shape, generator=gen)
     t = sample_distill_time(len(mb), gen)
-    expected = _independent_anchor(tr, batch, mb, eps, t)
-    assert expected > 1e-6
+    own = [batch.prompts[i] for i in mb.tolist()]
+    teacher = [TASKS[tr.cfg.tasks[int(k)]].instructions["specific"] for k in batch.task[mb]]
+    expected = _independent_anchor(tr, batch, mb, eps, t, own if anchor_prompt == "own" else teacher)
+    other = _independent_anchor(tr, batch, mb, eps, t, teacher if anchor_prompt == "own" else own)
+    assert expected > 1e-6 and abs(other - expected) > 1e-3 * expected  # the two prompts give different terms
     assert tr.rl_step(batch, mb, first=False)["anchor_loss"] == pytest.approx(expected, rel=1e-5)
 
 

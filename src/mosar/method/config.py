@@ -61,6 +61,7 @@ class TrainConfig:
     distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
     teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current
     rl_anchor: float = 0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
+    anchor_prompt: str = "own"  # rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -106,6 +107,8 @@ class TrainConfig:
         if self.rl_anchor > 0 and not self.uses_rl:
             raise ValueError(f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
                              f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take")
+        if self.anchor_prompt not in ("own", "teacher"):
+            raise ValueError(f"unknown anchor_prompt {self.anchor_prompt!r}; choices: own, teacher")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":

@@ -422,8 +422,8 @@ class Trainer:
     def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
         """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S); with
         ``rl_anchor`` = beta > 0, plus beta times the per-step KL of the policy's denoising kernels to the
-        frozen base's under the sample's own prompt (``velocity_distillation_loss`` at flow-path points of
-        the sampled chunk; the KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step
+        frozen base's under the sample's own prompt, or the task's teacher prompt with ``anchor_prompt``
+        teacher (``velocity_distillation_loss`` at flow-path points of the sampled chunk; the KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step
         does not have)."""
         cfg = self.cfg
         prompts = [b.prompts[i] for i in mb.tolist()]
@@ -436,9 +436,13 @@ class Trainer:
                 actions = b.actions[mb]
                 eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
                 t = sample_distill_time(len(mb), self.gen).to(self.device)
+                anchor_fn, anchored = field_fn, prompts
+                if cfg.anchor_prompt == "teacher":  # the strong prompt's policy is held at the base's
+                    anchored = [TASKS[cfg.tasks[int(k)]].instructions["specific"] for k in b.task[mb]]
+                    _, anchor_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], anchored)
                 with torch.no_grad():
-                    _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
-                anchor = velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
+                    _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], anchored)
+                anchor = velocity_distillation_loss(anchor_fn, ref_fn, actions, eps, t).mean()  # fp32
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
         loss = actor.loss.mean()
         logs = {}
