@@ -55,6 +55,9 @@ VARIANTS = {
     "mosar-no-rl-frozen-teacher": ("mosar", "no-rl", {"teacher": "frozen"}),
     "mosar-scale-max-1": ("mosar", "none", {"scale_max": 1.0}),  # the controller's s capped at 1: eta_R <= eta_0
     "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
+    # the RL step anchored to the frozen base under the task's teacher prompt (beta 1; not in the paper)
+    "mosar-anchor": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
+    "ppo-anchor": ("ppo", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
 }
 #: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
 LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}
