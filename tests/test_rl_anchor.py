@@ -1,7 +1,6 @@
 """The RL step's optional anchor (``rl_anchor`` = beta): beta times the per-step KL of the policy's denoising
-kernels to the frozen base's, under each sample's own prompt. Not in the paper; off (0) by default."""
-
-from dataclasses import replace
+kernels to the frozen base's, under each sample's own prompt or the task's teacher prompt. Not in the paper;
+off (0) by default."""
 
 import pytest
 import torch
@@ -9,22 +8,7 @@ import torch
 from mosar.envs.scenes import TASKS
 from mosar.flow.distill import sample_distill_time
 from mosar.flow.sampling import interpolate
-from mosar.method.config import SMOKE_TRAIN, TrainConfig
-from mosar.method.trainer import Trainer
-
-
-@pytest.fixture()
-def make(tiny_base, tmp_path):
-    made = []
-
-    def _make(**kw):
-        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
-        made.append(tr)
-        return tr
-
-    yield _make
-    for tr in made:
-        tr.close()
+from mosar.method.config import TrainConfig
 
 
 @pytest.mark.parametrize("kw, match", [({"rl_anchor": -1.0}, "rl_anchor must be a finite number >= 0, got -1.0"),

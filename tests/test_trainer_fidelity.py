@@ -13,25 +13,10 @@ from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample
 from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, legacy_config
-from mosar.method.trainer import Trainer
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
-
-
-@pytest.fixture()
-def make(tiny_base, tmp_path):
-    made = []
-
-    def _make(**kw):
-        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
-        made.append(tr)
-        return tr
-
-    yield _make
-    for tr in made:
-        tr.close()
 
 
 @pytest.fixture()
