@@ -421,10 +421,7 @@ class Trainer:
 
     def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
         """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S); with
-        ``rl_anchor`` = beta > 0, plus beta times the per-step KL of the policy's denoising kernels to the
-        frozen base's under the sample's own prompt, or the task's teacher prompt with ``anchor_prompt``
-        teacher (``velocity_distillation_loss`` at flow-path points of the sampled chunk; the KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step
-        does not have)."""
+        ``rl_anchor`` = beta > 0, plus beta times ``anchor_loss`` (not in the paper)."""
         cfg = self.cfg
         prompts = [b.prompts[i] for i in mb.tolist()]
         with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
@@ -432,17 +429,7 @@ class Trainer:
             logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
-            if cfg.rl_anchor > 0:
-                actions = b.actions[mb]
-                eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
-                t = sample_distill_time(len(mb), self.gen).to(self.device)
-                anchor_fn, anchored = field_fn, prompts
-                if cfg.anchor_prompt == "teacher":  # the strong prompt's policy is held at the base's
-                    anchored = [TASKS[cfg.tasks[int(k)]].instructions["specific"] for k in b.task[mb]]
-                    _, anchor_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], anchored)
-                with torch.no_grad():
-                    _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], anchored)
-                anchor = velocity_distillation_loss(anchor_fn, ref_fn, actions, eps, t).mean()  # fp32
+            anchor = self.anchor_loss(b, mb, field_fn, prompts) if cfg.rl_anchor > 0 else None
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
         loss = actor.loss.mean()
         logs = {}
@@ -466,6 +453,22 @@ class Trainer:
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
+
+    def anchor_loss(self, b: Batch, mb: Tensor, field_fn, prompts: list[str]) -> Tensor:
+        """The RL step's anchor: the per-step KL of the policy's denoising kernels to the frozen base's,
+        ``velocity_distillation_loss`` at flow-path points of the sampled chunks, averaged over the
+        minibatch; under each sample's own prompt (``field_fn``, ``prompts``), or, with ``anchor_prompt``
+        teacher, under the task's teacher prompt (the strong prompt's policy held at the base's). The
+        KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step does not have."""
+        actions = b.actions[mb]
+        eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
+        t = sample_distill_time(len(mb), self.gen).to(self.device)
+        if self.cfg.anchor_prompt == "teacher":
+            prompts = [TASKS[self.cfg.tasks[int(k)]].instructions["specific"] for k in b.task[mb]]
+            _, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
+        with torch.no_grad():
+            _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
+        return velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
