@@ -126,8 +126,8 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
           seeds: Sequence[int] | None = None) -> dict:
     """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
     ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there; ``extra_seeds``
-    replaces the size's training seeds of the non-core methods, ``seeds`` those of the core ones; ``tasks`` the training tasks (trained and
-    unseen prompts are evaluated on these)."""
+    replaces the size's training seeds of the non-core methods, ``seeds`` those of the core ones; ``tasks``
+    the training tasks (trained and unseen prompts are evaluated on these)."""
     from rich.console import Console
 
     if size not in SIZES:

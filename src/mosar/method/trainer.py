@@ -148,6 +148,7 @@ class Trainer:
         self.frozen_teacher = self.reference if cfg.frozen_teacher else None
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
+        self.teacher_prompts = [TASKS[t].instructions["specific"] for t in cfg.tasks]  # p_T of each task index
         self.gate = TaskGate(cfg.gate)
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
@@ -243,19 +244,19 @@ class Trainer:
             if cfg.method == "mosar":
                 pool = [p.text for p in self.prompt_sets[task].train]
                 students = [pool[i] for i in rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
-                teachers[k] = spec.instructions["specific"]
+                teachers[k] = self.teacher_prompts[k]
                 plans += [EnvPlan(k, teachers[k], False, "teacher")] * cfg.teacher_envs_per_task
                 for s, n in zip(students, cfg.student_env_split):
                     plans += [EnvPlan(k, s, True, "student")] * n
             elif cfg.method in ("ppo", "grpo"):
                 if cfg.rl_prompts == "teacher":
-                    prompt = spec.instructions["specific"]
+                    prompt = self.teacher_prompts[k]
                 else:
                     pool = [p.text for p in self.prompt_sets[task].train]
                     prompt = pool[int(rng.integers(len(pool)))]
                 plans += [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task
             elif cfg.method == "opsd-s":
-                teachers[k] = spec.instructions["specific"]
+                teachers[k] = self.teacher_prompts[k]
                 plans += [EnvPlan(k, spec.instructions["vague"], True, "student")] * cfg.envs_per_task
             else:  # opsd-m: one perturbation type, its two training prompts on half the envs each
                 ptype = PERTURBATION_TYPES[int(rng.integers(len(PERTURBATION_TYPES)))]
@@ -431,11 +432,8 @@ class Trainer:
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor_loss(b, mb, field_fn, prompts) if cfg.rl_anchor > 0 else None
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
-        loss = actor.loss.mean()
-        logs = {}
-        if cfg.rl_anchor > 0:
-            loss = loss + cfg.rl_anchor * anchor
-            logs["anchor_loss"] = float(anchor.detach())
+        loss = actor.loss.mean() if anchor is None else actor.loss.mean() + cfg.rl_anchor * anchor
+        logs = {} if anchor is None else {"anchor_loss": float(anchor.detach())}
         vloss = torch.zeros((), device=self.device)
         if cfg.uses_value:
             vloss = clipped_value_loss(value, b.value[mb], b.returns[mb], cfg.value_clip).mean()
@@ -464,7 +462,7 @@ class Trainer:
         eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
         t = sample_distill_time(len(mb), self.gen).to(self.device)
         if self.cfg.anchor_prompt == "teacher":
-            prompts = [TASKS[self.cfg.tasks[int(k)]].instructions["specific"] for k in b.task[mb]]
+            prompts = [self.teacher_prompts[int(k)] for k in b.task[mb]]
             _, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
         with torch.no_grad():
             _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
