@@ -15,7 +15,8 @@ from mosar.method.config import TrainConfig
                                        ({"rl_anchor": float("nan")}, "got nan"),
                                        ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
                                        ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take"),
-                                       ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'")])
+                                       ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'"),
+                                       ({"anchor_scope": "lora"}, "unknown anchor_scope 'lora'")])
 def test_bad_anchor_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)
@@ -32,9 +33,10 @@ def _independent_anchor(tr, batch, mb, eps, t, prompts):
     return float((v["policy"] - v["base"]).pow(2).flatten(1).mean(-1).mean())
 
 
-@pytest.mark.parametrize("method, anchor_prompt", [("ppo", "own"), ("mosar", "own"), ("mosar", "teacher")])
-def test_anchor_is_the_velocity_kl_to_the_frozen_base(make, method, anchor_prompt):
-    tr = make(method=method, rl_anchor=3.0, anchor_prompt=anchor_prompt)
+@pytest.mark.parametrize("method, anchor_prompt, scope", [("ppo", "own", "all"), ("mosar", "own", "all"),
+                                                          ("mosar", "teacher", "all"), ("mosar", "teacher", "expert")])
+def test_anchor_is_the_velocity_kl_to_the_frozen_base(make, method, anchor_prompt, scope):
+    tr = make(method=method, rl_anchor=3.0, anchor_prompt=anchor_prompt, anchor_scope=scope)
     _, _, _, _, batch = tr.collect()
     mb = torch.arange(len(batch))
     assert tr.rl_step(batch, mb, first=True)["anchor_loss"] < 1e-10  # the policy is the base: no KL
@@ -62,3 +64,25 @@ def test_anchor_holds_the_policy_near_the_base(make):
                   cosine_floor=1.0)
         far[beta] = [tr.iteration_step()["drift_total"] for _ in range(3)]
     assert far[100.0][-1] < 0.2 * far[0.0][-1], far
+
+
+@pytest.mark.parametrize("scope", ["all", "expert"])
+def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope):
+    """With anchor_scope expert the anchor's gradient reaches the action expert and nothing of the language
+    pathway (LoRA, prefix); with all it reaches both. The anchor alone: no actor or value loss."""
+    tr = make(method="ppo", rl_anchor=1.0, anchor_prompt="teacher", anchor_scope=scope, freeze=())
+    _, _, _, _, batch = tr.collect()
+    mb = torch.arange(len(batch))
+    with torch.no_grad():  # off the base, so the KL has a gradient
+        for p in tr.policy.parameters():
+            p.add_(0.02 * torch.randn(p.shape, generator=torch.Generator().manual_seed(5)))
+    tr.policy.zero_grad(set_to_none=True)
+    prefix = tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], [batch.prompts[i] for i in mb.tolist()])
+    tr.anchor_loss(batch, mb, prefix, []).backward()
+    groups = tr.policy.parameter_groups()
+    reached = {g: sum(float(p.grad.abs().sum()) for p in groups[g] if p.grad is not None) for g in ("expert", "language_lora", "prefix")}
+    assert reached["expert"] > 0, reached
+    if scope == "expert":
+        assert reached["language_lora"] == 0 and reached["prefix"] == 0, reached
+    else:
+        assert reached["language_lora"] > 0 and reached["prefix"] > 0, reached

@@ -58,6 +58,8 @@ VARIANTS = {
     # the RL step anchored to the frozen base under the task's teacher prompt (beta 1; not in the paper)
     "mosar-anchor": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
     "ppo-anchor": ("ppo", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
+    # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
+    "mosar-anchor-expert": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher", "anchor_scope": "expert"}),
 }
 #: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
 LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}

@@ -62,6 +62,7 @@ class TrainConfig:
     teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current
     rl_anchor: float = 0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
     anchor_prompt: str = "own"  # rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)
+    anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -109,6 +110,8 @@ class TrainConfig:
                              f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take")
         if self.anchor_prompt not in ("own", "teacher"):
             raise ValueError(f"unknown anchor_prompt {self.anchor_prompt!r}; choices: own, teacher")
+        if self.anchor_scope not in ("all", "expert"):
+            raise ValueError(f"unknown anchor_scope {self.anchor_scope!r}; choices: all, expert")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":

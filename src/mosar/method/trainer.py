@@ -430,7 +430,7 @@ class Trainer:
             logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
-            anchor = self.anchor_loss(b, mb, field_fn, prompts) if cfg.rl_anchor > 0 else None
+            anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
         loss = actor.loss.mean() if anchor is None else actor.loss.mean() + cfg.rl_anchor * anchor
         logs = {} if anchor is None else {"anchor_loss": float(anchor.detach())}
@@ -452,21 +452,25 @@ class Trainer:
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
 
-    def anchor_loss(self, b: Batch, mb: Tensor, field_fn, prompts: list[str]) -> Tensor:
+    def anchor_loss(self, b: Batch, mb: Tensor, prefix, prompts: list[str]) -> Tensor:
         """The RL step's anchor: the per-step KL of the policy's denoising kernels to the frozen base's,
         ``velocity_distillation_loss`` at flow-path points of the sampled chunks, averaged over the
-        minibatch; under each sample's own prompt (``field_fn``, ``prompts``), or, with ``anchor_prompt``
-        teacher, under the task's teacher prompt (the strong prompt's policy held at the base's). The
+        minibatch; under each sample's own prompt (its ``prefix``, ``prompts``), or, with ``anchor_prompt``
+        teacher, under the task's teacher prompt (the strong prompt's policy held at the base's). With
+        ``anchor_scope`` expert the policy's prefix is cut from the graph, so the term's gradient reaches the
+        action expert only and the language pathway (LoRA, prefix) is left to the other losses. The
         KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step does not have."""
         actions = b.actions[mb]
         eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
         t = sample_distill_time(len(mb), self.gen).to(self.device)
         if self.cfg.anchor_prompt == "teacher":
             prompts = [self.teacher_prompts[int(k)] for k in b.task[mb]]
-            _, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
+            prefix = self.policy.encode_prefix(b.vision[mb], b.state[mb], prompts)
+        if self.cfg.anchor_scope == "expert":
+            prefix = prefix.detach()
         with torch.no_grad():
             _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
-        return velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
+        return velocity_distillation_loss(lambda x, t: self.policy.velocity(prefix, x, t), ref_fn, actions, eps, t).mean()  # fp32
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
