@@ -16,7 +16,9 @@ from mosar.method.config import TrainConfig
                                        ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
                                        ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take"),
                                        ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'"),
-                                       ({"anchor_scope": "lora"}, "unknown anchor_scope 'lora'")])
+                                       ({"anchor_scope": "lora"}, "unknown anchor_scope 'lora'"),
+                                       ({"anchor_prompt": "teacher"}, "rl_anchor 0 turns off"),
+                                       ({"anchor_scope": "expert"}, "rl_anchor 0 turns off")])
 def test_bad_anchor_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)

@@ -79,8 +79,9 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     v = run_configs(SIZES["cpu"], [("mosar-velocity", 0), ("opsd-s-current", 0)], "base", tmp_path)
     assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill_loss) == ("mosar", "velocity")
     assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].teacher) == ("opsd-s", "current")
-    a = run_configs(SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0)], "base", tmp_path)
-    assert {(c.method, c.rl_anchor, c.anchor_prompt) for c in a.values()} == {("mosar", 1.0, "teacher"), ("ppo", 1.0, "teacher")}
+    a = run_configs(SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0), ("mosar-anchor-expert", 0)], "base", tmp_path)
+    assert {(c.method, c.rl_anchor, c.anchor_prompt, c.anchor_scope) for c in a.values()} == {
+        ("mosar", 1.0, "teacher", "all"), ("ppo", 1.0, "teacher", "all"), ("mosar", 1.0, "teacher", "expert")}
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")
 
 

@@ -112,6 +112,9 @@ class TrainConfig:
             raise ValueError(f"unknown anchor_prompt {self.anchor_prompt!r}; choices: own, teacher")
         if self.anchor_scope not in ("all", "expert"):
             raise ValueError(f"unknown anchor_scope {self.anchor_scope!r}; choices: all, expert")
+        if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
+            raise ValueError(f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
+                             " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them")
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
