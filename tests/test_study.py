@@ -82,6 +82,8 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     a = run_configs(SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0), ("mosar-anchor-expert", 0)], "base", tmp_path)
     assert {(c.method, c.rl_anchor, c.anchor_prompt, c.anchor_scope) for c in a.values()} == {
         ("mosar", 1.0, "teacher", "all"), ("ppo", 1.0, "teacher", "all"), ("mosar", 1.0, "teacher", "expert")}
+    e = run_configs(SIZES["cpu"], [("mosar-rl-expert-anchor", 0)], "base", tmp_path)[("mosar-rl-expert-anchor", 0)]
+    assert (e.rl_freeze, e.freeze, e.anchor_scope, e.rl_anchor) == (("language_lora",), ("prefix",), "expert", 1.0)
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")
 
 

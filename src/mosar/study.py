@@ -60,6 +60,9 @@ VARIANTS = {
     "ppo-anchor": ("ppo", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
     # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
     "mosar-anchor-expert": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher", "anchor_scope": "expert"}),
+    # and the RL step kept off the language LoRA too: RL trains the (anchored) expert, distillation the language pathway
+    "mosar-rl-expert-anchor": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher", "anchor_scope": "expert",
+                                                 "rl_freeze": ("language_lora",)}),
 }
 #: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
 LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}
