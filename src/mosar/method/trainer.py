@@ -33,6 +33,7 @@ from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
+from mosar.policy.interface import Prefix
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
@@ -452,7 +453,7 @@ class Trainer:
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
 
-    def anchor_loss(self, b: Batch, mb: Tensor, prefix, prompts: list[str]) -> Tensor:
+    def anchor_loss(self, b: Batch, mb: Tensor, prefix: Prefix, prompts: list[str]) -> Tensor:
         """The RL step's anchor: the per-step KL of the policy's denoising kernels to the frozen base's,
         ``velocity_distillation_loss`` at flow-path points of the sampled chunks, averaged over the
         minibatch; under each sample's own prompt (its ``prefix``, ``prompts``), or, with ``anchor_prompt``
