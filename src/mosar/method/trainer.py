@@ -23,7 +23,7 @@ from torch import Tensor
 
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
-from mosar.eval.rollout import executed_steps
+from mosar.eval.rollout import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.method.config import TrainConfig, legacy_config
@@ -33,7 +33,7 @@ from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
-from mosar.policy.interface import Prefix
+from mosar.policy.interface import Prefix, sample_actions_hybrid
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
@@ -282,9 +282,6 @@ class Trainer:
     @torch.no_grad()
     def rollout(self, plans: list[EnvPlan]) -> dict:
         """One fixed-budget episode per env with the hybrid sampler; returns the raw samples."""
-        from mosar.eval.rollout import obs_to_torch
-        from mosar.policy.interface import sample_actions_hybrid
-
         cfg, pol = self.cfg, self.policy
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
         n_env, L = self.num_envs, cfg.episode_chunks
