@@ -79,8 +79,8 @@ def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope):
         for p in tr.policy.parameters():
             p.add_(0.02 * torch.randn(p.shape, generator=torch.Generator().manual_seed(5)))
     tr.policy.zero_grad(set_to_none=True)
-    prefix = tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], [batch.prompts[i] for i in mb.tolist()])
-    tr.anchor_loss(batch, mb, prefix, []).backward()
+    own = [batch.prompts[i] for i in mb.tolist()]
+    tr.anchor_loss(batch, mb, tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], own), own).backward()
     groups = tr.policy.parameter_groups()
     reached = {g: sum(float(p.grad.abs().sum()) for p in groups[g] if p.grad is not None) for g in ("expert", "language_lora", "prefix")}
     assert reached["expert"] > 0, reached

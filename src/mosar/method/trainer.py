@@ -461,14 +461,17 @@ class Trainer:
         actions = b.actions[mb]
         eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
         t = sample_distill_time(len(mb), self.gen).to(self.device)
+        expert_only = self.cfg.anchor_scope == "expert"
         if self.cfg.anchor_prompt == "teacher":
             prompts = [self.teacher_prompts[int(k)] for k in b.task[mb]]
-            prefix = self.policy.encode_prefix(b.vision[mb], b.state[mb], prompts)
-        if self.cfg.anchor_scope == "expert":
+            with torch.set_grad_enabled(not expert_only):  # no prefix graph that would only be cut below
+                prefix = self.policy.encode_prefix(b.vision[mb], b.state[mb], prompts)
+        if expert_only:
             prefix = prefix.detach()
         with torch.no_grad():
             _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
-        return velocity_distillation_loss(lambda x, t: self.policy.velocity(prefix, x, t), ref_fn, actions, eps, t).mean()  # fp32
+        field_fn = lambda x, s: self.policy.velocity(prefix, x, s)  # noqa: E731
+        return velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
