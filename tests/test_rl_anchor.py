@@ -69,10 +69,11 @@ def test_anchor_holds_the_policy_near_the_base(make):
 
 
 @pytest.mark.parametrize("scope", ["all", "expert"])
-def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope):
+@pytest.mark.parametrize("anchor_prompt", ["own", "teacher"])
+def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope, anchor_prompt):
     """With anchor_scope expert the anchor's gradient reaches the action expert and nothing of the language
     pathway (LoRA, prefix); with all it reaches both. The anchor alone: no actor or value loss."""
-    tr = make(method="ppo", rl_anchor=1.0, anchor_prompt="teacher", anchor_scope=scope, freeze=())
+    tr = make(method="ppo", rl_anchor=1.0, anchor_prompt=anchor_prompt, anchor_scope=scope, freeze=())
     _, _, _, _, batch = tr.collect()
     mb = torch.arange(len(batch))
     with torch.no_grad():  # off the base, so the KL has a gradient
