@@ -46,6 +46,7 @@ METHODS = {
     "mosar-no-task-weights": ("mosar", "no-task-weights"),
     "mosar-no-rl": ("mosar", "no-rl"),
 }
+_TEACHER_ANCHOR = {"rl_anchor": 1.0, "anchor_prompt": "teacher"}  # the anchor chosen in results/anchor_selection/
 #: variants outside the paper's tables (not in --methods all): label -> (method, ablation, TrainConfig overrides)
 VARIANTS = {
     "mosar-velocity": ("mosar", "none", {"distill_loss": "velocity"}),
@@ -56,13 +57,12 @@ VARIANTS = {
     "mosar-scale-max-1": ("mosar", "none", {"scale_max": 1.0}),  # the controller's s capped at 1: eta_R <= eta_0
     "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
     # the RL step anchored to the frozen base under the task's teacher prompt (beta 1; not in the paper)
-    "mosar-anchor": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
-    "ppo-anchor": ("ppo", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher"}),
+    "mosar-anchor": ("mosar", "none", _TEACHER_ANCHOR),
+    "ppo-anchor": ("ppo", "none", _TEACHER_ANCHOR),
     # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
-    "mosar-anchor-expert": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher", "anchor_scope": "expert"}),
+    "mosar-anchor-expert": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert"}),
     # and the RL step kept off the language LoRA too: RL trains the (anchored) expert, distillation the language pathway
-    "mosar-rl-expert-anchor": ("mosar", "none", {"rl_anchor": 1.0, "anchor_prompt": "teacher", "anchor_scope": "expert",
-                                                 "rl_freeze": ("language_lora",)}),
+    "mosar-rl-expert-anchor": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)}),
 }
 #: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
 LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}
