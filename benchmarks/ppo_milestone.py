@@ -1,0 +1,92 @@
+"""Issue 12's first milestone: does PPO alone improve the policy on what it is trained on?
+
+PPO on one task under its teacher prompt (``--rl-prompts teacher``), once with the true advantages and
+once with each control (random / negated advantages, which must not help), every run from the same
+base, seed and layouts; then the base and every run evaluated on the same teacher-prompt episodes
+(same layouts and sampler noise) and paired per episode. The milestone: the true-advantage run
+>= 10 points above the base within <= 30 iterations, the controls not. Printed side by side: rollout
+success over the first and last five iterations, and the paired evaluation. Every stage resumes.
+
+    python benchmarks/ppo_milestone.py --task MustardInRightBin --iterations 30 --lr 2e-6
+    python benchmarks/ppo_milestone.py --anchor 1 --expert-only     # the RL step anchored, the expert alone trained
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from mosar.demo import packaged_base  # noqa: E402
+from mosar.eval.run import evaluate  # noqa: E402
+from mosar.eval.stats import compare  # noqa: E402
+from mosar.eval.summary import read_episodes  # noqa: E402
+from mosar.method.config import CPU_TRAIN  # noqa: E402
+from mosar.method.trainer import Trainer  # noqa: E402
+from mosar.study import pooled_rates  # noqa: E402
+
+
+def train(cfg, progress: bool) -> None:
+    trainer = Trainer(replace(cfg, resume=(Path(cfg.out) / "latest").exists()), progress=progress)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+
+
+def rollout_success(run: Path) -> list[float]:
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    return [float(r["success"]) for r in rows]  # rollout success of the iteration (all PPO envs use the teacher prompt)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="MustardInRightBin")
+    ap.add_argument("--iterations", type=int, default=30)
+    ap.add_argument("--envs", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=2e-6, help="PPO's AdamW rate (cosine over the run)")
+    ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one")
+    ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
+    ap.add_argument("--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)")
+    ap.add_argument("--trials", type=int, default=100, help="teacher-prompt evaluation episodes")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
+    ap.add_argument("--out", default="runs/ppo_milestone")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args()
+    base = a.checkpoint or str(packaged_base())
+    extra = {"rl_freeze": ("language_lora",)} if a.expert_only else {}
+    if a.anchor:
+        extra |= {"rl_anchor": a.anchor, "anchor_scope": "expert" if a.expert_only else "all"}
+    root = Path(a.out)
+    controls = ["none", *a.controls]
+    cfgs = {c: replace(CPU_TRAIN, method="ppo", tasks=(a.task,), envs_per_task=a.envs, rl_prompts="teacher", iterations=a.iterations,
+                       baseline_lr=a.lr, advantage_control=c, seed=a.seed, checkpoint=base, out=str(root / c), tensorboard=False,
+                       **extra) for c in controls}  # every config validated before any training
+    eval_kw = dict(trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
+    evaluate(base, ["teacher"], str(root / "eval" / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **eval_kw)
+    for c, cfg in cfgs.items():
+        train(cfg, not a.no_progress)
+        evaluate(cfg.out, ["teacher"], str(root / "eval" / c), **eval_kw)
+    b = pooled_rates({0: read_episodes(root / "eval" / "base" / "episodes.csv")}, "teacher")
+    print(f"\n{a.task}, teacher prompt, {a.iterations} iterations x {a.envs} envs, lr {a.lr:g}, anchor {a.anchor:g}, "
+          f"{'expert only' if a.expert_only else 'LoRA + expert'}; evaluation over {len(b)} episodes, base {100 * np.mean(list(b.values())):.1f} %")
+    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} {'eval %':>7} {'vs base':>9} {'paired t':>9}")
+    for c in controls:
+        s = rollout_success(root / c)
+        x = pooled_rates({0: read_episodes(root / "eval" / c / "episodes.csv")}, "teacher")
+        d = compare(b, x)
+        name = "true" if c == "none" else c
+        print(f"{name:<10} {np.mean(s[:5]):>15.2f} {np.mean(s[-5:]):>8.2f} {100 * np.mean(list(x.values())):>7.1f} "
+              f"{100 * d.mean_difference:>+9.1f} {d.t_statistic:>9.2f}")
+
+
+if __name__ == "__main__":
+    main()
