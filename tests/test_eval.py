@@ -106,7 +106,14 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     written = (tmp_path / "ev" / "episodes.csv").stat().st_mtime_ns
     s2 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
     assert s2["episodes"] == 4 and (tmp_path / "ev" / "episodes.csv").stat().st_mtime_ns == written
-    assert s2["seconds"] >= s["seconds"]
+    assert s2["seconds"] >= s["seconds"] and s2["sampler"] == "euler"
+    # the rollouts' hybrid sampler: its episodes never resume into (or mix with) the Euler ones
+    with pytest.raises(ValueError, match="sampler 'euler', not 'hybrid'"):
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
+    with pytest.raises(ValueError, match="unknown sampler 'sde'"):
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev2"), prompts=str(prompts), progress=False, sampler="sde")
+    s3 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev3"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
+    assert s3["episodes"] == 4 and s3["sampler"] == "hybrid (J 3, nu 0.5)"
 
 
 def test_episode_noise_does_not_depend_on_the_batch():
@@ -127,6 +134,12 @@ def test_episode_noise_does_not_depend_on_the_batch():
     alone = policy_actions(pol, obs, [a.prompt], [gen(a)], 4, np.array([1]))
     paired = policy_actions(pol, obs, [b.prompt, a.prompt], [gen(b), gen(a)], 4, np.array([0, 1]))
     assert np.allclose(alone[0], paired[1], atol=1e-5)
+    # the hybrid sampler's draws (step index, Gaussian) are the episode's own too, and do change the chunk
+    sde = (3, 0.5)
+    alone_h = policy_actions(pol, obs, [a.prompt], [gen(a)], 4, np.array([1]), sde=sde)
+    paired_h = policy_actions(pol, obs, [b.prompt, a.prompt], [gen(b), gen(a)], 4, np.array([0, 1]), sde=sde)
+    assert np.allclose(alone_h[0], paired_h[1], atol=1e-5)
+    assert not np.allclose(alone_h[0], alone[0], atol=1e-3)
 
 
 def test_evaluation_takes_n_and_time_limit_from_the_checkpoint_and_arguments(tmp_path):

@@ -172,6 +172,29 @@ def test_hybrid_sampling_deterministic_given_generator():
         hybrid_sample(field, x1, 10, 11, 0.5)
 
 
+def test_hybrid_sampling_with_given_draws_matches_a_hand_computed_chain():
+    torch.manual_seed(1)
+    w = torch.randn(2, 2) * 0.3
+    field = lambda x, t: x @ w + t.reshape(-1, 1, 1)
+    x1, xi = torch.randn(4, 3, 2), torch.randn(4, 3, 2)
+    k = torch.tensor([0, 1, 2, 1])
+    out = hybrid_sample(field, x1, 10, 3, 0.5, step_index=k, xi=xi)
+    for i in range(4):  # Euler everywhere except step k_i: mean + sigma_t sqrt(delta) xi (Eq. A2)
+        x = x1[i : i + 1]
+        for n, t in enumerate(step_times(10)):
+            tt = torch.tensor([t])
+            v = field(x, tt)
+            if n == int(k[i]):
+                sigma = 0.5 * math.sqrt((t if t < 1 else 1.0) / (1 - t if t < 1 else 0.1))
+                x = x - 0.1 * (v + sigma**2 / (2 * t) * (x + (1 - t) * v)) + sigma * math.sqrt(0.1) * xi[i : i + 1]
+            else:
+                x = x - 0.1 * v
+        assert torch.allclose(x, out.actions[i : i + 1], atol=1e-5)
+    assert torch.equal(out.step_index, k)
+    with pytest.raises(ValueError, match="step_index"):
+        hybrid_sample(field, x1, 10, 3, 0.5, step_index=torch.tensor([0, 1, 3, 0]), xi=xi)
+
+
 def test_beta_time_moments():
     t = sample_distill_time(400_000, torch.Generator().manual_seed(0))
     # Beta(1.5, 1): mean a/(a+b) = 0.6, var ab/((a+b)^2 (a+b+1)) = 1.5 / (6.25 * 3.5)

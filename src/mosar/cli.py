@@ -115,10 +115,11 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
 def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
              reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = (),
              num_steps: int | None = None, time_limit: int | None = None, device: str = "cpu",
-             open_loop_steps: int | None = None) -> int:
+             open_loop_steps: int | None = None, sampler: str = "euler") -> int:
     """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
     --open-loop-steps: steps of each chunk executed before re-planning (default: the policy's own);
+    --sampler euler|hybrid: the deterministic sampler (the paper's evaluation) or the rollouts' ODE-SDE one (J 3, nu 0.5);
     --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
     --device auto|cpu|cuda[:i] (bf16 autocast on CUDA)."""
     from mosar.eval.run import evaluate
@@ -129,7 +130,7 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
     evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
-             time_limit=time_limit, server=server or None, device=device, open_loop_steps=open_loop_steps)
+             time_limit=time_limit, server=server or None, device=device, open_loop_steps=open_loop_steps, sampler=sampler)
     return 0
 
 

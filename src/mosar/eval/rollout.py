@@ -67,20 +67,30 @@ def episode_seed(request: EpisodeRequest, noise_seed: int = 0) -> int:
 
 @torch.no_grad()
 def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: int,
-                   index: np.ndarray | None = None, noise: torch.Tensor | None = None) -> np.ndarray:
+                   index: np.ndarray | None = None, noise: torch.Tensor | None = None,
+                   sde: tuple[int, float] | None = None) -> np.ndarray:
     """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1].
     ``generator`` is one ``torch.Generator`` for the batch or a list with one per selected env;
     ``noise`` (B, H, D), when given, is the x_1 instead. A remote policy (``mosar.serve.RemotePolicy``)
-    gets the same x_1 sent along with each observation."""
-    from mosar.policy.interface import sample_actions
+    gets the same x_1 sent along with each observation. ``sde`` = (J, nu): the chunks come from the
+    rollouts' hybrid ODE-SDE sampler instead (App. B.3; a diagnostic, the paper evaluates with Euler),
+    its step index and Gaussian draw taken from each env's own generator after x_1."""
+    from mosar.policy.interface import sample_actions, sample_actions_hybrid
 
     shape = (policy.chunk_horizon, policy.action_dim)
     b = len(prompts)
+    gens = generator if isinstance(generator, (list, tuple)) else None
     if noise is None:
-        if isinstance(generator, (list, tuple)):
-            noise = torch.stack([torch.randn(shape, generator=g) for g in generator])
+        if gens is not None:
+            noise = torch.stack([torch.randn(shape, generator=g) for g in gens])
         else:
             noise = torch.randn((b, *shape), generator=generator)
+    if sde is not None:
+        if getattr(policy, "is_remote", False) or gens is None:
+            raise ValueError("the hybrid sampler needs a local policy and one generator per env")
+        window = int(sde[0])
+        step_index = torch.cat([torch.randint(0, window, (1,), generator=g) for g in gens])
+        xi = torch.stack([torch.randn(shape, generator=g) for g in gens])
     if getattr(policy, "is_remote", False):
         sel = slice(None) if index is None else index
         return policy.remote_actions({k: obs[k][sel] for k in (*policy.cfg.cameras, "state")}, prompts, noise.numpy())
@@ -88,7 +98,11 @@ def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: 
     images, state, noise = to_device(*obs_to_torch(obs, policy.cfg.cameras, index), noise, device=device)  # one transfer in
     with autocast(device):
         prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-        actions = sample_actions(policy, prefix, noise, num_steps)
+        if sde is None:
+            actions = sample_actions(policy, prefix, noise, num_steps)
+        else:
+            actions = sample_actions_hybrid(policy, prefix, noise, num_steps, window, float(sde[1]), step_index=step_index,
+                                            xi=xi.to(device)).actions
     return actions.float().clamp(-1, 1).cpu().numpy()
 
 
@@ -104,10 +118,10 @@ def executed_steps(policy, override: int | None = None) -> int:
 
 def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,
                  wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None,
-                 open_loop_steps: int | None = None) -> list[EpisodeResult]:
+                 open_loop_steps: int | None = None, sde: tuple[int, float] | None = None) -> list[EpisodeResult]:
     """Run every request once, ``wave`` envs at a time; returns results in request order. Each chunk's
     first ``open_loop_steps`` actions (default: the policy's, see :func:`executed_steps`) are executed,
-    then the policy re-plans."""
+    then the policy re-plans. ``sde`` = (J, nu): chunks from the hybrid sampler (see :func:`policy_actions`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mosar.envs.scenes import get_task
@@ -142,7 +156,7 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
             while active.any():
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
-                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx)
+                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx, sde=sde)
                 step = backend.step_chunk(np.ascontiguousarray(acts[:, :k_exec]))
                 obs = step.obs
                 for i in idx:

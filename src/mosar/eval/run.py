@@ -61,7 +61,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
              prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
              progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
              seeds: Sequence[int] | None = None, server: str | None = None, device: str = "cpu",
-             open_loop_steps: int | None = None) -> dict:
+             open_loop_steps: int | None = None, sampler: str = "euler", stochastic_window: int = 3,
+             noise_level: float = 0.5) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
@@ -69,7 +70,10 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     ``server`` (``ws://HOST:PORT``) the policy is the one behind that openpi-protocol server and
     ``checkpoint`` is only a label (N is the server's). ``device``: auto | cpu | cuda[:i] for the
     policy (bf16 autocast on CUDA). ``open_loop_steps``: steps of each chunk executed before
-    re-planning (default: the policy's own, see ``mosar.eval.rollout.executed_steps``)."""
+    re-planning (default: the policy's own, see ``mosar.eval.rollout.executed_steps``). ``sampler``:
+    euler (the deterministic sampler every protocol of the paper uses) | hybrid (the rollouts' ODE-SDE
+    sampler with ``stochastic_window`` J and ``noise_level`` nu, Table A1's by default: a diagnostic of
+    what RL optimises; each episode's draws are its own, so two policies see the same noise)."""
     from rich.console import Console
 
     from mosar.envs.tools import write_json_atomic
@@ -79,6 +83,10 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     for p in protocols:
         if p not in P.PROTOCOLS:
             raise ValueError(f"unknown protocol {p!r}; protocols: {', '.join(P.PROTOCOLS)}")
+    if sampler not in ("euler", "hybrid"):
+        raise ValueError(f"unknown sampler {sampler!r}; samplers: euler, hybrid")
+    if sampler == "hybrid" and server:
+        raise ValueError("sampler 'hybrid' needs a local checkpoint (a server returns Euler chunks)")
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     if server:
         from mosar.envs.tabletop import EnvConfig
@@ -92,6 +100,12 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
+    sde = None
+    if sampler == "hybrid":
+        if not (1 <= stochastic_window <= num_steps and noise_level > 0):
+            raise ValueError(f"hybrid sampler: stochastic_window must be in [1, {num_steps}] and noise_level > 0, "
+                             f"got {stochastic_window}, {noise_level}")
+        sde = (stochastic_window, noise_level)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
@@ -103,7 +117,11 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     todo = [r for r in reqs if r.protocol not in done_protocols]
     before = 0.0  # seconds spent on the kept episodes by the calls before this one
     if rows and (out_dir / "summary.json").exists():
-        before = float(json.loads((out_dir / "summary.json").read_text()).get("seconds", 0.0))
+        kept = json.loads((out_dir / "summary.json").read_text())
+        was = kept.get("sampler", "euler")
+        if was.split(" ")[0] != sampler:  # resuming must not mix two samplers' episodes in one file
+            raise ValueError(f"{str(out_dir)!r} holds episodes of sampler {was!r}, not {sampler!r}; choose another --out")
+        before = float(kept.get("seconds", 0.0))
     t0 = time.perf_counter()
     backend = None  # one set of env workers for every protocol (reconfigured per wave)
     try:
@@ -112,7 +130,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             if backend is None:
                 backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
             results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
-                                   open_loop_steps=k_exec)
+                                   open_loop_steps=k_exec, sde=sde)
             rows += [r.row() for r in results]
             write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
     finally:
@@ -121,7 +139,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         if server:
             policy.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
-               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec}
+               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec,
+               "sampler": sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
     Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")

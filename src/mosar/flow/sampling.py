@@ -130,18 +130,26 @@ def hybrid_sample(
     stochastic_window: int,
     noise_level: float,
     generator: torch.Generator | None = None,
+    step_index: Tensor | None = None,
+    xi: Tensor | None = None,
 ) -> HybridSample:
     """Hybrid ODE-SDE sampling for rollouts (App. B.3).
 
     For each chunk one step index is drawn uniformly among the first ``J = stochastic_window`` of
     the ``N = num_steps`` steps; that step follows the SDE of Eq. A2, all others follow Eq. A1.
+    ``step_index`` ``(B,)`` and ``xi`` ``(B, H, D)`` (standard normal), when given, are those draws
+    made elsewhere (evaluation draws them per episode) instead of from ``generator``.
     """
     if not 1 <= stochastic_window <= num_steps:
         raise ValueError(f"stochastic_window must be in [1, {num_steps}], got {stochastic_window}")
     batch = x1.shape[0]
     delta = 1.0 / num_steps
     draw = generator.device if generator is not None else x1.device  # a CPU generator serves a GPU chain too
-    step_index = torch.randint(0, stochastic_window, (batch,), generator=generator, device=draw).to(x1.device)
+    if step_index is None:
+        step_index = torch.randint(0, stochastic_window, (batch,), generator=generator, device=draw)
+    elif step_index.shape != (batch,) or int(step_index.min()) < 0 or int(step_index.max()) >= stochastic_window:
+        raise ValueError(f"step_index must be ({batch},) in [0, {stochastic_window}), got {tuple(step_index.shape)}")
+    step_index = step_index.to(x1.device)
     x = x1
     x_before = torch.zeros_like(x1, dtype=torch.float32)
     x_after = torch.zeros_like(x1, dtype=torch.float32)
@@ -155,8 +163,11 @@ def hybrid_sample(
         if chosen.any():
             idx = chosen.nonzero(as_tuple=True)[0]
             mean, std = sde_mean_std(x[idx], v[idx], t_vec[idx], delta, noise_level)
-            xi = torch.randn(mean.shape, generator=generator, device=draw, dtype=torch.float32).to(mean.device)
-            sampled = mean + std.reshape(-1, *([1] * (mean.dim() - 1))) * xi
+            if xi is None:
+                z = torch.randn(mean.shape, generator=generator, device=draw, dtype=torch.float32).to(mean.device)
+            else:
+                z = xi[idx.to(xi.device)].to(device=mean.device, dtype=torch.float32)
+            sampled = mean + std.reshape(-1, *([1] * (mean.dim() - 1))) * z
             logp[idx] = gaussian_logprob(sampled, mean, std)
             x_before[idx] = x[idx].to(torch.float32)
             x_after[idx] = sampled

@@ -89,6 +89,8 @@ def sample_actions(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int
 
 
 def sample_actions_hybrid(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int, window: int, noise_level: float,
-                          generator: torch.Generator | None = None) -> HybridSample:
-    """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3)."""
-    return hybrid_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator)
+                          generator: torch.Generator | None = None, step_index: Tensor | None = None,
+                          xi: Tensor | None = None) -> HybridSample:
+    """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3); ``step_index`` / ``xi``: draws made elsewhere."""
+    return hybrid_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator,
+                         step_index, xi)
