@@ -3,9 +3,11 @@
 PPO on one task under its teacher prompt (``--rl-prompts teacher``), once with the true advantages and
 once with each control (random / negated advantages, which must not help), every run from the same
 base, seed and layouts; then the base and every run evaluated on the same teacher-prompt episodes
-(same layouts and sampler noise) and paired per episode. The milestone: the true-advantage run
->= 10 points above the base within <= 30 iterations, the controls not. Printed side by side: rollout
-success over the first and last five iterations, and the paired evaluation. Every stage resumes.
+(same layouts and sampler noise) and paired per episode, with the deterministic sampler (the paper's
+evaluation) and with the rollouts' hybrid ODE-SDE sampler (what PPO optimises; ``--samplers``). The
+milestone: the true-advantage run >= 10 points above the base (deterministic sampler) within <= 30
+iterations, the controls not. Printed side by side: rollout success over the first and last five
+iterations, and the paired evaluations. Every stage resumes.
 
     python benchmarks/ppo_milestone.py --task MustardInRightBin --iterations 30 --lr 2e-6
     python benchmarks/ppo_milestone.py --anchor 1 --expert-only     # the RL step anchored, the expert alone trained
@@ -56,6 +58,7 @@ def main() -> None:
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
     ap.add_argument("--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)")
     ap.add_argument("--trials", type=int, default=100, help="teacher-prompt evaluation episodes")
+    ap.add_argument("--samplers", nargs="+", default=["euler", "hybrid"], choices=["euler", "hybrid"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
     ap.add_argument("--out", default="runs/ppo_milestone")
@@ -70,22 +73,29 @@ def main() -> None:
     cfgs = {c: replace(CPU_TRAIN, method="ppo", tasks=(a.task,), envs_per_task=a.envs, rl_prompts="teacher", iterations=a.iterations,
                        baseline_lr=a.lr, advantage_control=c, seed=a.seed, checkpoint=base, out=str(root / c), tensorboard=False,
                        **extra) for c in controls}  # every config validated before any training
-    eval_kw = dict(trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
-    evaluate(base, ["teacher"], str(root / "eval" / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **eval_kw)
+    ev = {"euler": root / "eval", "hybrid": root / "eval_hybrid"}
+    kw = dict(trials=a.trials, tasks=(a.task,), progress=not a.no_progress, stochastic_window=CPU_TRAIN.stochastic_window,
+              noise_level=CPU_TRAIN.noise_level)
+    for smp in a.samplers:
+        evaluate(base, ["teacher"], str(ev[smp] / "base"), num_steps=CPU_TRAIN.num_denoise_steps, sampler=smp, **kw)
     for c, cfg in cfgs.items():
         train(cfg, not a.no_progress)
-        evaluate(cfg.out, ["teacher"], str(root / "eval" / c), **eval_kw)
-    b = pooled_rates({0: read_episodes(root / "eval" / "base" / "episodes.csv")}, "teacher")
+        for smp in a.samplers:
+            evaluate(cfg.out, ["teacher"], str(ev[smp] / c), sampler=smp, **kw)
     print(f"\n{a.task}, teacher prompt, {a.iterations} iterations x {a.envs} envs, lr {a.lr:g}, anchor {a.anchor:g}, "
-          f"{'expert only' if a.expert_only else 'LoRA + expert'}; evaluation over {len(b)} episodes, base {100 * np.mean(list(b.values())):.1f} %")
-    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} {'eval %':>7} {'vs base':>9} {'paired t':>9}")
-    for c in controls:
-        s = rollout_success(root / c)
-        x = pooled_rates({0: read_episodes(root / "eval" / c / "episodes.csv")}, "teacher")
-        d = compare(b, x)
-        name = "true" if c == "none" else c
-        print(f"{name:<10} {np.mean(s[:5]):>15.2f} {np.mean(s[-5:]):>8.2f} {100 * np.mean(list(x.values())):>7.1f} "
-              f"{100 * d.mean_difference:>+9.1f} {d.t_statistic:>9.2f}")
+          f"{'expert only' if a.expert_only else 'LoRA + expert'}, seed {a.seed}")
+    rates = {smp: {c: pooled_rates({0: read_episodes(ev[smp] / c / "episodes.csv")}, "teacher") for c in ["base", *controls]}
+             for smp in a.samplers}
+    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8}" + "".join(f" | {smp + ' eval %':>14} {'vs base':>8} {'t':>6}" for smp in a.samplers))
+    for c in ["base", *controls]:
+        s = rollout_success(root / c) if c != "base" else []
+        line = f"{'true' if c == 'none' else c:<10} {np.mean(s[:5]) if s else float('nan'):>15.2f} {np.mean(s[-5:]) if s else float('nan'):>8.2f}"
+        for smp in a.samplers:
+            b, x = rates[smp]["base"], rates[smp][c]
+            d = compare(b, x)
+            line += f" | {100 * np.mean(list(x.values())):>14.1f} {100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
+        print(line)
+    print(f"(each evaluation: {len(rates[a.samplers[0]]['base'])} teacher-prompt episodes, paired per episode with the base)")
 
 
 if __name__ == "__main__":
