@@ -7,10 +7,12 @@ base, seed and layouts; then the base and every run evaluated on the same teache
 evaluation) and with the rollouts' hybrid ODE-SDE sampler (what PPO optimises; ``--samplers``). The
 milestone: the true-advantage run >= 10 points above the base (deterministic sampler) within <= 30
 iterations, the controls not. Printed side by side: rollout success over the first and last five
-iterations, and the paired evaluations. Every stage resumes.
+iterations, and the paired evaluations. Every stage resumes; ``--report-only`` re-prints the table from the
+evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``.
 
     python benchmarks/ppo_milestone.py --task MustardInRightBin --iterations 30 --lr 2e-6
     python benchmarks/ppo_milestone.py --anchor 1 --expert-only     # the RL step anchored, the expert alone trained
+    python benchmarks/ppo_milestone.py --out results/ppo_milestone/plain_s1 --seed 1 --controls random negate --report-only
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ def train(cfg, progress: bool) -> None:
         trainer.close()
 
 
-def rollout_success(run: Path) -> list[float]:
-    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
+def rollout_success(eval_dir: Path) -> list[float]:
+    """Rollout success per iteration, from the training log that travels with the evaluation."""
+    rows = [json.loads(l) for l in (eval_dir / "train_metrics.jsonl").read_text().splitlines() if l.strip()]
     return [float(r["success"]) for r in rows]  # rollout success of the iteration (all PPO envs use the teacher prompt)
 
 
@@ -63,6 +66,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
     ap.add_argument("--out", default="runs/ppo_milestone")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--report-only", action="store_true", help="print the table from OUT's episode files and training logs alone")
     a = ap.parse_args()
     base = a.checkpoint or str(packaged_base())
     extra = {"rl_freeze": ("language_lora",)} if a.expert_only else {}
@@ -76,19 +80,20 @@ def main() -> None:
     ev = {"euler": root / "eval", "hybrid": root / "eval_hybrid"}
     kw = dict(trials=a.trials, tasks=(a.task,), progress=not a.no_progress, stochastic_window=CPU_TRAIN.stochastic_window,
               noise_level=CPU_TRAIN.noise_level)
-    for smp in a.samplers:
+    for smp in [] if a.report_only else a.samplers:
         evaluate(base, ["teacher"], str(ev[smp] / "base"), num_steps=CPU_TRAIN.num_denoise_steps, sampler=smp, **kw)
-    for c, cfg in cfgs.items():
+    for c, cfg in {} if a.report_only else cfgs.items():
         train(cfg, not a.no_progress)
         for smp in a.samplers:
             evaluate(cfg.out, ["teacher"], str(ev[smp] / c), sampler=smp, **kw)
+            (ev[smp] / c / "train_metrics.jsonl").write_bytes((Path(cfg.out) / "metrics.jsonl").read_bytes())
     print(f"\n{a.task}, teacher prompt, {a.iterations} iterations x {a.envs} envs, lr {a.lr:g}, anchor {a.anchor:g}, "
           f"{'expert only' if a.expert_only else 'LoRA + expert'}, seed {a.seed}")
     rates = {smp: {c: pooled_rates({0: read_episodes(ev[smp] / c / "episodes.csv")}, "teacher") for c in ["base", *controls]}
              for smp in a.samplers}
     print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8}" + "".join(f" | {smp + ' eval %':>14} {'vs base':>8} {'t':>6}" for smp in a.samplers))
     for c in ["base", *controls]:
-        s = rollout_success(root / c) if c != "base" else []
+        s = rollout_success(ev[a.samplers[0]] / c) if c != "base" else []
         line = f"{'true' if c == 'none' else c:<10} {np.mean(s[:5]) if s else float('nan'):>15.2f} {np.mean(s[-5:]) if s else float('nan'):>8.2f}"
         for smp in a.samplers:
             b, x = rates[smp]["base"], rates[smp][c]
