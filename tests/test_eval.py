@@ -114,6 +114,11 @@ def test_tiny_evaluation_end_to_end(tmp_path):
         evaluate(str(ck), ["prompts"], str(tmp_path / "ev2"), prompts=str(prompts), progress=False, sampler="sde")
     s3 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev3"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
     assert s3["episodes"] == 4 and s3["sampler"] == "hybrid (J 3, nu 0.5)"
+    # another protocol into the same directory adds its episodes; the earlier ones stay
+    s4 = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False,
+                  time_limit=8)
+    assert set(s4["protocols"]) == {"prompts", "teacher"} and s4["episodes"] == 5
+    assert {r["protocol"] for r in read_episodes(tmp_path / "ev" / "episodes.csv")} == {"prompts", "teacher"}
 
 
 def test_episode_noise_does_not_depend_on_the_batch():

@@ -109,11 +109,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
-    rows = []
-    done_protocols = set()
-    if path.exists():
-        rows = [r for r in read_episodes(path) if r["protocol"] in protocols]
-        done_protocols = {r["protocol"] for r in rows}
+    rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
+    done_protocols = {r["protocol"] for r in rows}
     todo = [r for r in reqs if r.protocol not in done_protocols]
     before = 0.0  # seconds spent on the kept episodes by the calls before this one
     if rows and (out_dir / "summary.json").exists():
