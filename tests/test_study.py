@@ -48,6 +48,9 @@ def test_pooling_averages_seeds_per_prompt_then_pairs():
     rows = lambda succ: [{"protocol": "unseen", "task": "T", "prompt": f"p{i}", "success": s} for i, s in enumerate(succ)]
     pooled = pooled_rates({0: rows([1, 0, 1]), 1: rows([0, 0, 1])}, "unseen")
     assert pooled == {("T", "p0"): 0.5, ("T", "p1"): 0.0, ("T", "p2"): 1.0}
+    # in key order, whatever the order of the episodes and the string hash seed (a CV over it is then exact)
+    many = pooled_rates({0: rows([i % 2 for i in range(40)])[::-1], 1: rows([1] * 40)}, "unseen")
+    assert list(many) == sorted(many)
 
 
 def test_methods_and_sizes_are_validated():

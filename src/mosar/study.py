@@ -267,7 +267,8 @@ def pooled_rates(rows_by_seed: dict, protocol: str) -> dict[tuple, float]:
     if not per_seed:
         return {}
     common = set.intersection(*(set(p) for p in per_seed))
-    return {k: float(np.mean([p[k] for p in per_seed])) for k in common}
+    # in key order: a set's order follows the string hash seed, and sums over it (a CV) would change in the last bit
+    return {k: float(np.mean([p[k] for p in per_seed])) for k in sorted(common)}
 
 
 def _train_seconds(root: Path, label: str) -> float | None:
