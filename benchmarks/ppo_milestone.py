@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,16 +34,8 @@ from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
-from mosar.method.trainer import Trainer  # noqa: E402
+from mosar.method.trainer import train_to_end  # noqa: E402
 from mosar.study import pooled_rates  # noqa: E402
-
-
-def train(cfg, progress: bool) -> None:
-    trainer = Trainer(replace(cfg, resume=(Path(cfg.out) / "latest").exists()), progress=progress)
-    try:
-        trainer.run()
-    finally:
-        trainer.close()
 
 
 def rollout_success(eval_dir: Path) -> list[float]:
@@ -83,10 +76,10 @@ def main() -> None:
     for smp in [] if a.report_only else a.samplers:
         evaluate(base, ["teacher"], str(ev[smp] / "base"), num_steps=CPU_TRAIN.num_denoise_steps, sampler=smp, **kw)
     for c, cfg in {} if a.report_only else cfgs.items():
-        train(cfg, not a.no_progress)
+        train_to_end(cfg, not a.no_progress)
         for smp in a.samplers:
             evaluate(cfg.out, ["teacher"], str(ev[smp] / c), sampler=smp, **kw)
-            (ev[smp] / c / "train_metrics.jsonl").write_bytes((Path(cfg.out) / "metrics.jsonl").read_bytes())
+            shutil.copyfile(Path(cfg.out) / "metrics.jsonl", ev[smp] / c / "train_metrics.jsonl")  # the log travels with it
     print(f"\n{a.task}, teacher prompt, {a.iterations} iterations x {a.envs} envs, lr {a.lr:g}, anchor {a.anchor:g}, "
           f"{'expert only' if a.expert_only else 'LoRA + expert'}, seed {a.seed}")
     rates = {smp: {c: pooled_rates({0: read_episodes(ev[smp] / c / "episodes.csv")}, "teacher") for c in ["base", *controls]}

@@ -27,7 +27,7 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
     from mosar.eval.report import report
     from mosar.eval.run import evaluate
     from mosar.method.config import CPU_TRAIN
-    from mosar.method.trainer import Trainer
+    from mosar.method.trainer import train_to_end
     from mosar.policy.checkpoint import load_policy
 
     console = Console()
@@ -48,13 +48,9 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
     load_policy(base)  # a bad base fails here, before any long work
     stamps["base"] = time.perf_counter() - t0
     cfg = replace(CPU_TRAIN, checkpoint=base, out=str(root / "mosar"), iterations=iterations or CPU_TRAIN.iterations,
-                  resume=(root / "mosar" / "latest").exists(), workers=workers or 0)
+                  workers=workers or 0)
     console.print(f"[bold]2/4 train[/]: MOSAR, cpu preset, {cfg.iterations} iterations -> {cfg.out}")
-    trainer = Trainer(cfg)
-    try:
-        trainer.run()
-    finally:
-        trainer.close()
+    train_to_end(cfg)
     stamps["train"] = time.perf_counter() - t0
     trained = str(root / "mosar" / (root / "mosar" / "latest").read_text().strip())
     console.print("[bold]3/4 eval[/]: base and MOSAR on the unseen and trained prompts (deterministic sampler, seeds 7-10)")

@@ -190,7 +190,7 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
     from mosar.demo import packaged_base
     from mosar.eval.run import evaluate
-    from mosar.method.trainer import Trainer
+    from mosar.method.trainer import train_to_end
     from mosar.policy.checkpoint import load_policy
 
     if base is None:
@@ -213,13 +213,8 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
         if evaluated(eval_dir, protocols):  # e.g. a fresh clone of committed results: runs/ is not in git
             console.print(f"[bold]skip[/] {m} seed {s}: {eval_dir} already holds its training log and every protocol")
             continue
-        cfg = replace(cfg, resume=(run_dir / "latest").exists())
         console.print(f"[bold]train[/] {m} seed {s} -> {run_dir}")
-        trainer = Trainer(cfg, progress=progress)
-        try:
-            trainer.run()
-        finally:
-            trainer.close()
+        train_to_end(cfg, progress)
         evaluate(str(run_dir), protocols, str(eval_dir), **eval_kw)
         # the training log travels with the evaluation (runs/ holds checkpoints and stays out of git)
         shutil.copyfile(run_dir / "metrics.jsonl", eval_dir / "train_metrics.jsonl")

@@ -14,7 +14,7 @@ import shutil
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -811,3 +811,13 @@ class Trainer:
         self.envs.close()
         if self.writer is not None:
             self.writer.close()
+
+
+def train_to_end(cfg: TrainConfig, progress: bool = True) -> None:
+    """Train ``cfg`` through its last iteration, resuming from ``cfg.out/latest`` when a run is there
+    (a finished run only reloads), and release its envs whatever happens."""
+    trainer = Trainer(replace(cfg, resume=(Path(cfg.out) / "latest").exists()), progress=progress)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
