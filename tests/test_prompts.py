@@ -38,3 +38,17 @@ def test_pretraining_instructions_exclude_the_paper_prompts():
         assert TASKS[task].instructions["specific"] in pool
         leaked = [p for p in pool if normalise(p) in paper]
         assert not leaked, leaked
+
+
+def test_table_a4_pool_holds_the_three_built_in_instructions_only():
+    from mosar.data.pretrain_instructions import OWN, pretrain_instructions
+    from mosar.pretrain import PretrainConfig
+
+    for task in TASKS:
+        table = {TASKS[task].instructions[k] for k in ("vague", "default", "specific")}
+        assert set(pretrain_instructions(task, "table-a4")) == table
+        assert set(pretrain_instructions(task)) == table | set(OWN[task])
+    with pytest.raises(ValueError, match="unknown instruction pool 'own'"):
+        pretrain_instructions("SauceBottlesCrate", "own")
+    with pytest.raises(ValueError, match="unknown instruction_pool 'own'"):
+        PretrainConfig(instruction_pool="own")

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.policy.checkpoint import resolve_checkpoint
 from mosar.policy.device import autocast, resolve_device, to_device
@@ -46,6 +47,7 @@ class PretrainConfig:
     device: str = "cpu"  # auto | cpu | cuda[:i] for the policy's training steps (bf16 autocast on CUDA, loss in fp32)
     init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
     specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
+    instruction_pool: str = "all"  # the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
     recovery_episodes_per_task: int = 0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
     recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
@@ -65,6 +67,8 @@ class PretrainConfig:
             raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
         if not 0.0 <= self.specific_share <= 1.0:
             raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
+        if self.instruction_pool not in POOLS:
+            raise ValueError(f"unknown instruction_pool {self.instruction_pool!r}; pools: {', '.join(POOLS)}")
         if self.init and not (resolve_checkpoint(self.init) / "config.json").exists():
             raise FileNotFoundError(f"init checkpoint {self.init!r} not found (expected a base directory with config.json)")
         if self.recovery_episodes_per_task < 0:
@@ -212,7 +216,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from mosar.data.pretrain_instructions import pretrain_instructions
     from mosar.flow.distill import distillation_loss, sample_distill_time
     from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
     from mosar.policy.checkpoint import save_policy
@@ -267,7 +270,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         gen.set_state(st["generator"])
         step, history = st["step"], st["history"]
         console.print(f"resuming pretraining at step {step}")
-    pools = [pretrain_instructions(t) for t in cfg.tasks]
+    pools = [pretrain_instructions(t, cfg.instruction_pool) for t in cfg.tasks]
     specific = [TASKS[t].instructions["specific"] for t in cfg.tasks]
     ext, wri, sta = (torch.from_numpy(demos[k]) for k in ("external", "wrist", "state"))
     with Progress(TextColumn("pretrain"), BarColumn(), TextColumn("{task.completed}/{task.total} loss {task.fields[loss]:.4f}"),

@@ -95,7 +95,15 @@ OWN: dict[str, tuple[str, ...]] = {
 }
 
 
-def pretrain_instructions(task: str) -> tuple[str, ...]:
-    """The instruction pool of ``task`` for pretraining: Table A4's three plus our own."""
+POOLS = ("all", "table-a4")
+
+
+def pretrain_instructions(task: str, pool: str = "all") -> tuple[str, ...]:
+    """The instruction pool of ``task`` for pretraining: Table A4's three (vague, default, specific) plus our
+    own phrasings (``pool="all"``), or Table A4's three alone (``"table-a4"``: a base that has seen no
+    paraphrase at all, as pi0.5 is strong on detailed instructions and weak on paraphrases)."""
+    if pool not in POOLS:
+        raise ValueError(f"unknown instruction pool {pool!r}; pools: {', '.join(POOLS)}")
     spec = TASKS[task]
-    return tuple(dict.fromkeys((spec.instructions["vague"], spec.instructions["default"], spec.instructions["specific"]) + OWN[task]))
+    table = (spec.instructions["vague"], spec.instructions["default"], spec.instructions["specific"])
+    return tuple(dict.fromkeys(table + (OWN[task] if pool == "all" else ())))
