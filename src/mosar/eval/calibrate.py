@@ -4,20 +4,24 @@ Cells, all with the deterministic sampler and the layout rule: per training task
 (40 episodes), its 10 training prompts (4 each = 40) and its 25 unseen prompts (4 each = 100), and
 each mirror and OOD task with its default instruction (40). Bands: teacher >= 40 %; training-prompt
 mean >= 10 points below the teacher; CV of per-prompt success over the unseen prompts >= 30 %;
+mirror / OOD tasks above 0. Then the premise as issue 12 (part 4) states it, over all training tasks:
+teacher >= 60 % on every task; the training prompts' mean >= 20 points below the teacher averaged over
+tasks and >= 10 on each; most failures on unseen prompts language failures (wrong object / goal);
 mirror / OOD tasks above 0.
 """
 
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mosar.envs.outcomes import LANGUAGE_FAILURES
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
+from mosar.eval.summary import write_episodes
 
 
 def calibration_requests(trials: int = 40) -> list:
@@ -50,7 +54,36 @@ def summarise(rows: list[dict]) -> dict:
             continue
         s = [r["success"] for r in rows if r["task"] == task]
         out["other_tasks"][task] = {"default": float(np.mean(s)), "episodes": len(s), "band>0": float(np.mean(s)) > 0}
+    out["premise"] = premise(out, rows)
     return out
+
+
+def language_share(rows: list[dict]) -> float:
+    """Share of the failed episodes among ``rows`` whose outcome is a language failure (wrong object / goal);
+    nan without failures."""
+    failed = [r for r in rows if not int(r["success"])]
+    return sum(r.get("outcome") in LANGUAGE_FAILURES for r in failed) / len(failed) if failed else float("nan")
+
+
+def premise(summary: dict, rows: list[dict]) -> dict:
+    """Issue 12 part 4's premise from a calibration: its four numbers and whether each target holds."""
+    tasks = summary["tasks"].values()
+    gaps = [s["teacher"] - s["train_mean"] for s in tasks]
+    numbers = {
+        "teacher_min": min(s["teacher"] for s in tasks),
+        "gap_mean": float(np.mean(gaps)),
+        "gap_min": min(gaps),
+        "unseen_language_share": language_share([r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]),
+        "other_min": min((s["default"] for s in summary["other_tasks"].values()), default=float("nan")),
+    }
+    checks = {
+        "teacher>=0.60 on every task": numbers["teacher_min"] >= 0.60,
+        "gap>=0.20 on average": numbers["gap_mean"] >= 0.20 - 1e-9,
+        "gap>=0.10 on every task": numbers["gap_min"] >= 0.10 - 1e-9,
+        "most unseen failures language": bool(numbers["unseen_language_share"] > 0.5),
+        "mirror/OOD above 0": bool(numbers["other_min"] > 0),
+    }
+    return {**numbers, "checks": checks, "holds": all(checks.values())}
 
 
 def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None) -> dict:
@@ -75,11 +108,14 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
                       f"{100 * s['unseen_cv']:.0f}%", " ".join(("ok" if v else "MISS") + ":" + k for k, v in s["bands"].items()))
     for task, s in summary["other_tasks"].items():
         table.add_row(task, "", "", "", "", f"default {100 * s['default']:.0f}% ({'ok' if s['band>0'] else 'MISS'})")
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    pr = summary["premise"]
+    console.print(f"premise (issue 12 part 4): teacher min {100 * pr['teacher_min']:.0f} %, teacher - training prompts "
+                  f"{100 * pr['gap_mean']:+.1f} points on average (min {100 * pr['gap_min']:+.1f}), language failures "
+                  f"{100 * pr['unseen_language_share']:.0f} % of unseen-prompt failures -> "
+                  + ("holds" if pr["holds"] else "MISS: " + "; ".join(k for k, v in pr["checks"].items() if not v)))
     if out:
         write_json_atomic(Path(out) / "calibration.json", summary)
-        with open(Path(out) / "calibration_episodes.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_episodes(Path(out) / "calibration_episodes.csv", rows)
     return summary
