@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
-from mosar.eval.calibrate import calibration_requests, language_share, premise, summarise
+from mosar.eval.calibrate import calibration_requests, premise, summarise
+from mosar.eval.summary import language_share_of_failures as language_share
 from mosar.eval.summary import read_episodes
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mosar.envs.outcomes import LANGUAGE_FAILURES
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
-from mosar.eval.summary import write_episodes
+from mosar.eval.summary import language_share_of_failures, write_episodes
 
 
 def calibration_requests(trials: int = 40) -> list:
@@ -58,22 +57,15 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
-def language_share(rows: list[dict]) -> float:
-    """Share of the failed episodes among ``rows`` whose outcome is a language failure (wrong object / goal);
-    nan without failures."""
-    failed = [r for r in rows if not int(r["success"])]
-    return sum(r.get("outcome") in LANGUAGE_FAILURES for r in failed) / len(failed) if failed else float("nan")
-
-
 def premise(summary: dict, rows: list[dict]) -> dict:
-    """Issue 12 part 4's premise from a calibration: its four numbers and whether each target holds."""
+    """Issue 12 part 4's premise from a calibration: its five numbers and whether each target holds."""
     tasks = summary["tasks"].values()
     gaps = [s["teacher"] - s["train_mean"] for s in tasks]
     numbers = {
         "teacher_min": min(s["teacher"] for s in tasks),
         "gap_mean": float(np.mean(gaps)),
         "gap_min": min(gaps),
-        "unseen_language_share": language_share([r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]),
+        "unseen_language_share": language_share_of_failures([r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]),
         "other_min": min((s["default"] for s in summary["other_tasks"].values()), default=float("nan")),
     }
     checks = {
