@@ -61,19 +61,24 @@ def rivals(task: str) -> list[str]:
     return [t for t, spec in TASKS.items() if spec.scene == TASKS[task].scene and t != task]
 
 
+def prompt_margins(text_encoder, task: str, protocol: str, prompts: list[str], raw: bool = False) -> list[PromptMargin]:
+    """Each prompt's nearest-instruction cosine to its own task's pretraining pool and to its scene's other tasks'."""
+    rival_pool = [i for r in rivals(task) for i in pretrain_instructions(r)]
+    if not rival_pool:
+        raise ValueError(f"task {task!r} shares its scene with no other task; nothing to confuse it with")
+    own_e, rival_e = embed(text_encoder, list(pretrain_instructions(task)), raw), embed(text_encoder, rival_pool, raw)
+    e = embed(text_encoder, prompts, raw)
+    own, rival = (e @ own_e.T).max(1), (e @ rival_e.T).max(1)
+    return [PromptMargin(task, protocol, p, float(o), float(r), float(o - r)) for p, o, r in zip(prompts, own, rival)]
+
+
 def margins(text_encoder, tasks: list[str], raw: bool = False) -> list[PromptMargin]:
+    """The margins of every trained and unseen paper prompt of ``tasks``."""
     out = []
     for task in tasks:
         tp = task_prompts(task)
-        own_pool = list(pretrain_instructions(task))
-        rival_pool = [i for r in rivals(task) for i in pretrain_instructions(r)]
-        if not rival_pool:
-            raise ValueError(f"task {task!r} shares its scene with no other task; nothing to confuse it with")
-        own_e, rival_e = embed(text_encoder, own_pool, raw), embed(text_encoder, rival_pool, raw)
-        for protocol, prompts in (("trained", [p.text for p in tp.train]), ("unseen", [p.text for p in tp.unseen])):
-            e = embed(text_encoder, prompts, raw)
-            own, rival = (e @ own_e.T).max(1), (e @ rival_e.T).max(1)
-            out += [PromptMargin(task, protocol, p, float(o), float(r), float(o - r)) for p, o, r in zip(prompts, own, rival)]
+        out += prompt_margins(text_encoder, task, "trained", [p.text for p in tp.train], raw)
+        out += prompt_margins(text_encoder, task, "unseen", [p.text for p in tp.unseen], raw)
     return out
 
 
