@@ -87,6 +87,9 @@ def test_posttrain_gradients_reach_exactly_lora_prefix_expert_value(policy):
     got, none = _grad_groups(policy, "pretrain")
     assert got["vision"] and got["prefix"] and got["expert"]
     assert none["language_lora"] and none["language_base"] and none["value"]
+    got, none = _grad_groups(policy, "pretrain-language")
+    assert got["vision"] and got["language_lora"] and got["prefix"] and got["expert"]
+    assert none["language_base"] and none["value"]
 
 
 def test_short_pretraining_on_demonstrations_lowers_the_loss(tmp_path):
@@ -202,6 +205,14 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     assert json.loads((resumed / "meta.json").read_text())["loss_history"][-1][0] == 3
     with pytest.raises(ValueError, match="another configuration"):
         pretrain(PretrainConfig(steps=4, **dict(common, specific_share=0.5)), progress=False)
+    state = torch.load(tmp_path / "run" / "pretrain_state.pt", weights_only=False)
+    del state["config"]["train_language_lora"]  # a state written before the field existed resumes with its default
+    torch.save(state, tmp_path / "run" / "pretrain_state.pt")
+    assert json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())["loss_history"][-1][0] == 4
+    lora = lambda pol: {n: p for n, p in pol.named_parameters() if "lora_" in n}  # noqa: E731
+    assert all(torch.equal(p, before[n]) for n, p in lora(first).items()), "plain pretraining leaves the text encoder's LoRA as it was"
+    tuned = pretrain(PretrainConfig(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)), progress=False)
+    assert not all(torch.equal(p, before[n]) for n, p in lora(load_policy(tuned)).items()), "--train-language-lora must train the LoRA"
     with pytest.raises(ValueError, match="specific_share"):
         PretrainConfig(specific_share=1.5)
     with pytest.raises(FileNotFoundError, match="init checkpoint"):

@@ -48,6 +48,7 @@ class PretrainConfig:
     init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
     specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
     instruction_pool: str = "all"  # the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)
+    train_language_lora: bool = False  # also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
     recovery_episodes_per_task: int = 0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
     recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
@@ -250,7 +251,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     else:
         policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
     policy = policy.to(dev)
-    policy.set_mode("pretrain")
+    policy.set_mode("pretrain-language" if cfg.train_language_lora else "pretrain")
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     sched = lambda s: min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
@@ -261,7 +262,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         st = torch.load(state_path, weights_only=False, map_location=dev)
         free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
         mine = {k: v for k, v in asdict(cfg).items() if k not in free}
-        theirs = {k: v for k, v in st["config"].items() if k not in free}
+        older = {k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]}  # fields added since: their defaults
+        theirs = {k: v for k, v in {**older, **st["config"]}.items() if k not in free}
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")

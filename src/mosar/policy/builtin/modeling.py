@@ -150,10 +150,13 @@ class BuiltinVLA(GroupModes, nn.Module):
             "value": list(self.value_head.parameters()),
         }
 
-    #: ``pretrain``: vision, prefix and expert train (MiniLM and its inert LoRA frozen); ``posttrain``:
-    #: LoRA, prefix, expert and value head train, vision and MiniLM frozen (``GroupModes.set_mode``).
+    #: ``pretrain``: vision, prefix and expert train (MiniLM and its inert LoRA frozen); ``pretrain-language``:
+    #: the same and the LoRA (``mosar pretrain --train-language-lora``: the language pathway adapts to the
+    #: pretraining instructions, as a VLM fine-tuned on robot data does); ``posttrain``: LoRA, prefix, expert
+    #: and value head train, vision and MiniLM frozen (``GroupModes.set_mode``).
     TRAINABLE = {
         "pretrain": ("vision", "prefix", "expert"),
+        "pretrain-language": ("vision", "language_lora", "prefix", "expert"),
         "posttrain": ("language_lora", "prefix", "expert", "value"),
     }
 
