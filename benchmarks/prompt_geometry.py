@@ -101,7 +101,10 @@ def main() -> None:
     rows = [r for r in read_episodes(path) if r["protocol"] in ("trained", "unseen")]
     tasks = a.tasks or sorted({r["task"] for r in rows}, key=list(TASKS).index)
     rates = per_prompt_rates(rows)
-    ms = margins(load_policy(a.checkpoint).text, tasks, a.raw)
+    policy = load_policy(a.checkpoint)
+    if not hasattr(policy, "text"):
+        raise SystemExit(f"{a.checkpoint!r} is not a built-in VLA checkpoint (no MiniLM text encoder to measure)")
+    ms = margins(policy.text, tasks, a.raw)
     print(f"# prompt geometry: {'raw MiniLM' if a.raw else 'the policy text encoder (LoRA on)'}, {a.checkpoint}; rates from {path}")
     print("| task | protocol | prompts | own cos | rival cos | margin > 0 | language failures | success | rho(margin, language) | rho(margin, success) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
