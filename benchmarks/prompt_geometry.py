@@ -6,10 +6,9 @@ success in an evaluation (Spearman's rho, p-value).
 
 A margin > 0 means the nearest pretraining instruction belongs to the right task: a policy that had learned
 "nearest instruction" would ground that prompt. Sentence embedding = the mean over tokens of the policy's
-own text-encoder features (LoRA included, as the policy encodes the prompt), L2-normalised; ``--raw`` uses
-MiniLM without the LoRA adapters (the frozen sentence encoder as shipped; the packaged base never trained
-its LoRA, whose B matrices are zero, so the two coincide for it and differ after post-training). The policy's prefix transformer
-reads every token, not the mean, so this is a proxy for what the policy can tell apart.
+own text-encoder features (LoRA included, as the policy encodes the prompt), L2-normalised. The packaged
+base never trained its LoRA (its B matrices are zero), so for it this is MiniLM as shipped. The policy's
+prefix transformer reads every token, not the mean, so this is a proxy for what the policy can tell apart.
 
     python benchmarks/prompt_geometry.py --checkpoint src/mosar/data/base --eval results/study/eval/base
 """
@@ -17,7 +16,7 @@ reads every token, not the mean, so this is a proxy for what the policy can tell
 from __future__ import annotations
 
 import argparse
-import contextlib
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from mosar.data import task_prompts
 from mosar.data.pretrain_instructions import pretrain_instructions
 from mosar.envs.outcomes import LANGUAGE_FAILURES
 from mosar.envs.scenes import TASKS
+from mosar.eval.stats import per_prompt_rates as success_rates
 from mosar.eval.summary import read_episodes
 from mosar.policy.checkpoint import load_policy
 
@@ -43,17 +43,14 @@ class PromptMargin:
     margin: float  # own - rival
 
 
-def embed(text_encoder, prompts: list[str], raw: bool = False) -> np.ndarray:
-    """Mean-pooled, L2-normalised token features of each prompt (encoded alone, as the policy's cache does)."""
-    ctx = text_encoder.model.disable_adapter() if raw else contextlib.nullcontext()
-    out = []
-    with torch.no_grad(), ctx:
-        for p in prompts:
-            feats, mask = text_encoder._encode([p])
-            m = mask[0].float().unsqueeze(-1)
-            v = (feats[0] * m).sum(0) / m.sum()
-            out.append((v / v.norm()).numpy())
-    return np.stack(out)
+def embed(text_encoder, prompts: list[str]) -> np.ndarray:
+    """Mean-pooled, L2-normalised token features of each prompt, through the encoder's no-grad per-prompt cache
+    (each prompt encoded alone, once)."""
+    with torch.no_grad():
+        feats, mask = text_encoder(prompts)
+    m = mask.float().unsqueeze(-1)
+    v = (feats * m).sum(1) / m.sum(1)
+    return (v / v.norm(dim=-1, keepdim=True)).numpy()
 
 
 def rivals(task: str) -> list[str]:
@@ -61,33 +58,34 @@ def rivals(task: str) -> list[str]:
     return [t for t, spec in TASKS.items() if spec.scene == TASKS[task].scene and t != task]
 
 
-def prompt_margins(text_encoder, task: str, protocol: str, prompts: list[str], raw: bool = False) -> list[PromptMargin]:
+def prompt_margins(text_encoder, task: str, protocol: str, prompts: list[str]) -> list[PromptMargin]:
     """Each prompt's nearest-instruction cosine to its own task's pretraining pool and to its scene's other tasks'."""
     rival_pool = [i for r in rivals(task) for i in pretrain_instructions(r)]
     if not rival_pool:
         raise ValueError(f"task {task!r} shares its scene with no other task; nothing to confuse it with")
-    own_e, rival_e = embed(text_encoder, list(pretrain_instructions(task)), raw), embed(text_encoder, rival_pool, raw)
-    e = embed(text_encoder, prompts, raw)
+    own_e, rival_e = embed(text_encoder, list(pretrain_instructions(task))), embed(text_encoder, rival_pool)
+    e = embed(text_encoder, prompts)
     own, rival = (e @ own_e.T).max(1), (e @ rival_e.T).max(1)
     return [PromptMargin(task, protocol, p, float(o), float(r), float(o - r)) for p, o, r in zip(prompts, own, rival)]
 
 
-def margins(text_encoder, tasks: list[str], raw: bool = False) -> list[PromptMargin]:
+def margins(text_encoder, tasks: list[str]) -> list[PromptMargin]:
     """The margins of every trained and unseen paper prompt of ``tasks``."""
     out = []
     for task in tasks:
         tp = task_prompts(task)
-        out += prompt_margins(text_encoder, task, "trained", [p.text for p in tp.train], raw)
-        out += prompt_margins(text_encoder, task, "unseen", [p.text for p in tp.unseen], raw)
+        out += prompt_margins(text_encoder, task, "trained", [p.text for p in tp.train])
+        out += prompt_margins(text_encoder, task, "unseen", [p.text for p in tp.unseen])
     return out
 
 
 def per_prompt_rates(rows: list[dict]) -> dict[tuple[str, str, str], tuple[float, float, int]]:
     """(task, protocol, prompt) -> (language-failure share, success share, episodes)."""
-    acc: dict[tuple[str, str, str], list[tuple[int, int]]] = {}
-    for r in rows:
-        acc.setdefault((r["task"], r["protocol"], r["prompt"]), []).append((int(r["outcome"] in LANGUAGE_FAILURES), int(r["success"])))
-    return {k: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v])), len(v)) for k, v in acc.items()}
+    key = ("task", "protocol", "prompt")
+    success = success_rates(rows, key)
+    language = success_rates([{**r, "success": int(r["outcome"] in LANGUAGE_FAILURES)} for r in rows], key)
+    n = Counter(tuple(r[k] for k in key) for r in rows)
+    return {k: (language[k], success[k], n[k]) for k in success}
 
 
 def main() -> None:
@@ -95,7 +93,6 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="src/mosar/data/base")
     ap.add_argument("--eval", default="results/study/eval/base", help="evaluation directory (or episodes.csv) of that policy")
     ap.add_argument("--tasks", nargs="+", default=None, help="training tasks (default: those in the evaluation)")
-    ap.add_argument("--raw", action="store_true", help="MiniLM without the policy's LoRA adapters")
     a = ap.parse_args()
     path = Path(a.eval) if a.eval.endswith(".csv") else Path(a.eval) / "episodes.csv"
     rows = [r for r in read_episodes(path) if r["protocol"] in ("trained", "unseen")]
@@ -104,8 +101,8 @@ def main() -> None:
     policy = load_policy(a.checkpoint)
     if not hasattr(policy, "text"):
         raise SystemExit(f"{a.checkpoint!r} is not a built-in VLA checkpoint (no MiniLM text encoder to measure)")
-    ms = margins(policy.text, tasks, a.raw)
-    print(f"# prompt geometry: {'raw MiniLM' if a.raw else 'the policy text encoder (LoRA on)'}, {a.checkpoint}; rates from {path}")
+    ms = margins(policy.text, tasks)
+    print(f"# prompt geometry: the policy's text encoder, {a.checkpoint}; rates from {path}")
     print("| task | protocol | prompts | own cos | rival cos | margin > 0 | language failures | success | rho(margin, language) | rho(margin, success) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     groups = [(t, p) for t in tasks for p in ("trained", "unseen")] + [("all", "trained"), ("all", "unseen")]
