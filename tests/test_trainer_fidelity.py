@@ -79,7 +79,13 @@ def test_eq9_is_normalised_by_all_student_samples(make):
 def test_velocity_distillation_matches_the_teacher_prompts_field_at_the_same_points(make):
     """distill_loss='velocity': l_D compares the student prompt's field with the teacher prompt's (current
     parameters) at Eq. 2's points: an independent recomputation agrees, and a student sample relabelled
-    with the teacher prompt itself has loss exactly 0."""
+    with the teacher prompt itself has loss 0 up to floating-point noise.
+
+    The student and teacher fields of that relabelled sample are two separate forward passes (two
+    batches), whose matmul kernels a CPU may choose differently: on an AMD EPYC they differed by
+    ~4e-14 in the loss, so the check is ``same < 1e-9``. The mutations it guards against (the teacher's
+    prompt ignored, the student's used on both sides, a wrong target) give losses of the order of the real
+    student samples' ``per`` (> 1e-4 here, asserted below), at least five orders of magnitude above."""
     tr = make(ablation="no-task-weights", iterations=1, distill_loss="velocity")
     _, teachers, _, _, batch = tr.collect()
     idx = torch.nonzero(batch.is_student).flatten()
@@ -101,7 +107,8 @@ def test_velocity_distillation_matches_the_teacher_prompts_field_at_the_same_poi
         batch.prompts[i] = teachers[int(batch.task[i])]
     tr.gen.set_state(g)
     _, same = tr.distill_objective(batch, idx, targets, weights, teachers)
-    assert torch.equal(same, torch.zeros_like(same))
+    assert per.min() > 1e-4, "the real student samples' loss must dwarf the tolerance used for `same`"
+    assert same.abs().max() < 1e-9
     with pytest.raises(ValueError, match="teacher prompts"):
         tr.distill_objective(batch, idx, targets, weights)
 
