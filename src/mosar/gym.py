@@ -25,6 +25,7 @@ from mosar.data import prompt_sets
 from mosar.data.pretrain_instructions import pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.envs.tabletop import ACTION_DIM, STATE_DIM, EnvConfig, TabletopEnv, layout_for_env
+from mosar.suites import SUITE
 
 VERSION = 1
 
@@ -44,12 +45,12 @@ class TabletopGymEnv(gymnasium.Env):
 
     def __init__(self, task: str, instruction: str | None = None, chunk_horizon: int = 8, image_size: int = 64,
                  time_limit: int = 150, distractors: bool = False, env_index: int = 0, render_mode: str | None = None,
-                 render_size: int = 256) -> None:
+                 render_size: int = 256, suite: str = SUITE) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if chunk_horizon < 1:
             raise ValueError(f"chunk_horizon must be >= 1, got {chunk_horizon}")
-        self.env = TabletopEnv(task, EnvConfig(image_size=image_size, time_limit=time_limit), seed=0, env_index=env_index,
+        self.env = TabletopEnv(task, EnvConfig(image_size=image_size, time_limit=time_limit, suite=suite), seed=0, env_index=env_index,
                                distractors=distractors, instruction=instruction)
         self.render_mode, self.render_size = render_mode, render_size
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)

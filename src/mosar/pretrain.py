@@ -1,5 +1,12 @@
 """``mosar pretrain``: scripted-expert demonstrations -> flow-matching behaviour cloning of the
-built-in VLA on all ten tasks -> a base checkpoint. Seeded, deterministic, resumable."""
+built-in VLA on all ten tasks -> a base checkpoint. Seeded, deterministic, resumable.
+
+Instruction mix (``docs/base.md``): clean expert demonstrations are labelled with the task's specific
+instruction (share ``specific_share``) or a phrasing of its pool; *sloppy* demonstrations
+(``sloppy_episodes_per_task``: the expert's actions plus temporally correlated noise, the noisy actions
+are the labels, failures kept, as unfiltered teleoperation would be) only with the pool. A policy so
+trained acts at its best under the detailed instruction, as one trained mostly on carefully collected,
+detailed-instruction data does; none of the paper's prompts is in any pool."""
 
 from __future__ import annotations
 
@@ -7,7 +14,7 @@ import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -16,6 +23,7 @@ import torch
 
 from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.envs.scenes import TASKS
+from mosar.suites import SUITE, check_suite
 from mosar.policy.checkpoint import resolve_checkpoint
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.recovery import collect_recovery_job
@@ -26,6 +34,7 @@ class PretrainConfig:
     """Settings of ``mosar pretrain`` (every field overridable from the CLI)."""
 
     out: str = "runs/base"  # run directory: demos, resumable state, and the base checkpoint in out/base
+    suite: str = SUITE  # tabletop suite version the demonstrations are collected on (mosar.suites)
     tasks: tuple[str, ...] = tuple(TASKS)  # all ten tasks
     episodes_per_task: int = 60  # expert demonstrations per task
     demo_seed: int = 1000  # layout seed of the demonstrations (evaluation uses seeds 7-10)
@@ -55,8 +64,16 @@ class PretrainConfig:
     recovery_seed: int = 2000  # layout seed of the recovery episodes
     recovery_max_takeover: int = 90  # the expert takes over at a control step drawn from 0..this
     recovery_num_steps: int = 10  # Euler steps of that policy
+    sloppy_episodes_per_task: int = 0  # demonstrations of a sloppy operator, labelled with pool phrasings only
+    sloppy_std: float = 0.05  # std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)
+    sloppy_rho: float = 0.9  # AR(1) coefficient of that noise (per control step)
+    sloppy_seed: int = 3000  # layout seed of the sloppy demonstrations
 
     def __post_init__(self) -> None:
+        check_suite(self.suite)
+        if self.sloppy_episodes_per_task < 0 or self.sloppy_std < 0 or not 0 <= self.sloppy_rho < 1:
+            raise ValueError(f"sloppy demonstrations: episodes >= 0, std >= 0 and rho in [0, 1) expected, got "
+                             f"{self.sloppy_episodes_per_task}, {self.sloppy_std}, {self.sloppy_rho}")
         for t in self.tasks:
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
@@ -83,37 +100,59 @@ class PretrainConfig:
 
 
 # ------------------------------------------------------------------------------ demonstrations
+def sloppy_drift(prev: np.ndarray, rng: np.random.Generator, std: float, rho: float) -> np.ndarray:
+    """One step of the sloppy operator's AR(1) drift: ``rho prev + sqrt(1 - rho^2) std eps`` (stationary
+    std ``std``) on (x, y, z, gripper)."""
+    return rho * prev + math.sqrt(1.0 - rho * rho) * rng.normal(0.0, std, prev.shape)
+
+
+def apply_drift(action: np.ndarray, drift: np.ndarray) -> np.ndarray:
+    """The expert's normalised action with the drift added to x, y, z and 3x to the gripper, clipped."""
+    out = action.copy()
+    out[:3] = np.clip(out[:3] + drift[:3], -1.0, 1.0)
+    out[4] = np.clip(out[4] + 3.0 * drift[3], -1.0, 1.0)
+    return out
+
+
 def _collect_job(args) -> dict:
-    task, indices, cfg = args
+    task, indices, cfg = args[:3]
+    sloppy = len(args) > 3 and bool(args[3])
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from mosar.envs.expert import ScriptedExpert
     from mosar.envs.tabletop import EnvConfig, TabletopEnv
 
-    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit)
+    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {"external": [], "wrist": [], "state": [], "action": []}
     lengths, kept, tried = [], [], 0
+    seed = cfg.sloppy_seed if sloppy else cfg.demo_seed
     for i in indices:
-        env = TabletopEnv(task, env_cfg, seed=cfg.demo_seed, env_index=i)
-        rng = np.random.default_rng([cfg.demo_seed, i, 7])
+        env = TabletopEnv(task, env_cfg, seed=seed, env_index=i)
+        rng = np.random.default_rng([seed, i, 7])
         noisy = rng.random() < cfg.noise_fraction
         obs = env.reset()
         expert = ScriptedExpert(env)
         ep: dict[str, list] = {k: [] for k in frames}
         done = False
+        drift = np.zeros(4)
         while not done:
             a = expert.act()
             ep["external"].append(obs["external"])
             ep["wrist"].append(obs["wrist"])
             ep["state"].append(obs["state"])
-            ep["action"].append(a.astype(np.float32))
             executed = a.copy()
-            if noisy:
-                executed[:3] = np.clip(executed[:3] + rng.normal(0, cfg.noise_std, 3), -1, 1)
+            if sloppy:  # the operator's own noisy action is what was recorded
+                drift = sloppy_drift(drift, rng, cfg.sloppy_std, cfg.sloppy_rho)
+                executed = apply_drift(executed, drift)
+                ep["action"].append(executed.astype(np.float32))
+            else:  # the expert's clean label; the executed action may carry noise
+                ep["action"].append(a.astype(np.float32))
+                if noisy:
+                    executed[:3] = np.clip(executed[:3] + rng.normal(0, cfg.noise_std, 3), -1, 1)
             obs, _, term, trunc, _ = env.step(executed)
             done = term or trunc
         tried += 1
         env.close()
-        if env.succeeded:
+        if env.succeeded or sloppy:  # sloppy demonstrations are unfiltered: failures kept
             for k in frames:
                 frames[k].extend(ep[k])
             lengths.append(len(ep["action"]))
@@ -124,9 +163,10 @@ def _collect_job(args) -> dict:
 
 
 def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_collect_job, episodes: int | None = None,
-                  label: str = "collecting expert demonstrations") -> dict:
+                  label: str = "collecting expert demonstrations", extra: tuple = ()) -> dict:
     """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz.
-    ``job`` collects one worker's share (``_collect_job``; ``mosar.recovery.collect_recovery_job``)."""
+    ``job`` collects one worker's share (``_collect_job``; ``mosar.recovery.collect_recovery_job``) of
+    ``(task, env indices, cfg, *extra)``."""
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -134,7 +174,7 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
 
     episodes = cfg.episodes_per_task if episodes is None else episodes
     per_job = max(1, episodes // 4)
-    jobs = [(t, list(range(a, min(a + per_job, episodes))), cfg) for t in cfg.tasks for a in range(0, episodes, per_job)]
+    jobs = [(t, list(range(a, min(a + per_job, episodes))), cfg, *extra) for t in cfg.tasks for a in range(0, episodes, per_job)]
     parts: list[dict] = []
     with Progress(disable=not progress, transient=True) as bar:
         tid = bar.add_task(label, total=len(cfg.tasks) * episodes)
@@ -158,12 +198,15 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     return data
 
 
-def merge_demos(demos: dict, recovery: dict) -> dict:
-    """Demonstrations followed by recovery demonstrations, flagged per episode (``episode_recovery``)."""
-    out = {k: np.concatenate([demos[k], recovery[k]]) for k in ("external", "wrist", "state", "action", "lengths",
-                                                               "episode_task")}
-    out["tried"] = np.asarray(int(demos["tried"]) + int(recovery["tried"]))
-    out["episode_recovery"] = np.concatenate([demos["episode_recovery"], np.ones(len(recovery["lengths"]), dtype=bool)])
+def merge_demos(demos: dict, more: dict, flag: str = "episode_recovery") -> dict:
+    """Demonstrations followed by more (recovery or sloppy) demonstrations, flagged per episode
+    (``flag``: ``episode_recovery`` | ``episode_sloppy``)."""
+    out = {k: np.concatenate([demos[k], more[k]]) for k in ("external", "wrist", "state", "action", "lengths",
+                                                           "episode_task")}
+    out["tried"] = np.asarray(int(demos["tried"]) + int(more["tried"]))
+    for f in ("episode_recovery", "episode_sloppy"):
+        mine = demos.get(f, np.zeros(len(demos["lengths"]), dtype=bool))
+        out[f] = np.concatenate([mine, np.full(len(more["lengths"]), f == flag)])
     return out
 
 
@@ -179,6 +222,8 @@ class ChunkDataset:
         self.frame_task = np.repeat(demos["episode_task"], lengths)
         recovery = demos.get("episode_recovery", np.zeros(len(lengths), dtype=bool))
         self.frame_recovery = np.repeat(recovery, lengths)  # recovery frames: always the specific instruction
+        sloppy = demos.get("episode_sloppy", np.zeros(len(lengths), dtype=bool))
+        self.frame_sloppy = np.repeat(sloppy, lengths)  # sloppy frames: never the specific instruction
         self.horizon = horizon
         self.n = int(lengths.sum())
 
@@ -191,9 +236,10 @@ class ChunkDataset:
 def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
                   pools: list[tuple[str, ...]], specific: list[str]) -> list[str]:
     """The instruction of each sampled frame: its task's specific instruction where ``use_specific``
-    or for a recovery frame (those were collected under it), else ``pick``'s entry of the task's pool."""
+    or for a recovery frame (those were collected under it), never for a sloppy frame, else ``pick``'s
+    entry of the task's pool."""
     out = []
-    for i, k, sp in zip(idx, pick, use_specific | ds.frame_recovery[idx]):
+    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx]) & ~ds.frame_sloppy[idx]):
         task = ds.frame_task[i]
         out.append(specific[task] if sp else pools[task][k % len(pools[task])])
     return out
@@ -238,6 +284,12 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         console.print(f"recovery demonstrations: {len(rec['lengths'])} finished by the expert of {int(rec['tried'])} "
                       f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
         demos = merge_demos(demos, rec)
+    if cfg.sloppy_episodes_per_task:
+        slop = collect_demos(cfg, out / "sloppy.npz", progress, _collect_job, cfg.sloppy_episodes_per_task,
+                             "collecting sloppy demonstrations", extra=(True,))
+        console.print(f"sloppy demonstrations: {len(slop['lengths'])} episodes (failures kept), "
+                      f"{int(slop['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+        demos = merge_demos(demos, slop, "episode_sloppy")
     ds = ChunkDataset(demos, cfg.chunk_horizon)
     torch.manual_seed(cfg.seed)
     if cfg.init:
@@ -249,7 +301,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                              f"{policy.cfg.image_size}; this run asks for {cfg.chunk_horizon} and {cfg.image_size}")
         console.print(f"starting from {cfg.init}")
     else:
-        policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size))
+        policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size, suite=cfg.suite))
+    policy.cfg = replace(policy.cfg, suite=cfg.suite)  # a fine-tuned base acts in the suite it was tuned on
     policy = policy.to(dev)
     policy.set_mode("pretrain-language" if cfg.train_language_lora else "pretrain")
     params = policy.trainable_parameters()
@@ -315,7 +368,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
-            "recovery_frames": int(ds.frame_recovery.sum())}
+            "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum())}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 

@@ -64,7 +64,7 @@ def collect_recovery_job(args) -> dict:
     policy = load_policy(cfg.recovery_policy or cfg.init)
     policy.eval()
     prompt = TASKS[task].instructions["specific"]
-    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit)
+    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
     lengths = []
     for i in indices:

@@ -1,15 +1,25 @@
 """The built-in MuJoCo tabletop suite: one env per task instance, gymnasium-style.
 
 Robot: a free-floating parallel-jaw gripper (Cartesian x, y, z and yaw on position-controlled slide /
-hinge joints, two position-controlled fingers with bounded force). It grasps by friction contact
-only: nothing is welded, attached or teleported after reset.
+hinge joints, two position-controlled fingers with bounded force).
+
+Suite versions (``EnvConfig.suite``; every evaluation file records the one it ran on):
+
+- ``v2`` (default): *assisted grasp* as OmniGibson's assisted mode — when the gripper command has
+  squeezed below the object's width for ``assist_close_steps`` control steps and both finger pads touch
+  a movable object, a weld equality constraint (declared inactive per object) attaches it to the hand at
+  its current relative pose; the weld is released as soon as the command opens past the object's width.
+  Physics at 60 Hz (the paper's rate), and an external camera that frames the workspace (objects span
+  several pixels at 64 x 64).
+- ``v1``: friction grasps only (nothing welded), physics at 240 Hz (MuJoCo's friction grasps of small
+  objects need finer steps), the original wide external camera. The v4 base was made on it; a checkpoint
+  records its suite and is evaluated on it.
 
 Action: one control step is a normalised end-effector target ``a in [-1, 1]^5`` =
 (x, y, z, yaw, gripper); the gripper value maps linearly from -1 (fully open, 11 cm) to +1 (closed).
 A chunk ``(H, 5)`` is H consecutive targets. The env limits the target's speed (``max_speed``,
 ``max_yaw_rate``) and interpolates it over the physics substeps. Control runs at ``control_hz``
-(15 Hz as the paper); physics at ``physics_hz`` (240 Hz: MuJoCo's friction grasps of small objects
-need finer steps than the paper's 60 Hz).
+(15 Hz as the paper).
 
 Observation: ``{"external": uint8 (S, S, 3), "wrist": uint8 (S, S, 3), "state": float32 (6,),
 "instruction": str}``; ``state`` = TCP xyz (normalised like the action), sin/cos of yaw, finger
@@ -24,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mosar.envs.render import configure_gl
+from mosar.suites import SUITE, SUITES, check_suite
 
 configure_gl()
 
@@ -40,6 +51,8 @@ WORKSPACE_HIGH = np.array([0.36, 0.28, 0.32, math.pi / 2], dtype=np.float64)
 FINGER_MAX = 0.055  # max finger travel each side (m): 11 cm opening
 HAND_HOME = np.array([0.0, -0.12, 0.22, 0.0])
 TABLE_X, TABLE_Y = 0.45, 0.35
+GRASP_MODES = ("assisted", "friction")
+RELEASE_MARGIN = 0.01  # assisted grasp: the weld lets go when the command opens 1 cm past the held pads
 
 
 @dataclass(frozen=True)
@@ -48,8 +61,12 @@ class EnvConfig:
 
     image_size: int = 64  # square camera images (pixels)
     cameras: tuple[str, ...] = ("external", "wrist")
+    suite: str = SUITE  # suite version (SUITES): sets the grasp mode, physics rate and camera below
+    grasp: str = ""  # assisted | friction ("": the suite's)
     control_hz: int = 15  # policy / control rate (paper: 15 Hz)
-    physics_hz: int = 240  # physics rate (a multiple of control_hz)
+    physics_hz: int = 0  # physics rate, a multiple of control_hz (0: the suite's)
+    assist_close_steps: int = 2  # assisted grasp: control steps of closing command before the weld engages
+    finger_speed: float = 0.0  # limit on the commanded pad opening's rate (m/s; 0: the suite's; v2 0.3: no tunnelling at 60 Hz)
     time_limit: int = 150  # control steps per episode (paper: 450; CPU default 10 s)
     layout_displacement: float = 0.07  # per env index, each object up to 7 cm from the default (App. A.1)
     reset_displacement: float = 0.07  # each reset adds up to 7 cm ...
@@ -59,6 +76,16 @@ class EnvConfig:
     settle_steps: int = 30  # physics steps to let objects settle after a reset
 
     def __post_init__(self) -> None:
+        check_suite(self.suite)
+        if not self.grasp:
+            object.__setattr__(self, "grasp", SUITES[self.suite]["grasp"])
+        for name in ("physics_hz", "finger_speed"):
+            if not getattr(self, name):
+                object.__setattr__(self, name, SUITES[self.suite][name])
+        if self.grasp not in GRASP_MODES:
+            raise ValueError(f"unknown grasp mode {self.grasp!r}; modes: {', '.join(GRASP_MODES)}")
+        if self.assist_close_steps < 1:
+            raise ValueError(f"assist_close_steps must be >= 1, got {self.assist_close_steps}")
         if self.image_size < 8:
             raise ValueError(f"image_size must be >= 8, got {self.image_size}")
         if self.physics_hz % self.control_hz:
@@ -72,6 +99,11 @@ class EnvConfig:
     @property
     def substeps(self) -> int:
         return self.physics_hz // self.control_hz
+
+
+def env_config_for(policy, **overrides) -> EnvConfig:
+    """The env settings a policy acts in: its camera size and the suite version it was trained on."""
+    return EnvConfig(image_size=policy.cfg.image_size, suite=getattr(policy.cfg, "suite", SUITE), **overrides)
 
 
 # ----------------------------------------------------------------------------------- normalisation
@@ -118,6 +150,11 @@ def build_xml(scene: SceneSpec, distractors: bool, config: EnvConfig) -> str:
     if distractors:
         bodies += "".join(o.build().xml for o in DISTRACTORS)
     s = config.image_size
+    cam_pos, cam_axes, cam_fovy = SUITES[config.suite]["camera"]
+    welds = ""
+    if config.grasp == "assisted":  # one inactive weld per movable object, engaged by TabletopEnv._assist
+        welds = "".join(f'<weld name="grasp_{o.name}" body1="hand" body2="{o.name}" active="false"/>'
+                        for o in scene.objects if o.movable)
     return f"""
 <mujoco model="mosar_{scene.name}">
   <compiler angle="degree" autolimits="true"/>
@@ -143,7 +180,7 @@ def build_xml(scene: SceneSpec, distractors: bool, config: EnvConfig) -> str:
     <light pos="0 -0.2 1.4" dir="0 0.15 -1" diffuse="0.45 0.45 0.45" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
     <geom name="table" type="box" size="{TABLE_X} {TABLE_Y} 0.02" pos="0 0 -0.02" material="table" friction="0.8 0.02 0.001"/>
-    <camera name="external" pos="0 -0.58 0.52" xyaxes="1 0 0 0 0.68 0.73" fovy="58"/>
+    <camera name="external" pos="{cam_pos}" xyaxes="{cam_axes}" fovy="{cam_fovy}"/>
     <body name="hand" pos="0 0 0.06" gravcomp="1">
       <joint name="hand_x" type="slide" axis="1 0 0" damping="70" range="-0.4 0.4"/>
       <joint name="hand_y" type="slide" axis="0 1 0" damping="70" range="-0.3 0.32"/>
@@ -173,6 +210,7 @@ def build_xml(scene: SceneSpec, distractors: bool, config: EnvConfig) -> str:
     <position name="act_fl" joint="finger_l" kp="500" forcerange="-25 25" ctrlrange="0 {FINGER_MAX}"/>
     <position name="act_fr" joint="finger_r" kp="500" forcerange="-25 25" ctrlrange="0 {FINGER_MAX}"/>
   </actuator>
+  <equality>{welds}</equality>
 </mujoco>
 """
 
@@ -278,6 +316,13 @@ class TabletopEnv:
         for o in specs:
             self._body[o.name] = name2id(mujoco.mjtObj.mjOBJ_BODY, o.name)
         self._mocap = {n: m.body_mocapid[b] for n, b in self._body.items() if m.body_mocapid[b] >= 0}
+        self._pad = {name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_l"): 0, name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_r"): 1}
+        self._hand = name2id(mujoco.mjtObj.mjOBJ_BODY, "hand")
+        self._weld = {o.name: name2id(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{o.name}") for o in self.scene.objects
+                      if self.config.grasp == "assisted" and o.movable}
+        self._squeeze = dict.fromkeys(self._weld, 0)  # consecutive control steps squeezing below each object's width
+        self.attached: str | None = None  # the object the assisted grasp holds
+        self._hold = 0.0  # pad opening when the weld engaged: the fingers close no further while it holds
         self._qadr = {}
         for n, b in self._body.items():
             if m.body_mocapid[b] < 0:
@@ -313,9 +358,10 @@ class TabletopEnv:
         return float(self.data.qpos[self._hand_qadr[4]] + self.data.qpos[self._hand_qadr[5]])
 
     def contacts(self, name: str) -> tuple[bool, bool, set[int]]:
-        """(touches a finger, touches the table, ids of other bodies touched) for object ``name``."""
+        """(touches a finger, touches the table, ids of other bodies touched) for object ``name``. An
+        object the assisted grasp holds counts as touching a finger (it is not released)."""
         b = self._body[name]
-        finger = table = False
+        finger, table = self.attached == name, False
         others: set[int] = set()
         gb = self.model.geom_bodyid
         for c in self.data.contact[: self.data.ncon]:
@@ -337,6 +383,57 @@ class TabletopEnv:
     def body_id(self, name: str) -> int:
         return self._body[name]
 
+    # ---- assisted grasp (suite v2)
+    def pads_touching(self, name: str) -> tuple[bool, bool]:
+        """Whether the (left, right) finger pad touches object ``name``."""
+        b, gb = self._body[name], self.model.geom_bodyid
+        pads = [False, False]
+        for c in self.data.contact[: self.data.ncon]:
+            g1, g2 = c.geom1, c.geom2
+            if gb[g1] == b and g2 in self._pad:
+                pads[self._pad[g2]] = True
+            elif gb[g2] == b and g1 in self._pad:
+                pads[self._pad[g1]] = True
+        return pads[0], pads[1]
+
+    def _attach(self, name: str) -> None:
+        """Engage ``name``'s weld at the object's current pose relative to the hand (written into the
+        weld's ``eq_data`` first: else MuJoCo pulls the object to its compile-time relative pose)."""
+        d, eq = self.data, self._weld[name]
+        ph, qh = d.xpos[self._hand], d.xquat[self._hand]
+        po, qo = d.xpos[self._body[name]], d.xquat[self._body[name]]
+        qinv, rel, rq = np.zeros(4), np.zeros(3), np.zeros(4)
+        mujoco.mju_negQuat(qinv, qh)
+        mujoco.mju_rotVecQuat(rel, po - ph, qinv)
+        mujoco.mju_mulQuat(rq, qinv, qo)
+        self.model.eq_data[eq, 3:6] = rel
+        self.model.eq_data[eq, 6:10] = rq
+        d.eq_active[eq] = 1
+        self.attached = name
+        self._hold = self.finger_opening()
+
+    def _release(self) -> None:
+        if self.attached is not None:
+            self.data.eq_active[self._weld[self.attached]] = 0
+            self.attached = None
+
+    def _assist(self, grip: float) -> None:
+        """After a control step whose gripper command is ``grip``: release when the command opens past the
+        held object's width, engage when it has squeezed below an object's width for
+        ``assist_close_steps`` steps and both pads touch it."""
+        if not self._weld:
+            return
+        opening = FINGER_MAX * (1.0 - grip)  # commanded distance between the pads (m)
+        for name in self._weld:
+            squeezing = opening < self._specs[name].grasp_width
+            self._squeeze[name] = self._squeeze[name] + 1 if squeezing else 0
+        if self.attached is not None:
+            return
+        for name, n in self._squeeze.items():
+            if n >= self.config.assist_close_steps and all(self.pads_touching(name)):
+                self._attach(name)
+                return
+
     # ---- reset / step
     def reset(self, instruction: str | None = None, episode: int | None = None) -> dict:
         """Start an episode: the env index's layout plus this reset's displacement and yaw.
@@ -355,7 +452,9 @@ class TabletopEnv:
         rng = np.random.default_rng([self.seed, self.env_index, _stable_hash(self.scene.name), 1, self.reset_count])
         poses = _perturb(self.scene, self.layout, rng, cfg.reset_displacement, cfg.reset_yaw, fp)
         self.reset_count += 1
-        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_resetData(self.model, self.data)  # also deactivates every weld
+        self.attached = None
+        self._squeeze = dict.fromkeys(self._weld, 0)
         for name, (x, y, yaw) in poses.items():
             self._place(name, x, y, yaw)
         if self.distractors:
@@ -418,6 +517,8 @@ class TabletopEnv:
         c[0:3] = target[0:3]
         c[3] = target[3]
         opening = FINGER_MAX * (1.0 - target[4]) / 2.0
+        if self.attached is not None:  # the weld holds the object: the pads stay where they engaged
+            opening = max(opening, self._hold / 2.0)
         c[4] = c[5] = opening
 
     def check_action(self, action) -> np.ndarray:
@@ -444,7 +545,11 @@ class TabletopEnv:
         if dist > max_d:
             new[:3] = prev[:3] + move * (max_d / dist)
         new[3] = prev[3] + np.clip(goal[3] - prev[3], -cfg.max_yaw_rate * dt, cfg.max_yaw_rate * dt)
-        segments = 4
+        max_g = cfg.finger_speed * dt / FINGER_MAX  # opening = FINGER_MAX (1 - grip)
+        new[4] = prev[4] + np.clip(goal[4] - prev[4], -max_g, max_g)
+        if self.attached is not None and FINGER_MAX * (1.0 - new[4]) >= self._hold + RELEASE_MARGIN:
+            self._release()  # the command opens past the held pads: let go before the fingers move
+        segments = min(4, cfg.substeps)
         per = cfg.substeps // segments
         for k in range(segments):
             frac = (k + 1) / segments
@@ -452,6 +557,7 @@ class TabletopEnv:
             mujoco.mj_step(self.model, self.data, nstep=per if k < segments - 1 else cfg.substeps - per * (segments - 1))
         self._target = new
         self.steps += 1
+        self._assist(float(new[4]))
         success = self.check_success()
         reward = 1.0 if success and not self.succeeded else 0.0
         self.succeeded = self.succeeded or success

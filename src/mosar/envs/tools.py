@@ -98,7 +98,7 @@ def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0
     import imageio.v2 as imageio
 
     from mosar.envs.expert import run_expert_episode
-    from mosar.envs.tabletop import EnvConfig, TabletopEnv
+    from mosar.envs.tabletop import TabletopEnv, env_config_for
 
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".mp4"):
@@ -108,7 +108,7 @@ def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0
         from mosar.policy.checkpoint import load_policy
 
         policy = load_policy(checkpoint)
-        config = config or EnvConfig(image_size=policy.cfg.image_size)
+        config = config or env_config_for(policy)
     env = TabletopEnv(task, config, seed=seed, env_index=env_index, distractors=distractors, render=policy is not None,
                       instruction=instruction)
     frames: list = []

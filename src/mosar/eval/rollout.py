@@ -125,14 +125,14 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mosar.envs.scenes import get_task
-    from mosar.envs.tabletop import EnvConfig
+    from mosar.envs.tabletop import env_config_for
     from mosar.envs.vector import SubprocEnvs
 
     for r in requests:
         get_task(r.task)
         if r.scorer:
             get_task(r.scorer)
-    env_config = env_config or EnvConfig(image_size=policy.cfg.image_size)
+    env_config = env_config or env_config_for(policy)
     if env_config.image_size != policy.cfg.image_size:
         raise ValueError(f"env image size {env_config.image_size} != policy image size {policy.cfg.image_size}")
     k_exec = executed_steps(policy, open_loop_steps)

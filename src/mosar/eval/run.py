@@ -45,7 +45,7 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     config, else Table A1; the env's image size from the policy and its time limit from the argument
     or the suite's default."""
     from mosar.constants import PAPER_ROBOLAB
-    from mosar.envs.tabletop import EnvConfig
+    from mosar.envs.tabletop import env_config_for
     from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 
     if num_steps is None:
@@ -54,7 +54,7 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     kw = {} if time_limit is None else {"time_limit": time_limit}
-    return num_steps, EnvConfig(image_size=policy.cfg.image_size, **kw)
+    return num_steps, env_config_for(policy, **kw)
 
 
 def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
@@ -89,13 +89,13 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         raise ValueError("sampler 'hybrid' needs a local checkpoint (a server returns Euler chunks)")
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     if server:
-        from mosar.envs.tabletop import EnvConfig
+        from mosar.envs.tabletop import env_config_for
         from mosar.serve import RemotePolicy
 
         policy = RemotePolicy(server)
         checkpoint = checkpoint or server
         num_steps = int(policy.metadata.get("num_steps", 0))
-        env_config = EnvConfig(image_size=policy.cfg.image_size, **({} if time_limit is None else {"time_limit": time_limit}))
+        env_config = env_config_for(policy, **({} if time_limit is None else {"time_limit": time_limit}))
     else:
         policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
@@ -136,7 +136,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         if server:
             policy.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
-               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec,
+               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec, "suite": env_config.suite,
                "sampler": sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))

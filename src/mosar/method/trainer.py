@@ -124,7 +124,7 @@ class Batch:
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
-        from mosar.envs.tabletop import EnvConfig
+        from mosar.envs.tabletop import env_config_for
         from mosar.envs.vector import EnvSpec, make_envs
         from mosar.policy.checkpoint import load_policy
 
@@ -164,7 +164,7 @@ class Trainer:
                 specs.append(EnvSpec(task, index, False, cfg.seed))
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
-        self.env_config = EnvConfig(image_size=self.policy.cfg.image_size, time_limit=cfg.episode_chunks * self.k_exec)
+        self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
             from mosar.envs.ray_envs import RayEnvs  # optional extra

@@ -8,6 +8,8 @@ from __future__ import annotations
 from contextlib import ExitStack
 from types import SimpleNamespace
 
+from mosar.suites import LEGACY_SUITE
+
 import numpy as np
 from websockets.sync.client import connect
 
@@ -33,7 +35,8 @@ class RemotePolicy:
         self.chunk_horizon = int(self.metadata["chunk_horizon"])
         self.action_dim = int(self.metadata["action_dim"])
         self.open_loop_steps = int(self.metadata.get("open_loop_steps", self.chunk_horizon))
-        self.cfg = SimpleNamespace(cameras=tuple(self.metadata["cameras"]), image_size=int(self.metadata["image_size"]))
+        self.cfg = SimpleNamespace(cameras=tuple(self.metadata["cameras"]), image_size=int(self.metadata["image_size"]),
+                                   suite=str(self.metadata.get("suite", LEGACY_SUITE)))
         self.send_noise = send_noise
 
     def eval(self) -> "RemotePolicy":

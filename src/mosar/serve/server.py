@@ -28,10 +28,12 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
 from mosar.eval.rollout import policy_actions
+from mosar.suites import SUITE
 from mosar.serve.wire import packb, unpackb
 
 ACTION_CONVENTION = ("chunk of H normalised end-effector targets (x, y, z, yaw, gripper) in [-1, 1]; "
@@ -48,6 +50,7 @@ def policy_metadata(policy, checkpoint: str, num_steps: int) -> dict:
             "chunk_horizon": int(policy.chunk_horizon), "action_dim": int(policy.action_dim),
             "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
             "cameras": list(policy.cfg.cameras), "image_size": int(policy.cfg.image_size),
+            "suite": str(getattr(policy.cfg, "suite", SUITE)),
             "state_dim": int(policy.cfg.state_dim), "num_steps": int(num_steps), "action_convention": ACTION_CONVENTION,
             "observation_keys": [*policy.cfg.cameras, "state", "prompt"], "optional_keys": ["noise", "noise_seed"]}
 

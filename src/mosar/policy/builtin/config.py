@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from mosar.suites import LEGACY_SUITE, SUITE, check_suite
+
 
 @dataclass(frozen=True)
 class BuiltinVLAConfig:
@@ -27,8 +29,11 @@ class BuiltinVLAConfig:
     #: steps of a chunk executed before re-planning (the paper's open-loop horizon; 0: all H). Not
     #: architecture: it decides how rollouts and evaluation run the policy.
     open_loop_steps: int = 0
+    #: the tabletop suite version it was trained on (``mosar.suites``); rollouts and evaluation run it there
+    suite: str = SUITE
 
     def __post_init__(self) -> None:
+        check_suite(self.suite)
         if self.width % self.heads:
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
         for name in ("chunk_horizon", "action_dim", "state_dim", "prefix_layers", "expert_layers", "lora_rank"):
@@ -48,6 +53,7 @@ class BuiltinVLAConfig:
         unknown = sorted(set(data) - set(known))
         if unknown:
             raise ValueError(f"unknown built-in VLA config fields {unknown}")
+        known.setdefault("suite", LEGACY_SUITE)  # a checkpoint from before suite versions ran on v1
         for k in ("cameras", "vision_channels"):
             if k in known:
                 known[k] = tuple(known[k])

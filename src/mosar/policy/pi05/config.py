@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
+from mosar.suites import LEGACY_SUITE, SUITE
+
 
 @dataclass(frozen=True)
 class Pi05Config:
@@ -44,6 +46,7 @@ class Pi05Config:
     image_size: int = 64  # camera images as the env renders them (resized to vision_image_size)
     cameras: tuple[str, ...] = ("external", "wrist")
     open_loop_steps: int = 0  # steps of a chunk executed before re-planning (0: all H)
+    suite: str = SUITE  # the tabletop suite version it acts in (mosar.suites)
     # post-training (Table A1): LoRA on the VLM body, value head on the prefix output
     lora_rank: int = 32
     lora_alpha: float = 32.0  # scale alpha / rank = 1
@@ -82,6 +85,7 @@ class Pi05Config:
         if unknown:
             raise ValueError(f"unknown pi0.5 config fields {unknown}")
         kw = dict(data)
+        kw.setdefault("suite", LEGACY_SUITE)
         if "cameras" in kw:
             kw["cameras"] = tuple(kw["cameras"])
         return cls(**kw)
