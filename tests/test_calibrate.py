@@ -1,4 +1,4 @@
-"""`mosar calibrate`: its episode requests, its summary and the premise verdict of issue 12 part 4."""
+"""`mosar calibrate`: its episode requests, its summary and the premise verdict."""
 
 import json
 import math
@@ -31,7 +31,7 @@ def _rows(task, protocol, outcomes, prompt="p"):
 
 def test_premise_numbers_against_a_hand_computation():
     rows = []
-    teacher = {"SauceBottlesCrate": 8, "MustardInRightBin": 7, "LargerObjectRaisinBoxInBin": 6, "BowlStackingLeftOnRight": 9}
+    teacher = {"SauceBottlesCrate": 9, "MustardInRightBin": 9, "LargerObjectRaisinBoxInBin": 6, "BowlStackingLeftOnRight": 10}
     trained = {"SauceBottlesCrate": 4, "MustardInRightBin": 5, "LargerObjectRaisinBoxInBin": 6, "BowlStackingLeftOnRight": 5}
     for t in TRAINING_TASKS:
         rows += _rows(t, "teacher", ["success"] * teacher[t] + ["dropped"] * (10 - teacher[t]))
@@ -45,13 +45,21 @@ def test_premise_numbers_against_a_hand_computation():
             rows += _rows(t, "default", ["success", "dropped"])
     pr = summarise(rows)["premise"]
     assert pr["teacher_min"] == pytest.approx(0.6)
-    gaps = [0.8 - 0.4, 0.7 - 0.5, 0.6 - 0.6, 0.9 - 0.5]
+    gaps = [0.9 - 0.4, 0.9 - 0.5, 0.6 - 0.6, 1.0 - 0.5]
     assert pr["gap_mean"] == pytest.approx(sum(gaps) / 4) and pr["gap_min"] == pytest.approx(0.0)
     assert pr["unseen_language_share"] == pytest.approx(4 / 12)  # 4 language of 6 + 3 x 2 failures
     assert pr["other_min"] == pytest.approx(0.5)
-    assert pr["checks"] == {"teacher>=0.60 on every task": True, "gap>=0.20 on average": True,
-                            "gap>=0.10 on every task": False, "most unseen failures language": False, "mirror/OOD above 0": True}
+    assert pr["checks"] == {"teacher>=0.85 on every task": False, "gap>=0.20 on average": True,
+                            "gap>=0.10 on every task": False, "mirror/OOD>=0.20": True}
     assert pr["holds"] is False
+    # the raisin task lifted to a 9 / 10 teacher and a 5 / 10 mean: every target holds
+    rows = [r for r in rows if not (r["task"] == "LargerObjectRaisinBoxInBin" and r["protocol"] in ("teacher", "trained"))]
+    rows += _rows("LargerObjectRaisinBoxInBin", "teacher", ["success"] * 9 + ["dropped"])
+    rows += _rows("LargerObjectRaisinBoxInBin", "trained", ["success"] * 5 + ["dropped"] * 5)
+    pr = summarise(rows)["premise"]
+    assert pr["holds"] is True and pr["teacher_min"] == pytest.approx(0.9) and pr["gap_min"] == pytest.approx(0.4)
+    rows = [r for r in rows if r["task"] != "SmallerObjectButterInBin"] + _rows("SmallerObjectButterInBin", "default", ["success"] + ["dropped"] * 9)
+    assert summarise(rows)["premise"]["checks"]["mirror/OOD>=0.20"] is False  # 10 % < 20 %
     assert math.isnan(language_share(_rows("SauceBottlesCrate", "unseen", ["success"] * 3)))  # no failures: nan
 
 
@@ -64,5 +72,4 @@ def test_summary_of_the_committed_calibration_reproduces_it():
         for k in ("teacher", "train_mean", "unseen_mean", "unseen_cv"):
             assert again["tasks"][t][k] == pytest.approx(s[k])
     assert again["premise"]["holds"] is False and again["premise"]["teacher_min"] == pytest.approx(0.375)
-    assert math.isnan(premise(again, [])["unseen_language_share"])  # no unseen episodes: nan, and no verdict of "most"
-    assert premise(again, [])["checks"]["most unseen failures language"] is False
+    assert math.isnan(premise(again, [])["unseen_language_share"])  # no unseen episodes: nan

@@ -6,6 +6,7 @@ import json
 import pytest
 import torch
 
+from mosar.envs.tabletop import EnvConfig
 from mosar.eval import protocols as P
 from mosar.eval.report import report
 from mosar.eval.summary import COLUMNS, read_episodes, summarise, write_episodes
@@ -108,17 +109,32 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     assert s2["episodes"] == 4 and (tmp_path / "ev" / "episodes.csv").stat().st_mtime_ns == written
     assert s2["seconds"] >= s["seconds"] and s2["sampler"] == "euler"
     # the rollouts' hybrid sampler: its episodes never resume into (or mix with) the Euler ones
-    with pytest.raises(ValueError, match="sampler 'euler', not 'hybrid'"):
+    with pytest.raises(ValueError, match="differs in sampler: sampler 'euler' there, 'hybrid \\(J 3, nu 0.5\\)' now"):
         evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
     with pytest.raises(ValueError, match="unknown sampler 'sde'"):
         evaluate(str(ck), ["prompts"], str(tmp_path / "ev2"), prompts=str(prompts), progress=False, sampler="sde")
     s3 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev3"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
     assert s3["episodes"] == 4 and s3["sampler"] == "hybrid (J 3, nu 0.5)"
     # another protocol into the same directory adds its episodes; the earlier ones stay
-    s4 = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False,
-                  time_limit=8)
+    s4 = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False)
     assert set(s4["protocols"]) == {"prompts", "teacher"} and s4["episodes"] == 5
     assert {r["protocol"] for r in read_episodes(tmp_path / "ev" / "episodes.csv")} == {"prompts", "teacher"}
+    # another time limit, or another checkpoint (even at the same path), never reports the kept episodes as its own
+    with pytest.raises(ValueError, match="differs in time_limit"):
+        evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False,
+                 time_limit=8)
+    torch.manual_seed(1)
+    other = save_policy(tmp_path / "other", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    with pytest.raises(ValueError, match="differs in policy"):
+        evaluate(str(other), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
+    with pytest.raises(ValueError, match="differs in num_steps"):
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False, num_steps=2)
+    # a directory from before identities: accepted only when its summary names this checkpoint and setting
+    (tmp_path / "ev" / "identity.json").unlink()
+    with pytest.raises(ValueError, match="recorded no identity"):
+        evaluate(str(other), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
+    assert evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)["episodes"] == 5
+    assert (tmp_path / "ev" / "identity.json").exists()
 
 
 def test_episode_noise_does_not_depend_on_the_batch():
@@ -162,3 +178,28 @@ def test_evaluation_takes_n_and_time_limit_from_the_checkpoint_and_arguments(tmp
     assert (n, env.time_limit) == (6, 40)
     with pytest.raises(ValueError, match="num_steps"):
         eval_settings(trained, policy, num_steps=0)
+
+
+def test_episodes_are_written_as_waves_end_and_a_cut_protocol_resumes_where_it_stopped(tmp_path):
+    """A server or evaluation killed mid-protocol keeps the waves it finished; the next call runs only
+    the rest (per-episode keys, not per-protocol)."""
+    from mosar.eval.rollout import run_episodes
+    from mosar.eval.run import build_requests, evaluate
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy.checkpoint import load_policy, save_policy
+
+    torch.manual_seed(0)
+    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    reqs = build_requests(["teacher"], trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"])
+    seen = []
+    run_episodes(load_policy(ck), reqs, workers=1, wave=1, progress=False, on_wave=lambda res: seen.append(len(res)),
+                 env_config=EnvConfig(image_size=32, time_limit=8))
+    assert seen == [1, 2]
+    full = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
+                    workers=1, progress=False, time_limit=8)
+    rows = read_episodes(tmp_path / "ev" / "episodes.csv")
+    write_episodes(tmp_path / "ev" / "episodes.csv", rows[:1])  # as if killed after the first wave
+    again = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
+                     workers=1, progress=False, time_limit=8)
+    assert again["episodes"] == full["episodes"] == 2
+    assert read_episodes(tmp_path / "ev" / "episodes.csv") == rows

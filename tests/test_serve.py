@@ -8,6 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from openpi_client import msgpack_numpy as openpi_wire
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosed
@@ -83,7 +86,10 @@ def test_openpi_client_gets_metadata_and_the_in_process_actions(server, policy):
     (lambda o: o.pop("wrist"), "missing key 'wrist'"),
     (lambda o: o.__setitem__("external", o["external"].astype(np.float32)), "'external' must be a uint8 image"),
     (lambda o: o.__setitem__("external", o["external"][:16]), r"shape \(32, 32, 3\)"),
-    (lambda o: o.__setitem__("state", np.full(6, np.nan, np.float32)), "non-finite"),
+    (lambda o: o.__setitem__("state", np.full(6, np.nan, np.float32)), "'state' must hold finite values"),
+    (lambda o: o.__setitem__("state", np.full(6, 1e30, np.float32)), r"'state' must hold finite values within \+-1000"),
+    (lambda o: o.__setitem__("state", np.full(6, 1e300, np.float64)), r"'state' must hold finite values.*1e\+300"),
+    (lambda o: o.__setitem__("noise", np.full((4, 5), 3e38, np.float32)), "'noise' must hold finite values"),
     (lambda o: o.__setitem__("state", np.zeros(7, np.float32)), r"'state' must be a float array of shape \(6,\)"),
     (lambda o: o.__setitem__("prompt", "  "), "'prompt' must be a non-empty string"),
     (lambda o: o.__setitem__("noise", np.zeros((3, 5), np.float32)), "'noise' must be"),
@@ -96,6 +102,62 @@ def test_a_bad_observation_gets_a_clear_error_and_the_connection_keeps_serving(s
     with pytest.raises(RuntimeError, match=message):
         client.infer(obs)
     assert client.infer(_obs())["actions"].shape == (4, 5)  # same connection, next request served
+
+
+_FLOATS = st.sampled_from([np.float16, np.float32, np.float64])
+_ARRAYS = st.one_of(
+    hnp.arrays(_FLOATS, hnp.array_shapes(min_dims=0, max_dims=3, max_side=7),
+               elements=st.floats(allow_nan=True, allow_infinity=True, width=16)),
+    hnp.arrays(st.sampled_from([np.float64]), st.sampled_from([(6,), (4, 5)]),
+               elements=st.sampled_from([0.0, 1.0, -3.0, 1e3, 1e4, 1e30, 1e300, -1e300, 3e38, np.nan, np.inf])),
+    hnp.arrays(st.sampled_from([np.uint8, np.int64, np.bool_]), st.sampled_from([(6,), (32, 32, 3), (4, 5)])),
+)
+_VALUES = st.one_of(_ARRAYS, st.none(), st.integers(-2**63, 2**64 - 1), st.text(max_size=20), st.floats(),
+                    st.lists(st.integers(), max_size=4), st.dictionaries(st.text(max_size=4), st.integers(), max_size=3))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzzed_observations_get_finite_actions_or_a_bad_request_and_the_next_one_is_served(server, data):
+    """Property: whatever the dtypes, shapes, magnitudes, nesting or missing keys, a reply is either
+    finite actions in [-1, 1] of shape (H, D) or ``bad request: ...``, and the next good request is answered."""
+    obs = _obs()
+    for key in data.draw(st.lists(st.sampled_from(["external", "wrist", "state", "prompt", "noise", "noise_seed", "extra"]),
+                                  max_size=3, unique=True)):
+        if data.draw(st.booleans()):
+            obs.pop(key, None)
+        else:
+            obs[key] = data.draw(_VALUES)
+    with connect(server.uri, max_size=None) as ws:
+        unpackb(ws.recv())
+        ws.send(packb(obs))
+        reply = ws.recv()
+        if isinstance(reply, str):
+            assert reply.startswith("bad request: "), reply[:200]
+        else:
+            a = unpackb(reply)["actions"]
+            assert a.shape == (4, 5) and np.isfinite(a).all() and np.abs(a).max() <= 1.0
+        ws.send(packb(_obs(1)))
+        assert unpackb(ws.recv())["actions"].shape == (4, 5)
+
+
+def test_connections_are_capped_idle_clients_dropped_and_the_text_cache_bounded(policy):
+    with PolicyServer(policy, "tiny", port=0, num_steps=3, max_connections=2, idle_timeout=1.0, text_cache=3) as s:
+        a, b = connect(s.uri, max_size=None), connect(s.uri, max_size=None)
+        unpackb(a.recv()), unpackb(b.recv())
+        with connect(s.uri, max_size=None) as c, pytest.raises(ConnectionClosed) as err:
+            c.recv(timeout=10)
+        assert err.value.rcvd.code == 1013  # the third is refused while two are served
+        with pytest.raises(ConnectionClosed) as err:
+            a.recv(timeout=10)  # silent for longer than the idle timeout
+        assert err.value.rcvd.code == 1000 and "idle" in err.value.rcvd.reason
+        b.close()
+        a.close()
+        client = WebsocketClientPolicy("127.0.0.1", s.port)
+        assert client.get_server_metadata()["prompt_tokens_read"] == CFG.max_text_tokens
+        for i in range(6):
+            client.infer(_obs(prompt=f"prompt number {i} " + "x" * 300_000))  # long prompts: cut before tokenising
+        assert len(policy.text._cache) <= 3 and all(len(k) <= 64 * CFG.max_text_tokens for k in policy.text._cache)
 
 
 def test_garbage_frames_and_oversized_frames_do_not_take_the_server_down(server):

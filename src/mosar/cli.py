@@ -61,7 +61,8 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
     from rich.table import Table
 
     from mosar.envs.scenes import TASKS, get_task
-    from mosar.envs.tools import cells_to_dict, evaluate_expert, write_json_atomic
+    from mosar.envs.tools import cells_to_dict, evaluate_expert
+    from mosar.io import write_json_atomic
 
     names = list(tasks) or list(TASKS)
     for t in names:
@@ -135,9 +136,14 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
 
 
 def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_steps: int | None = None,
-              max_message_mb: float = 4.0, seed: int = 0, device: str = "cpu") -> int:
+              max_message_mb: float = 4.0, seed: int = 0, device: str = "cpu", max_connections: int = 64,
+              idle_timeout: float = 300.0, text_cache: int = 1024) -> int:
     """Serve a policy over openpi's websocket protocol (openpi_client.WebsocketClientPolicy drives it; GET /healthz).
-    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --device auto|cpu|cuda[:i]."""
+    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --device auto|cpu|cuda[:i];
+    --max-connections: clients served at once (more are refused with close code 1013); --idle-timeout: seconds
+    a client may stay silent before it is disconnected; --text-cache: prompts whose features are kept (LRU)."""
+    if not 0 <= port <= 65535:
+        raise ValueError(f"--port must be in 0..65535, got {port}")
     from mosar.eval.run import eval_settings
     from mosar.policy.checkpoint import load_policy
     from mosar.policy.device import resolve_device
@@ -146,7 +152,8 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
     policy = load_policy(checkpoint).to(resolve_device(device))
     n, _ = eval_settings(checkpoint, policy, num_steps)
     try:
-        server = PolicyServer(policy, checkpoint, host, port, n, int(max_message_mb * (1 << 20)), seed)
+        server = PolicyServer(policy, checkpoint, host, port, n, int(max_message_mb * (1 << 20)), seed,
+                              max_connections=max_connections, idle_timeout=idle_timeout, text_cache=text_cache)
     except OSError as e:
         raise ValueError(f"cannot listen on {host}:{port} ({e})") from None
     print(f"serving {checkpoint} at {server.uri} (H={policy.chunk_horizon}, D={policy.action_dim}, N={n}); Ctrl-C stops",

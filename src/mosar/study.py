@@ -307,7 +307,7 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
                                  for s, rs in evals[m].items() if any(row["protocol"] == p for row in rs)}
             entry["train_seconds_per_run"] = train_seconds  # wall time of one training run (method level)
             result[m][p] = entry
-    from mosar.envs.tools import write_json_atomic
+    from mosar.io import write_json_atomic
 
     write_json_atomic(root / "study.json", result)
     (root / "study.md").write_text(study_markdown(result, evals, names, protocols, root))

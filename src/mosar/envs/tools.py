@@ -61,15 +61,6 @@ def evaluate_expert(tasks: Sequence[str], episodes: int, seed: int = 0, workers:
     return [ExpertCell(t, d, len(r), sum(s for s, _ in r), sum(n for _, n in r) / max(len(r), 1)) for (t, d), r in results.items()]
 
 
-def write_json_atomic(path: str | Path, data) -> None:
-    """Write JSON via a temporary file and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_steps: int = 10, noise_seed: int = 0) -> tuple[bool, int]:
     """Closed-loop episode of a policy (deterministic sampler), recording frames every control step."""
     import numpy as np

@@ -1,13 +1,15 @@
-"""``mosar calibrate``: does a base checkpoint show the paper's premise? (issue: built-in VLA)
+"""``mosar calibrate``: does a base checkpoint show the paper's premise?
 
 Cells, all with the deterministic sampler and the layout rule: per training task the teacher prompt
 (40 episodes), its 10 training prompts (4 each = 40) and its 25 unseen prompts (4 each = 100), and
 each mirror and OOD task with its default instruction (40). Bands: teacher >= 40 %; training-prompt
 mean >= 10 points below the teacher; CV of per-prompt success over the unseen prompts >= 30 %;
-mirror / OOD tasks above 0. Then the premise as issue 12 (part 4) states it, over all training tasks:
-teacher >= 60 % on every task; the training prompts' mean >= 20 points below the teacher averaged over
-tasks and >= 10 on each; most failures on unseen prompts language failures (wrong object / goal);
-mirror / OOD tasks above 0.
+mirror / OOD tasks above 0. Then the premise MOSAR needs, over all training tasks: the teacher
+>= 85 % on every task (the base has the motor skill); the training prompts' mean >= 20 points below the
+teacher averaged over tasks and >= 10 on each (a prompt-dependent gap for distillation to close);
+every mirror and OOD task >= 20 %. The language share of the unseen-prompt failures (wrong object /
+goal) is reported beside it: distillation copies the teacher's actions at the students' states, so
+it can close a gap of either kind.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def premise(summary: dict, rows: list[dict]) -> dict:
-    """Issue 12 part 4's premise from a calibration: its five numbers and whether each target holds."""
+    """The premise from a calibration: its five numbers and whether each target holds (the language
+    share is reported, not a target)."""
     tasks = summary["tasks"].values()
     gaps = [s["teacher"] - s["train_mean"] for s in tasks]
     numbers = {
@@ -69,11 +72,10 @@ def premise(summary: dict, rows: list[dict]) -> dict:
         "other_min": min((s["default"] for s in summary["other_tasks"].values()), default=float("nan")),
     }
     checks = {
-        "teacher>=0.60 on every task": numbers["teacher_min"] >= 0.60,
+        "teacher>=0.85 on every task": numbers["teacher_min"] >= 0.85 - 1e-9,
         "gap>=0.20 on average": numbers["gap_mean"] >= 0.20 - 1e-9,
         "gap>=0.10 on every task": numbers["gap_min"] >= 0.10 - 1e-9,
-        "most unseen failures language": bool(numbers["unseen_language_share"] > 0.5),
-        "mirror/OOD above 0": bool(numbers["other_min"] > 0),
+        "mirror/OOD>=0.20": bool(numbers["other_min"] >= 0.20 - 1e-9),
     }
     return {**numbers, "checks": checks, "holds": all(checks.values())}
 
@@ -82,7 +84,7 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     from rich.console import Console
     from rich.table import Table
 
-    from mosar.envs.tools import write_json_atomic
+    from mosar.io import write_json_atomic
     from mosar.eval.rollout import run_episodes
     from mosar.policy.checkpoint import load_policy
 
@@ -103,7 +105,7 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     console = Console()
     console.print(table)
     pr = summary["premise"]
-    console.print(f"premise (issue 12 part 4): teacher min {100 * pr['teacher_min']:.0f} %, teacher - training prompts "
+    console.print(f"premise: teacher min {100 * pr['teacher_min']:.0f} %, teacher - training prompts "
                   f"{100 * pr['gap_mean']:+.1f} points on average (min {100 * pr['gap_min']:+.1f}), language failures "
                   f"{100 * pr['unseen_language_share']:.0f} % of unseen-prompt failures -> "
                   + ("holds" if pr["holds"] else "MISS: " + "; ".join(k for k, v in pr["checks"].items() if not v)))

@@ -118,8 +118,10 @@ def executed_steps(policy, override: int | None = None) -> int:
 
 def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,
                  wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None,
-                 open_loop_steps: int | None = None, sde: tuple[int, float] | None = None) -> list[EpisodeResult]:
-    """Run every request once, ``wave`` envs at a time; returns results in request order. Each chunk's
+                 open_loop_steps: int | None = None, sde: tuple[int, float] | None = None,
+                 on_wave=None) -> list[EpisodeResult]:
+    """Run every request once, ``wave`` envs at a time; returns results in request order (``on_wave``,
+    if given, is called with the results finished so far after every wave). Each chunk's
     first ``open_loop_steps`` actions (default: the policy's, see :func:`executed_steps`) are executed,
     then the policy re-plans. ``sde`` = (J, nu): chunks from the hybrid sampler (see :func:`policy_actions`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -166,6 +168,8 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
             for i, r in enumerate(batch):
                 results[start + i] = EpisodeResult(r, *outcome[i])
             bar.advance(tid, len(batch))
+            if on_wave is not None:
+                on_wave([x for x in results if x is not None])
     if own and backend is not None:
         backend.close()
     return results  # type: ignore[return-value]

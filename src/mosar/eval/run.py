@@ -9,6 +9,8 @@ from typing import Sequence
 
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
+from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity
+from mosar.eval.rollout import EpisodeResult
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 from mosar.policy.device import resolve_device
 
@@ -38,6 +40,11 @@ def build_requests(protocols: Sequence[str], trials: int | None = None, reps: in
             kw["tasks"] = tuple(tasks)
         reqs += P.build(proto, **kw)
     return reqs
+
+
+def episode_key(row: dict) -> tuple:
+    """What identifies one episode of an evaluation (its request), from its episodes.csv row."""
+    return tuple(str(row[k]) for k in ("protocol", "task", "prompt", "prompt_type", "seed", "layout", "distractors", "other_scorer"))
 
 
 def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_limit: int | None = None):
@@ -76,9 +83,9 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     what RL optimises; each episode's draws are its own, so two policies see the same noise)."""
     from rich.console import Console
 
-    from mosar.envs.tools import write_json_atomic
+    from mosar.io import write_json_atomic
     from mosar.eval.rollout import executed_steps, run_episodes
-    from mosar.policy.checkpoint import load_policy
+    from mosar.policy.checkpoint import load_policy, resolve_checkpoint
 
     for p in protocols:
         if p not in P.PROTOCOLS:
@@ -110,15 +117,16 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "episodes.csv"
     rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
-    done_protocols = {r["protocol"] for r in rows}
-    todo = [r for r in reqs if r.protocol not in done_protocols]
-    before = 0.0  # seconds spent on the kept episodes by the calls before this one
-    if rows and (out_dir / "summary.json").exists():
-        kept = json.loads((out_dir / "summary.json").read_text())
-        was = kept.get("sampler", "euler")
-        if was.split(" ")[0] != sampler:  # resuming must not mix two samplers' episodes in one file
-            raise ValueError(f"{str(out_dir)!r} holds episodes of sampler {was!r}, not {sampler!r}; choose another --out")
-        before = float(kept.get("seconds", 0.0))
+    sampler_label = sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"
+    digest = ("server " + json.dumps(policy.metadata, sort_keys=True)) if server else checkpoint_digest(resolve_checkpoint(checkpoint))
+    identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit)
+    kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
+    legacy_match = bool(kept) and (kept.get("checkpoint"), kept.get("num_steps"), kept.get("open_loop_steps"),
+                                   kept.get("sampler", "euler")) == (checkpoint, num_steps, k_exec, sampler_label)
+    check_identity(out_dir, identity, bool(rows), legacy_match)  # refuses another policy's or setting's episodes
+    done = {episode_key(r) for r in rows}
+    todo = [r for r in reqs if episode_key(EpisodeResult(r, False, 0).row()) not in done]
+    before = float(kept.get("seconds", 0.0)) if rows else 0.0  # seconds spent on the kept episodes by earlier calls
     t0 = time.perf_counter()
     backend = None  # one set of env workers for every protocol (reconfigured per wave)
     try:
@@ -126,10 +134,13 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             preqs = [r for r in todo if r.protocol == proto]
             if backend is None:
                 backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
+            base_rows = list(rows)
+            # written after every wave: an interrupted evaluation (a killed server, Ctrl-C) resumes at that wave
+            on_wave = lambda done_results, base_rows=base_rows: write_episodes(path, base_rows + [r.row() for r in done_results])
             results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
-                                   open_loop_steps=k_exec, sde=sde)
+                                   open_loop_steps=k_exec, sde=sde, on_wave=on_wave)
             rows += [r.row() for r in results]
-            write_episodes(path, rows)  # after each protocol: an interrupted evaluation resumes there
+            write_episodes(path, rows)
     finally:
         if backend is not None:
             backend.close()
@@ -137,7 +148,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
             policy.close()
     summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
                "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec, "suite": env_config.suite,
-               "sampler": sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"}
+               "sampler": sampler_label}
     write_json_atomic(out_dir / "summary.json", summary)
     (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
     Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")

@@ -40,13 +40,33 @@ ACTION_CONVENTION = ("chunk of H normalised end-effector targets (x, y, z, yaw, 
                      "gripper -1 fully open, +1 closed; one target per control step at 15 Hz")
 
 
+#: largest magnitude accepted in 'state' and 'noise' after the cast to float32 (the suite's states lie in
+#: [-2, 2], a standard normal's draws far below this): beyond it the network's arithmetic overflows
+VALUE_BOUND = 1e3
+
+
 class BadRequest(ValueError):
     """An observation the server refuses; its message goes back to the client."""
 
 
+def _float32_in_bound(name: str, x: np.ndarray) -> np.ndarray:
+    """``x`` as float32, refused when a value is non-finite or beyond ``VALUE_BOUND`` *after* the cast
+    (a float64 1e300 is finite before it and inf after)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        y = np.asarray(x, dtype=np.float32)
+    bad = ~np.isfinite(y) | (np.abs(y) > VALUE_BOUND)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise BadRequest(f"{name!r} must hold finite values within +-{VALUE_BOUND:g} (as float32), got {x.flat[i]!r} at "
+                         f"flat index {i}")
+    return y
+
+
 def policy_metadata(policy, checkpoint: str, num_steps: int) -> dict:
     """What a client needs to know to build observations and read actions."""
-    return {"policy": getattr(policy, "architecture", type(policy).__name__), "checkpoint": str(checkpoint),
+    text = getattr(policy, "text", None)
+    tokens = {"prompt_tokens_read": int(text.max_tokens)} if hasattr(text, "max_tokens") else {}
+    return {**tokens,"policy": getattr(policy, "architecture", type(policy).__name__), "checkpoint": str(checkpoint),
             "chunk_horizon": int(policy.chunk_horizon), "action_dim": int(policy.action_dim),
             "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
             "cameras": list(policy.cfg.cameras), "image_size": int(policy.cfg.image_size),
@@ -75,8 +95,7 @@ def parse_observation(obs: Any, meta: dict) -> tuple[dict, np.ndarray, str, np.n
     if not isinstance(state, np.ndarray) or state.dtype.kind != "f" or state.shape != (meta["state_dim"],):
         got = f"{state.dtype} {state.shape}" if isinstance(state, np.ndarray) else repr(state)[:40]
         raise BadRequest(f"'state' must be a float array of shape ({meta['state_dim']},), got {got}")
-    if not np.isfinite(state).all():
-        raise BadRequest(f"'state' has non-finite values: {state.tolist()}")
+    state = _float32_in_bound("state", state)
     prompt = obs.get("prompt")
     if not isinstance(prompt, str) or not prompt.strip():
         raise BadRequest(f"'prompt' must be a non-empty string, got {prompt!r}")
@@ -84,16 +103,16 @@ def parse_observation(obs: Any, meta: dict) -> tuple[dict, np.ndarray, str, np.n
     if "noise" in obs:
         n = obs["noise"]
         shape = (meta["chunk_horizon"], meta["action_dim"])
-        if not isinstance(n, np.ndarray) or n.dtype.kind != "f" or n.shape != shape or not np.isfinite(n).all():
+        if not isinstance(n, np.ndarray) or n.dtype.kind != "f" or n.shape != shape:
             got = f"{n.dtype} {n.shape}" if isinstance(n, np.ndarray) else repr(n)[:40]
             raise BadRequest(f"'noise' must be a finite float array of shape {shape}, got {got}")
-        noise = np.array(n, dtype=np.float32)
+        noise = np.array(_float32_in_bound("noise", n))
     elif "noise_seed" in obs:
         seed = obs["noise_seed"]
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**63:
             raise BadRequest(f"'noise_seed' must be a non-negative integer, got {seed!r}")
         noise = int(seed)
-    return images, state.astype(np.float32), prompt, noise
+    return images, state, prompt, noise
 
 
 class PolicyServer:
@@ -101,9 +120,18 @@ class PolicyServer:
     use, tests); ``serve_forever()`` blocks (the CLI). ``port=0`` picks a free port (see ``port``)."""
 
     def __init__(self, policy, checkpoint: str = "", host: str = "127.0.0.1", port: int = 8000, num_steps: int = 10,
-                 max_message_bytes: int = 4 << 20, seed: int = 0) -> None:
+                 max_message_bytes: int = 4 << 20, seed: int = 0, max_connections: int = 64, idle_timeout: float = 300.0,
+                 text_cache: int = 1024) -> None:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
+        if max_connections < 1 or not idle_timeout > 0 or text_cache < 0:
+            raise ValueError(f"max_connections must be >= 1, idle_timeout > 0 and text_cache >= 0, got {max_connections}, "
+                             f"{idle_timeout}, {text_cache}")
+        self.max_connections, self.idle_timeout = int(max_connections), float(idle_timeout)
+        self._open = 0  # connections being served
+        self._count_lock = threading.Lock()
+        if hasattr(getattr(policy, "text", None), "cache_size"):
+            policy.text.cache_size = int(text_cache)  # bound the prompt-feature cache: clients may send any prompt
         self.policy = policy.eval()
         self.num_steps = num_steps
         self.metadata = policy_metadata(policy, checkpoint, num_steps)
@@ -161,14 +189,38 @@ class PolicyServer:
                 x1 = torch.randn(shape, generator=gen)
             batch = {**{c: v[None] for c, v in images.items()}, "state": state[None]}
             actions = policy_actions(self.policy, batch, [prompt], None, self.num_steps, noise=x1[None])[0]
+        if not np.isfinite(actions).all() or np.abs(actions).max() > 1.0:
+            raise BadRequest("the policy's actions for this observation are not finite values in [-1, 1]; check 'state' "
+                             "and 'noise'")
         return {"actions": actions.astype(np.float32), "policy_timing": {"infer_ms": 1000 * (time.perf_counter() - t0)}}
 
     def _handle(self, conn) -> None:
-        conn.send(packb(self.metadata))
+        with self._count_lock:
+            full = self._open >= self.max_connections
+            if not full:
+                self._open += 1
+        if full:
+            conn.close(code=1013, reason=f"server full ({self.max_connections} connections); retry later")
+            return
+        try:
+            self._serve_connection(conn)
+        finally:
+            with self._count_lock:
+                self._open -= 1
+
+    def _serve_connection(self, conn) -> None:
+        try:
+            conn.send(packb(self.metadata))
+        except ConnectionClosed:
+            print(f"mosar serve: client {conn.remote_address} left before the metadata was sent", flush=True)
+            return
         prev_total = None
         while True:
             try:
-                frame = conn.recv()
+                frame = conn.recv(timeout=self.idle_timeout)
+            except TimeoutError:
+                conn.close(code=1000, reason=f"idle for {self.idle_timeout:g} s")
+                return
             except ConnectionClosed:
                 return
             t0 = time.perf_counter()

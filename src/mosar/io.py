@@ -1,0 +1,29 @@
+"""Atomic writes of results (a leaf module: anything may import it)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+
+def strict_json(data):
+    """``data`` with every non-finite float (NaN, +-inf) replaced by ``None``: strict JSON parsers reject
+    the bare ``NaN`` that Python's json module writes."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: strict_json(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [strict_json(v) for v in data]
+    return data
+
+
+def write_json_atomic(path: str | Path, data) -> None:
+    """Write strict JSON (non-finite numbers as null) via a temporary file and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(strict_json(data), indent=2, allow_nan=False))
+    os.replace(tmp, path)
