@@ -75,6 +75,44 @@ def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base,
         Trainer(replace(cfg, iterations=4, resume=True), progress=False).load()
 
 
+def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a_garbage_pointer(tiny_base, tmp_path, capsys):
+    """A kill while writing metrics.jsonl leaves a torn last line; a checkpoint without checksums.json
+    whose weights are truncated is refused by name (not a SafetensorError traceback); a garbage
+    ``latest`` names no file: resume drops the line, falls back to the previous kept iteration and
+    finishes."""
+    from mosar.policy.checkpoint import resolve_checkpoint
+
+    run = tmp_path / "run"
+    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=2)
+    tr = Trainer(cfg, progress=False)
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 5, "succ')
+    (run / "iter_0002" / "checksums.json").unlink()
+    weights = run / "iter_0002" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    (run / "latest").write_bytes(b"\xff\xfe\x00garbage")
+    assert resolve_checkpoint(run) == run / "iter_0002"  # newest kept iteration, with a message
+    with pytest.raises(CorruptCheckpoint, match="model.safetensors cannot be read"):
+        load_policy(run)
+    from mosar.cli import main
+
+    assert main(["serve", "--checkpoint", str(run), "--port", "0"]) == 2  # one line, no traceback
+    tr = Trainer(replace(cfg, iterations=3, resume=True), progress=False)
+    try:
+        history = tr.run()
+    finally:
+        tr.close()
+    out = capsys.readouterr()
+    assert "dropped a torn last line" in out.out
+    assert "cannot resume from iter_0002" in out.err and "cannot be read" in out.err and "resuming from iter_0001" in out.err
+    assert [m["iteration"] for m in history] == [1, 2]
+    assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [0, 1, 2]
+
+
 def test_a_signal_outside_a_critical_section_interrupts_and_inside_one_waits():
     guard = SignalGuard()
     with guard:

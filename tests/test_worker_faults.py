@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mosar.envs.tabletop import EnvConfig
-from mosar.envs.vector import EnvSpec, SubprocEnvs
+from mosar.envs.vector import EnvSpec, RestartBudgetExhausted, SubprocEnvs
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.trainer import Trainer
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
@@ -85,3 +85,23 @@ def test_training_survives_a_killed_worker_with_the_same_metrics(tmp_path):
     assert restarts == 1
     strip = lambda m: {k: v for k, v in m.items() if not k.startswith("time/")}  # noqa: E731
     assert [strip(m) for m in hurt] == [strip(m) for m in clean]
+
+
+def test_the_restart_budget_is_per_batch_of_episodes_not_per_run():
+    """max_restarts counts restarts between two resets: crashes spread over many batches never stop
+    a run; more than max_restarts within one batch stop it with RestartBudgetExhausted."""
+    envs = SubprocEnvs(SPECS[:2], EnvConfig(image_size=16), num_workers=2, max_restarts=1)
+    try:
+        for _ in range(3):  # one crash per batch, three batches: three restarts, budget 1 per batch
+            envs.reset()
+            os.kill(envs._procs[1].pid, signal.SIGKILL)
+            envs.step_chunk(np.zeros((2, 2, 5)))
+        assert envs.restarts == 3
+        envs.reset()
+        os.kill(envs._procs[1].pid, signal.SIGKILL)
+        envs.step_chunk(np.zeros((2, 2, 5)))
+        os.kill(envs._procs[1].pid, signal.SIGKILL)
+        with pytest.raises(RestartBudgetExhausted, match="gave up after 1 restarts within one batch"):
+            envs.step_chunk(np.zeros((2, 2, 5)))
+    finally:
+        envs.close()

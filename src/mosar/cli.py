@@ -274,7 +274,9 @@ def train_main(argv: list[str]) -> int:
                                "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).")
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
+    from mosar.envs.vector import RestartBudgetExhausted
     from mosar.method.trainer import NonFiniteLoss, Trainer, TrainingInterrupted
+    from mosar.policy.checkpoint import read_pointer
 
     trainer = Trainer(cfg)
     try:
@@ -282,8 +284,13 @@ def train_main(argv: list[str]) -> int:
     except NonFiniteLoss as err:
         print(f"mosar train: stopped: {err}; the last good checkpoint is {cfg.out}/latest", file=sys.stderr)
         return 3
+    except RestartBudgetExhausted as err:
+        kept = read_pointer(trainer.out / "latest") or "none"
+        print(f"mosar train: stopped during iteration {trainer.iteration}: {err}; the last checkpoint ({kept}) is intact, "
+              f"continue with --resume", file=sys.stderr)
+        return 4
     except TrainingInterrupted as err:
-        kept = (trainer.out / "latest").read_text().strip() if (trainer.out / "latest").exists() else "none"
+        kept = read_pointer(trainer.out / "latest") or "none"
         print(f"mosar train: interrupted by {err} during iteration {trainer.iteration}; that iteration was dropped, "
               f"the last checkpoint ({kept}) kept; continue with --resume", file=sys.stderr)
         return err.exit_code

@@ -27,3 +27,18 @@ def write_json_atomic(path: str | Path, data) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(strict_json(data), indent=2, allow_nan=False))
     os.replace(tmp, path)
+
+
+def read_metrics_lines(path: str | Path) -> tuple[list[str], str]:
+    """The lines of a JSON-lines log and its torn last line (``""`` if none): a line that does not parse
+    and ends the file is what a kill during its write leaves; one that does not parse elsewhere is an
+    error naming its line number."""
+    lines = [line for line in Path(path).read_text(errors="replace").splitlines() if line.strip()]
+    for i, line in enumerate(lines):
+        try:
+            json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                return lines[:-1], line
+            raise ValueError(f"{str(path)!r} line {i + 1} is not JSON: {line[:60]!r}") from None
+    return lines, ""

@@ -22,7 +22,8 @@ from typing import Sequence
 
 import numpy as np
 
-from mosar.envs.vector import BatchStep, EnvSpec, _check_actions, _collate, _EnvGroup, _instructions, next_episodes, stack_obs
+from mosar.envs.vector import (BatchStep, EnvSpec, _check_actions, _collate, _EnvGroup, _instructions, count_restart, next_episodes,
+                               stack_obs)
 
 
 class _EnvActor:
@@ -75,7 +76,7 @@ class RayEnvs:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
         self._args = (config, seed, render)
-        self.timeout, self.max_restarts, self.restarts = timeout, max_restarts, 0
+        self.timeout, self.max_restarts, self.restarts, self.window_restarts = timeout, max_restarts, 0, 0
         total = int(ray.cluster_resources().get("CPU", 1))
         workers = max(1, min(num_workers or total, self.num_envs))
         self._slices = self._split(workers)
@@ -91,9 +92,7 @@ class RayEnvs:
 
     def _restart(self, i: int, why: str) -> None:
         """Replace actor ``i`` by a fresh one in the state it had before its last call."""
-        self.restarts += 1
-        if self.restarts > self.max_restarts:
-            raise RuntimeError(f"{why}; gave up after {self.max_restarts} restarts")
+        count_restart(self, why)
         print(f"mosar: {why}; restarting it and replaying its {len(self._history[i])} calls", file=sys.stderr)
         try:
             self._ray.kill(self._actors[i])
@@ -132,6 +131,7 @@ class RayEnvs:
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
+        self.window_restarts = 0  # a new batch of episodes: a new restart budget
         nxt = next_episodes(self._episodes, episode)
         parts = self._call("reset", lambda i, sl: (instr[sl], nxt[i]))
         self._episodes = nxt

@@ -208,6 +208,20 @@ class WorkerLost(RuntimeError):
     """An env worker died or stayed silent; ``SubprocEnvs`` restarts and replays it."""
 
 
+class RestartBudgetExhausted(RuntimeError):
+    """More env-worker restarts than ``max_restarts`` within one window (between two resets)."""
+
+
+def count_restart(backend, why: str) -> None:
+    """Count one worker restart against the backend's budget: ``max_restarts`` per window, a window
+    being the episodes between two ``reset()`` calls (one iteration's rollouts, one evaluation wave), so
+    a long run survives crashes spread over hours and stops only when one window keeps crashing."""
+    backend.restarts += 1
+    backend.window_restarts += 1
+    if backend.window_restarts > backend.max_restarts:
+        raise RestartBudgetExhausted(f"{why}; gave up after {backend.max_restarts} restarts within one batch of episodes")
+
+
 class SubprocEnvs:
     """Envs spread in contiguous blocks over ``num_workers`` processes; a lost worker is restarted and
     replayed (see the module docstring). ``timeout``: seconds a worker may take for one command."""
@@ -218,6 +232,7 @@ class SubprocEnvs:
         self.num_envs = len(self.specs)
         self.config, self.seed, self.render, self.timeout, self.max_restarts = config, seed, render, timeout, max_restarts
         self.restarts = 0  # workers restarted so far (logged by callers that care)
+        self.window_restarts = 0  # ... since the last reset (the budget counts these)
         workers = max(1, min(num_workers or os.cpu_count() or 1, self.num_envs))
         self._slices = self._split(workers)
         # spawn, not fork: a forked child inherits the parent's GL (EGL) state, which hangs it when
@@ -264,9 +279,7 @@ class SubprocEnvs:
 
     def _restart(self, w: int, why: str) -> None:
         """Replace worker ``w`` by a fresh one in the state it had before its last command."""
-        self.restarts += 1
-        if self.restarts > self.max_restarts:
-            raise RuntimeError(f"{why}; gave up after {self.max_restarts} restarts")
+        count_restart(self, why)
         print(f"mosar: {why}; restarting it and replaying its {len(self._history[w])} commands", file=sys.stderr)
         proc = self._procs[w]
         if proc.is_alive():
@@ -309,6 +322,7 @@ class SubprocEnvs:
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
         instr = _instructions(instructions, self.num_envs)
         nxt = next_episodes(self._episodes, episode)
+        self.window_restarts = 0  # a new batch of episodes: a new restart budget
         replies = self._call(lambda w, sl: ("reset", (instr[sl], nxt[w])))
         self._episodes = nxt
         self._history = [[("reset", (instr[sl], nxt[w]))] for w, sl in enumerate(self._slices)]

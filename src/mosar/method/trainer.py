@@ -10,6 +10,7 @@ import contextlib
 import json
 import math
 import os
+import pickle
 import shutil
 import signal
 import threading
@@ -26,7 +27,9 @@ from mosar.envs.scenes import TASKS
 from mosar.eval.rollout import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
+from mosar.io import read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
+from mosar.policy.checkpoint import read_pointer
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
                                normalize_over_ranks)
 from mosar.method.drift import Probe, snapshot, update_norms
@@ -686,9 +689,10 @@ class Trainer:
         return d
 
     def resume_candidates(self) -> list[Path]:
-        """Kept iterations to resume from, best first: the one ``latest`` names, then older ones."""
-        pointer = self.out / "latest"
-        named = [self.out / pointer.read_text().strip()] if pointer.exists() else []
+        """Kept iterations to resume from, best first: the one ``latest`` names (when it names one), then
+        older ones."""
+        name = read_pointer(self.out / "latest")
+        named = [self.out / name] if name else []
         older = sorted((d for d in self.out.glob("iter_*") if d.is_dir() and d not in named), reverse=True)
         return named + older
 
@@ -696,9 +700,8 @@ class Trainer:
         """Resume from out/latest if present; returns whether it did. A kept iteration whose files are
         missing, truncated or corrupted (checksums.json) is skipped, with a message, for the one before."""
         from rich.console import Console
-        from safetensors.torch import load_file
 
-        from mosar.policy.checkpoint import CorruptCheckpoint, verify_checkpoint
+        from mosar.policy.checkpoint import CorruptCheckpoint, read_weights, verify_checkpoint
 
         candidates = self.resume_candidates()
         if not candidates:
@@ -710,8 +713,9 @@ class Trainer:
                     raise CorruptCheckpoint(f"checkpoint {str(d)!r}: trainer_state.pt is missing")
                 verify_checkpoint(d)
                 state = torch.load(d / "trainer_state.pt", weights_only=False)
+                weights = read_weights(d)  # unverified (no checksums.json) and truncated: refused here too
                 break
-            except (CorruptCheckpoint, RuntimeError, EOFError, OSError) as e:
+            except (CorruptCheckpoint, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as e:
                 problems.append(str(e))
                 Console(stderr=True).print(f"[yellow]cannot resume from {d.name}: {e}[/]")
         else:
@@ -725,7 +729,7 @@ class Trainer:
         if mine != theirs:
             diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
             raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
-        self.policy.load_state_dict(load_file(str(d / "model.safetensors")), strict=False)
+        self.policy.load_state_dict(weights, strict=False)
         self._build_optimizers()
         if state["opt_r"] is not None:
             self.opt_r.load_state_dict(state["opt_r"])
@@ -766,10 +770,13 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.cfg.resume and self.load():
             console.print(f"resumed {self.out} at iteration {self.iteration}")
-            # drop log lines of iterations after the checkpoint (an interrupted iteration)
+            # drop log lines of iterations after the checkpoint (an interrupted iteration), a torn last line too
             path = self.out / "metrics.jsonl"
             if path.exists() and self.rank == 0:
-                lines = [l for l in path.read_text().splitlines() if l and json.loads(l)["iteration"] < self.iteration]
+                lines, torn = read_metrics_lines(path)
+                if torn:
+                    console.print(f"[yellow]{path}: dropped a torn last line (the interrupted iteration's): {torn[:60]!r}[/]")
+                lines = [l for l in lines if json.loads(l)["iteration"] < self.iteration]
                 path.write_text("".join(l + "\n" for l in lines))
         elif (self.out / "latest").exists():
             raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")

@@ -12,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import sys
 import time
 from pathlib import Path
 
@@ -99,22 +101,52 @@ def read_metadata(directory: str | Path) -> dict:
     return json.loads(p.read_text()) if p.exists() else {}
 
 
+def read_pointer(pointer: Path) -> str | None:
+    """The iteration a run's ``latest`` file names (``iter_NNNN``), or None when it is missing or holds
+    anything else (garbage, a torn write): the caller falls back to the newest kept iteration."""
+    try:
+        name = pointer.read_bytes().decode("ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return name if re.fullmatch(r"iter_\d{4,}", name) else None
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """A policy directory from what a user may pass: the directory itself, a ``mosar train`` run
-    directory (its ``latest`` iteration) or that run's ``latest`` pointer file."""
+    directory (its ``latest`` iteration) or that run's ``latest`` pointer file. An unreadable ``latest``
+    falls back, with a message, to the newest ``iter_*`` directory."""
     d = Path(path)
     if d.is_file() and d.name == "latest":
-        return d.parent / d.read_text().strip()
+        d = d.parent
     if d.is_dir() and not (d / WEIGHTS).exists() and (d / "latest").is_file():
-        return d / (d / "latest").read_text().strip()
+        name = read_pointer(d / "latest")
+        if name is None:
+            kept = sorted(p for p in d.glob("iter_*") if p.is_dir())
+            if not kept:
+                raise CorruptCheckpoint(f"{str(d / 'latest')!r} names no iteration and {str(d)!r} keeps none")
+            print(f"mosar: {str(d / 'latest')!r} is unreadable; using the newest kept iteration {kept[-1].name}", file=sys.stderr)
+            return kept[-1]
+        return d / name
     return d
+
+
+def read_weights(directory: str | Path, map_location: str = "cpu") -> dict[str, torch.Tensor]:
+    """A checkpoint's tensors; a file safetensors cannot read (truncated, garbage) raises
+    ``CorruptCheckpoint`` naming it, whether or not the directory has checksums.json."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(directory) / WEIGHTS
+    try:
+        return load_file(str(path), device=map_location)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CorruptCheckpoint(f"checkpoint {str(Path(directory))!r}: {WEIGHTS} cannot be read, truncated or corrupted "
+                                f"({type(e).__name__}: {str(e)[:80]})") from None
 
 
 def load_policy(directory: str | Path, map_location: str = "cpu"):
     """Load a built-in VLA checkpoint (a policy directory, or a training run's latest iteration);
     clear errors for a missing path or another architecture."""
-    from safetensors.torch import load_file
-
     from mosar.policy import builtin, pi05
 
     d = resolve_checkpoint(directory)
@@ -130,7 +162,7 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     else:
         raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
                          f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}")
-    state = load_file(str(d / WEIGHTS), device=map_location)
+    state = read_weights(d, map_location)
     expected = policy_state(policy)
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
