@@ -28,3 +28,43 @@ def test_unknown_preset_is_refused():
 
 def test_selfcheck_passes():
     assert main(["selfcheck", "--samples", "40000", "--steps", "100"]) == 0
+
+
+def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, capsys):
+    """Each bad argument: exit 2 and one 'mosar: error:' line naming the value, no traceback, nothing left behind."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    cases = [
+        (["train", "--checkpoint", tiny_base, "--out", str(blocker / "run")], "is not a writable directory"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(blocker / "ev")], "is not a writable directory"),
+        (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r1"), "--tasks"], "tasks is empty"),
+        (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r2"), "--workers", "-2"], "workers must be >= 0"),
+        (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r3"), "--threads", "-1"], "threads must be >= 0"),
+        (["serve", "--checkpoint", tiny_base, "--port", "70000"], "--port must be in 0..65535, got 70000"),
+        (["eval", "--checkpoint", "x", "--server", "ws://127.0.0.1:9", "--out", str(tmp_path / "ev2")], "no policy server at"),
+    ]
+    for argv, message in cases:
+        try:
+            code = main(argv)
+        except SystemExit as e:  # tyro reports a config's ValueError in its own box, exit 2
+            code = e.code
+        assert code == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+    assert not (tmp_path / "r1").exists() or not (tmp_path / "r1" / "config.json").exists()
+
+
+def test_bad_prompt_files_are_named_with_what_is_wrong(tmp_path):
+    import pytest
+
+    from mosar.eval.protocols import load_prompt_file
+
+    number = tmp_path / "n.yaml"
+    number.write_text("MustardInRightBin:\n  - {text: 42}\n")
+    binary = tmp_path / "b.yaml"
+    binary.write_bytes(b"\xff\xfe\x00\x81binary")
+    for path, message in ((number, r"'text' must be a string, got int 42"), (binary, "is not UTF-8 text"),
+                          (tmp_path, "is a directory")):
+        with pytest.raises(ValueError, match=message) as err:
+            load_prompt_file(path)
+        assert str(path) in str(err.value)

@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] == "train":
             return train_main(argv[1:])
         code = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="mosar", description="MOSAR: prompt-robust post-training of flow-matching VLAs.")
-    except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError, ConnectionError) as err:  # bad input: one clear line, no traceback
         print(f"mosar: error: {err}", file=sys.stderr)
         return 2
     return int(code or 0)

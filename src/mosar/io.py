@@ -42,3 +42,17 @@ def read_metrics_lines(path: str | Path) -> tuple[list[str], str]:
                 return lines[:-1], line
             raise ValueError(f"{str(path)!r} line {i + 1} is not JSON: {line[:60]!r}") from None
     return lines, ""
+
+
+def check_writable_dir(path: str | Path, what: str = "--out") -> Path:
+    """Create ``path`` if needed and check a file can be written there: a clear error before any long
+    start-up, not a PermissionError or NotADirectoryError minutes later."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".write_check_{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{what} {str(p)!r} is not a writable directory ({type(e).__name__}: {e.strerror or e})") from None
+    return p

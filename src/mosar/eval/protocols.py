@@ -89,8 +89,12 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"prompt file {str(p)!r} does not exist")
+    if p.is_dir():
+        raise ValueError(f"prompt file {str(p)!r} is a directory; pass a YAML or JSON file")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"prompt file {str(p)!r} is not UTF-8 text (byte {err.start}); pass a YAML or JSON file") from None
     except yaml.YAMLError as err:
         raise ValueError(f"prompt file {str(p)!r} is not valid YAML/JSON: {err}") from None
     if not isinstance(data, dict) or not data:
@@ -109,7 +113,9 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
             if not isinstance(e, dict) or "text" not in e:
                 raise ValueError(f"{where} must be a mapping with 'text' (and optionally 'type'), got {e!r}")
             text, ptype = e.get("text"), e.get("type", "custom")
-            if not isinstance(text, str) or not text.strip():
+            if not isinstance(text, str):
+                raise ValueError(f"{where}: 'text' must be a string, got {type(text).__name__} {text!r}")
+            if not text.strip():
                 raise ValueError(f"{where} has an empty text")
             if ptype not in PROMPT_TYPES:
                 raise ValueError(f"{where} has unknown type {ptype!r}; types: {', '.join(sorted(PROMPT_TYPES))}")

@@ -11,6 +11,7 @@ from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity
 from mosar.eval.rollout import EpisodeResult
+from mosar.io import check_writable_dir
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 from mosar.policy.device import resolve_device
 
@@ -95,6 +96,7 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     if sampler == "hybrid" and server:
         raise ValueError("sampler 'hybrid' needs a local checkpoint (a server returns Euler chunks)")
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
+    check_writable_dir(out)
     if server:
         from mosar.envs.tabletop import env_config_for
         from mosar.serve import RemotePolicy

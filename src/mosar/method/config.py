@@ -119,9 +119,14 @@ class TrainConfig:
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
             raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
+        if not self.tasks:
+            raise ValueError("tasks is empty: train on at least one task")
         for t in self.tasks:
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
+        for name in ("workers", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
         if self.method in ("mosar", "opsd-s", "opsd-m"):
             from mosar.data import task_prompts
 

@@ -27,7 +27,7 @@ from mosar.envs.scenes import TASKS
 from mosar.eval.rollout import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
-from mosar.io import read_metrics_lines
+from mosar.io import check_writable_dir, read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.policy.checkpoint import read_pointer
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
@@ -137,7 +137,7 @@ class Trainer:
         self._guard = SignalGuard()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        self.out = Path(cfg.out)
+        self.out = check_writable_dir(cfg.out) if self.rank == 0 else Path(cfg.out)  # before any slow start-up
         self.device = resolve_device(cfg.device)  # an unusable device fails here, before any rollout
         self.policy = load_policy(cfg.checkpoint).to(self.device)
         self.policy.set_mode("posttrain")
