@@ -1,5 +1,6 @@
 """LeRobot's pi05 (its source, prepared by run.sh) against mosar.policy.pi05 from the same random weights,
-at a tiny size on the CPU: state-dict names, 10-step Euler chunks, one velocity, and the export.
+at a tiny size on the CPU: state-dict names (which LeRobot tensors load, which are skipped by the
+ignore list), 10-step Euler action chunks, and the export.
 
 Prints three lines and exits non-zero when actions differ by more than 1e-5."""
 
@@ -24,6 +25,7 @@ from lerobot.policies.pi05.configuration_pi05 import PI05Config  # noqa: E402
 from mosar.flow.sampling import euler_sample  # noqa: E402
 from mosar.policy.pi05 import PI05, Pi05Policy, lerobot_state_dict, load_lerobot_state_dict  # noqa: E402
 from mosar.policy.pi05.prompt import build_tokenizer  # noqa: E402
+from mosar.policy.pi05.keys import IGNORED_SUFFIXES  # noqa: E402
 
 W, E, DEPTH, HEAD = 64, 32, 2, 8  # LeRobot's attention hard-codes 8 heads
 M.get_gemma_config = lambda v: M.GemmaConfig(width=W if v == "gemma_2b" else E, depth=DEPTH, mlp_dim=128 if v == "gemma_2b" else 64,
@@ -50,8 +52,9 @@ def main() -> int:
     theirs = {f"model.{k}": v for k, v in ref.state_dict().items()}
     report = load_lerobot_state_dict(ours, theirs)
     ours.eval()
-    print(f"state dict: {len(theirs)} LeRobot tensors loaded, unused {report['unexpected']}, ours not in LeRobot's "
-          f"{len(report['missing'])} (LoRA factors, value head)")
+    skipped = sorted(k for k in theirs if k.endswith(IGNORED_SUFFIXES))
+    print(f"state dict: {len(theirs) - len(skipped)} of LeRobot's {len(theirs)} tensors loaded, skipped by the ignore list "
+          f"{skipped}, unused {report['unexpected']}, ours not in LeRobot's {len(report['missing'])} (LoRA factors, value head)")
     b, n = 3, 20
     g = torch.Generator().manual_seed(1)
     u8 = {c: torch.randint(0, 255, (b, 32, 32, 3), dtype=torch.uint8, generator=g) for c in cfg.cameras}

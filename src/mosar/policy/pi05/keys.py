@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 _VISION_OURS, _VISION_LEROBOT = ".vision_tower.", ".vision_tower.vision_model."
-_IGNORED_SUFFIXES = ("paligemma.lm_head.weight", "gemma_expert.lm_head.weight", "gemma_expert.model.embed_tokens.weight")
+IGNORED_SUFFIXES = ("paligemma.lm_head.weight", "gemma_expert.lm_head.weight", "gemma_expert.model.embed_tokens.weight")
 _EMBED = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
 _LM_HEAD = "model.paligemma_with_expert.paligemma.lm_head.weight"
 
@@ -59,7 +59,7 @@ def load_lerobot_state_dict(policy, state: dict[str, Tensor], strict: bool = Tru
     for name, value in state.items():
         target = by_lerobot.get(name.replace(_VISION_LEROBOT, _VISION_OURS))  # either SigLIP naming
         if target is None:
-            if not name.endswith(_IGNORED_SUFFIXES):
+            if not name.endswith(IGNORED_SUFFIXES):
                 unexpected.append(name)
             continue
         if tuple(value.shape) != tuple(ours[target].shape):
