@@ -65,6 +65,9 @@ class TrainConfig:
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
+    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); GRPO uses grpo_group_size
+    drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
+    value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
     env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
@@ -141,6 +144,16 @@ class TrainConfig:
                 raise ValueError("every prompt condition needs at least one env")
         if self.method == "opsd-m" and self.envs_per_task % 2:
             raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
+        if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
+            raise ValueError(f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}")
+        if self.method == "grpo" and self.rollouts_per_state != 1:
+            raise ValueError("grpo groups its rollouts by grpo_group_size; leave rollouts_per_state at 1")
+        if self.drop_uniform_groups and self.method != "grpo" and self.rollouts_per_state < 2:
+            raise ValueError("drop_uniform_groups needs groups: set rollouts_per_state >= 2")
+        if self.drop_uniform_groups and not self.uses_rl:
+            raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
+        if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
+            raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar) and >= 0")
         if self.method == "grpo" and self.envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):

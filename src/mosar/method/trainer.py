@@ -37,7 +37,7 @@ from mosar.method.gate import TaskGate
 from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import Prefix, sample_actions_hybrid
-from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, scale_actor_advantages
+from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, normalize_advantages, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update, cosine_factor
 
@@ -160,11 +160,11 @@ class Trainer:
         self.np_rng = np.random.default_rng([cfg.seed, 17])
         self._build_optimizers()
         self._set_rates()
+        self.group_size = cfg.grpo_group_size if cfg.method == "grpo" else cfg.rollouts_per_state
         specs = []
         for k, task in enumerate(cfg.tasks):
             for j in range(cfg.envs_per_task):
-                index = j // cfg.grpo_group_size if cfg.method == "grpo" else j
-                specs.append(EnvSpec(task, index, False, cfg.seed))
+                specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
@@ -185,7 +185,7 @@ class Trainer:
         cfg = self.cfg
         if self.world == 1:
             return list(range(total))
-        unit = cfg.grpo_group_size if cfg.method == "grpo" else 1
+        unit = self.group_size
         if (cfg.envs_per_task // unit) % self.world:
             raise ValueError(f"envs_per_task {cfg.envs_per_task} does not split over {self.world} ranks "
                              f"(in blocks of {unit}); use a multiple of {unit * self.world}")
@@ -361,11 +361,18 @@ class Trainer:
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
-        actor_adv = adv.to(torch.float32) if cfg.method == "grpo" else normalize_over_ranks(adv)
+        keep = torch.ones(len(env), dtype=torch.bool)
+        if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
+            keep = mixed_group_mask(torch.from_numpy(raw["success"]), self.group_size)[torch.from_numpy(env)]
+        if cfg.method == "grpo":
+            actor_adv = adv.to(torch.float32)
+        else:
+            actor_adv = torch.zeros(len(env), dtype=torch.float32)
+            actor_adv[keep] = normalize_over_ranks(adv[keep])
         if cfg.advantage_control == "negate":  # controls: an update that should not help
             actor_adv = -actor_adv
         elif cfg.advantage_control == "random":
-            actor_adv = torch.randn(actor_adv.shape, generator=self.gen)
+            actor_adv = torch.randn(actor_adv.shape, generator=self.gen) * keep
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         dev = self.device
@@ -433,7 +440,9 @@ class Trainer:
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
         actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
-        loss = actor.loss.mean() if anchor is None else actor.loss.mean() + cfg.rl_anchor * anchor
+        warmup = self.iteration < cfg.value_warmup  # value warm-up: the critic learns before the actor moves
+        loss = torch.zeros((), device=self.device) if warmup else actor.loss.mean()  # no actor gradient at all
+        loss = loss if anchor is None or warmup else loss + cfg.rl_anchor * anchor
         logs = {} if anchor is None else {"anchor_loss": float(anchor.detach())}
         vloss = torch.zeros((), device=self.device)
         if cfg.uses_value:

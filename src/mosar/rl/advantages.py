@@ -78,3 +78,17 @@ def grpo_advantages(returns: Tensor, group_size: int, eps: float = 1e-8) -> Tens
     mean = g.mean(dim=1, keepdim=True)
     std = g.std(dim=1, unbiased=False, keepdim=True)
     return ((g - mean) / (std + eps)).reshape(-1)
+
+
+def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
+    """Which episodes belong to a group of ``group_size`` adjacent episodes (k rollouts of one initial
+    state) whose outcomes are mixed: a group that all succeeded or all failed carries no signal about
+    which actions were better (DAPO's dynamic sampling, SimpleVLA-RL's filter). ``success`` is ``(B,)``
+    with B a multiple of the group size; returns a bool ``(B,)``."""
+    s = success.to(torch.float32)
+    if s.dim() != 1 or s.numel() % group_size != 0:
+        raise ValueError(f"mixed_group_mask: success must be 1-D with a length divisible by group_size={group_size}, "
+                         f"got {tuple(s.shape)}")
+    mean = s.reshape(-1, group_size).mean(dim=1)
+    mixed = (mean > 0) & (mean < 1)
+    return mixed.repeat_interleave(group_size)

@@ -1,0 +1,58 @@
+"""RL batches that carry a signal: k rollouts of one initial state, groups whose episodes all succeeded or
+all failed dropped from the actor loss, and a value-head warm-up before the first policy step."""
+
+import numpy as np
+import pytest
+import torch
+
+from mosar.rl.advantages import mixed_group_mask
+
+
+def test_mixed_group_mask_against_a_direct_computation():
+    rng = np.random.default_rng(0)
+    s = rng.random(48) < 0.5
+    s[:4] = True  # an all-success group
+    s[4:8] = False  # an all-failure group
+    got = mixed_group_mask(torch.from_numpy(s), 4).numpy()
+    want = np.array([0 < s[i // 4 * 4 : i // 4 * 4 + 4].sum() < 4 for i in range(48)])
+    assert got.tolist() == want.tolist() and not got[:8].any() and got.any()
+    with pytest.raises(ValueError, match="divisible by group_size=5"):
+        mixed_group_mask(torch.from_numpy(s), 5)
+
+
+def test_a_group_of_k_rollouts_shares_its_initial_state(make):
+    tr = make(method="ppo", rollouts_per_state=2, iterations=1)
+    assert [s.env_index for s in tr.envs.specs][:4] == [0, 0, 1, 1]
+    obs = tr.envs.reset(episode=0)
+    st = obs["state"]
+    img = obs["external"].reshape(len(st), -1)
+    assert np.array_equal(img[0], img[1]) and np.array_equal(img[2], img[3])
+    assert not np.array_equal(img[0], img[2])  # another group, another layout
+
+
+def test_uniform_groups_get_no_actor_advantage_and_mixed_ones_are_normalised_alone(make):
+    tr = make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True, iterations=1)
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    raw["success"] = np.array([True, False, True, True, False, False, True, False])  # groups: mixed, all, none, mixed
+    b = tr.build_batch(raw, plans)
+    env = b.env.numpy()
+    dropped = np.isin(env, [2, 3, 4, 5])
+    assert torch.all(b.actor_adv[torch.from_numpy(dropped)] == 0)
+    kept = b.actor_adv[torch.from_numpy(~dropped)]
+    assert kept.abs().sum() > 0
+    assert float(kept.mean()) == pytest.approx(0.0, abs=1e-5) and float(kept.std()) == pytest.approx(1.0, abs=1e-4)
+    with pytest.raises(ValueError, match="drop_uniform_groups needs groups"):
+        make(method="ppo", drop_uniform_groups=True)
+
+
+def test_value_warmup_trains_the_value_loss_only(make):
+    expert = lambda tr: [p.detach().clone() for p in tr.policy.parameter_groups()["expert"]]
+    tr = make(method="ppo", value_warmup=1, iterations=1)
+    before, value = expert(tr), [p.detach().clone() for p in tr.policy.value_head.parameters()]
+    tr.iteration_step()
+    assert all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"])), "warm-up: the actor stays"
+    assert not all(torch.equal(a, p) for a, p in zip(value, tr.policy.value_head.parameters())), "the critic learns"
+    before = expert(tr)
+    tr.iteration_step()  # past the warm-up: the actor moves
+    assert not all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"]))
