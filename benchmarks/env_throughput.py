@@ -5,7 +5,9 @@
   env-chunk TabletopEnv.step_chunk of H steps, rendering once per chunk (what rollouts do)
   batched   SubprocEnvs over N envs and W worker processes, per step (H = 1) and per chunk
 
-Usage: .venv/bin/python benchmarks/env_throughput.py [--task T] [--envs 16] [--workers 2] [--seconds 3]
+Each mode for every suite version (default v1 and v2) in one run, with the ratio of the last to the first.
+
+Usage: .venv/bin/python benchmarks/env_throughput.py [--task T] [--envs 16] [--workers 2] [--seconds 3] [--suites v1 v2]
 Target on a 2-core machine: >= 250 control steps/s aggregate with two 64x64 cameras.
 """
 
@@ -27,7 +29,7 @@ def _timed(fn, seconds: float) -> float:
 
 
 def main() -> None:
-    from mosar.envs.tabletop import TabletopEnv  # selects the GL backend before mujoco loads
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # selects the GL backend before mujoco loads
     from mosar.envs.vector import EnvSpec, SubprocEnvs
 
     import mujoco
@@ -38,61 +40,71 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--chunk", type=int, default=15)
     p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--suites", nargs="+", default=["v1", "v2"], help="suite versions measured side by side")
     args = p.parse_args()
     rng = np.random.default_rng(0)
 
-    env = TabletopEnv(args.task, seed=0)
-    env.reset()
-    m, d = env.model, env.data
-    n_sub = env.config.substeps
+    results: dict[str, dict[str, float]] = {}
+    for suite in args.suites:
+        cfg = EnvConfig(suite=suite)
+        env = TabletopEnv(args.task, cfg, seed=0)
+        env.reset()
+        m, d = env.model, env.data
+        n_sub = env.config.substeps
 
-    def raw() -> int:
-        mujoco.mj_step(m, d, nstep=n_sub)
-        env.render("external")
-        env.render("wrist")
-        return 1
+        def raw() -> int:
+            mujoco.mj_step(m, d, nstep=n_sub)
+            env.render("external")
+            env.render("wrist")
+            return 1
 
-    def env_step() -> int:
-        if env.steps >= env.config.time_limit - 1 or env.succeeded:
-            env.reset()
-        env.step(rng.uniform(-1, 1, 5))
-        return 1
+        def env_step() -> int:
+            if env.steps >= env.config.time_limit - 1 or env.succeeded:
+                env.reset()
+            env.step(rng.uniform(-1, 1, 5))
+            return 1
 
-    def env_chunk() -> int:
-        if env.steps >= env.config.time_limit - args.chunk or env.succeeded:
-            env.reset()
-        _, _, _, _, info = env.step_chunk(rng.uniform(-1, 1, (args.chunk, 5)))
-        return info["executed"]
+        def env_chunk() -> int:
+            if env.steps >= env.config.time_limit - args.chunk or env.succeeded:
+                env.reset()
+            _, _, _, _, info = env.step_chunk(rng.uniform(-1, 1, (args.chunk, 5)))
+            return info["executed"]
 
-    results = {"raw (1 env)": _timed(raw, args.seconds)}
-    results["env-step (1 env)"] = _timed(env_step, args.seconds)
-    results[f"env-chunk H={args.chunk} (1 env)"] = _timed(env_chunk, args.seconds)
-    env.close()
+        r = results.setdefault(suite, {})
+        r["raw (1 env)"] = _timed(raw, args.seconds)
+        r["env-step (1 env)"] = _timed(env_step, args.seconds)
+        r[f"env-chunk H={args.chunk} (1 env)"] = _timed(env_chunk, args.seconds)
+        env.close()
 
-    specs = [EnvSpec(args.task, i) for i in range(args.envs)]
-    venv = SubprocEnvs(specs, seed=0, num_workers=args.workers)
-    for h in (1, args.chunk):
-        venv.reset()
-        state = {"left": env.config.time_limit}
+        specs = [EnvSpec(args.task, i) for i in range(args.envs)]
+        venv = SubprocEnvs(specs, cfg, seed=0, num_workers=args.workers)
+        for h in (1, args.chunk):
+            venv.reset()
+            state = {"left": cfg.time_limit}
 
-        def batched() -> int:
-            if state["left"] < h:
-                venv.reset()
-                state["left"] = env.config.time_limit
-            out = venv.step_chunk(rng.uniform(-1, 1, (args.envs, h, 5)))
-            state["left"] -= h
-            return int(out.executed.sum())
+            def batched() -> int:
+                if state["left"] < h:
+                    venv.reset()
+                    state["left"] = cfg.time_limit
+                out = venv.step_chunk(rng.uniform(-1, 1, (args.envs, h, 5)))
+                state["left"] -= h
+                return int(out.executed.sum())
 
-        results[f"batched N={args.envs} W={args.workers} H={h}"] = _timed(batched, args.seconds)
-    venv.close()
+            r[f"batched N={args.envs} W={args.workers} H={h}"] = _timed(batched, args.seconds)
+        venv.close()
+        print(f"suite {suite}: task {args.task}, two {cfg.image_size}x{cfg.image_size} cameras, physics {cfg.physics_hz} Hz "
+              f"({n_sub} substeps per control step), grasp {cfg.grasp}")
 
-    base = results["raw (1 env)"]
-    print(f"task {args.task}, two {env.config.image_size}x{env.config.image_size} cameras, {n_sub} physics substeps per control step")
-    print(f"{'mode':34s} {'control steps/s':>16s} {'ratio to raw':>13s}")
-    for k, v in results.items():
-        print(f"{k:34s} {v:16.0f} {v / base:13.2f}")
-    agg = results[f"batched N={args.envs} W={args.workers} H=1"]
-    print(f"target >= 250 steps/s aggregate, rendering every step: {'met' if agg >= 250 else 'NOT met'} ({agg:.0f})")
+    suites = list(results)
+    print(f"{'mode':34s}" + "".join(f"{'steps/s ' + s:>16s}" for s in suites)
+          + (f"{suites[-1] + ' / ' + suites[0]:>10s}" if len(suites) > 1 else ""))
+    for k in results[suites[0]]:
+        row = f"{k:34s}" + "".join(f"{results[s][k]:16.0f}" for s in suites)
+        if len(suites) > 1:
+            row += f"{results[suites[-1]][k] / results[suites[0]][k]:10.2f}"
+        print(row)
+    agg = results[suites[-1]][f"batched N={args.envs} W={args.workers} H=1"]
+    print(f"target >= 250 steps/s aggregate ({suites[-1]}), rendering every step: {'met' if agg >= 250 else 'NOT met'} ({agg:.0f})")
 
 
 if __name__ == "__main__":

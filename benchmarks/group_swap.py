@@ -18,7 +18,7 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.demo import packaged_base  # noqa: E402
+from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import compare, per_prompt_rates  # noqa: E402
 from mosar.policy.checkpoint import load_policy, save_policy  # noqa: E402

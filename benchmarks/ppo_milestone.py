@@ -29,7 +29,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.demo import packaged_base  # noqa: E402
+from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402

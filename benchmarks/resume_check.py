@@ -19,7 +19,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.demo import packaged_base  # noqa: E402
+from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.method.config import METHODS, train_preset  # noqa: E402
 from mosar.method.trainer import Trainer  # noqa: E402
 

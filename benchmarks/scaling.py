@@ -40,7 +40,7 @@ def _rate(envs, seconds: float, horizon: int = 8) -> tuple[float, float]:
 
 
 def _learners(ranks: int, iterations: int = 3) -> float:
-    from mosar.demo import packaged_base
+    from mosar.policy.checkpoint import packaged_base
 
     out = tempfile.mkdtemp(prefix=f"scaling_{ranks}r_")
     try:

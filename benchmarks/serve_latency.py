@@ -34,8 +34,8 @@ def _pct(ms: list[float]) -> str:
 def main() -> None:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from mosar.demo import packaged_base
-    from mosar.eval.rollout import policy_actions
+    from mosar.policy.checkpoint import packaged_base
+    from mosar.policy.act import policy_actions
     from mosar.policy.checkpoint import load_policy
     from mosar.serve import PolicyServer
 

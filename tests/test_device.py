@@ -24,7 +24,7 @@ def test_the_cli_refuses_a_missing_gpu_in_one_line(tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     from mosar.cli import main
-    from mosar.demo import packaged_base
+    from mosar.policy.checkpoint import packaged_base
 
     assert main(["eval", "--checkpoint", str(packaged_base()), "--device", "cuda", "--out", str(tmp_path)]) == 2
     assert "sees no CUDA device" in capsys.readouterr().err

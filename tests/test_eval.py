@@ -140,7 +140,8 @@ def test_tiny_evaluation_end_to_end(tmp_path):
 def test_episode_noise_does_not_depend_on_the_batch():
     import numpy as np
 
-    from mosar.eval.rollout import EpisodeRequest, episode_seed, policy_actions
+    from mosar.eval.rollout import EpisodeRequest, episode_seed
+    from mosar.policy.act import policy_actions
     from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 
     torch.manual_seed(0)

@@ -9,7 +9,8 @@ import torch
 
 from mosar.envs.tabletop import EnvConfig
 from mosar.envs.vector import SerialEnvs
-from mosar.eval.rollout import EpisodeRequest, executed_steps, run_episodes
+from mosar.eval.rollout import EpisodeRequest, run_episodes
+from mosar.policy.act import executed_steps
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.trainer import Trainer
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
@@ -45,7 +46,7 @@ def test_config_validates_and_defaults_to_the_whole_chunk(tmp_path):
 
 
 def test_the_packaged_base_replans_every_four_steps():
-    from mosar.demo import packaged_base
+    from mosar.policy.checkpoint import packaged_base
 
     assert load_policy(packaged_base()).open_loop_steps == 4
 

@@ -163,7 +163,7 @@ def test_loading_another_architecture_fails_clearly(policy, tmp_path):
 
 
 def test_packaged_base_checkpoint_loads():
-    from mosar.demo import packaged_base
+    from mosar.policy.checkpoint import packaged_base
 
     path = packaged_base()
     assert path is not None, "the base checkpoint ships in mosar/data/base"

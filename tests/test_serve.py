@@ -16,7 +16,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from mosar.eval.rollout import policy_actions
+from mosar.policy.act import policy_actions
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.serve import PolicyServer, RemotePolicy
 from mosar.serve.wire import packb, unpackb

@@ -1,15 +1,53 @@
 """The paper's constants (Table A1) and the REALM deltas (App. A.6) as frozen, named presets.
 
 These are the *paper's* numbers, kept verbatim so that a GPU run can reproduce its setting; the
-CPU presets of the trainer scale the budget fields down and say so.
+CPU presets of the trainer scale the budget fields down and say so. A leaf module: it imports nothing
+of the package (the gate's and AdamW's settings live here, their rules in ``mosar.method``).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
-from mosar.method.gate import GateConfig
-from mosar.method.optim import AdamWConfig
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Constants of the gate (Table A1; REALM deltas in App. A.6)."""
+
+    tau_lo: float = 0.10  # Eq. 6 lower gap threshold: one SE of the smoothed gap
+    tau_hi: float = 0.30  # Eq. 6 saturation point: 3 * tau_lo
+    zeta: float = 0.75  # Eq. 7 brake: b = 0 once r_T <= zeta * r_max
+    g_min: float = 1.0  # Eq. 6 weight at tau_lo
+    g_max: float = 10.0  # Eq. 6 weight at and above tau_hi
+    alpha_ema: float = 0.5  # success-rate smoothing, weight on the previous value
+    alpha_up: float = 0.5  # Eq. 8 rise rate
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.tau_lo < self.tau_hi:
+            raise ValueError(f"gate needs 0 <= tau_lo < tau_hi, got tau_lo={self.tau_lo}, tau_hi={self.tau_hi}")
+        if not 0.0 <= self.zeta < 1.0:
+            raise ValueError(f"gate zeta must be in [0, 1), got {self.zeta}")
+        if not 0.0 < self.g_min <= self.g_max:
+            raise ValueError(f"gate needs 0 < g_min <= g_max, got {self.g_min}, {self.g_max}")
+        for name in ("alpha_ema", "alpha_up"):
+            a = getattr(self, name)
+            if not 0.0 <= a < 1.0:
+                raise ValueError(f"gate {name} must be in [0, 1), got {a}")
+
+    @property
+    def g_mid(self) -> float:
+        """``g_mid = (g_min + g_max) / 2`` (5.5 in Table A1); ``lambda`` starts there."""
+        return 0.5 * (self.g_min + self.g_max)
+
+
+@dataclass(frozen=True)
+class AdamWConfig:
+    """AdamW settings shared by both states (Table A1)."""
+
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 0.01  # decoupled (AdamW)
+    max_grad_norm: float = 1.0  # gradient clipping to this maximum norm at every step
 
 
 @dataclass(frozen=True)

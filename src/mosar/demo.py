@@ -10,14 +10,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import replace
-from importlib import resources
 from pathlib import Path
-
-
-def packaged_base() -> Path | None:
-    """The base checkpoint shipped in the package (produced by ``mosar pretrain``), if present."""
-    p = Path(str(resources.files("mosar.data").joinpath("base")))
-    return p if (p / "model.safetensors").exists() else None
 
 
 def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None = None, workers: int | None = None,
@@ -28,7 +21,7 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
     from mosar.eval.run import evaluate
     from mosar.method.config import CPU_TRAIN
     from mosar.method.trainer import train_to_end
-    from mosar.policy.checkpoint import load_policy
+    from mosar.policy.checkpoint import load_policy, packaged_base
 
     console = Console()
     root = Path(out)

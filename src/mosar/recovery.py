@@ -26,7 +26,7 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
     """One episode: ``policy`` acts (its open-loop steps of each chunk) until control step ``takeover``, then ``expert``.
     Returns the expert's frames from the takeover on, or None when the episode did not end in
     success after the takeover."""
-    from mosar.eval.rollout import executed_steps, policy_actions
+    from mosar.policy.act import executed_steps, policy_actions
 
     obs = env.reset(instruction=prompt)
     ep: dict[str, list] = {k: [] for k in FRAME_KEYS}

@@ -188,7 +188,7 @@ def evaluated(eval_dir: Path, protocols: Sequence[str]) -> bool:
 
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
-    from mosar.demo import packaged_base
+    from mosar.policy.checkpoint import packaged_base
     from mosar.eval.run import evaluate
     from mosar.method.trainer import train_to_end
     from mosar.policy.checkpoint import load_policy

@@ -67,7 +67,7 @@ def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_st
     import torch
 
     from mosar.envs.vector import stack_obs
-    from mosar.eval.rollout import policy_actions
+    from mosar.policy.act import policy_actions
 
     gen = torch.Generator().manual_seed(noise_seed)
     obs = env.reset()

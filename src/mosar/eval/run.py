@@ -85,7 +85,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     from rich.console import Console
 
     from mosar.io import write_json_atomic
-    from mosar.eval.rollout import executed_steps, run_episodes
+    from mosar.eval.rollout import run_episodes
+    from mosar.policy.act import executed_steps
     from mosar.policy.checkpoint import load_policy, resolve_checkpoint
 
     for p in protocols:

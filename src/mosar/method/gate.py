@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from mosar.constants import GateConfig
+
 
 def ema(previous: float | None, measurement: float, alpha: float) -> float:
     """Exponential moving average with weight ``alpha`` on the previous value (App. A.2,
@@ -70,34 +72,6 @@ def tau_lo_from_budget(
     return round(round(se / grid) * grid, 10) if grid > 0 else se
 
 
-@dataclass(frozen=True)
-class GateConfig:
-    """Constants of the gate (Table A1; REALM deltas in App. A.6)."""
-
-    tau_lo: float = 0.10  # Eq. 6 lower gap threshold: one SE of the smoothed gap
-    tau_hi: float = 0.30  # Eq. 6 saturation point: 3 * tau_lo
-    zeta: float = 0.75  # Eq. 7 brake: b = 0 once r_T <= zeta * r_max
-    g_min: float = 1.0  # Eq. 6 weight at tau_lo
-    g_max: float = 10.0  # Eq. 6 weight at and above tau_hi
-    alpha_ema: float = 0.5  # success-rate smoothing, weight on the previous value
-    alpha_up: float = 0.5  # Eq. 8 rise rate
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.tau_lo < self.tau_hi:
-            raise ValueError(f"gate needs 0 <= tau_lo < tau_hi, got tau_lo={self.tau_lo}, tau_hi={self.tau_hi}")
-        if not 0.0 <= self.zeta < 1.0:
-            raise ValueError(f"gate zeta must be in [0, 1), got {self.zeta}")
-        if not 0.0 < self.g_min <= self.g_max:
-            raise ValueError(f"gate needs 0 < g_min <= g_max, got {self.g_min}, {self.g_max}")
-        for name in ("alpha_ema", "alpha_up"):
-            a = getattr(self, name)
-            if not 0.0 <= a < 1.0:
-                raise ValueError(f"gate {name} must be in [0, 1), got {a}")
-
-    @property
-    def g_mid(self) -> float:
-        """``g_mid = (g_min + g_max) / 2`` (5.5 in Table A1); ``lambda`` starts there."""
-        return 0.5 * (self.g_min + self.g_max)
 
 
 @dataclass

@@ -3,23 +3,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import torch
 from torch import nn
 
+from mosar.constants import AdamWConfig
+
 ParamGroups = Sequence[dict]
-
-
-@dataclass(frozen=True)
-class AdamWConfig:
-    """AdamW settings shared by both states (Table A1)."""
-
-    betas: tuple[float, float] = (0.9, 0.95)
-    eps: float = 1e-8
-    weight_decay: float = 0.01  # decoupled (AdamW)
-    max_grad_norm: float = 1.0  # gradient clipping to this maximum norm at every step
 
 
 def make_adamw(param_groups: ParamGroups | Iterable[nn.Parameter], lr: float, config: AdamWConfig = AdamWConfig()) -> torch.optim.AdamW:

@@ -24,7 +24,7 @@ from torch import Tensor
 
 from mosar.data import PERTURBATION_TYPES, task_prompts
 from mosar.envs.scenes import TASKS
-from mosar.eval.rollout import executed_steps, obs_to_torch
+from mosar.policy.act import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.io import check_writable_dir, read_metrics_lines

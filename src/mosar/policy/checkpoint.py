@@ -96,6 +96,15 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     return d
 
 
+def packaged_base(name: str = "base") -> Path | None:
+    """A base checkpoint shipped in the package (``mosar.data/<name>``, made by ``mosar pretrain``): ``base``
+    is the current one, ``base_v4`` the one before suite v2; None when it is not there."""
+    from importlib import resources
+
+    p = Path(str(resources.files("mosar.data").joinpath(name)))
+    return p if (p / WEIGHTS).exists() else None
+
+
 def read_metadata(directory: str | Path) -> dict:
     p = Path(directory) / META
     return json.loads(p.read_text()) if p.exists() else {}

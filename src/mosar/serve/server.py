@@ -32,7 +32,7 @@ import torch
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
-from mosar.eval.rollout import policy_actions
+from mosar.policy.act import policy_actions
 from mosar.suites import SUITE
 from mosar.serve.wire import packb, unpackb
 
