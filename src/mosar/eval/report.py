@@ -111,6 +111,38 @@ def _plot_drift(lines: list[dict], path: Path) -> bool:
     return True
 
 
+def _plot_teachers(lines: list[dict], path: Path) -> bool:
+    """``teacher_selection auto``: per task, the chosen teacher's success estimate with its Wilson interval
+    over the iterations, a marker and the prompt's first words at every change."""
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({t for m in lines for t in m.get("teacher", {})})
+    if not tasks:
+        return False
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        it = [m["iteration"] for m in lines if (m.get("teacher", {}).get(task) or {}).get("prompt")]
+        rows = [m["teacher"][task] for m in lines if (m.get("teacher", {}).get(task) or {}).get("prompt")]
+        if rows:
+            ax.plot(it, [r["success"] for r in rows], "k-o", ms=3, label="teacher success")
+            ax.fill_between(it, [r["lcb"] for r in rows], [r["ucb"] for r in rows], alpha=0.25, label="Wilson 95 %")
+        for m in lines:
+            for ch in m.get("teacher_changes", []):
+                if ch["task"] == task:
+                    ax.axvline(ch["iteration"], color="tab:red", lw=0.8)
+                    ax.text(ch["iteration"], 0.02, " " + " ".join(ch["prompt"].split()[:4]) + " …", rotation=90, fontsize=6,
+                            va="bottom", color="tab:red")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("iteration")
+        ax.set_title(TASK_SHORT.get(task, task), fontsize=9)
+    axes[0][0].set_ylabel("teacher prompt success")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
 def _plot_training(metrics_path: Path, out: Path, prefix: str = "") -> list[str]:
     import matplotlib
 
@@ -143,6 +175,8 @@ def _plot_training(metrics_path: Path, out: Path, prefix: str = "") -> list[str]
     written.append(f"{prefix}training_curves.png")
     if _plot_drift(lines, out / f"{prefix}drift.png"):
         written.append(f"{prefix}drift.png")
+    if any("teacher" in m for m in lines) and _plot_teachers(lines, out / f"{prefix}teacher_selection.png"):
+        written.append(f"{prefix}teacher_selection.png")
     if any(f"{t}/lambda" in lines[0] for t in tasks):
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for t in tasks:

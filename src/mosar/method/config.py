@@ -65,6 +65,9 @@ class TrainConfig:
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
+    teacher_selection: str = "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
+    teacher_candidates: str = "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
+    teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
     rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); GRPO uses grpo_group_size
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
@@ -144,6 +147,19 @@ class TrainConfig:
                 raise ValueError("every prompt condition needs at least one env")
         if self.method == "opsd-m" and self.envs_per_task % 2:
             raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
+        if self.teacher_selection not in ("fixed", "auto"):
+            raise ValueError(f"unknown teacher_selection {self.teacher_selection!r}; choices: fixed, auto")
+        if self.teacher_selection == "auto":
+            if self.method != "mosar":
+                raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {self.method!r} has none")
+            if self.teacher_explore_iterations < 1 or self.teacher_explore_iterations >= self.iterations:
+                raise ValueError(f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}")
+            if self.teacher_candidates not in ("training", "training+table-a4"):
+                from mosar.eval.protocols import load_prompt_file  # optional file: validated before any start-up
+
+                missing = set(self.tasks) - set(load_prompt_file(self.teacher_candidates))
+                if missing:
+                    raise ValueError(f"teacher candidates file {self.teacher_candidates!r} has no prompts for {sorted(missing)}")
         if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
             raise ValueError(f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}")
         if self.method == "grpo" and self.rollouts_per_state != 1:

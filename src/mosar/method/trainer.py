@@ -28,7 +28,9 @@ from mosar.policy.act import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.io import check_writable_dir, read_metrics_lines
+from mosar.eval.protocols import load_prompt_file
 from mosar.method.config import TrainConfig, legacy_config
+from mosar.method.teacher_select import TeacherSelector
 from mosar.policy.checkpoint import read_pointer
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
                                normalize_over_ranks)
@@ -154,6 +156,7 @@ class Trainer:
         self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
         self.teacher_prompts = [TASKS[t].instructions["specific"] for t in cfg.tasks]  # p_T of each task index
         self.gate = TaskGate(cfg.gate)
+        self.selector = self._make_selector() if cfg.teacher_selection == "auto" else None
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
         self.gen = torch.Generator().manual_seed(cfg.seed + 7919 * self.rank)  # each rank its own sampler noise
@@ -178,6 +181,20 @@ class Trainer:
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
         self.writer = None
+
+    def _make_selector(self) -> TeacherSelector:
+        """``teacher_selection auto``: candidates per task (training prompts; + Table A4's three; or a file)."""
+        cfg = self.cfg
+        if cfg.teacher_candidates in ("training", "training+table-a4"):
+            cands = {t: [p.text for p in self.prompt_sets[t].train] for t in cfg.tasks}
+            if cfg.teacher_candidates == "training+table-a4":
+                for t in cfg.tasks:
+                    cands[t] += [TASKS[t].instructions[k] for k in ("vague", "default", "specific")]
+        else:
+            data = load_prompt_file(cfg.teacher_candidates)
+            cands = {t: [text for text, _ in data[t]] for t in cfg.tasks}
+        return TeacherSelector({t: list(dict.fromkeys(c)) for t, c in cands.items()}, cfg.teacher_explore_iterations,
+                               cfg.gate.tau_hi, cfg.gate.alpha_ema)
 
     def _owned_envs(self, total: int) -> list[int]:
         """Env ids of this rank: blocks of ``unit`` envs (a GRPO group stays on one rank) dealt
@@ -245,10 +262,15 @@ class Trainer:
         teachers: dict[int, str] = {}
         for k, task in enumerate(cfg.tasks):
             spec = TASKS[task]
-            if cfg.method == "mosar":
-                pool = [p.text for p in self.prompt_sets[task].train]
+            if cfg.method == "mosar" and self.selector is not None and self.selector.exploring(self.iteration):
+                # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
+                plans += [EnvPlan(k, p, True, "explore")
+                          for p in self.selector.exploration_prompts(task, self.iteration, cfg.envs_per_task)]
+            elif cfg.method == "mosar":
+                auto = self.selector is not None
+                pool = self.selector.students(task) if auto else [p.text for p in self.prompt_sets[task].train]
                 students = [pool[i] for i in rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
-                teachers[k] = self.teacher_prompts[k]
+                teachers[k] = self.selector.teacher(task) if auto else self.teacher_prompts[k]
                 plans += [EnvPlan(k, teachers[k], False, "teacher")] * cfg.teacher_envs_per_task
                 for s, n in zip(students, cfg.student_env_split):
                     plans += [EnvPlan(k, s, True, "student")] * n
@@ -398,7 +420,9 @@ class Trainer:
             r_t = ts / tn if tn else float("nan")
             r_s = ss / sn if sn else float("nan")
             self._rates[k] = (r_t, r_s)
-            if cfg.method == "mosar":
+            if cfg.method == "mosar" and tn == 0:  # auto teacher still exploring: nothing to distil, the gate waits
+                weights[k] = 0.0
+            elif cfg.method == "mosar":
                 w = self.gate.update(task, r_t, r_s)
                 weights[k] = 1.0 if cfg.ablation == "no-task-weights" else w
             else:
@@ -561,7 +585,22 @@ class Trainer:
         if self.cfg.method == "opsd-m":
             teachers = self.opsd_m_teachers(raw, plans)
         weights = self.update_gate(raw, plans)
+        if self.selector is not None:
+            self.observe_teachers(raw, plans)
         return plans, teachers, raw, weights, self.build_batch(raw, plans)
+
+    def observe_teachers(self, raw: dict, plans: list[EnvPlan]) -> None:
+        """``teacher_selection auto``: this iteration's success of every candidate rolled out (over every
+        rank's envs) to the selector, which may choose the next iteration's teacher."""
+        sel = self.selector
+        for k, task in enumerate(self.cfg.tasks):
+            cands = sel.tasks[task].candidates
+            counts = torch.zeros(len(cands), 2)
+            for i, p in enumerate(plans):
+                if p.task == k and p.prompt in cands:
+                    counts[cands.index(p.prompt)] += torch.tensor([float(raw["success"][i]), 1.0])
+            counts = all_reduce_sum(counts)
+            sel.observe(task, self.iteration, {c: (float(h), int(n)) for c, (h, n) in zip(cands, counts.tolist()) if n})
 
     def iteration_step(self) -> dict:
         cfg = self.cfg
@@ -630,6 +669,9 @@ class Trainer:
                 metrics.update({f"{task}/r_T": st.r_teacher, f"{task}/r_S": st.r_student, f"{task}/delta": st.delta,
                                 f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
             metrics[f"{task}/w"] = weights[k]
+        if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
+            metrics["teacher"] = self.selector.log()
+            metrics["teacher_changes"] = [h for h in self.selector.history if h["iteration"] == self.iteration]
         if cfg.uses_rl and cfg.method == "mosar" and cfg.ablation != "shared-optimizer":
             # App. A.3: s <- s sqrt(f*/f) on the clip fraction; or, as an option, on the measured drift
             # of the deterministic policy (the same rule with the drift and its target)
@@ -680,7 +722,8 @@ class Trainer:
                  "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
                  "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
                  "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
-                 "probe": self.probe.state_dict() if self.probe is not None else None}
+                 "probe": self.probe.state_dict() if self.probe is not None else None,
+                 "selector": self.selector.state_dict() if self.selector is not None else None}
         torch.save(state, tmp / "trainer_state.pt")
         for r in range(1, self.world):
             os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
@@ -750,6 +793,8 @@ class Trainer:
         self.gen.set_state(state["gen"])
         self.np_rng.bit_generator.state = state["np_rng"]
         self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
+        if self.selector is not None and state.get("selector"):
+            self.selector.load_state_dict(state["selector"])
         if self.rank > 0:
             mine = torch.load(d / f"rank{self.rank}_state.pt", weights_only=False)
             self.gen.set_state(mine["gen"])
