@@ -28,44 +28,17 @@ import numpy as np
 
 from mosar.data import INSTRUCTION_LEVELS
 from mosar.envs.outcomes import OUTCOMES
-from mosar.method.config import TrainConfig, train_preset
+from mosar.method.config import PAPER_LABELS, RUN_LABELS, VARIANT_LABELS, TrainConfig, train_preset
 from mosar.policy.device import resolve_device
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TRAINING_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
 
-#: method label -> (TrainConfig.method, TrainConfig.ablation); "base" is the untrained checkpoint
-METHODS = {
-    "base": (None, None),
-    "ppo": ("ppo", "none"),
-    "grpo": ("grpo", "none"),
-    "opsd-s": ("opsd-s", "none"),
-    "opsd-m": ("opsd-m", "none"),
-    "mosar": ("mosar", "none"),
-    "mosar-shared-optimizer": ("mosar", "shared-optimizer"),
-    "mosar-no-task-weights": ("mosar", "no-task-weights"),
-    "mosar-no-rl": ("mosar", "no-rl"),
-}
-_TEACHER_ANCHOR = {"rl_anchor": 1.0, "anchor_prompt": "teacher"}  # the anchor chosen in results/anchor_selection/
-#: variants outside the paper's tables (not in --methods all): label -> (method, ablation, TrainConfig overrides)
-VARIANTS = {
-    "mosar-velocity": ("mosar", "none", {"distill_loss": "velocity"}),
-    "mosar-velocity-no-rl": ("mosar", "no-rl", {"distill_loss": "velocity"}),
-    "opsd-s-current": ("opsd-s", "none", {"teacher": "current"}),
-    "mosar-frozen-teacher": ("mosar", "none", {"teacher": "frozen"}),
-    "mosar-no-rl-frozen-teacher": ("mosar", "no-rl", {"teacher": "frozen"}),
-    "mosar-scale-max-1": ("mosar", "none", {"scale_max": 1.0}),  # the controller's s capped at 1: eta_R <= eta_0
-    "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
-    # the RL step anchored to the frozen base under the task's teacher prompt (beta 1; not in the paper)
-    "mosar-anchor": ("mosar", "none", _TEACHER_ANCHOR),
-    "ppo-anchor": ("ppo", "none", _TEACHER_ANCHOR),
-    # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
-    "mosar-anchor-expert": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert"}),
-    # and the RL step kept off the language LoRA too: RL trains the (anchored) expert, distillation the language pathway
-    "mosar-rl-expert-anchor": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)}),
-}
-#: every label a study knows -> (method, ablation, TrainConfig overrides): the paper's, then the variants
-LABELS = {**{m: (*spec, {}) for m, spec in METHODS.items()}, **VARIANTS}
+#: the study's rows: "base" (the untrained checkpoint), then every runnable configuration of
+#: mosar.method.config.RUN_LABELS (the paper's methods and ablations, then the variants)
+METHODS = {"base": (None, None), **{k: (m, a) for k, (m, a, _) in PAPER_LABELS.items()}}
+VARIANTS = VARIANT_LABELS
+LABELS = {"base": (None, None, {}), **RUN_LABELS}
 CORE = ("base", "ppo", "opsd-s", "mosar")
 ABLATIONS = ("mosar-shared-optimizer", "mosar-no-task-weights", "mosar-no-rl")
 PROTOCOLS = ("unseen", "trained", "ood", "goal-swap", "distractors")
@@ -167,14 +140,13 @@ def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root:
                 device: str = "cpu") -> dict[tuple[str, int], TrainConfig]:
     """The TrainConfig of each (method, seed): the size's preset with the method, its ablation (and a variant's
     overrides) and the seed."""
-    preset = train_preset(sz.preset)
     configs = {}
     for m, s in runs:
-        method, ablation, overrides = LABELS[m]
+        preset = train_preset(f"{sz.preset}:{m}")  # the one registry: the same name gives the same run everywhere
         kw = {"iterations": sz.iterations} if sz.iterations else {}
-        configs[(m, s)] = replace(preset, method=method, ablation=ablation, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
+        configs[(m, s)] = replace(preset, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
                                   out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
-                                  **kw, **overrides)
+                                  **kw)
     return configs
 
 

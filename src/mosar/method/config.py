@@ -255,8 +255,51 @@ def legacy_config(saved: dict) -> dict:
     return saved
 
 
+#: every runnable configuration by name: label -> (TrainConfig.method, ablation, overrides). `mosar train --preset
+#: SIZE:LABEL` and `mosar study --methods LABEL` read this one table. The paper's methods and Table 7's ablations:
+PAPER_LABELS = {
+    "ppo": ("ppo", "none", {}),
+    "grpo": ("grpo", "none", {}),
+    "opsd-s": ("opsd-s", "none", {}),
+    "opsd-m": ("opsd-m", "none", {}),
+    "mosar": ("mosar", "none", {}),
+    "mosar-shared-optimizer": ("mosar", "shared-optimizer", {}),
+    "mosar-no-task-weights": ("mosar", "no-task-weights", {}),
+    "mosar-no-rl": ("mosar", "no-rl", {}),
+}
+_TEACHER_ANCHOR = {"rl_anchor": 1.0, "anchor_prompt": "teacher"}  # the anchor chosen in results/anchor_selection/
+#: variants outside the paper's tables (not in the study's --methods all)
+VARIANT_LABELS = {
+    "mosar-velocity": ("mosar", "none", {"distill_loss": "velocity"}),
+    "mosar-velocity-no-rl": ("mosar", "no-rl", {"distill_loss": "velocity"}),
+    "opsd-s-current": ("opsd-s", "none", {"teacher": "current"}),
+    "mosar-frozen-teacher": ("mosar", "none", {"teacher": "frozen"}),
+    "mosar-no-rl-frozen-teacher": ("mosar", "no-rl", {"teacher": "frozen"}),
+    "mosar-scale-max-1": ("mosar", "none", {"scale_max": 1.0}),  # the controller's s capped at 1: eta_R <= eta_0
+    "opsd-s-current-velocity": ("opsd-s", "none", {"teacher": "current", "distill_loss": "velocity"}),
+    # the RL step anchored to the frozen base under the task's teacher prompt (beta 1; not in the paper)
+    "mosar-anchor": ("mosar", "none", _TEACHER_ANCHOR),
+    "ppo-anchor": ("ppo", "none", _TEACHER_ANCHOR),
+    # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
+    "mosar-anchor-expert": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert"}),
+    # and the RL step kept off the language LoRA too: RL trains the (anchored) expert, distillation the language pathway
+    "mosar-rl-expert-anchor": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)}),
+    # the teacher prompt chosen from the rollouts among the task's training prompts (--teacher-selection auto)
+    "mosar-auto-teacher": ("mosar", "none", {"teacher_selection": "auto"}),
+}
+RUN_LABELS = {**PAPER_LABELS, **VARIANT_LABELS}
+
+
 def train_preset(name: str) -> TrainConfig:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    return PRESETS[name]
+    """A size preset (``cpu``, ``smoke``, ``paper-robolab``), optionally with a run label: ``cpu:mosar-anchor``
+    is the ``cpu`` preset with that label's method, ablation and overrides (``RUN_LABELS``)."""
+    size, _, label = name.partition(":")
+    if size not in PRESETS:
+        raise ValueError(f"unknown preset {size!r}; presets: {', '.join(PRESETS)} (optionally :LABEL)")
+    if not label:
+        return PRESETS[size]
+    if label not in RUN_LABELS:
+        raise ValueError(f"unknown run label {label!r}; labels: {', '.join(RUN_LABELS)}")
+    method, ablation, overrides = RUN_LABELS[label]
+    return replace(PRESETS[size], method=method, ablation=ablation, **overrides)
 
