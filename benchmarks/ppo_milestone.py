@@ -1,18 +1,18 @@
-"""Issue 12's first milestone: does PPO alone improve the policy on what it is trained on?
+"""The RL step's milestone: does PPO alone improve the policy on what it is trained on, beyond a control?
 
-PPO on one task under its teacher prompt (``--rl-prompts teacher``), once with the true advantages and
-once with each control (random / negated advantages, which must not help), every run from the same
-base, seed and layouts; then the base and every run evaluated on the same teacher-prompt episodes
-(same layouts and sampler noise) and paired per episode, with the deterministic sampler (the paper's
-evaluation) and with the rollouts' hybrid ODE-SDE sampler (what PPO optimises; ``--samplers``). The
-milestone: the true-advantage run >= 10 points above the base (deterministic sampler) within <= 30
-iterations, the controls not. Printed side by side: rollout success over the first and last five
-iterations, and the paired evaluations. Every stage resumes; ``--report-only`` re-prints the table from the
+PPO on one training task, its rollouts under the task's 10 training prompts (``--prompts train``, one per
+iteration as App. A.5) or its teacher prompt (``--prompts teacher``), once with the true advantages and
+once with each control (random / negated advantages, which must not help), every run from the same base
+and layouts, at every seed of ``--seeds``; then the base and every run evaluated on the same episodes of
+those prompts (deterministic sampler) and paired per episode, pooled over the seeds. The milestone: the
+true-advantage run >= 15 points above the base within <= 30 iterations and >= 10 above the random
+control (pooled, t >= 3). The RL batch options (``--rollouts-per-state``, ``--drop-uniform-groups``,
+``--value-warmup``) are TrainConfig's. Every stage resumes; ``--report-only`` re-prints the table from the
 evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``.
 
-    python benchmarks/ppo_milestone.py --task MustardInRightBin --iterations 30 --lr 2e-6
-    python benchmarks/ppo_milestone.py --anchor 1 --expert-only     # the RL step anchored, the expert alone trained
-    python benchmarks/ppo_milestone.py --out results/ppo_milestone/plain_s1 --seed 1 --controls random negate --report-only
+    python benchmarks/ppo_milestone.py --task MustardInRightBin --envs 256 --rollouts-per-state 8 --drop-uniform-groups
+    python benchmarks/ppo_milestone.py --prompts teacher --envs 32 --seeds 0      # the earlier, smaller form
+    python benchmarks/ppo_milestone.py --out results/ppo_milestone/v7 --report-only
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from mosar.eval.stats import compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
 from mosar.method.trainer import train_to_end  # noqa: E402
-from mosar.study import pooled_rates  # noqa: E402
 
 
 def rollout_success(eval_dir: Path) -> list[float]:
@@ -44,18 +43,33 @@ def rollout_success(eval_dir: Path) -> list[float]:
     return [float(r["success"]) for r in rows]  # rollout success of the iteration (all PPO envs use the teacher prompt)
 
 
+def episode_rates(rows: list[dict]) -> dict[tuple, float]:
+    """Success per episode (task, prompt, seed, layout)."""
+    return {(r["task"], r["prompt"], r["seed"], r["layout"]): float(r["success"]) for r in rows}
+
+
+def pooled(rates_by_seed: list[dict[tuple, float]]) -> dict[tuple, float]:
+    """Per episode, the mean over the seeds (the episodes every seed has)."""
+    common = sorted(set.intersection(*(set(r) for r in rates_by_seed)))
+    return {k: float(np.mean([r[k] for r in rates_by_seed])) for k in common}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="MustardInRightBin")
+    ap.add_argument("--prompts", default="train", choices=["train", "teacher"], help="PPO's and the evaluation's prompts")
     ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--envs", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=2e-6, help="PPO's AdamW rate (cosine over the run)")
+    ap.add_argument("--envs", type=int, default=256, help="episodes per iteration")
+    ap.add_argument("--rollouts-per-state", type=int, default=1)
+    ap.add_argument("--drop-uniform-groups", action="store_true")
+    ap.add_argument("--value-warmup", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
     ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one")
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
     ap.add_argument("--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)")
-    ap.add_argument("--trials", type=int, default=100, help="teacher-prompt evaluation episodes")
-    ap.add_argument("--samplers", nargs="+", default=["euler", "hybrid"], choices=["euler", "hybrid"])
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reps", type=int, default=3, help="evaluation episodes per prompt and layout seed (--prompts train)")
+    ap.add_argument("--trials", type=int, default=100, help="teacher-prompt evaluation episodes (--prompts teacher)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
     ap.add_argument("--out", default="runs/ppo_milestone")
     ap.add_argument("--no-progress", action="store_true")
@@ -67,33 +81,41 @@ def main() -> None:
         extra |= {"rl_anchor": a.anchor, "anchor_scope": "expert" if a.expert_only else "all"}
     root = Path(a.out)
     controls = ["none", *a.controls]
-    cfgs = {c: replace(CPU_TRAIN, method="ppo", tasks=(a.task,), envs_per_task=a.envs, rl_prompts="teacher", iterations=a.iterations,
-                       baseline_lr=a.lr, advantage_control=c, seed=a.seed, checkpoint=base, out=str(root / c), tensorboard=False,
-                       **extra) for c in controls}  # every config validated before any training
-    ev = {"euler": root / "eval", "hybrid": root / "eval_hybrid"}
-    kw = dict(trials=a.trials, tasks=(a.task,), progress=not a.no_progress, stochastic_window=CPU_TRAIN.stochastic_window,
-              noise_level=CPU_TRAIN.noise_level)
-    for smp in [] if a.report_only else a.samplers:
-        evaluate(base, ["teacher"], str(ev[smp] / "base"), num_steps=CPU_TRAIN.num_denoise_steps, sampler=smp, **kw)
-    for c, cfg in {} if a.report_only else cfgs.items():
-        train_to_end(cfg, not a.no_progress)
-        for smp in a.samplers:
-            evaluate(cfg.out, ["teacher"], str(ev[smp] / c), sampler=smp, **kw)
-            shutil.copyfile(Path(cfg.out) / "metrics.jsonl", ev[smp] / c / "train_metrics.jsonl")  # the log travels with it
-    print(f"\n{a.task}, teacher prompt, {a.iterations} iterations x {a.envs} envs, lr {a.lr:g}, anchor {a.anchor:g}, "
-          f"{'expert only' if a.expert_only else 'LoRA + expert'}, seed {a.seed}")
-    rates = {smp: {c: pooled_rates({0: read_episodes(ev[smp] / c / "episodes.csv")}, "teacher") for c in ["base", *controls]}
-             for smp in a.samplers}
-    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8}" + "".join(f" | {smp + ' eval %':>14} {'vs base':>8} {'t':>6}" for smp in a.samplers))
-    for c in ["base", *controls]:
-        s = rollout_success(ev[a.samplers[0]] / c) if c != "base" else []
-        line = f"{'true' if c == 'none' else c:<10} {np.mean(s[:5]) if s else float('nan'):>15.2f} {np.mean(s[-5:]) if s else float('nan'):>8.2f}"
-        for smp in a.samplers:
-            b, x = rates[smp]["base"], rates[smp][c]
-            d = compare(b, x)
-            line += f" | {100 * np.mean(list(x.values())):>14.1f} {100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
+    cfgs = {(s, c): replace(CPU_TRAIN, method="ppo", tasks=(a.task,), envs_per_task=a.envs, rl_prompts=a.prompts,
+                            iterations=a.iterations, baseline_lr=a.lr, advantage_control=c, seed=s, checkpoint=base,
+                            out=str(root / f"s{s}" / c), tensorboard=False, rollouts_per_state=a.rollouts_per_state,
+                            drop_uniform_groups=a.drop_uniform_groups, value_warmup=a.value_warmup, **extra)
+            for s in a.seeds for c in controls}  # every config validated before any training
+    protocol = "trained" if a.prompts == "train" else "teacher"
+    kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
+    ev = root / "eval"
+    if not a.report_only:
+        evaluate(base, [protocol], str(ev / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **kw)
+        for (s, c), cfg in cfgs.items():
+            train_to_end(cfg, not a.no_progress)
+            evaluate(cfg.out, [protocol], str(ev / f"s{s}" / c), **kw)
+            shutil.copyfile(Path(cfg.out) / "metrics.jsonl", ev / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
+    print(f"\n{a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
+          f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}), lr {a.lr:g}, "
+          f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
+    rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
+    b = episode_rates(rows(ev / "base"))
+    runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in a.seeds]) for c in controls}
+    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
+          + "".join(f" | vs {c:<6} {'t':>6}" for c in a.controls))
+    print(f"{'base':<10} {'':>15} {'':>8} | {100 * np.mean(list(b.values())):>7.1f}")
+    for c in controls:
+        per = [rollout_success(ev / f"s{seed}" / c) for seed in a.seeds]
+        first, last = np.mean([p[:5] for p in per]), np.mean([p[-5:] for p in per])
+        d = compare(b, runs[c])
+        line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
+               f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
+        if c == "none":
+            for ctl in a.controls:
+                dc = compare(runs[ctl], runs["none"])
+                line += f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}"
         print(line)
-    print(f"(each evaluation: {len(rates[a.samplers[0]]['base'])} teacher-prompt episodes, paired per episode with the base)")
+    print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {a.seeds})")
 
 
 if __name__ == "__main__":

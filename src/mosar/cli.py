@@ -105,11 +105,13 @@ def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
     return 0
 
 
-def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int = 0, out: str | None = None) -> int:
-    """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven)."""
+def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int = 0, out: str | None = None,
+              open_loop_steps: int | None = None) -> int:
+    """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
+    --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own)."""
     from mosar.eval.calibrate import calibrate as run
 
-    run(checkpoint, trials, workers or None, out)
+    run(checkpoint, trials, workers or None, out, open_loop_steps)
     return 0
 
 

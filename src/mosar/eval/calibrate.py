@@ -80,20 +80,24 @@ def premise(summary: dict, rows: list[dict]) -> dict:
     return {**numbers, "checks": checks, "holds": all(checks.values())}
 
 
-def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None) -> dict:
+def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None,
+              open_loop_steps: int | None = None) -> dict:
     from rich.console import Console
     from rich.table import Table
 
     from mosar.io import write_json_atomic
     from mosar.eval.rollout import run_episodes
+    from mosar.policy.act import executed_steps
     from mosar.policy.checkpoint import load_policy
 
     policy = load_policy(checkpoint)
+    k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     reqs = calibration_requests(trials)
     t0 = time.perf_counter()
-    results = run_episodes(policy, reqs, workers=workers)
+    results = run_episodes(policy, reqs, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
-    summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0}
+    summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0,
+                                 "open_loop_steps": k_exec, "suite": getattr(policy.cfg, "suite", "v1")}
     table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
     for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
         table.add_column(c)
