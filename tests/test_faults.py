@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN
-from mosar.method.trainer import SignalGuard, Trainer, TrainingInterrupted
+from mosar.method.checkpointing import SignalGuard, TrainingInterrupted
+from mosar.method.trainer import Trainer
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, save_policy, verify_checkpoint
 

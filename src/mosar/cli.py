@@ -277,7 +277,8 @@ def train_main(argv: list[str]) -> int:
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
     from mosar.envs.vector import RestartBudgetExhausted
-    from mosar.method.trainer import NonFiniteLoss, Trainer, TrainingInterrupted
+    from mosar.method.checkpointing import TrainingInterrupted
+    from mosar.method.trainer import NonFiniteLoss, Trainer
     from mosar.policy.checkpoint import read_pointer
 
     trainer = Trainer(cfg)

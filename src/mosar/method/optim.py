@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from mosar.constants import AdamWConfig
+from mosar.rl.schedule import cosine_factor
 
 ParamGroups = Sequence[dict]
 
@@ -68,3 +69,54 @@ def rms_gradient(optimizer: torch.optim.AdamW) -> float:
             total += float(v_hat.sum())
             count += v_hat.numel()
     return (total / count) ** 0.5 if count else 0.0
+
+
+class Optimizers:
+    """The AdamW states of ``Trainer`` and the step sizes of each iteration (a mixin): MOSAR's two
+    separate states psi_R / psi_D (Alg. 1), or one shared (App. C.1), or a baseline's one."""
+
+    def _groups(self):
+        pol = [p for n, p in self.policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
+        val = list(self.policy.value_head.parameters())
+        return pol, val
+
+    def _build_optimizers(self) -> None:
+        cfg = self.cfg
+        pol, val = self._groups()
+        adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
+        kept_out = {id(p) for g in cfg.rl_freeze for p in self.policy.parameter_groups()[g]}
+        rl_groups = [{"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}]  # rl_freeze: not moved by U_R
+        if cfg.uses_value:
+            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)})
+        self.opt_r = self.opt_d = None
+        if cfg.method == "mosar":
+            if cfg.uses_rl:
+                self.opt_r = make_adamw(rl_groups, cfg.eta_0, adam)
+            if cfg.ablation == "shared-optimizer":
+                self.opt_d = self.opt_r  # one AdamW state fed by both steps (App. C.1)
+            else:
+                self.opt_d = make_adamw([{"params": pol}], cfg.eta_0, adam)
+        elif cfg.method in ("ppo", "grpo"):
+            self.opt_r = make_adamw(rl_groups, cfg.baseline_lr, adam)
+        else:  # opsd-s / opsd-m
+            self.opt_d = make_adamw([{"params": pol}], cfg.baseline_lr, adam)
+
+    def _set_rates(self) -> dict:
+        """The step sizes of this iteration. MOSAR: eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0
+        with c_i a cosine over ``cosine_iterations`` scheduled iterations (App. A.3); the
+        shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller (App. C.1). Baselines: one rate,
+        a cosine from ``baseline_lr`` over the run's own ``iterations`` (App. A.5: "a cosine learning
+        rate starting from 5e-6" for the 20 iterations they train)."""
+        cfg, i = self.cfg, self.iteration
+        if cfg.method == "mosar":
+            c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
+            if cfg.ablation == "shared-optimizer":
+                eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
+            else:
+                eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
+        else:
+            c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
+            eta_r = eta_d = cfg.baseline_lr * c
+        self.rates = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+        return self.rates
+

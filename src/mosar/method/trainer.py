@@ -6,14 +6,6 @@ teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with it
 
 from __future__ import annotations
 
-import contextlib
-import json
-import math
-import os
-import pickle
-import shutil
-import signal
-import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,86 +14,30 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mosar.data import PERTURBATION_TYPES, task_prompts
+from mosar.data import task_prompts
 from mosar.envs.scenes import TASKS
 from mosar.policy.act import executed_steps, obs_to_torch
 from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
 from mosar.flow.sampling import euler_sample, transition_logprob
-from mosar.io import check_writable_dir, read_metrics_lines
-from mosar.eval.protocols import load_prompt_file
-from mosar.method.config import TrainConfig, legacy_config
-from mosar.method.teacher_select import TeacherSelector
-from mosar.policy.checkpoint import read_pointer
-from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, barrier, init_from_env, mean_over_ranks,
+from mosar.io import check_writable_dir
+from mosar.method.anchor import Anchor
+from mosar.method.checkpointing import Checkpointing, SignalGuard
+from mosar.method.config import TrainConfig
+from mosar.method.schedule import EnvPlan, Schedule
+from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, init_from_env, mean_over_ranks,
                                normalize_over_ranks)
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
-from mosar.method.optim import AdamWConfig, clipped_step, make_adamw, rms_gradient, set_lr
+from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
-from mosar.policy.interface import Prefix, sample_actions_hybrid
-from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, normalize_advantages, scale_actor_advantages
+from mosar.policy.interface import sample_actions_hybrid
+from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
-from mosar.rl.schedule import controller_update, cosine_factor
-
-
-class TrainingInterrupted(Exception):
-    """SIGTERM or SIGINT during training: the unfinished iteration was dropped, the last checkpoint kept."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-        self.exit_code = 128 + signum
-
-
-class SignalGuard:
-    """While entered (in the main thread), SIGTERM and SIGINT raise ``TrainingInterrupted``, which drops
-    the iteration in progress; inside ``critical()`` they are held until the section ends."""
-
-    def __init__(self) -> None:
-        self._in_critical = False
-        self._pending: int | None = None
-        self._old: dict = {}
-
-    def _handler(self, signum, frame) -> None:
-        if self._in_critical:
-            self._pending = signum
-        else:
-            raise TrainingInterrupted(signum)
-
-    def __enter__(self) -> "SignalGuard":
-        if threading.current_thread() is threading.main_thread():
-            self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGTERM, signal.SIGINT)}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-        self._old = {}
-
-    @contextlib.contextmanager
-    def critical(self):
-        self._in_critical = True
-        try:
-            yield
-        finally:
-            self._in_critical = False
-        if self._pending is not None:
-            signum, self._pending = self._pending, None
-            raise TrainingInterrupted(signum)
+from mosar.rl.schedule import controller_update
 
 
 class NonFiniteLoss(FloatingPointError):
     """Raised when a loss is NaN or infinite; the last good checkpoint is kept."""
-
-
-@dataclass
-class EnvPlan:
-    """What one env does this iteration."""
-
-    task: int  # index into cfg.tasks
-    prompt: str
-    is_student: bool  # its samples are distilled (and alpha_S-scaled in the actor term)
-    condition: str  # teacher | student | ppo | opsd-a | opsd-b ...
 
 
 @dataclass
@@ -127,7 +63,7 @@ class Batch:
         return self.task.shape[0]
 
 
-class Trainer:
+class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
         from mosar.envs.tabletop import env_config_for
         from mosar.envs.vector import EnvSpec, make_envs
@@ -181,127 +117,6 @@ class Trainer:
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
         self.writer = None
-
-    def _make_selector(self) -> TeacherSelector:
-        """``teacher_selection auto``: candidates per task (training prompts; + Table A4's three; or a file)."""
-        cfg = self.cfg
-        if cfg.teacher_candidates in ("training", "training+table-a4"):
-            cands = {t: [p.text for p in self.prompt_sets[t].train] for t in cfg.tasks}
-            if cfg.teacher_candidates == "training+table-a4":
-                for t in cfg.tasks:
-                    cands[t] += [TASKS[t].instructions[k] for k in ("vague", "default", "specific")]
-        else:
-            data = load_prompt_file(cfg.teacher_candidates)
-            cands = {t: [text for text, _ in data[t]] for t in cfg.tasks}
-        return TeacherSelector({t: list(dict.fromkeys(c)) for t, c in cands.items()}, cfg.teacher_explore_iterations,
-                               cfg.gate.tau_hi, cfg.gate.alpha_ema)
-
-    def _owned_envs(self, total: int) -> list[int]:
-        """Env ids of this rank: blocks of ``unit`` envs (a GRPO group stays on one rank) dealt
-        round-robin over the ranks, so every rank holds every task."""
-        cfg = self.cfg
-        if self.world == 1:
-            return list(range(total))
-        unit = self.group_size
-        if (cfg.envs_per_task // unit) % self.world:
-            raise ValueError(f"envs_per_task {cfg.envs_per_task} does not split over {self.world} ranks "
-                             f"(in blocks of {unit}); use a multiple of {unit * self.world}")
-        return [i for i in range(total) if (i // unit) % self.world == self.rank]
-
-    # ------------------------------------------------------------------ optimizers
-    def _groups(self):
-        pol = [p for n, p in self.policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
-        val = list(self.policy.value_head.parameters())
-        return pol, val
-
-    def _build_optimizers(self) -> None:
-        cfg = self.cfg
-        pol, val = self._groups()
-        adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
-        kept_out = {id(p) for g in cfg.rl_freeze for p in self.policy.parameter_groups()[g]}
-        rl_groups = [{"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}]  # rl_freeze: not moved by U_R
-        if cfg.uses_value:
-            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)})
-        self.opt_r = self.opt_d = None
-        if cfg.method == "mosar":
-            if cfg.uses_rl:
-                self.opt_r = make_adamw(rl_groups, cfg.eta_0, adam)
-            if cfg.ablation == "shared-optimizer":
-                self.opt_d = self.opt_r  # one AdamW state fed by both steps (App. C.1)
-            else:
-                self.opt_d = make_adamw([{"params": pol}], cfg.eta_0, adam)
-        elif cfg.method in ("ppo", "grpo"):
-            self.opt_r = make_adamw(rl_groups, cfg.baseline_lr, adam)
-        else:  # opsd-s / opsd-m
-            self.opt_d = make_adamw([{"params": pol}], cfg.baseline_lr, adam)
-
-    def _set_rates(self) -> dict:
-        """The step sizes of this iteration. MOSAR: eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0
-        with c_i a cosine over ``cosine_iterations`` scheduled iterations (App. A.3); the
-        shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller (App. C.1). Baselines: one rate,
-        a cosine from ``baseline_lr`` over the run's own ``iterations`` (App. A.5: "a cosine learning
-        rate starting from 5e-6" for the 20 iterations they train)."""
-        cfg, i = self.cfg, self.iteration
-        if cfg.method == "mosar":
-            c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
-            if cfg.ablation == "shared-optimizer":
-                eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
-            else:
-                eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
-        else:
-            c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
-            eta_r = eta_d = cfg.baseline_lr * c
-        self.rates = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
-        return self.rates
-
-    # ------------------------------------------------------------------ prompt schedule
-    def plan(self) -> tuple[list[EnvPlan], dict[int, str]]:
-        """Per env its prompt and role for this iteration; per task its teacher prompt."""
-        cfg, rng = self.cfg, self.np_rng
-        plans: list[EnvPlan] = []
-        teachers: dict[int, str] = {}
-        for k, task in enumerate(cfg.tasks):
-            spec = TASKS[task]
-            if cfg.method == "mosar" and self.selector is not None and self.selector.exploring(self.iteration):
-                # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
-                plans += [EnvPlan(k, p, True, "explore")
-                          for p in self.selector.exploration_prompts(task, self.iteration, cfg.envs_per_task)]
-            elif cfg.method == "mosar":
-                auto = self.selector is not None
-                pool = self.selector.students(task) if auto else [p.text for p in self.prompt_sets[task].train]
-                students = [pool[i] for i in rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
-                teachers[k] = self.selector.teacher(task) if auto else self.teacher_prompts[k]
-                plans += [EnvPlan(k, teachers[k], False, "teacher")] * cfg.teacher_envs_per_task
-                for s, n in zip(students, cfg.student_env_split):
-                    plans += [EnvPlan(k, s, True, "student")] * n
-            elif cfg.method in ("ppo", "grpo"):
-                if cfg.rl_prompts == "teacher":
-                    prompt = self.teacher_prompts[k]
-                else:
-                    pool = [p.text for p in self.prompt_sets[task].train]
-                    prompt = pool[int(rng.integers(len(pool)))]
-                plans += [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task
-            elif cfg.method == "opsd-s":
-                teachers[k] = self.teacher_prompts[k]
-                plans += [EnvPlan(k, spec.instructions["vague"], True, "student")] * cfg.envs_per_task
-            else:  # opsd-m: one perturbation type, its two training prompts on half the envs each
-                ptype = PERTURBATION_TYPES[int(rng.integers(len(PERTURBATION_TYPES)))]
-                a, b = [p.text for p in self.prompt_sets[task].train if p.type == ptype][:2]
-                half = cfg.envs_per_task // 2
-                plans += [EnvPlan(k, a, True, "opsd-a")] * half + [EnvPlan(k, b, True, "opsd-b")] * half
-        return self._shuffle_roles(plans), teachers
-
-    def _shuffle_roles(self, plans: list[EnvPlan]) -> list[EnvPlan]:
-        """Deal each task's roles (teacher / student prompts, OPSD-M halves) over its envs in a fresh
-        order every iteration, so no condition keeps a fixed set of layouts. The order is a function
-        of (seed, iteration, task) only: every method sees the same one."""
-        cfg, n = self.cfg, self.cfg.envs_per_task
-        out = list(plans)
-        for k in range(len(cfg.tasks)):
-            perm = np.random.default_rng([cfg.seed, 29, self.iteration, k]).permutation(n)
-            for j in range(n):
-                out[k * n + j] = plans[k * n + perm[j]]
-        return out
 
     # ------------------------------------------------------------------ rollouts
     @torch.no_grad()
@@ -364,7 +179,6 @@ class Trainer:
     def build_batch(self, raw: dict, plans: list[EnvPlan]) -> Batch:
         """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""
         cfg = self.cfg
-        L = raw["valid"].shape[0]
         env, chunk = raw["env"].numpy(), raw["chunk"].numpy()
         if cfg.method == "grpo":
             ret_env = raw["success"].astype(np.float32)
@@ -429,24 +243,6 @@ class Trainer:
                 weights[k] = 1.0
         return weights
 
-    def opsd_m_teachers(self, raw: dict, plans: list[EnvPlan]) -> dict[int, str]:
-        """OPSD-M: the prompt of the pair with the higher rollout success teaches, the other learns."""
-        teachers = {}
-        for k in range(len(self.cfg.tasks)):
-            by = {}
-            for cond in ("opsd-a", "opsd-b"):
-                ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
-                hits, n = all_reduce_sum(torch.tensor([float(raw["success"][ids].sum()), len(ids)])).tolist()
-                by[cond] = (hits / n, plans[ids[0]].prompt, ids)
-            if by["opsd-a"][0] == by["opsd-b"][0]:  # a tie: broken at random with the run's generator
-                best = ("opsd-a", "opsd-b")[int(self.np_rng.integers(2))]
-            else:
-                best = "opsd-a" if by["opsd-a"][0] > by["opsd-b"][0] else "opsd-b"
-            teachers[k] = by[best][1]
-            for i in by[best][2]:
-                plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
-        return teachers
-
     # ------------------------------------------------------------------ update steps
     def _velocity(self, policy, vision, state, prompts):
         prefix = policy.encode_prefix(vision, state, prompts)
@@ -485,29 +281,6 @@ class Trainer:
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
-
-    def anchor_loss(self, b: Batch, mb: Tensor, prefix: Prefix, prompts: list[str]) -> Tensor:
-        """The RL step's anchor: the per-step KL of the policy's denoising kernels to the frozen base's,
-        ``velocity_distillation_loss`` at flow-path points of the sampled chunks, averaged over the
-        minibatch; under each sample's own prompt (its ``prefix``, ``prompts``), or, with ``anchor_prompt``
-        teacher, under the task's teacher prompt (the strong prompt's policy held at the base's). With
-        ``anchor_scope`` expert the policy's prefix is cut from the graph, so the term's gradient reaches the
-        action expert only and the language pathway (LoRA, prefix) is left to the other losses. The
-        KL-to-reference term of GRPO / RLHF objectives, which the paper's RL step does not have."""
-        actions = b.actions[mb]
-        eps = torch.randn(actions.shape, generator=self.gen).to(self.device)
-        t = sample_distill_time(len(mb), self.gen).to(self.device)
-        expert_only = self.cfg.anchor_scope == "expert"
-        if self.cfg.anchor_prompt == "teacher":
-            prompts = [self.teacher_prompts[int(k)] for k in b.task[mb]]
-            with torch.set_grad_enabled(not expert_only):  # no prefix graph that would only be cut below
-                prefix = self.policy.encode_prefix(b.vision[mb], b.state[mb], prompts)
-        if expert_only:
-            prefix = prefix.detach()
-        with torch.no_grad():
-            _, ref_fn = self._velocity(self.reference, b.vision[mb], b.state[mb], prompts)
-        field_fn = lambda x, s: self.policy.velocity(prefix, x, s)  # noqa: E731
-        return velocity_distillation_loss(field_fn, ref_fn, actions, eps, t).mean()  # fp32
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
@@ -588,19 +361,6 @@ class Trainer:
         if self.selector is not None:
             self.observe_teachers(raw, plans)
         return plans, teachers, raw, weights, self.build_batch(raw, plans)
-
-    def observe_teachers(self, raw: dict, plans: list[EnvPlan]) -> None:
-        """``teacher_selection auto``: this iteration's success of every candidate rolled out (over every
-        rank's envs) to the selector, which may choose the next iteration's teacher."""
-        sel = self.selector
-        for k, task in enumerate(self.cfg.tasks):
-            cands = sel.tasks[task].candidates
-            counts = torch.zeros(len(cands), 2)
-            for i, p in enumerate(plans):
-                if p.task == k and p.prompt in cands:
-                    counts[cands.index(p.prompt)] += torch.tensor([float(raw["success"][i]), 1.0])
-            counts = all_reduce_sum(counts)
-            sel.observe(task, self.iteration, {c: (float(h), int(n)) for c, (h, n) in zip(cands, counts.tolist()) if n})
 
     def iteration_step(self) -> dict:
         cfg = self.cfg
@@ -696,183 +456,6 @@ class Trainer:
         sums = all_reduce_sum(torch.tensor([[float(np.sum(logs.get(k, []))), len(logs.get(k, []))] for k in keys]
                                            ))
         return {k: s / n for k, (s, n) in zip(keys, sums.tolist()) if n}
-
-    # ------------------------------------------------------------------ checkpoints
-    def save(self) -> Path:
-        """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
-        from mosar.policy.checkpoint import save_policy, write_checksums
-
-        d = self.out / f"iter_{self.iteration:04d}"
-        tmp = self.out / f".tmp_iter_{self.iteration:04d}"
-        if self.rank > 0:  # data-parallel: a rank's own sampler state goes beside rank 0's checkpoint
-            part = self.out / f".rank{self.rank}_iter_{self.iteration:04d}.pt"
-            torch.save({"gen": self.gen.get_state(), "probe": self.probe.state_dict() if self.probe is not None else None},
-                       part.with_name(part.name + ".tmp"))
-            os.replace(part.with_name(part.name + ".tmp"), part)
-            barrier()
-            barrier()
-            return d
-        barrier()
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        save_policy(tmp, self.policy, {"kind": "posttrained", "method": self.cfg.method, "ablation": self.cfg.ablation,
-                                        "iteration": self.iteration, "seed": self.cfg.seed, "train_config": self.cfg.to_dict(),
-                                        "base": self.cfg.checkpoint})
-        state = {"iteration": self.iteration, "scale": self.scale, "gate": self.gate.state_dict(),
-                 "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
-                 "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
-                 "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
-                 "probe": self.probe.state_dict() if self.probe is not None else None,
-                 "selector": self.selector.state_dict() if self.selector is not None else None}
-        torch.save(state, tmp / "trainer_state.pt")
-        for r in range(1, self.world):
-            os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
-        write_checksums(tmp)
-        if d.exists():
-            shutil.rmtree(d)
-        os.replace(tmp, d)
-        pointer = self.out / "latest"
-        ptmp = self.out / "latest.tmp"
-        ptmp.write_text(d.name)
-        os.replace(ptmp, pointer)
-        for old in sorted(self.out.glob("iter_*"))[:-2]:  # keep the last two
-            shutil.rmtree(old, ignore_errors=True)
-        barrier()
-        return d
-
-    def resume_candidates(self) -> list[Path]:
-        """Kept iterations to resume from, best first: the one ``latest`` names (when it names one), then
-        older ones."""
-        name = read_pointer(self.out / "latest")
-        named = [self.out / name] if name else []
-        older = sorted((d for d in self.out.glob("iter_*") if d.is_dir() and d not in named), reverse=True)
-        return named + older
-
-    def load(self) -> bool:
-        """Resume from out/latest if present; returns whether it did. A kept iteration whose files are
-        missing, truncated or corrupted (checksums.json) is skipped, with a message, for the one before."""
-        from rich.console import Console
-
-        from mosar.policy.checkpoint import CorruptCheckpoint, read_weights, verify_checkpoint
-
-        candidates = self.resume_candidates()
-        if not candidates:
-            return False
-        problems = []
-        for d in candidates:
-            try:
-                if not (d / "trainer_state.pt").exists():
-                    raise CorruptCheckpoint(f"checkpoint {str(d)!r}: trainer_state.pt is missing")
-                verify_checkpoint(d)
-                state = torch.load(d / "trainer_state.pt", weights_only=False)
-                weights = read_weights(d)  # unverified (no checksums.json) and truncated: refused here too
-                break
-            except (CorruptCheckpoint, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as e:
-                problems.append(str(e))
-                Console(stderr=True).print(f"[yellow]cannot resume from {d.name}: {e}[/]")
-        else:
-            raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
-        if problems:
-            Console(stderr=True).print(f"[yellow]resuming from {d.name} instead[/]")
-        free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None,
-                "out": None}  # a run directory may be moved
-        mine = self.cfg.to_dict() | free  # free: may change on resume
-        theirs = TrainConfig().to_dict() | legacy_config(state["config"]) | free  # a field added later had its default then
-        if mine != theirs:
-            diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
-            raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
-        self.policy.load_state_dict(weights, strict=False)
-        self._build_optimizers()
-        if state["opt_r"] is not None:
-            self.opt_r.load_state_dict(state["opt_r"])
-        if state["opt_d"] is not None:
-            self.opt_d.load_state_dict(state["opt_d"])
-        self.gate.load_state_dict(state["gate"])
-        self.scale = state["scale"]
-        self.iteration = state["iteration"]
-        self.gen.set_state(state["gen"])
-        self.np_rng.bit_generator.state = state["np_rng"]
-        self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
-        if self.selector is not None and state.get("selector"):
-            self.selector.load_state_dict(state["selector"])
-        if self.rank > 0:
-            mine = torch.load(d / f"rank{self.rank}_state.pt", weights_only=False)
-            self.gen.set_state(mine["gen"])
-            self.probe = Probe.from_state(mine["probe"]) if mine.get("probe") else None
-        return True
-
-    # ------------------------------------------------------------------ run
-    def log(self, metrics: dict) -> None:
-        if self.rank > 0:
-            return
-        with open(self.out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(metrics) + "\n")
-        if self.cfg.tensorboard:
-            if self.writer is None:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.writer = SummaryWriter(str(self.out / "tb"))
-            for k, v in metrics.items():
-                if isinstance(v, (int, float)) and math.isfinite(v):
-                    self.writer.add_scalar(k, v, metrics["iteration"])
-            self.writer.flush()
-
-    def run(self) -> list[dict]:
-        from rich.console import Console
-
-        console = Console()
-        self.out.mkdir(parents=True, exist_ok=True)
-        if self.cfg.resume and self.load():
-            console.print(f"resumed {self.out} at iteration {self.iteration}")
-            # drop log lines of iterations after the checkpoint (an interrupted iteration), a torn last line too
-            path = self.out / "metrics.jsonl"
-            if path.exists() and self.rank == 0:
-                lines, torn = read_metrics_lines(path)
-                if torn:
-                    console.print(f"[yellow]{path}: dropped a torn last line (the interrupted iteration's): {torn[:60]!r}[/]")
-                lines = [l for l in lines if json.loads(l)["iteration"] < self.iteration]
-                path.write_text("".join(l + "\n" for l in lines))
-        elif (self.out / "latest").exists():
-            raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
-        elif self.rank == 0:
-            (self.out / "metrics.jsonl").unlink(missing_ok=True)
-            (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
-        barrier()
-        history = []
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        bar = Progress(TextColumn(f"{self.cfg.method} iterations"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       console=console, disable=not self.progress, transient=True)
-        task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
-        bar.start()
-        with self._guard:
-            while self.iteration < self.cfg.iterations:
-                try:
-                    m = self.iteration_step()
-                except BaseException:
-                    bar.stop()
-                    raise
-                with self._guard.critical():  # a signal here waits until the checkpoint and its log line are written
-                    self.save()
-                    self.log(m)
-                history.append(m)
-                if self.rank == 0:
-                    self._report(bar, task, m, console)
-        bar.stop()
-        return history
-
-    def _report(self, bar, task, m: dict, console) -> None:
-        bar.update(task, completed=self.iteration)
-        tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
-                          f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
-        console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
-                      f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
-
-    def close(self) -> None:
-        self.envs.close()
-        if self.writer is not None:
-            self.writer.close()
-
 
 def train_to_end(cfg: TrainConfig, progress: bool = True) -> None:
     """Train ``cfg`` through its last iteration, resuming from ``cfg.out/latest`` when a run is there
