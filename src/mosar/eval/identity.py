@@ -15,24 +15,15 @@ import json
 from pathlib import Path
 
 from mosar.io import write_json_atomic
+from mosar.policy.checkpoint import CONFIG, WEIGHTS, sha256_file
 
 IDENTITY = "identity.json"
 
 
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def checkpoint_digest(directory: str | Path) -> str:
     """SHA-256 over a checkpoint's weights and config files (what it computes, not where it lies)."""
-    from mosar.policy.checkpoint import CONFIG, WEIGHTS
-
     d = Path(directory)
-    return hashlib.sha256((file_digest(d / WEIGHTS) + file_digest(d / CONFIG)).encode()).hexdigest()
+    return hashlib.sha256((sha256_file(d / WEIGHTS) + sha256_file(d / CONFIG)).encode()).hexdigest()
 
 
 def eval_identity(policy_digest: str, sampler: str, num_steps: int, open_loop_steps: int, suite: str,

@@ -28,7 +28,7 @@ class CorruptCheckpoint(ValueError):
     """A checkpoint file is missing, truncated or altered since it was written."""
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -40,7 +40,7 @@ def write_checksums(directory: str | Path, names: list[str] | None = None) -> No
     """Record the SHA-256 of ``names`` (default: every file) of ``directory`` in checksums.json."""
     d = Path(directory)
     names = names or sorted(p.name for p in d.iterdir() if p.is_file() and p.name != CHECKSUMS and ".tmp" not in p.name)
-    _atomic_bytes(d / CHECKSUMS, json.dumps({n: _sha256(d / n) for n in names}, indent=1).encode())
+    _atomic_bytes(d / CHECKSUMS, json.dumps({n: sha256_file(d / n) for n in names}, indent=1).encode())
 
 
 def verify_checkpoint(directory: str | Path) -> None:
@@ -56,7 +56,7 @@ def verify_checkpoint(directory: str | Path) -> None:
     for name, digest in sums.items():
         if not (d / name).exists():
             raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is missing")
-        if _sha256(d / name) != digest:
+        if sha256_file(d / name) != digest:
             raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is corrupted or truncated (its SHA-256 differs from "
                                     f"the one recorded when it was written)")
 
