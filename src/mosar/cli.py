@@ -15,7 +15,7 @@ from mosar.pretrain import PretrainConfig
 
 def constants(preset: Literal["paper-robolab", "paper-realm"] = "paper-robolab", json_out: bool = False) -> int:
     """Print the paper's constants (Table A1, or the REALM deltas of App. A.6)."""
-    from mosar.constants import get_preset
+    from mosar.constants import get_preset  # startup
 
     c = get_preset(preset)
     data = asdict(c) | {"rollout_batch": c.rollout_batch, "optimizer_steps_per_iteration": c.optimizer_steps_per_iteration}
@@ -36,7 +36,7 @@ def constants(preset: Literal["paper-robolab", "paper-realm"] = "paper-robolab",
 
 def tau_lo(episodes: int = 16, success_rate: float = 0.5, alpha_ema: float = 0.5) -> int:
     """Derive the gate threshold tau_lo from the rollout budget (App. A.2)."""
-    from mosar.method.gate import gap_standard_error, tau_lo_from_budget
+    from mosar.method.gate import gap_standard_error, tau_lo_from_budget  # startup
 
     se = gap_standard_error(episodes, success_rate, alpha_ema)
     raw = gap_standard_error(episodes, success_rate, None)
@@ -49,7 +49,7 @@ def tau_lo(episodes: int = 16, success_rate: float = 0.5, alpha_ema: float = 0.5
 
 def _selfcheck(samples: int = 100_000, steps: int = 100, seed: int = 0) -> int:
     """Verify the paper's maths numerically: SDE vs ODE marginals, hybrid sampler, tau_lo."""
-    from mosar.selfcheck import selfcheck
+    from mosar.selfcheck import selfcheck  # startup
 
     return selfcheck(samples, steps, seed)
 
@@ -60,9 +60,9 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
     from rich.console import Console
     from rich.table import Table
 
-    from mosar.envs.scenes import TASKS, get_task
-    from mosar.envs.tools import cells_to_dict, evaluate_expert
-    from mosar.io import write_json_atomic
+    from mosar.envs.scenes import TASKS, get_task  # startup
+    from mosar.envs.tools import cells_to_dict, evaluate_expert  # startup
+    from mosar.io import write_json_atomic  # startup
 
     names = list(tasks) or list(TASKS)
     for t in names:
@@ -88,8 +88,8 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
 def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 0, distractors: bool = False,
            size: int = 160, instruction: str | None = None, checkpoint: str | None = None) -> int:
     """Record an episode of the scripted expert, or of a policy with --checkpoint (external | wrist camera), to a GIF or MP4."""
-    from mosar.envs.scenes import get_task
-    from mosar.envs.tools import record_episode
+    from mosar.envs.scenes import get_task  # startup
+    from mosar.envs.tools import record_episode  # startup
 
     get_task(task)
     success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint)
@@ -99,7 +99,7 @@ def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 
 
 def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
     """Collect expert demonstrations and pretrain the built-in VLA (flow-matching BC) -> out/base."""
-    from mosar.pretrain import pretrain
+    from mosar.pretrain import pretrain  # startup
 
     pretrain(cfg)
     return 0
@@ -109,7 +109,7 @@ def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int
               open_loop_steps: int | None = None) -> int:
     """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
     --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own)."""
-    from mosar.eval.calibrate import calibrate as run
+    from mosar.eval.calibrate import calibrate as run  # startup
 
     run(checkpoint, trials, workers or None, out, open_loop_steps)
     return 0
@@ -125,7 +125,7 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
     --sampler euler|hybrid: the deterministic sampler (the paper's evaluation) or the rollouts' ODE-SDE one (J 3, nu 0.5);
     --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
     --device auto|cpu|cuda[:i] (bf16 autocast on CUDA)."""
-    from mosar.eval.run import evaluate
+    from mosar.eval.run import evaluate  # startup
 
     if not checkpoint and not server:
         raise ValueError("pass --checkpoint RUN_OR_DIR or --server ws://HOST:PORT")
@@ -146,10 +146,10 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
     a client may stay silent before it is disconnected; --text-cache: prompts whose features are kept (LRU)."""
     if not 0 <= port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {port}")
-    from mosar.eval.run import eval_settings
-    from mosar.policy.checkpoint import load_policy
-    from mosar.policy.device import resolve_device
-    from mosar.serve import PolicyServer
+    from mosar.eval.run import eval_settings  # startup
+    from mosar.policy.checkpoint import load_policy  # startup
+    from mosar.policy.device import resolve_device  # startup
+    from mosar.serve import PolicyServer  # startup
 
     policy = load_policy(checkpoint).to(resolve_device(device))
     n, _ = eval_settings(checkpoint, policy, num_steps)
@@ -171,7 +171,7 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
 
 def report_cmd(runs: tuple[str, ...], out: str = "runs/report", train_logs: tuple[str, ...] = (), labels: tuple[str, ...] = ()) -> int:
     """Compare evaluation directories at the prompt level and write report.md with plots."""
-    from mosar.eval.report import report
+    from mosar.eval.report import report  # startup
 
     path = report(runs, out, train_logs, labels)
     print(f"report: {path}")
@@ -182,7 +182,7 @@ def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | 
              fresh_base: bool = False) -> int:
     """The end-to-end main job: base (packaged, or pretrained) -> MOSAR (cpu preset) -> eval base and
     MOSAR on unseen and trained prompts -> report."""
-    from mosar.demo import demo
+    from mosar.demo import demo  # startup
 
     demo(out, base, iterations, workers or None, fresh_base)
     return 0
@@ -198,7 +198,7 @@ def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"]
     non-core methods instead of the size's; --seeds 2 3: those of the core methods (base, PPO, OPSD-S,
     MOSAR); --tasks A B: train, and evaluate the trained / unseen prompts, on
     these training tasks instead of the size's)."""
-    from mosar.study import study
+    from mosar.study import study  # startup
 
     study(out, size, methods, base, prompts, workers or None, report_only, device=device, extra_seeds=extra_seeds or None,
           tasks=tasks or None, seeds=seeds or None)
@@ -211,7 +211,7 @@ def pi05_cmd(out: str, tokenizer: str, size: Literal["pi05", "tiny"] = "pi05", l
     """Make a MOSAR pi0.5 checkpoint: --lerobot DIR imports LeRobot's pi05 model.safetensors (+ config.json);
     without it the weights are random (CPU checks of the pipeline with --size tiny). --tokenizer DIR holds
     tokenizer.json (PaliGemma's for real weights). The env-facing sizes default to the embedded suite's (64 px; tiny: 32)."""
-    from mosar.policy.pi05.convert import make_pi05_checkpoint
+    from mosar.policy.pi05.convert import make_pi05_checkpoint  # startup
 
     given = dict(action_dim=action_dim, state_dim=state_dim, image_size=image_size, open_loop_steps=open_loop_steps,
                  chunk_horizon=chunk_horizon)
@@ -246,7 +246,7 @@ def _pop_option(args: list[str], flag: str, default: str) -> str:
 def _pi05_train_config(cfg, tokenizer: str, size: str):
     """``--policy pi05``: a MOSAR pi0.5 checkpoint is used as it is; a LeRobot pi05 directory is
     imported once into ``OUT/pi05_base`` (with ``--tokenizer``) and training starts from there."""
-    from mosar.policy.pi05.convert import is_mosar_checkpoint, make_pi05_checkpoint
+    from mosar.policy.pi05.convert import is_mosar_checkpoint, make_pi05_checkpoint  # startup
 
     if is_mosar_checkpoint(cfg.checkpoint):
         return cfg
@@ -261,7 +261,7 @@ def _pi05_train_config(cfg, tokenizer: str, size: str):
 def train_main(argv: list[str]) -> int:
     """``mosar train [--preset cpu|smoke|paper-robolab] [--FIELD VALUE ...]``: the preset sets the
     defaults, every TrainConfig field is overridable."""
-    from mosar.method.config import PRESETS, TrainConfig, train_preset
+    from mosar.method.config import PRESETS, TrainConfig, train_preset  # startup
 
     args = list(argv)
     preset = _pop_option(args, "--preset", "cpu")
@@ -276,10 +276,10 @@ def train_main(argv: list[str]) -> int:
                                "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).")
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
-    from mosar.envs.vector import RestartBudgetExhausted
-    from mosar.method.checkpointing import TrainingInterrupted
-    from mosar.method.trainer import NonFiniteLoss, Trainer
-    from mosar.policy.checkpoint import read_pointer
+    from mosar.envs.vector import RestartBudgetExhausted  # startup
+    from mosar.method.checkpointing import TrainingInterrupted  # startup
+    from mosar.method.trainer import NonFiniteLoss, Trainer  # startup
+    from mosar.policy.checkpoint import read_pointer  # startup
 
     trainer = Trainer(cfg)
     try:

@@ -11,17 +11,18 @@ import json
 import time
 from dataclasses import replace
 from pathlib import Path
+from mosar.eval.report import report
+from mosar.eval.run import evaluate
+from mosar.method.config import CPU_TRAIN
+from mosar.method.trainer import train_to_end
+from mosar.policy.checkpoint import load_policy, packaged_base
+from mosar.pretrain import PretrainConfig, pretrain
 
 
 def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None = None, workers: int | None = None,
          fresh_base: bool = False) -> Path:
     from rich.console import Console
 
-    from mosar.eval.report import report
-    from mosar.eval.run import evaluate
-    from mosar.method.config import CPU_TRAIN
-    from mosar.method.trainer import train_to_end
-    from mosar.policy.checkpoint import load_policy, packaged_base
 
     console = Console()
     root = Path(out)
@@ -34,7 +35,6 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
             base = str(shipped)
             console.print(f"[bold]1/4 base[/]: the packaged base checkpoint ({shipped}); --fresh-base pretrains one here")
         else:
-            from mosar.pretrain import PretrainConfig, pretrain
 
             console.print("[bold]1/4 base[/]: pretraining the built-in VLA on scripted-expert demonstrations")
             base = str(pretrain(PretrainConfig(out=str(root / "pretrain"), workers=workers or 0)))

@@ -24,9 +24,11 @@ import torch
 from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite
-from mosar.policy.checkpoint import resolve_checkpoint
+from mosar.policy.checkpoint import load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.recovery import collect_recovery_job
+from mosar.flow.distill import distillation_loss, sample_distill_time
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 
 
 @dataclass(frozen=True)
@@ -118,8 +120,8 @@ def _collect_job(args) -> dict:
     task, indices, cfg = args[:3]
     sloppy = len(args) > 3 and bool(args[3])
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from mosar.envs.expert import ScriptedExpert
-    from mosar.envs.tabletop import EnvConfig, TabletopEnv
+    from mosar.envs.expert import ScriptedExpert  # startup: MuJoCo loads in the demo workers, not with the CLI
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
 
     env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {"external": [], "wrist": [], "state": [], "action": []}
@@ -263,9 +265,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from mosar.flow.distill import distillation_loss, sample_distill_time
-    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-    from mosar.policy.checkpoint import save_policy
 
     console = Console()
     if cfg.threads:
@@ -293,7 +292,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     ds = ChunkDataset(demos, cfg.chunk_horizon)
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        from mosar.policy.checkpoint import load_policy
 
         policy = load_policy(cfg.init)
         if (policy.cfg.chunk_horizon, policy.cfg.image_size) != (cfg.chunk_horizon, cfg.image_size):
@@ -362,7 +360,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             bar.update(tid, completed=step, loss=running)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
-                from mosar.policy.checkpoint import policy_state
 
                 torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
@@ -370,7 +367,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum())}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
-        from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)

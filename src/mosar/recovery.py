@@ -17,6 +17,9 @@ import os
 
 import numpy as np
 import torch
+from mosar.envs.scenes import TASKS
+from mosar.policy.act import executed_steps, policy_actions
+from mosar.policy.checkpoint import load_policy
 
 FRAME_KEYS = ("external", "wrist", "state", "action")
 
@@ -26,7 +29,6 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
     """One episode: ``policy`` acts (its open-loop steps of each chunk) until control step ``takeover``, then ``expert``.
     Returns the expert's frames from the takeover on, or None when the episode did not end in
     success after the takeover."""
-    from mosar.policy.act import executed_steps, policy_actions
 
     obs = env.reset(instruction=prompt)
     ep: dict[str, list] = {k: [] for k in FRAME_KEYS}
@@ -56,10 +58,8 @@ def collect_recovery_job(args) -> dict:
     task, indices, cfg = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     torch.set_num_threads(1)
-    from mosar.envs.expert import ScriptedExpert
-    from mosar.envs.scenes import TASKS
-    from mosar.envs.tabletop import EnvConfig, TabletopEnv
-    from mosar.policy.checkpoint import load_policy
+    from mosar.envs.expert import ScriptedExpert  # startup: MuJoCo loads in the workers, not with the CLI
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
 
     policy = load_policy(cfg.recovery_policy or cfg.init)
     policy.eval()

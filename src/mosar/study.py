@@ -33,6 +33,12 @@ from mosar.policy.device import resolve_device
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TRAINING_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
+from mosar.eval.protocols import load_prompt_file
+from mosar.eval.report import _plot_outcomes
+from mosar.eval.run import evaluate
+from mosar.io import write_json_atomic
+from mosar.method.trainer import train_to_end
+from mosar.policy.checkpoint import load_policy, packaged_base
 
 #: the study's rows: "base" (the untrained checkpoint), then every runnable configuration of
 #: mosar.method.config.RUN_LABELS (the paper's methods and ablations, then the variants)
@@ -124,7 +130,6 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     root = Path(out)
     protocols = PROTOCOLS + (("prompts",) if prompts else ())
     if prompts:
-        from mosar.eval.protocols import load_prompt_file
 
         load_prompt_file(prompts)  # a bad prompt file fails before any training
     console = Console()
@@ -160,10 +165,6 @@ def evaluated(eval_dir: Path, protocols: Sequence[str]) -> bool:
 
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
-    from mosar.policy.checkpoint import packaged_base
-    from mosar.eval.run import evaluate
-    from mosar.method.trainer import train_to_end
-    from mosar.policy.checkpoint import load_policy
 
     if base is None:
         shipped = packaged_base()
@@ -279,7 +280,6 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
                                  for s, rs in evals[m].items() if any(row["protocol"] == p for row in rs)}
             entry["train_seconds_per_run"] = train_seconds  # wall time of one training run (method level)
             result[m][p] = entry
-    from mosar.io import write_json_atomic
 
     write_json_atomic(root / "study.json", result)
     (root / "study.md").write_text(study_markdown(result, evals, names, protocols, root))
@@ -387,7 +387,6 @@ def _plots(root: Path, result: dict, evals: dict, names: Sequence[str], protocol
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mosar.eval.report import _plot_outcomes
 
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(protocols) * len(names) / 3), 3.8))
     width = 0.8 / len(names)

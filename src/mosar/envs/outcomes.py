@@ -19,6 +19,7 @@ failures.
 from __future__ import annotations
 
 from mosar.envs.scenes import TASKS, TaskSpec
+from mosar.envs.success import goal_success
 
 OUTCOMES = ("success", "wrong_object", "wrong_goal", "never_grasped", "dropped", "timeout_holding")
 LANGUAGE_FAILURES = ("wrong_object", "wrong_goal")
@@ -49,7 +50,6 @@ class OutcomeTracker:
                 self.grasped.add(name)
 
     def outcome(self, env, success: bool) -> str:
-        from mosar.envs.success import goal_success
 
         if success:
             return "success"

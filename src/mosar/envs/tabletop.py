@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mosar.envs.render import configure_gl
+from mosar.envs.render import configure_gl, make_renderer
 from mosar.suites import SUITE, SUITES, check_suite
 
 configure_gl()
@@ -42,6 +42,7 @@ import mujoco  # noqa: E402
 
 from mosar.envs.outcomes import OutcomeTracker  # noqa: E402
 from mosar.envs.scenes import DISTRACTORS, SCENES, ObjectSpec, SceneSpec, TaskSpec, get_task  # noqa: E402
+from mosar.envs.success import goal_success, task_success
 
 ACTION_DIM = 5
 STATE_DIM = 6
@@ -567,7 +568,6 @@ class TabletopEnv:
         if terminated or truncated:
             self.outcome = self._outcomes.outcome(self, success)
         if (terminated or truncated) and self.also_score:
-            from mosar.envs.success import goal_success
 
             self.also_result = {t: goal_success(self, get_task(t)) for t in self.also_score}
         obs = self.observation() if render else None
@@ -604,7 +604,6 @@ class TabletopEnv:
         """RGB image (size, size, 3) uint8 from ``camera``."""
         size = size or self.config.image_size
         if self._renderer is None or self._renderer.height != size:
-            from mosar.envs.render import make_renderer
 
             if self._renderer is not None:
                 self._renderer.close()
@@ -620,7 +619,6 @@ class TabletopEnv:
         return obs
 
     def check_success(self) -> bool:
-        from mosar.envs.success import task_success
 
         return task_success(self)
 

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-import json
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Sequence
+from mosar.envs.expert import run_expert_episode
+from mosar.envs.scenes import TRAINING_TASKS, get_task
+from mosar.envs.tabletop import TabletopEnv, env_config_for
+from mosar.envs.vector import stack_obs
+from mosar.policy.act import policy_actions
+from mosar.policy.checkpoint import load_policy
 
 
 @dataclass
@@ -26,8 +31,6 @@ class ExpertCell:
 
 def _expert_job(args) -> tuple[str, bool, list[tuple[bool, int]]]:
     task, distractors, indices, seed, config = args
-    from mosar.envs.expert import run_expert_episode
-    from mosar.envs.tabletop import TabletopEnv
 
     out = []
     for i in indices:
@@ -41,7 +44,6 @@ def evaluate_expert(tasks: Sequence[str], episodes: int, seed: int = 0, workers:
                     distractor_variants: bool = True, config=None, progress: bool = True) -> list[ExpertCell]:
     """Success of the scripted expert per task (and distractor variant of the training tasks);
     episode i uses env index i (its own layout) and its first reset."""
-    from mosar.envs.scenes import TRAINING_TASKS, get_task
 
     for t in tasks:
         get_task(t)
@@ -66,8 +68,6 @@ def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_st
     import numpy as np
     import torch
 
-    from mosar.envs.vector import stack_obs
-    from mosar.policy.act import policy_actions
 
     gen = torch.Generator().manual_seed(noise_seed)
     obs = env.reset()
@@ -88,15 +88,12 @@ def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0
     GIF (or MP4 with imageio-ffmpeg)."""
     import imageio.v2 as imageio
 
-    from mosar.envs.expert import run_expert_episode
-    from mosar.envs.tabletop import TabletopEnv, env_config_for
 
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"recording needs a .gif or .mp4 path, got {str(out)!r}")
     policy = None
     if checkpoint:
-        from mosar.policy.checkpoint import load_policy
 
         policy = load_policy(checkpoint)
         config = config or env_config_for(policy)

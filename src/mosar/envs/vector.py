@@ -25,6 +25,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from mosar.envs.scenes import get_task
+
 
 @dataclass(frozen=True)
 class EnvSpec:
@@ -76,7 +78,7 @@ class _EnvGroup:
     """The envs one worker owns; also the serial backend's engine."""
 
     def __init__(self, specs: Sequence[EnvSpec], config, seed: int, render: bool) -> None:
-        from mosar.envs.tabletop import TabletopEnv
+        from mosar.envs.tabletop import TabletopEnv  # lazy: MuJoCo loads in the env workers
 
         self.envs = [TabletopEnv(s.task, config, seed=seed if s.seed is None else s.seed, env_index=s.env_index,
                                  distractors=s.distractors, render=render, also_score=s.also_score) for s in specs]
@@ -356,8 +358,6 @@ class SubprocEnvs:
 
 def make_envs(specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None) -> EnvBackend:
     """Serial envs for ``num_workers == 0``, worker processes otherwise (default: one per core)."""
-    from mosar.envs.scenes import get_task
-
     for s in specs:
         get_task(s.task)  # refuse an unknown task before starting any process
     if num_workers == 0:

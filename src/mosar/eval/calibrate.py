@@ -23,6 +23,10 @@ from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, write_episodes
+from mosar.eval.rollout import run_episodes
+from mosar.io import write_json_atomic
+from mosar.policy.act import executed_steps
+from mosar.policy.checkpoint import load_policy
 
 
 def calibration_requests(trials: int = 40) -> list:
@@ -85,10 +89,6 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     from rich.console import Console
     from rich.table import Table
 
-    from mosar.io import write_json_atomic
-    from mosar.eval.rollout import run_episodes
-    from mosar.policy.act import executed_steps
-    from mosar.policy.checkpoint import load_policy
 
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode

@@ -10,6 +10,9 @@ import numpy as np
 import torch
 
 from mosar.policy.act import executed_steps, policy_actions
+from mosar.envs.scenes import get_task
+from mosar.envs.tabletop import env_config_for
+from mosar.envs.vector import EnvSpec, SubprocEnvs
 
 
 @dataclass(frozen=True)
@@ -27,7 +30,6 @@ class EpisodeRequest:
 
     def env_spec(self):
         """The env this episode runs in."""
-        from mosar.envs.vector import EnvSpec
 
         return EnvSpec(self.task, self.env_index, self.distractors, self.seed, (self.scorer,) if self.scorer else ())
 
@@ -69,9 +71,6 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     then the policy re-plans. ``sde`` = (J, nu): chunks from the hybrid sampler (see :func:`policy_actions`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from mosar.envs.scenes import get_task
-    from mosar.envs.tabletop import env_config_for
-    from mosar.envs.vector import SubprocEnvs
 
     for r in requests:
         get_task(r.task)

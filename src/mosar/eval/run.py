@@ -10,10 +10,15 @@ from typing import Sequence
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity
-from mosar.eval.rollout import EpisodeResult
-from mosar.io import check_writable_dir
+from mosar.eval.rollout import EpisodeResult, run_episodes
+from mosar.io import check_writable_dir, write_json_atomic
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 from mosar.policy.device import resolve_device
+from mosar.constants import PAPER_ROBOLAB
+from mosar.envs.tabletop import env_config_for
+from mosar.policy.act import executed_steps
+from mosar.policy.checkpoint import load_policy, read_metadata, resolve_checkpoint
+from mosar.serve import RemotePolicy
 
 
 WAVE = 48  # envs evaluated at a time
@@ -52,9 +57,6 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     """``(N, EnvConfig)`` of an evaluation: N from the argument, else the checkpoint's training
     config, else Table A1; the env's image size from the policy and its time limit from the argument
     or the suite's default."""
-    from mosar.constants import PAPER_ROBOLAB
-    from mosar.envs.tabletop import env_config_for
-    from mosar.policy.checkpoint import read_metadata, resolve_checkpoint
 
     if num_steps is None:
         meta = read_metadata(resolve_checkpoint(checkpoint))
@@ -84,10 +86,6 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     what RL optimises; each episode's draws are its own, so two policies see the same noise)."""
     from rich.console import Console
 
-    from mosar.io import write_json_atomic
-    from mosar.eval.rollout import run_episodes
-    from mosar.policy.act import executed_steps
-    from mosar.policy.checkpoint import load_policy, resolve_checkpoint
 
     for p in protocols:
         if p not in P.PROTOCOLS:
@@ -99,8 +97,6 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     check_writable_dir(out)
     if server:
-        from mosar.envs.tabletop import env_config_for
-        from mosar.serve import RemotePolicy
 
         policy = RemotePolicy(server)
         checkpoint = checkpoint or server

@@ -20,7 +20,7 @@ from mosar.io import read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import barrier
 from mosar.method.drift import Probe
-from mosar.policy.checkpoint import read_pointer
+from mosar.policy.checkpoint import CorruptCheckpoint, read_pointer, read_weights, save_policy, verify_checkpoint, write_checksums
 
 
 class TrainingInterrupted(Exception):
@@ -75,7 +75,6 @@ class Checkpointing:
 
     def save(self) -> Path:
         """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
-        from mosar.policy.checkpoint import save_policy, write_checksums
 
         d = self.out / f"iter_{self.iteration:04d}"
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
@@ -128,7 +127,6 @@ class Checkpointing:
         missing, truncated or corrupted (checksums.json) is skipped, with a message, for the one before."""
         from rich.console import Console
 
-        from mosar.policy.checkpoint import CorruptCheckpoint, read_weights, verify_checkpoint
 
         candidates = self.resume_candidates()
         if not candidates:

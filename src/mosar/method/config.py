@@ -6,6 +6,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
+from mosar.data import task_prompts
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.method.gate import GateConfig, tau_lo_from_budget
 
@@ -134,8 +135,6 @@ class TrainConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
         if self.method in ("mosar", "opsd-s", "opsd-m"):
-            from mosar.data import task_prompts
-
             for t in self.tasks:
                 task_prompts(t)  # a training task needs a prompt set
         if self.method == "mosar":
@@ -155,7 +154,7 @@ class TrainConfig:
             if self.teacher_explore_iterations < 1 or self.teacher_explore_iterations >= self.iterations:
                 raise ValueError(f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}")
             if self.teacher_candidates not in ("training", "training+table-a4"):
-                from mosar.eval.protocols import load_prompt_file  # optional file: validated before any start-up
+                from mosar.eval.protocols import load_prompt_file  # startup: protocols load MuJoCo; a candidates file is rare
 
                 missing = set(self.tasks) - set(load_prompt_file(self.teacher_candidates))
                 if missing:

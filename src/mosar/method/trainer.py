@@ -34,6 +34,9 @@ from mosar.policy.interface import sample_actions_hybrid
 from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, scale_actor_advantages
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update
+from mosar.envs.tabletop import env_config_for
+from mosar.envs.vector import EnvSpec, make_envs
+from mosar.policy.checkpoint import load_policy
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -65,9 +68,6 @@ class Batch:
 
 class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
-        from mosar.envs.tabletop import env_config_for
-        from mosar.envs.vector import EnvSpec, make_envs
-        from mosar.policy.checkpoint import load_policy
 
         self.cfg = cfg
         self.rank, self.world = init_from_env()  # torchrun: data-parallel learners (mosar.method.dist)
@@ -109,7 +109,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
-            from mosar.envs.ray_envs import RayEnvs  # optional extra
+            from mosar.envs.ray_envs import RayEnvs  # optional: the [ray] extra
 
             envs = RayEnvs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address)
         self.envs = envs or make_envs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)

@@ -80,7 +80,7 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     (version, time, caller's metadata such as seed and training config) into ``directory``."""
     from safetensors.torch import save
 
-    from mosar.policy.builtin.modeling import ARCHITECTURE
+    from mosar.policy.builtin.modeling import ARCHITECTURE  # cycle: the policy packages import this module
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -156,7 +156,7 @@ def read_weights(directory: str | Path, map_location: str = "cpu") -> dict[str, 
 def load_policy(directory: str | Path, map_location: str = "cpu"):
     """Load a built-in VLA checkpoint (a policy directory, or a training run's latest iteration);
     clear errors for a missing path or another architecture."""
-    from mosar.policy import builtin, pi05
+    from mosar.policy import builtin, pi05  # cycle
 
     d = resolve_checkpoint(directory)
     if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():

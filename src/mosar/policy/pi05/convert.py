@@ -51,7 +51,7 @@ def make_pi05_checkpoint(out: str | Path, tokenizer: str | Path, size: str = "pi
     checked before the model is built."""
     from safetensors.torch import load_file
 
-    from mosar.policy.checkpoint import save_policy
+    from mosar.policy.checkpoint import save_policy  # cycle
 
     if size not in SIZES:
         raise ValueError(f"unknown pi0.5 size {size!r}; sizes: {', '.join(SIZES)}")
