@@ -11,6 +11,7 @@ import json
 import time
 from dataclasses import replace
 from pathlib import Path
+
 from mosar.eval.report import report
 from mosar.eval.run import evaluate
 from mosar.method.config import CPU_TRAIN
@@ -23,7 +24,6 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
          fresh_base: bool = False) -> Path:
     from rich.console import Console
 
-
     console = Console()
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
@@ -35,7 +35,6 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
             base = str(shipped)
             console.print(f"[bold]1/4 base[/]: the packaged base checkpoint ({shipped}); --fresh-base pretrains one here")
         else:
-
             console.print("[bold]1/4 base[/]: pretraining the built-in VLA on scripted-expert demonstrations")
             base = str(pretrain(PretrainConfig(out=str(root / "pretrain"), workers=workers or 0)))
     load_policy(base)  # a bad base fails here, before any long work

@@ -265,7 +265,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-
     console = Console()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -292,7 +291,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     ds = ChunkDataset(demos, cfg.chunk_horizon)
     torch.manual_seed(cfg.seed)
     if cfg.init:
-
         policy = load_policy(cfg.init)
         if (policy.cfg.chunk_horizon, policy.cfg.image_size) != (cfg.chunk_horizon, cfg.image_size):
             raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon} and image_size "
@@ -360,14 +358,12 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
             bar.update(tid, completed=step, loss=running)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
-
                 torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum())}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
-
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)
     console.print(f"base checkpoint: {base} (final loss {history[-1][1]:.4f}, {time.perf_counter() - t0:.0f} s)")

@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 import torch
+
 from mosar.envs.scenes import TASKS
 from mosar.policy.act import executed_steps, policy_actions
 from mosar.policy.checkpoint import load_policy
@@ -29,7 +30,6 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
     """One episode: ``policy`` acts (its open-loop steps of each chunk) until control step ``takeover``, then ``expert``.
     Returns the expert's frames from the takeover on, or None when the episode did not end in
     success after the takeover."""
-
     obs = env.reset(instruction=prompt)
     ep: dict[str, list] = {k: [] for k in FRAME_KEYS}
     step, done, chunk = 0, False, []

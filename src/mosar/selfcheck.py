@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 
 import torch
+
 from mosar.constants import PAPER_REALM, PAPER_ROBOLAB
 from mosar.flow import hybrid_sample, sde_mean_std, step_times, transition_logprob
 from mosar.method.gate import gap_standard_error, tau_lo_from_budget
@@ -36,7 +37,6 @@ def _gaussian_field(m: float, s: float):
 
 
 def run_checks(samples: int = 100_000, steps: int = 100, seed: int = 0) -> list[Check]:
-
     checks: list[Check] = []
     m, s, nu = 1.0, 0.5, PAPER_ROBOLAB.noise_level
     field = _gaussian_field(m, s)

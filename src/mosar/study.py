@@ -34,7 +34,7 @@ from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TRAINING_TASKS
 from mosar.eval.stats import coefficient_of_variation, compare, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, outcome_shares, read_episodes
 from mosar.eval.protocols import load_prompt_file
-from mosar.eval.report import _plot_outcomes
+from mosar.eval.report import plot_outcomes
 from mosar.eval.run import evaluate
 from mosar.io import write_json_atomic
 from mosar.method.trainer import train_to_end
@@ -130,7 +130,6 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     root = Path(out)
     protocols = PROTOCOLS + (("prompts",) if prompts else ())
     if prompts:
-
         load_prompt_file(prompts)  # a bad prompt file fails before any training
     console = Console()
     if not report_only:
@@ -165,7 +164,6 @@ def evaluated(eval_dir: Path, protocols: Sequence[str]) -> bool:
 
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
          workers: int | None, progress: bool, console, device: str = "cpu") -> None:
-
     if base is None:
         shipped = packaged_base()
         if shipped is None:
@@ -280,7 +278,6 @@ def build_report(root: Path, names: Sequence[str] | None = None, protocols: Sequ
                                  for s, rs in evals[m].items() if any(row["protocol"] == p for row in rs)}
             entry["train_seconds_per_run"] = train_seconds  # wall time of one training run (method level)
             result[m][p] = entry
-
     write_json_atomic(root / "study.json", result)
     (root / "study.md").write_text(study_markdown(result, evals, names, protocols, root))
     _plots(root, result, evals, names, protocols)
@@ -387,7 +384,6 @@ def _plots(root: Path, result: dict, evals: dict, names: Sequence[str], protocol
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(protocols) * len(names) / 3), 3.8))
     width = 0.8 / len(names)
     for i, m in enumerate(names):
@@ -405,4 +401,4 @@ def _plots(root: Path, result: dict, evals: dict, names: Sequence[str], protocol
     fig.savefig(root / "study_success.png", dpi=120)
     plt.close(fig)
     pooled = {m: [r for rs in evals[m].values() for r in rs if r["protocol"] in ("unseen", "trained")] for m in names}
-    _plot_outcomes(pooled, root / "study_outcomes.png")
+    plot_outcomes(pooled, root / "study_outcomes.png")

@@ -50,7 +50,6 @@ class OutcomeTracker:
                 self.grasped.add(name)
 
     def outcome(self, env, success: bool) -> str:
-
         if success:
             return "success"
         pick = set(self.task.pick)

@@ -568,7 +568,6 @@ class TabletopEnv:
         if terminated or truncated:
             self.outcome = self._outcomes.outcome(self, success)
         if (terminated or truncated) and self.also_score:
-
             self.also_result = {t: goal_success(self, get_task(t)) for t in self.also_score}
         obs = self.observation() if render else None
         return obs, reward, terminated, truncated, {"success": self.succeeded, "steps": self.steps}
@@ -604,7 +603,6 @@ class TabletopEnv:
         """RGB image (size, size, 3) uint8 from ``camera``."""
         size = size or self.config.image_size
         if self._renderer is None or self._renderer.height != size:
-
             if self._renderer is not None:
                 self._renderer.close()
             self._renderer = make_renderer(self.model, size, size)
@@ -619,7 +617,6 @@ class TabletopEnv:
         return obs
 
     def check_success(self) -> bool:
-
         return task_success(self)
 
     def close(self) -> None:

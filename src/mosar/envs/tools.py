@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Sequence
+
 from mosar.envs.expert import run_expert_episode
 from mosar.envs.scenes import TRAINING_TASKS, get_task
 from mosar.envs.tabletop import TabletopEnv, env_config_for
@@ -31,7 +32,6 @@ class ExpertCell:
 
 def _expert_job(args) -> tuple[str, bool, list[tuple[bool, int]]]:
     task, distractors, indices, seed, config = args
-
     out = []
     for i in indices:
         env = TabletopEnv(task, config, seed=seed, env_index=i, distractors=distractors, render=False)
@@ -44,7 +44,6 @@ def evaluate_expert(tasks: Sequence[str], episodes: int, seed: int = 0, workers:
                     distractor_variants: bool = True, config=None, progress: bool = True) -> list[ExpertCell]:
     """Success of the scripted expert per task (and distractor variant of the training tasks);
     episode i uses env index i (its own layout) and its first reset."""
-
     for t in tasks:
         get_task(t)
     cells = [(t, False) for t in tasks] + ([(t, True) for t in tasks if t in TRAINING_TASKS] if distractor_variants else [])
@@ -68,7 +67,6 @@ def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_st
     import numpy as np
     import torch
 
-
     gen = torch.Generator().manual_seed(noise_seed)
     obs = env.reset()
     while True:
@@ -88,13 +86,11 @@ def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0
     GIF (or MP4 with imageio-ffmpeg)."""
     import imageio.v2 as imageio
 
-
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"recording needs a .gif or .mp4 path, got {str(out)!r}")
     policy = None
     if checkpoint:
-
         policy = load_policy(checkpoint)
         config = config or env_config_for(policy)
     env = TabletopEnv(task, config, seed=seed, env_index=env_index, distractors=distractors, render=policy is not None,

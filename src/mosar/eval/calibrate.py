@@ -89,7 +89,6 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     from rich.console import Console
     from rich.table import Table
 
-
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     reqs = calibration_requests(trials)

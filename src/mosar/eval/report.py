@@ -49,7 +49,7 @@ def _plot_prompt_distribution(rows_by_run: dict[str, list[dict]], protocol: str,
     return True
 
 
-def _plot_outcomes(rows_by_run: dict[str, list[dict]], path: Path) -> bool:
+def plot_outcomes(rows_by_run: dict[str, list[dict]], path: Path) -> bool:
     """Stacked bars: per protocol and run, the share of episodes per outcome."""
     import matplotlib
 
@@ -240,7 +240,7 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
     for p in ("unseen", "trained"):
         if _plot_prompt_distribution(rows_by_run, p, out_dir / f"prompt_distribution_{p}.png"):
             plots.append(f"prompt_distribution_{p}.png")
-    if _plot_outcomes(rows_by_run, out_dir / "outcomes.png"):
+    if plot_outcomes(rows_by_run, out_dir / "outcomes.png"):
         plots.append("outcomes.png")
     for tl in train_logs:
         mp = Path(tl) / "metrics.jsonl"

@@ -30,7 +30,6 @@ class EpisodeRequest:
 
     def env_spec(self):
         """The env this episode runs in."""
-
         return EnvSpec(self.task, self.env_index, self.distractors, self.seed, (self.scorer,) if self.scorer else ())
 
 
@@ -70,7 +69,6 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     first ``open_loop_steps`` actions (default: the policy's, see :func:`executed_steps`) are executed,
     then the policy re-plans. ``sde`` = (J, nu): chunks from the hybrid sampler (see :func:`policy_actions`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
 
     for r in requests:
         get_task(r.task)

@@ -57,7 +57,6 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     """``(N, EnvConfig)`` of an evaluation: N from the argument, else the checkpoint's training
     config, else Table A1; the env's image size from the policy and its time limit from the argument
     or the suite's default."""
-
     if num_steps is None:
         meta = read_metadata(resolve_checkpoint(checkpoint))
         num_steps = int(meta.get("train_config", {}).get("num_denoise_steps", PAPER_ROBOLAB.num_denoise_steps))
@@ -86,7 +85,6 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     what RL optimises; each episode's draws are its own, so two policies see the same noise)."""
     from rich.console import Console
 
-
     for p in protocols:
         if p not in P.PROTOCOLS:
             raise ValueError(f"unknown protocol {p!r}; protocols: {', '.join(P.PROTOCOLS)}")
@@ -97,7 +95,6 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     check_writable_dir(out)
     if server:
-
         policy = RemotePolicy(server)
         checkpoint = checkpoint or server
         num_steps = int(policy.metadata.get("num_steps", 0))

@@ -75,7 +75,6 @@ class Checkpointing:
 
     def save(self) -> Path:
         """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
-
         d = self.out / f"iter_{self.iteration:04d}"
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
         if self.rank > 0:  # data-parallel: a rank's own sampler state goes beside rank 0's checkpoint
@@ -126,7 +125,6 @@ class Checkpointing:
         """Resume from out/latest if present; returns whether it did. A kept iteration whose files are
         missing, truncated or corrupted (checksums.json) is skipped, with a message, for the one before."""
         from rich.console import Console
-
 
         candidates = self.resume_candidates()
         if not candidates:

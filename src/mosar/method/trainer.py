@@ -68,7 +68,6 @@ class Batch:
 
 class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
-
         self.cfg = cfg
         self.rank, self.world = init_from_env()  # torchrun: data-parallel learners (mosar.method.dist)
         self.progress = progress and self.rank == 0
