@@ -55,12 +55,13 @@ def _selfcheck(samples: int = 100_000, steps: int = 100, seed: int = 0) -> int:
 
 
 def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, workers: int = 0, distractors: bool = True,
-           out: str | None = None) -> int:
-    """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task."""
+           out: str | None = None, suite: str = "v2") -> int:
+    """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task (--suite v1|v2)."""
     from rich.console import Console
     from rich.table import Table
 
     from mosar.envs.scenes import TASKS, get_task  # startup
+    from mosar.envs.tabletop import EnvConfig  # startup
     from mosar.envs.tools import cells_to_dict, evaluate_expert  # startup
     from mosar.io import write_json_atomic  # startup
 
@@ -72,8 +73,9 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
     import time
 
     t0 = time.perf_counter()
-    cells = evaluate_expert(names, episodes, seed=seed, workers=workers or None, distractor_variants=distractors)
-    table = Table(title=f"scripted expert, {episodes} episodes per cell, seed {seed} ({time.perf_counter() - t0:.0f} s)")
+    config = EnvConfig(suite=suite)  # an unknown suite fails here
+    cells = evaluate_expert(names, episodes, seed=seed, workers=workers or None, distractor_variants=distractors, config=config)
+    table = Table(title=f"scripted expert, suite {suite}, {episodes} episodes per cell, seed {seed} ({time.perf_counter() - t0:.0f} s)")
     for col in ("task", "split", "distractors", "success", "mean steps"):
         table.add_column(col)
     for c in cells:
