@@ -26,6 +26,7 @@ from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite
 from mosar.policy.checkpoint import load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy
 from mosar.policy.device import autocast, resolve_device, to_device
+from mosar.dagger import collect_dagger_job
 from mosar.recovery import collect_recovery_job
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
@@ -66,6 +67,9 @@ class PretrainConfig:
     recovery_seed: int = 2000  # layout seed of the recovery episodes
     recovery_max_takeover: int = 90  # the expert takes over at a control step drawn from 0..this
     recovery_num_steps: int = 10  # Euler steps of that policy
+    dagger_episodes_per_task: int = 0  # DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan
+    dagger_policy: str = ""  # the policy DAgger rolls out (default: init)
+    dagger_seed: int = 4000  # layout seed of the DAgger episodes
     sloppy_episodes_per_task: int = 0  # demonstrations of a sloppy operator, labelled with pool phrasings only
     sloppy_std: float = 0.05  # std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)
     sloppy_rho: float = 0.9  # AR(1) coefficient of that noise (per control step)
@@ -95,6 +99,8 @@ class PretrainConfig:
             raise ValueError(f"recovery_episodes_per_task must be >= 0, got {self.recovery_episodes_per_task}")
         if self.recovery_episodes_per_task and not (self.recovery_policy or self.init):
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
+        if self.dagger_episodes_per_task < 0 or (self.dagger_episodes_per_task and not (self.dagger_policy or self.init)):
+            raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
         if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
             raise FileNotFoundError(f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)")
         if self.lr <= 0 or not math.isfinite(self.lr):
@@ -187,8 +193,9 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     task_ids = {t: i for i, t in enumerate(cfg.tasks)}
     if not any(len(p["lengths"]) for p in parts):
         raise RuntimeError(f"{label}: no successful episode in {sum(p['tried'] for p in parts)} tries")
+    keys = ("external", "wrist", "state", "action") + (("dagger_chunk",) if "dagger_chunk" in parts[0] else ())
     data = {
-        **{k: np.concatenate([p[k] for p in parts if len(p["lengths"])]) for k in ("external", "wrist", "state", "action")},
+        **{k: np.concatenate([p[k] for p in parts if len(p["lengths"])]) for k in keys},
         "lengths": np.concatenate([p["lengths"] for p in parts]),
         "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
         "tried": np.asarray(sum(p["tried"] for p in parts)),
@@ -201,14 +208,18 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
 
 
 def merge_demos(demos: dict, more: dict, flag: str = "episode_recovery") -> dict:
-    """Demonstrations followed by more (recovery or sloppy) demonstrations, flagged per episode
-    (``flag``: ``episode_recovery`` | ``episode_sloppy``)."""
+    """Demonstrations followed by more (recovery, sloppy or DAgger) demonstrations, flagged per episode
+    (``flag``: ``episode_recovery`` | ``episode_sloppy`` | ``episode_dagger``); DAgger frames bring their
+    own chunk labels (``dagger_chunk``, in frame order)."""
     out = {k: np.concatenate([demos[k], more[k]]) for k in ("external", "wrist", "state", "action", "lengths",
                                                            "episode_task")}
     out["tried"] = np.asarray(int(demos["tried"]) + int(more["tried"]))
-    for f in ("episode_recovery", "episode_sloppy"):
+    for f in ("episode_recovery", "episode_sloppy", "episode_dagger"):
         mine = demos.get(f, np.zeros(len(demos["lengths"]), dtype=bool))
         out[f] = np.concatenate([mine, np.full(len(more["lengths"]), f == flag)])
+    chunks = [d["dagger_chunk"] for d in (demos, more) if "dagger_chunk" in d]
+    if chunks:
+        out["dagger_chunk"] = np.concatenate(chunks)
     return out
 
 
@@ -226,13 +237,20 @@ class ChunkDataset:
         self.frame_recovery = np.repeat(recovery, lengths)  # recovery frames: always the specific instruction
         sloppy = demos.get("episode_sloppy", np.zeros(len(lengths), dtype=bool))
         self.frame_sloppy = np.repeat(sloppy, lengths)  # sloppy frames: never the specific instruction
+        dagger = demos.get("episode_dagger", np.zeros(len(lengths), dtype=bool))
+        self.frame_dagger = np.repeat(dagger, lengths)  # DAgger frames: their own chunk label, the specific instruction
+        self.dagger_pos = np.cumsum(self.frame_dagger) - 1  # a DAgger frame's row of dagger_chunk
         self.horizon = horizon
         self.n = int(lengths.sum())
 
     def chunk(self, idx: np.ndarray) -> np.ndarray:
         offs = idx[:, None] + np.arange(self.horizon)[None]
         offs = np.minimum(offs, self.frame_end[idx, None] - 1)
-        return self.d["action"][offs]
+        out = self.d["action"][offs]
+        own = self.frame_dagger[idx]
+        if own.any():
+            out[own] = self.d["dagger_chunk"][self.dagger_pos[idx[own]], : self.horizon]
+        return out
 
 
 def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
@@ -241,7 +259,7 @@ def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_speci
     or for a recovery frame (those were collected under it), never for a sloppy frame, else ``pick``'s
     entry of the task's pool."""
     out = []
-    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx]) & ~ds.frame_sloppy[idx]):
+    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx] | ds.frame_dagger[idx]) & ~ds.frame_sloppy[idx]):
         task = ds.frame_task[i]
         out.append(specific[task] if sp else pools[task][k % len(pools[task])])
     return out
@@ -282,6 +300,12 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         console.print(f"recovery demonstrations: {len(rec['lengths'])} finished by the expert of {int(rec['tried'])} "
                       f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
         demos = merge_demos(demos, rec)
+    if cfg.dagger_episodes_per_task:
+        dag = collect_demos(cfg, out / "dagger.npz", progress, collect_dagger_job, cfg.dagger_episodes_per_task,
+                            "collecting DAgger labels")
+        console.print(f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
+                      f"expert's chunk ({time.perf_counter() - t0:.0f} s)")
+        demos = merge_demos(demos, dag, "episode_dagger")
     if cfg.sloppy_episodes_per_task:
         slop = collect_demos(cfg, out / "sloppy.npz", progress, _collect_job, cfg.sloppy_episodes_per_task,
                              "collecting sloppy demonstrations", extra=(True,))
@@ -362,7 +386,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                             "step": step, "history": history, "config": asdict(cfg)}, tmp)
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
-            "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum())}
+            "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
+            "dagger_frames": int(ds.frame_dagger.sum())}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)

@@ -18,6 +18,18 @@ YAW_TOL = 0.06
 class ScriptedExpert:
     """A finite-state expert for one env; ``act()`` returns the next normalised action (5,)."""
 
+    @classmethod
+    def resume(cls, env: TabletopEnv, target_object: str | None = None) -> "ScriptedExpert":
+        """An expert taking over the env in the state it is in (DAgger's labeller): carrying when it holds
+        the object (lifting while still low), approaching otherwise."""
+        expert = cls(env, target_object)
+        finger, table, _ = env.contacts(expert.obj)
+        if finger and not table:
+            tcp, obj = env.tcp_position(), env.object_position(expert.obj)
+            expert.offset = tcp[:2] - obj[:2]
+            expert.phase = "carry" if tcp[2] > CARRY_Z - 0.01 else "lift"
+        return expert
+
     def __init__(self, env: TabletopEnv, target_object: str | None = None, goal=None) -> None:
         self.env = env
         self.obj = target_object or env.task.pick[0]

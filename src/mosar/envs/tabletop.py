@@ -384,6 +384,18 @@ class TabletopEnv:
     def body_id(self, name: str) -> int:
         return self._body[name]
 
+    def copy_state_from(self, other: "TabletopEnv") -> None:
+        """Make this env (same task, suite and layout seed) a copy of ``other``'s current state: the
+        simulator (``mj_copyData``) and the env's own state (held object, command, step count), so that
+        an expert can be run forward here without touching ``other`` (DAgger's labels)."""
+        if (other.task.name, other.config, other.distractors) != (self.task.name, self.config, self.distractors):
+            raise ValueError("copy_state_from needs an env of the same task, config and distractors")
+        mujoco.mj_copyData(self.data, other.model, other.data)
+        self.model.eq_data[:] = other.model.eq_data  # the engaged weld's relative pose
+        self.attached, self._hold, self._squeeze = other.attached, other._hold, dict(other._squeeze)
+        self._target = other._target.copy()
+        self.steps, self.succeeded, self.instruction = other.steps, other.succeeded, other.instruction
+
     # ---- assisted grasp (suite v2)
     def pads_touching(self, name: str) -> tuple[bool, bool]:
         """Whether the (left, right) finger pad touches object ``name``."""

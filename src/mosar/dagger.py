@@ -1,0 +1,91 @@
+"""DAgger with action chunks (Ross, Gordon & Bagnell 2011) for pretraining the built-in VLA.
+
+The policy rolls out (its open-loop steps of each chunk, deterministic sampler, under the task's specific
+instruction); at every state where it re-plans, the scripted expert labels the H-step chunk it would
+execute from there: a shadow env is made a copy of the state (``TabletopEnv.copy_state_from``, i.e.
+``mj_copyData``), an expert resumes there (``ScriptedExpert.resume``: carrying what is held,
+approaching otherwise) and runs closed-loop for H control steps, its actions being the label. The policy's
+own chunk is what the real env executes, so the labelled states are the ones the policy visits —
+behaviour cloning's compounding error is what DAgger trains away. Each frame carries its own chunk
+label (``dagger_chunk``); the frames are labelled with the specific instruction, as recovery frames are.
+Everything is a function of (seed, task, env index)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from mosar.envs.scenes import TASKS
+from mosar.policy.act import executed_steps, policy_actions
+from mosar.policy.checkpoint import load_policy
+
+FRAME_KEYS = ("external", "wrist", "state", "action", "dagger_chunk")
+
+
+def expert_chunk(shadow, env, horizon: int) -> np.ndarray:
+    """The expert's next ``horizon`` actions from ``env``'s current state, run in ``shadow`` (``env`` is
+    left as it is); after the episode would end, its last action repeats."""
+    from mosar.envs.expert import ScriptedExpert  # startup: MuJoCo loads in the workers
+
+    shadow.copy_state_from(env)
+    expert = ScriptedExpert.resume(shadow)
+    out = []
+    for _ in range(horizon):
+        a = expert.act()
+        out.append(a)
+        if shadow.succeeded or shadow.steps >= shadow.config.time_limit:
+            break
+        _, _, term, trunc, _ = shadow.step(a, render=False)
+        if term or trunc:
+            break
+    while len(out) < horizon:
+        out.append(out[-1])
+    return np.stack(out).astype(np.float32)
+
+
+def dagger_episode(env, shadow, policy, prompt: str, generator: torch.Generator, num_steps: int) -> dict:
+    """One episode of the policy; every re-planning state labelled with the expert's chunk."""
+    obs = env.reset(instruction=prompt)
+    k = executed_steps(policy)
+    ep: dict[str, list] = {key: [] for key in FRAME_KEYS}
+    done = False
+    while not done:
+        label = expert_chunk(shadow, env, policy.chunk_horizon)
+        for key in ("external", "wrist", "state"):
+            ep[key].append(obs[key])
+        ep["action"].append(label[0])
+        ep["dagger_chunk"].append(label)
+        batch = {key: obs[key][None] for key in ("external", "wrist", "state")}
+        chunk = policy_actions(policy, batch, [prompt], [generator], num_steps)[0][:k]
+        obs, _, term, trunc, _ = env.step_chunk(chunk)
+        done = term or trunc
+    return {key: np.stack(v) for key, v in ep.items()}
+
+
+def collect_dagger_job(args) -> dict:
+    """A worker's share of the DAgger frames: ``(task, env indices, PretrainConfig)``."""
+    task, indices, cfg = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
+
+    policy = load_policy(cfg.dagger_policy or cfg.init)
+    policy.eval()
+    prompt = TASKS[task].instructions["specific"]
+    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
+    frames: dict[str, list] = {key: [] for key in FRAME_KEYS}
+    lengths = []
+    for i in indices:
+        env = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i)
+        shadow = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i, render=False)
+        gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.dagger_seed, i, 13]).integers(0, 2**31)))
+        ep = dagger_episode(env, shadow, policy, prompt, gen, cfg.recovery_num_steps)
+        env.close()
+        for key in FRAME_KEYS:
+            frames[key].append(ep[key])
+        lengths.append(len(ep["action"]))
+    out = {key: np.concatenate(v) if v else np.zeros((0,)) for key, v in frames.items()}
+    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=len(indices))
+    return out

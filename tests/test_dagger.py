@@ -1,0 +1,77 @@
+"""DAgger with chunks (mosar.dagger): the expert labels, from a copy of the state, the chunk it would run
+there, leaving the policy's env untouched; its frames keep their own chunk labels and the specific
+instruction in pretraining."""
+
+import json
+
+import numpy as np
+import torch
+
+from mosar.dagger import dagger_episode, expert_chunk
+from mosar.envs.expert import ScriptedExpert
+from mosar.envs.tabletop import EnvConfig, TabletopEnv
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import save_policy
+from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, merge_demos, pretrain
+
+TASK = "MustardInRightBin"
+CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
+
+
+def _env(render=True):
+    return TabletopEnv(TASK, EnvConfig(image_size=32), seed=4000, env_index=1, render=render)
+
+
+def _to_carrying(env):
+    env.reset()
+    expert = ScriptedExpert(env)
+    while expert.phase != "carry":
+        env.step(expert.act(), render=False)
+    for _ in range(3):
+        env.step(expert.act(), render=False)
+
+
+def test_the_expert_chunk_comes_from_a_copy_and_leaves_the_env_as_it_was():
+    env, shadow = _env(False), _env(False)
+    _to_carrying(env)
+    assert env.attached == "mustard"
+    before = (env.data.qpos.copy(), env.data.qvel.copy(), env.steps, env.attached)
+    chunk = expert_chunk(shadow, env, 8)
+    assert np.array_equal(env.data.qpos, before[0]) and np.array_equal(env.data.qvel, before[1])
+    assert (env.steps, env.attached) == before[2:]
+    # independent: the same state reached again in a third env, the resumed expert run there for real
+    twin = _env(False)
+    _to_carrying(twin)
+    expert = ScriptedExpert.resume(twin)
+    assert expert.phase == "carry", "holding the bottle high: the resumed expert carries (it does not re-approach)"
+    want = []
+    for _ in range(8):
+        a = expert.act()
+        want.append(a)
+        twin.step(a, render=False)
+    np.testing.assert_allclose(chunk, np.stack(want), atol=1e-6)
+    assert chunk[:, 4].min() > 0.9, "the label keeps the gripper closed while carrying"
+
+
+def test_dagger_frames_keep_their_own_chunks_and_the_specific_instruction(tmp_path):
+    torch.manual_seed(0)
+    policy = BuiltinVLA(CFG).eval()
+    ep = dagger_episode(_env(), _env(False), policy, "put the mustard in the right bin", torch.Generator().manual_seed(0), 2)
+    n = len(ep["action"])
+    assert ep["dagger_chunk"].shape == (n, 4, 5) and np.array_equal(ep["action"], ep["dagger_chunk"][:, 0])
+    z = lambda k: np.zeros((k, 2, 2, 3), np.uint8)
+    demos = {"external": z(5), "wrist": z(5), "state": np.zeros((5, 6), np.float32), "action": np.zeros((5, 5), np.float32),
+             "lengths": np.array([5]), "episode_task": np.array([0]), "tried": np.asarray(1)}
+    dag = {"external": z(3), "wrist": z(3), "state": np.zeros((3, 6), np.float32), "action": np.ones((3, 5), np.float32),
+           "dagger_chunk": np.arange(3 * 4 * 5, dtype=np.float32).reshape(3, 4, 5), "lengths": np.array([3]),
+           "episode_task": np.array([0]), "tried": np.asarray(1)}
+    ds = ChunkDataset(merge_demos(demos, dag, "episode_dagger"), 4)
+    got = ds.chunk(np.array([0, 5, 6, 7]))
+    assert np.array_equal(got[0], np.zeros((4, 5))) and np.array_equal(got[1:], dag["dagger_chunk"])
+    assert batch_prompts(ds, np.arange(8), np.zeros(8, int), np.zeros(8, bool), [("pool",)], ["specific"]) == ["pool"] * 5 + ["specific"] * 3
+
+    init = save_policy(tmp_path / "init", policy)
+    cfg = PretrainConfig(out=str(tmp_path / "run"), tasks=(TASK,), episodes_per_task=1, image_size=32, chunk_horizon=4,
+                         workers=1, batch_size=8, steps=1, init=str(init), dagger_episodes_per_task=1, recovery_num_steps=2)
+    meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
+    assert 0 < meta["dagger_frames"] < meta["frames"]
