@@ -105,5 +105,6 @@ def test_envs_that_do_not_split_over_the_ranks_are_refused(tiny_base, tmp_path, 
 
     tr = Trainer.__new__(Trainer)
     tr.cfg, tr.world, tr.rank = replace(SMOKE_TRAIN, envs_per_task=4, method="grpo", grpo_group_size=2), 4, 0
+    tr.group_size = 2  # what __init__ sets from grpo_group_size
     with pytest.raises(ValueError, match="does not split over 4 ranks"):
         tr._owned_envs(8)

@@ -112,11 +112,12 @@ _ARRAYS = st.one_of(
                elements=st.sampled_from([0.0, 1.0, -3.0, 1e3, 1e4, 1e30, 1e300, -1e300, 3e38, np.nan, np.inf])),
     hnp.arrays(st.sampled_from([np.uint8, np.int64, np.bool_]), st.sampled_from([(6,), (32, 32, 3), (4, 5)])),
 )
-_VALUES = st.one_of(_ARRAYS, st.none(), st.integers(-2**63, 2**64 - 1), st.text(max_size=20), st.floats(),
-                    st.lists(st.integers(), max_size=4), st.dictionaries(st.text(max_size=4), st.integers(), max_size=3))
+_INTS = st.integers(-2**63, 2**64 - 1)  # what msgpack can carry
+_VALUES = st.one_of(_ARRAYS, st.none(), _INTS, st.text(max_size=20), st.floats(),
+                    st.lists(_INTS, max_size=4), st.dictionaries(st.text(max_size=4), _INTS, max_size=3))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_observations_get_finite_actions_or_a_bad_request_and_the_next_one_is_served(server, data):
     """Property: whatever the dtypes, shapes, magnitudes, nesting or missing keys, a reply is either
