@@ -125,7 +125,7 @@ def _collate(results: list[tuple]) -> BatchStep:
 
 
 def _check_actions(actions: np.ndarray, n: int) -> np.ndarray:
-    from mosar.envs.tabletop import ACTION_DIM
+    from mosar.envs.tabletop import ACTION_DIM  # lazy: MuJoCo loads in the env workers
 
     a = np.asarray(actions, dtype=np.float64)
     if a.ndim != 3 or a.shape[0] != n or a.shape[2] != ACTION_DIM:
