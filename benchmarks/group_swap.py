@@ -22,7 +22,7 @@ from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import compare, per_prompt_rates  # noqa: E402
 from mosar.policy.checkpoint import load_policy, save_policy  # noqa: E402
-from mosar.study import pairing_key  # noqa: E402
+from mosar.eval.study_report import pairing_key  # noqa: E402
 
 
 def swapped(base: str, run: str, group: str, out: Path) -> Path:

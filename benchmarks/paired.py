@@ -16,7 +16,7 @@ import numpy as np
 
 from mosar.eval.stats import compare
 from mosar.eval.summary import read_episodes
-from mosar.study import pooled_rates
+from mosar.eval.study_report import pooled_rates
 
 
 def main() -> None:
