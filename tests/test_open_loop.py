@@ -77,5 +77,5 @@ def test_training_rollouts_execute_the_policys_open_loop_steps(tmp_path):
         raw = tr.rollout(tr.plan()[0])
     finally:
         tr.close()
-    assert raw["valid"].all() and raw["valid"].shape[0] == 3  # every env ran all L chunks
+    assert raw.valid.all() and raw.valid.shape[0] == 3  # every env ran all L chunks
     assert lengths == [2, 2, 2]

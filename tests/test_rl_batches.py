@@ -34,7 +34,7 @@ def test_uniform_groups_get_no_actor_advantage_and_mixed_ones_are_normalised_alo
     tr = make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True, iterations=1)
     plans, _ = tr.plan()
     raw = tr.rollout(plans)
-    raw["success"] = np.array([True, False, True, True, False, False, True, False])  # groups: mixed, all, none, mixed
+    raw.success = np.array([True, False, True, True, False, False, True, False])  # groups: mixed, all, none, mixed
     b = tr.build_batch(raw, plans)
     env = b.env.numpy()
     dropped = np.isin(env, [2, 3, 4, 5])

@@ -3,6 +3,7 @@ broken on purpose (teacher prompt, Eq. 9's normalisation, the controller, the sh
 rate, GRPO's advantage, OPSD-M's ties, the env roles)."""
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -144,7 +145,7 @@ def test_shared_optimizer_distills_at_055_eta0_on_the_one_state(make, step_rates
 
 def test_mosar_distillation_rate_is_cosine_scaled_and_baselines_cosine_over_their_run(make):
     tr = make(iterations=2)
-    assert tr.rates["eta_D"] == pytest.approx(0.55 * tr.cfg.eta_0)
+    assert tr.step_sizes["eta_D"] == pytest.approx(0.55 * tr.cfg.eta_0)
     ppo = make(method="ppo", iterations=4)
     ppo.iteration = 3
     assert ppo._set_rates()["eta_R"] == pytest.approx(ppo.cfg.baseline_lr * cosine_factor(3, 4, ppo.cfg.cosine_floor))
@@ -154,9 +155,9 @@ def test_grpo_uses_its_group_advantages_without_a_second_normalisation(make):
     tr = make(method="grpo", iterations=1)
     plans, _ = tr.plan()
     raw = tr.rollout(plans)
-    raw["success"] = np.array([True, False, False, False, True, True, True, False])[: tr.num_envs]
+    raw.success = np.array([True, False, False, False, True, True, True, False])[: tr.num_envs]
     batch = tr.build_batch(raw, plans)
-    expected = grpo_advantages(torch.from_numpy(raw["success"].astype(np.float32)), tr.cfg.grpo_group_size)[batch.env]
+    expected = grpo_advantages(torch.from_numpy(raw.success.astype(np.float32)), tr.cfg.grpo_group_size)[batch.env]
     torch.testing.assert_close(batch.actor_adv, expected)
 
 
@@ -165,7 +166,7 @@ def test_opsd_m_ties_are_broken_at_random(make):
     picked = set()
     for _ in range(16):
         plans, _ = tr.plan()
-        raw = {"success": np.zeros(tr.num_envs, dtype=bool)}  # every pair tied
+        raw = SimpleNamespace(success=np.zeros(tr.num_envs, dtype=bool))  # every pair tied (only .success is read)
         a = next(p.prompt for p in plans if p.task == 0 and p.condition == "opsd-a")
         teachers = tr.opsd_m_teachers(raw, plans)
         picked.add(teachers[0] == a)

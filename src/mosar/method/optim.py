@@ -117,6 +117,6 @@ class Optimizers:
         else:
             c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
             eta_r = eta_d = cfg.baseline_lr * c
-        self.rates = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
-        return self.rates
+        self.step_sizes = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+        return self.step_sizes
 

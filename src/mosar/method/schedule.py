@@ -105,14 +105,14 @@ class Schedule:
                 out[k * n + j] = plans[k * n + perm[j]]
         return out
 
-    def opsd_m_teachers(self, raw: dict, plans: list[EnvPlan]) -> dict[int, str]:
+    def opsd_m_teachers(self, raw, plans: list[EnvPlan]) -> dict[int, str]:
         """OPSD-M: the prompt of the pair with the higher rollout success teaches, the other learns."""
         teachers = {}
         for k in range(len(self.cfg.tasks)):
             by = {}
             for cond in ("opsd-a", "opsd-b"):
                 ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
-                hits, n = all_reduce_sum(torch.tensor([float(raw["success"][ids].sum()), len(ids)])).tolist()
+                hits, n = all_reduce_sum(torch.tensor([float(raw.success[ids].sum()), len(ids)])).tolist()
                 by[cond] = (hits / n, plans[ids[0]].prompt, ids)
             if by["opsd-a"][0] == by["opsd-b"][0]:  # a tie: broken at random with the run's generator
                 best = ("opsd-a", "opsd-b")[int(self.np_rng.integers(2))]
@@ -123,7 +123,7 @@ class Schedule:
                 plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
         return teachers
 
-    def observe_teachers(self, raw: dict, plans: list[EnvPlan]) -> None:
+    def observe_teachers(self, raw, plans: list[EnvPlan]) -> None:
         """``teacher_selection auto``: this iteration's success of every candidate rolled out (over every
         rank's envs) to the selector, which may choose the next iteration's teacher."""
         sel = self.selector
@@ -132,6 +132,6 @@ class Schedule:
             counts = torch.zeros(len(cands), 2)
             for i, p in enumerate(plans):
                 if p.task == k and p.prompt in cands:
-                    counts[cands.index(p.prompt)] += torch.tensor([float(raw["success"][i]), 1.0])
+                    counts[cands.index(p.prompt)] += torch.tensor([float(raw.success[i]), 1.0])
             counts = all_reduce_sum(counts)
             sel.observe(task, self.iteration, {c: (float(h), int(n)) for c, (h, n) in zip(cands, counts.tolist()) if n})

@@ -44,6 +44,30 @@ class NonFiniteLoss(FloatingPointError):
 
 
 @dataclass
+class Rollout:
+    """One iteration's rollouts: per sample (one chunk's stochastic transition, flat over envs and chunks)
+    what the RL step replays, and per chunk x env (``(L, n_env)``) what GAE needs."""
+
+    vision: Tensor
+    state: Tensor
+    x_t: Tensor
+    x_next: Tensor
+    t: Tensor
+    actions: Tensor  # the sampler's chunks (before clamping), (samples, H, D)
+    logp: Tensor
+    value: Tensor
+    env: Tensor  # the env of each sample
+    chunk: Tensor  # its chunk index
+    rewards: np.ndarray  # (L, n_env)
+    term: np.ndarray
+    trunc: np.ndarray
+    valid: np.ndarray
+    values: np.ndarray
+    final_value: np.ndarray  # (n_env,): V of the last observation after a time-limit truncation
+    success: np.ndarray  # (n_env,)
+
+
+@dataclass
 class Batch:
     """The rollout batch B, flat over samples (one sample = one chunk's stochastic transition)."""
 
@@ -119,7 +143,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
 
     # ------------------------------------------------------------------ rollouts
     @torch.no_grad()
-    def rollout(self, plans: list[EnvPlan]) -> dict:
+    def rollout(self, plans: list[EnvPlan]) -> Rollout:
         """One fixed-budget episode per env with the hybrid sampler; returns the raw samples."""
         cfg, pol = self.cfg, self.policy
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
@@ -171,26 +195,25 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             active[done_now] = False
             if not active.any():
                 break
-        data = {k: torch.cat(v) for k, v in rec.items()}
-        return data | {"rewards": rewards, "term": term, "trunc": trunc, "valid": valid, "values": values,
-                       "final_value": final_value, "success": success}
+        return Rollout(**{k: torch.cat(v) for k, v in rec.items()}, rewards=rewards, term=term, trunc=trunc, valid=valid,
+                       values=values, final_value=final_value, success=success)
 
-    def build_batch(self, raw: dict, plans: list[EnvPlan]) -> Batch:
+    def build_batch(self, raw: Rollout, plans: list[EnvPlan]) -> Batch:
         """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""
         cfg = self.cfg
-        env, chunk = raw["env"].numpy(), raw["chunk"].numpy()
+        env, chunk = raw.env.numpy(), raw.chunk.numpy()
         if cfg.method == "grpo":
-            ret_env = raw["success"].astype(np.float32)
+            ret_env = raw.success.astype(np.float32)
             adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size).numpy()
             adv = torch.from_numpy(adv_env[env])
             returns = torch.from_numpy(ret_env[env])
         else:
-            values = raw["values"]
+            values = raw.values
             next_values = np.zeros_like(values)
             next_values[:-1] = values[1:]
-            trunc = raw["trunc"]
-            next_values[trunc] = np.broadcast_to(raw["final_value"], values.shape)[trunc]
-            a, r = gae(*(torch.from_numpy(x) for x in (raw["rewards"], values, next_values, raw["term"], trunc)), cfg.gamma, cfg.gae_lambda)
+            trunc = raw.trunc
+            next_values[trunc] = np.broadcast_to(raw.final_value, values.shape)[trunc]
+            a, r = gae(*(torch.from_numpy(x) for x in (raw.rewards, values, next_values, raw.term, trunc)), cfg.gamma, cfg.gae_lambda)
             adv = a[chunk, env]
             returns = r[chunk, env]
         is_student = torch.tensor([plans[e].is_student for e in env])
@@ -198,7 +221,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         # used as they are; GAE advantages are normalised over B (Table A1)
         keep = torch.ones(len(env), dtype=torch.bool)
         if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
-            keep = mixed_group_mask(torch.from_numpy(raw["success"]), self.group_size)[torch.from_numpy(env)]
+            keep = mixed_group_mask(torch.from_numpy(raw.success), self.group_size)[torch.from_numpy(env)]
         if cfg.method == "grpo":
             actor_adv = adv.to(torch.float32)
         else:
@@ -211,17 +234,17 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         dev = self.device
-        return Batch(raw["vision"], raw["state"], [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
-                     is_student, raw["x_t"], raw["x_next"], raw["t"], raw["actions"], raw["logp"], raw["value"], returns.to(dev),
-                     actor_adv.to(dev), raw["env"])
+        return Batch(raw.vision, raw.state, [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
+                     is_student, raw.x_t, raw.x_next, raw.t, raw.actions, raw.logp, raw.value, returns.to(dev),
+                     actor_adv.to(dev), raw.env)
 
     # ------------------------------------------------------------------ gate
-    def update_gate(self, raw: dict, plans: list[EnvPlan]) -> dict[int, float]:
+    def update_gate(self, raw: Rollout, plans: list[EnvPlan]) -> dict[int, float]:
         """Alg. 1 lines 5-7 once per iteration; returns the weights held during the update."""
         cfg = self.cfg
-        succ = raw["success"]
+        succ = raw.success
         weights: dict[int, float] = {}
-        self._rates = {}
+        self.success_rates = {}  # per task: (teacher, student) rollout success of this iteration
         counts = []  # per task: teacher successes, teacher episodes, student successes, student episodes
         for k in range(len(cfg.tasks)):
             te = [i for i, p in enumerate(plans) if p.task == k and not p.is_student]
@@ -232,7 +255,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             ts, tn, ss, sn = counts[k]
             r_t = ts / tn if tn else float("nan")
             r_s = ss / sn if sn else float("nan")
-            self._rates[k] = (r_t, r_s)
+            self.success_rates[k] = (r_t, r_s)
             if cfg.method == "mosar" and tn == 0:  # auto teacher still exploring: nothing to distil, the gate waits
                 weights[k] = 0.0
             elif cfg.method == "mosar":
@@ -276,7 +299,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.policy.zero_grad(set_to_none=True)  # also the rl_freeze groups, whose gradient U_R leaves unused
         loss.backward()
         average_gradients(self._params(self.opt_r))
-        set_lr(self.opt_r, self.rates["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
+        set_lr(self.opt_r, self.step_sizes["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
         return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
                 "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
@@ -332,7 +355,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.opt_d.zero_grad(set_to_none=True)
         loss.backward()
         average_gradients(self._params(self.opt_d))
-        set_lr(self.opt_d, self.rates["eta_D"])  # in the shared-optimizer ablation: 0.55 eta_0 on the shared state
+        set_lr(self.opt_d, self.step_sizes["eta_D"])  # in the shared-optimizer ablation: 0.55 eta_0 on the shared state
         clipped_step(self.opt_d, self.cfg.max_grad_norm)
         return {"distill_loss": float(per.detach().mean()), "distill_objective": float(loss.detach())}
 
@@ -345,11 +368,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         it joins the step with a zero gradient, so the parameters stay the same on every rank."""
         self.opt_d.zero_grad(set_to_none=True)
         average_gradients(self._params(self.opt_d))
-        set_lr(self.opt_d, self.rates["eta_D"])
+        set_lr(self.opt_d, self.step_sizes["eta_D"])
         clipped_step(self.opt_d, self.cfg.max_grad_norm)
 
     # ------------------------------------------------------------------ one iteration
-    def collect(self) -> tuple[list[EnvPlan], dict[int, str], dict, dict[int, float], Batch]:
+    def collect(self) -> tuple[list[EnvPlan], dict[int, str], Rollout, dict[int, float], Batch]:
         """Alg. 1 lines 1-9: prompt schedule, rollouts, gate update, the batch B."""
         plans, teachers = self.plan()
         plans = [plans[i] for i in self.own]  # this rank's envs
@@ -405,8 +428,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
-        samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw["success"].sum()),
-                                                               len(raw["success"])])).tolist()  # over every rank
+        samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw.success.sum()),
+                                                               len(raw.success)])).tolist()  # over every rank
         metrics = {"iteration": self.iteration, "samples": int(samples), "success": hits / episodes, "s": self.scale, **rates}
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
@@ -420,7 +443,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         metrics["rms_grad_R"] = rms_gradient(self.opt_r) if self.opt_r is not None else float("nan")
         metrics["rms_grad_D"] = rms_gradient(self.opt_d) if self.opt_d is not None else float("nan")
         for k, task in enumerate(cfg.tasks):
-            r_t, r_s = self._rates[k]
+            r_t, r_s = self.success_rates[k]
             st = self.gate.states.get(task)
             metrics[f"{task}/r_T_raw"] = r_t
             metrics[f"{task}/r_S_raw"] = r_s
