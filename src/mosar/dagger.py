@@ -12,14 +12,12 @@ Everything is a function of (seed, task, env index)."""
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import torch
 
-from mosar.envs.scenes import TASKS
 from mosar.policy.act import executed_steps, policy_actions
-from mosar.policy.checkpoint import load_policy
+from mosar.recovery import policy_worker, worker_share
 
 FRAME_KEYS = ("external", "wrist", "state", "action", "dagger_chunk")
 
@@ -67,14 +65,9 @@ def dagger_episode(env, shadow, policy, prompt: str, generator: torch.Generator,
 def collect_dagger_job(args) -> dict:
     """A worker's share of the DAgger frames: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
+    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.dagger_policy or cfg.init)
+    from mosar.envs.tabletop import TabletopEnv  # startup
 
-    policy = load_policy(cfg.dagger_policy or cfg.init)
-    policy.eval()
-    prompt = TASKS[task].instructions["specific"]
-    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {key: [] for key in FRAME_KEYS}
     lengths = []
     for i in indices:
@@ -86,6 +79,4 @@ def collect_dagger_job(args) -> dict:
         for key in FRAME_KEYS:
             frames[key].append(ep[key])
         lengths.append(len(ep["action"]))
-    out = {key: np.concatenate(v) if v else np.zeros((0,)) for key, v in frames.items()}
-    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=len(indices))
-    return out
+    return worker_share(task, frames, lengths, len(indices))

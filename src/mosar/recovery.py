@@ -53,18 +53,33 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
     return {k: np.stack(v) for k, v in ep.items()}
 
 
+def policy_worker(task: str, cfg, policy_path: str):
+    """A demonstration worker's set-up when a policy acts (recovery, DAgger): one thread, the policy in
+    eval mode, the task's specific instruction, the env settings of the run."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    from mosar.envs.tabletop import EnvConfig  # startup: MuJoCo loads in the workers, not with the CLI
+
+    policy = load_policy(policy_path)
+    policy.eval()
+    return policy, TASKS[task].instructions["specific"], EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit,
+                                                                   suite=cfg.suite)
+
+
+def worker_share(task: str, frames: dict[str, list], lengths: list[int], tried: int) -> dict:
+    """One worker's episodes as the arrays ``collect_demos`` merges."""
+    out = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in frames.items()}
+    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=tried)
+    return out
+
+
 def collect_recovery_job(args) -> dict:
     """A worker's share of the recovery demonstrations: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-    from mosar.envs.expert import ScriptedExpert  # startup: MuJoCo loads in the workers, not with the CLI
-    from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
+    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.recovery_policy or cfg.init)
+    from mosar.envs.expert import ScriptedExpert  # startup
+    from mosar.envs.tabletop import TabletopEnv  # startup
 
-    policy = load_policy(cfg.recovery_policy or cfg.init)
-    policy.eval()
-    prompt = TASKS[task].instructions["specific"]
-    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
     lengths = []
     for i in indices:
@@ -78,6 +93,4 @@ def collect_recovery_job(args) -> dict:
             for k in FRAME_KEYS:
                 frames[k].append(ep[k])
             lengths.append(len(ep["action"]))
-    out = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in frames.items()}
-    out.update(task=task, lengths=np.asarray(lengths, dtype=np.int64), tried=len(indices))
-    return out
+    return worker_share(task, frames, lengths, len(indices))
