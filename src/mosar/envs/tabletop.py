@@ -431,9 +431,9 @@ class TabletopEnv:
             self.attached = None
 
     def _assist(self, grip: float) -> None:
-        """After a control step whose gripper command is ``grip``: release when the command opens past the
-        held object's width, engage when it has squeezed below an object's width for
-        ``assist_close_steps`` steps and both pads touch it."""
+        """After a control step whose gripper command is ``grip``: count the steps each object has been
+        squeezed below its width, and engage the weld of one squeezed for ``assist_close_steps`` steps
+        that both pads touch. (The release happens in ``step``, before the fingers move.)"""
         if not self._weld:
             return
         opening = FINGER_MAX * (1.0 - grip)  # commanded distance between the pads (m)

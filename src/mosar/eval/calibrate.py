@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
+from mosar.envs.tabletop import env_config_for
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, write_episodes
@@ -96,7 +97,7 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     results = run_episodes(policy, reqs, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
     summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0,
-                                 "open_loop_steps": k_exec, "suite": getattr(policy.cfg, "suite", "v1")}
+                                 "open_loop_steps": k_exec, "suite": env_config_for(policy).suite}
     table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
     for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
         table.add_column(c)
