@@ -1,5 +1,5 @@
-"""Suite v2 on real MuJoCo: the assisted grasp (weld) engages only when the command squeezes an object
-both pads touch, holds it at the relative pose it had, counts as not released, and lets go when the
+"""Suites v2 and v3 on real MuJoCo: the assisted grasp (weld) engages only when the command squeezes an
+object both pads touch (v2: below its width; v3: closer than the pads are), holds it at the relative pose it had, counts as not released, and lets go when the
 command opens; v1 keeps friction grasps; checkpoints record the suite they act in."""
 
 import json
@@ -63,9 +63,41 @@ def test_the_weld_waits_for_the_closing_command_to_be_held():
     assert env.attached is None, "assist_close_steps not reached: no weld yet"
 
 
+def _steps_to_weld(suite: str, task: str) -> int:
+    env = TabletopEnv(task, EnvConfig(suite=suite), seed=1000, env_index=0, render=False)
+    env.reset()
+    expert = ScriptedExpert(env)
+    _run_until(env, expert, "close")
+    for n in range(1, 40):
+        env.step(expert.act())
+        if env.attached:
+            return n
+    raise AssertionError(f"no weld on {suite}")
+
+
+def test_v3_engages_while_the_gripper_closes_v2_once_the_command_passed_the_width():
+    """v3's rule (OmniGibson's): both pads touch while the command drives them closer, one step; v2
+    waits until the command has been below the object's width for two steps. A bowl's flared wall meets
+    the pads wider than its grasp width: on v2 the pads squeeze it on for steps before the weld."""
+    v2, v3 = _steps_to_weld("v2", "BowlStackingLeftOnRight"), _steps_to_weld("v3", "BowlStackingLeftOnRight")
+    assert v3 < v2, (v3, v2)
+    env = TabletopEnv(TASK, EnvConfig(suite="v3"), seed=1000, env_index=0, render=False)
+    assert env.config.engage == "closing" and env.config.assist_close_steps == 1
+    env.reset()
+    for _ in range(3):  # a constant open command: not closing
+        env.step(np.array([0.0, 0.0, 0.5, 0.0, -1.0]))
+    assert env._squeeze["bbq_sauce"] == 0
+    for _ in range(4):  # closing in the air: the pads follow the command, nothing blocks them, nothing is welded
+        env.step(np.array([0.0, 0.0, 0.5, 0.0, 1.0]))
+        assert env.attached is None
+    with pytest.raises(ValueError, match="unknown assisted-grasp rule 'suction'"):
+        EnvConfig(engage="suction")
+
+
+@pytest.mark.parametrize("suite", ["v2", "v3"])
 @pytest.mark.parametrize("task", list(TASKS))
-def test_the_expert_succeeds_on_v2(task):
-    env = TabletopEnv(task, EnvConfig(suite="v2"), seed=12, env_index=3, render=False)
+def test_the_expert_succeeds_on_v2_and_v3(task, suite):
+    env = TabletopEnv(task, EnvConfig(suite=suite), seed=12, env_index=3, render=False)
     assert sum(run_expert_episode(env)[0] for _ in range(2)) == 2
 
 

@@ -11,6 +11,7 @@ from typing import Annotated, Literal
 import tyro
 
 from mosar.pretrain import PretrainConfig
+from mosar.suites import SUITE
 
 
 def constants(preset: Literal["paper-robolab", "paper-realm"] = "paper-robolab", json_out: bool = False) -> int:
@@ -55,8 +56,8 @@ def _selfcheck(samples: int = 100_000, steps: int = 100, seed: int = 0) -> int:
 
 
 def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, workers: int = 0, distractors: bool = True,
-           out: str | None = None, suite: str = "v2") -> int:
-    """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task (--suite v1|v2)."""
+           out: str | None = None, suite: str = SUITE) -> int:
+    """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task (--suite v1|v2|v3)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -108,12 +109,13 @@ def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
 
 
 def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int = 0, out: str | None = None,
-              open_loop_steps: int | None = None) -> int:
+              open_loop_steps: int | None = None, suite: str = "") -> int:
     """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
-    --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own)."""
+    --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own);
+    --suite: the suite version to run on (default: the checkpoint's own; v2 and v3 render alike)."""
     from mosar.eval.calibrate import calibrate as run  # startup
 
-    run(checkpoint, trials, workers or None, out, open_loop_steps)
+    run(checkpoint, trials, workers or None, out, open_loop_steps, suite)
     return 0
 
 

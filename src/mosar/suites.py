@@ -1,8 +1,14 @@
 """Versions of the built-in tabletop suite (a leaf module: the env builds them, a policy's config
 records the one it was trained on, every evaluation file the one it ran on).
 
-- ``v2`` (current): assisted grasp (a weld engages when the fingers squeeze an object both pads touch),
-  physics at 60 Hz, gripper opening rate-limited, an external camera that frames the workspace.
+- ``v3`` (current): v2 with the weld engaging while the gripper is *closing* on an object both pads
+  touch (the command drives the pads closer than they are: something blocks them; one control step), as
+  OmniGibson's assisted grasp does, instead of only once the command has passed the object's width:
+  a round object (the bowls) pinched slightly off-centre was squeezed out before the weld engaged.
+  Rendering, physics rate and camera are v2's, so v2 frames are v3 frames.
+- ``v2``: assisted grasp (a weld engages when the command squeezes below an object's width and both
+  pads touch it), physics at 60 Hz, gripper opening rate-limited, an external camera that frames the
+  workspace.
 - ``v1``: friction grasps only, physics at 240 Hz, the original wide external camera (base v4's suite).
 """
 
@@ -11,14 +17,18 @@ from __future__ import annotations
 import math
 
 #: what each version sets: grasp mode, physics rate (Hz), commanded pad-opening rate limit (m/s),
-#: external camera (pos, xyaxes, fovy)
+#: external camera (pos, xyaxes, fovy), when the assisted grasp engages ("width": the command squeezes
+#: below the object's width; "closing": the command drives the pads closer than they are, i.e. something
+#: blocks them) and for how many control steps before it does
 SUITES: dict[str, dict] = {
     "v1": {"grasp": "friction", "physics_hz": 240, "finger_speed": math.inf,
-           "camera": ("0 -0.58 0.52", "1 0 0 0 0.68 0.73", 58)},
+           "camera": ("0 -0.58 0.52", "1 0 0 0 0.68 0.73", 58), "engage": "width", "assist_close_steps": 2},
     "v2": {"grasp": "assisted", "physics_hz": 60, "finger_speed": 0.3,
-           "camera": ("0 -0.22 0.8", "1 0 0 0 0.9264 0.3765", 49)},
+           "camera": ("0 -0.22 0.8", "1 0 0 0 0.9264 0.3765", 49), "engage": "width", "assist_close_steps": 2},
+    "v3": {"grasp": "assisted", "physics_hz": 60, "finger_speed": 0.3,
+           "camera": ("0 -0.22 0.8", "1 0 0 0 0.9264 0.3765", 49), "engage": "closing", "assist_close_steps": 1},
 }
-SUITE = "v2"  # the current version
+SUITE = "v3"  # the current version
 LEGACY_SUITE = "v1"  # the suite of a checkpoint whose config names none (made before versions existed)
 
 

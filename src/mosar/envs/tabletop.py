@@ -5,10 +5,14 @@ hinge joints, two position-controlled fingers with bounded force).
 
 Suite versions (``EnvConfig.suite``; every evaluation file records the one it ran on):
 
-- ``v2`` (default): *assisted grasp* as OmniGibson's assisted mode — when the gripper command has
+- ``v3`` (default): v2 with OmniGibson's engage rule — the weld engages once the command drives the
+  pads closer than they are (the gripper closes on something that blocks it) for ``assist_close_steps``
+  (1) control step while both pads touch the object, instead of v2's "the command has squeezed below
+  the object's width" (by then a bowl pinched off-centre had been squeezed out). Rendered as v2.
+- ``v2``: *assisted grasp* as OmniGibson's assisted mode — when the gripper command has
   squeezed below the object's width for ``assist_close_steps`` control steps and both finger pads touch
   a movable object, a weld equality constraint (declared inactive per object) attaches it to the hand at
-  its current relative pose; the weld is released as soon as the command opens past the object's width.
+  its current relative pose; the weld is released as soon as the command opens past the held pads.
   Physics at 60 Hz (the paper's rate), and an external camera that frames the workspace (objects span
   several pixels at 64 x 64).
 - ``v1``: friction grasps only (nothing welded), physics at 240 Hz (MuJoCo's friction grasps of small
@@ -54,6 +58,8 @@ HAND_HOME = np.array([0.0, -0.12, 0.22, 0.0])
 TABLE_X, TABLE_Y = 0.45, 0.35
 GRASP_MODES = ("assisted", "friction")
 RELEASE_MARGIN = 0.01  # assisted grasp: the weld lets go when the command opens 1 cm past the held pads
+CLOSING_MARGIN = 0.002  # assisted grasp, "closing" rule: the command is at least 2 mm closer than the pads
+ENGAGE_RULES = ("width", "closing")
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,8 @@ class EnvConfig:
     grasp: str = ""  # assisted | friction ("": the suite's)
     control_hz: int = 15  # policy / control rate (paper: 15 Hz)
     physics_hz: int = 0  # physics rate, a multiple of control_hz (0: the suite's)
-    assist_close_steps: int = 2  # assisted grasp: control steps of closing command before the weld engages
+    assist_close_steps: int = 0  # assisted grasp: control steps of closing command before the weld engages (0: the suite's)
+    engage: str = ""  # assisted grasp: what counts as closing, "width" | "closing" ("": the suite's; mosar.suites)
     finger_speed: float = 0.0  # limit on the commanded pad opening's rate (m/s; 0: the suite's; v2 0.3: no tunnelling at 60 Hz)
     time_limit: int = 150  # control steps per episode (paper: 450; CPU default 10 s)
     layout_displacement: float = 0.07  # per env index, each object up to 7 cm from the default (App. A.1)
@@ -80,9 +87,13 @@ class EnvConfig:
         check_suite(self.suite)
         if not self.grasp:
             object.__setattr__(self, "grasp", SUITES[self.suite]["grasp"])
-        for name in ("physics_hz", "finger_speed"):
+        for name in ("physics_hz", "finger_speed", "assist_close_steps"):
             if not getattr(self, name):
                 object.__setattr__(self, name, SUITES[self.suite][name])
+        if not self.engage:
+            object.__setattr__(self, "engage", SUITES[self.suite]["engage"])
+        if self.engage not in ENGAGE_RULES:
+            raise ValueError(f"unknown assisted-grasp rule {self.engage!r}; rules: {', '.join(ENGAGE_RULES)}")
         if self.grasp not in GRASP_MODES:
             raise ValueError(f"unknown grasp mode {self.grasp!r}; modes: {', '.join(GRASP_MODES)}")
         if self.assist_close_steps < 1:
@@ -103,8 +114,10 @@ class EnvConfig:
 
 
 def env_config_for(policy, **overrides) -> EnvConfig:
-    """The env settings a policy acts in: its camera size and the suite version it was trained on."""
-    return EnvConfig(image_size=policy.cfg.image_size, suite=getattr(policy.cfg, "suite", SUITE), **overrides)
+    """The env settings a policy acts in: its camera size and the suite version it was trained on (or
+    ``suite=``, when given and not empty: a v2 policy on v3, which renders the same)."""
+    suite = overrides.pop("suite", "") or getattr(policy.cfg, "suite", SUITE)
+    return EnvConfig(image_size=policy.cfg.image_size, suite=suite, **overrides)
 
 
 # ----------------------------------------------------------------------------------- normalisation
@@ -432,13 +445,14 @@ class TabletopEnv:
 
     def _assist(self, grip: float) -> None:
         """After a control step whose gripper command is ``grip``: count the steps each object has been
-        squeezed below its width, and engage the weld of one squeezed for ``assist_close_steps`` steps
-        that both pads touch. (The release happens in ``step``, before the fingers move.)"""
+        squeezed (v2's rule: the command below its width; v3's: the command closer than the pads are), and
+        engage the weld of one squeezed for ``assist_close_steps`` steps that both pads touch. (The release happens in ``step``, before the fingers move.)"""
         if not self._weld:
             return
         opening = FINGER_MAX * (1.0 - grip)  # commanded distance between the pads (m)
+        closing = opening < self.finger_opening() - CLOSING_MARGIN  # the command drives the pads closer than they are
         for name in self._weld:
-            squeezing = opening < self._specs[name].grasp_width
+            squeezing = closing if self.config.engage == "closing" else opening < self._specs[name].grasp_width
             self._squeeze[name] = self._squeeze[name] + 1 if squeezing else 0
         if self.attached is not None:
             return

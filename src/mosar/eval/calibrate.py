@@ -86,18 +86,21 @@ def premise(summary: dict, rows: list[dict]) -> dict:
 
 
 def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None,
-              open_loop_steps: int | None = None) -> dict:
+              open_loop_steps: int | None = None, suite: str = "") -> dict:
+    """Run the calibration episodes (teacher, training and unseen prompts, the other tasks' default
+    instruction) on the checkpoint's suite, or ``suite`` when given; print and write the premise checks."""
     from rich.console import Console
     from rich.table import Table
 
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
+    env_config = env_config_for(policy, suite=suite)  # an unknown suite fails here
     reqs = calibration_requests(trials)
     t0 = time.perf_counter()
-    results = run_episodes(policy, reqs, workers=workers, open_loop_steps=k_exec)
+    results = run_episodes(policy, reqs, env_config, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
     summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0,
-                                 "open_loop_steps": k_exec, "suite": env_config_for(policy).suite}
+                                 "open_loop_steps": k_exec, "suite": env_config.suite}
     table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
     for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
         table.add_column(c)
