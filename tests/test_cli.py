@@ -42,6 +42,7 @@ def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, cap
         (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r3"), "--threads", "-1"], "threads must be >= 0"),
         (["serve", "--checkpoint", tiny_base, "--port", "70000"], "--port must be in 0..65535, got 70000"),
         (["eval", "--checkpoint", "x", "--server", "ws://127.0.0.1:9", "--out", str(tmp_path / "ev2")], "no policy server at"),
+        (["calibrate", "--checkpoint", tiny_base, "--suite", "v9", "--out", str(tmp_path / "cal")], "unknown suite 'v9'"),
     ]
     for argv, message in cases:
         try:
