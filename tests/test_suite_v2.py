@@ -112,6 +112,9 @@ def test_a_checkpoint_records_its_suite_and_one_without_it_is_v1(tmp_path):
     pol = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4, suite="v2"))
     d = save_policy(tmp_path / "p", pol)
     assert env_config_for(load_policy(d)).suite == "v2"
+    on_v3 = env_config_for(load_policy(d), suite="v3")  # calibrate --suite: the same frames, v3's grasp rule
+    assert on_v3.suite == "v3" and on_v3.engage == "closing" and on_v3.image_size == 32
+    assert env_config_for(load_policy(d), suite="").suite == "v2"
     info = json.loads((d / "config.json").read_text())
     del info["config"]["suite"]
     assert BuiltinVLAConfig.from_dict(info["config"]).suite == "v1"
