@@ -25,11 +25,11 @@ from mosar.policy.act import executed_steps, policy_actions  # noqa: E402
 from mosar.policy.checkpoint import load_policy  # noqa: E402
 
 
-def episode(policy, task: str, env_index: int, noise_seed: int, suite: str = "") -> dict:
+def episode(policy, task: str, env_index: int, noise_seed: int, suite: str = "", seed: int = 7) -> dict:
     spec = TASKS[task]
     goal = spec.goal.target
     default = np.asarray([o.pos for o in SCENES[spec.scene].objects if o.name == goal][0])
-    env = TabletopEnv(task, env_config_for(policy, suite=suite), seed=7, env_index=env_index)
+    env = TabletopEnv(task, env_config_for(policy, suite=suite), seed=seed, env_index=env_index)
     obs = env.reset()
     start = env.object_position(goal)[:2].copy()
     gen = torch.Generator().manual_seed(noise_seed)
@@ -60,16 +60,17 @@ def main() -> None:
     ap.add_argument("--task", default="BowlStackingLeftOnRight")
     ap.add_argument("--episodes", type=int, default=20, help="env indices 0-9 in turn, noise seeds 0..N-1")
     ap.add_argument("--suite", default="", help="default: the checkpoint's own")
+    ap.add_argument("--seed", type=int, default=7, help="layout seed (7: the calibration's first; 1000: the demonstrations')")
     a = ap.parse_args()
     if a.task not in TASKS:
         raise SystemExit(f"unknown task {a.task!r}; tasks: {', '.join(TASKS)}")
     torch.set_num_threads(1)
     policy = load_policy(a.checkpoint).eval()
-    rows = [episode(policy, a.task, i % 10, i, a.suite) for i in range(a.episodes)]
+    rows = [episode(policy, a.task, i % 10, i, a.suite, a.seed) for i in range(a.episodes)]
     rel = [r for r in rows if r["released"]]
-    print(f"{a.task}, {a.episodes} teacher episodes of {a.checkpoint}: {sum(r['success'] for r in rows)} succeed, "
+    print(f"{a.task}, {a.episodes} teacher episodes of {a.checkpoint} (layout seed {a.seed}): {sum(r['success'] for r in rows)} succeed, "
           f"{sum(not r['grasped'] for r in rows)} never grasp, {sum(r['grasped'] and not r['released'] for r in rows)} "
-          f"grasp and never let go, {len(rel)} let go")
+          f"grasp and never let go, {len(rel)} let go ({sum(r['success'] for r in rel)} of them succeed)")
     if rel:
         print(f"  where they let go (TCP x, y): {100 * np.mean([r['to_goal'] for r in rel]):.1f} cm from the goal object, "
               f"{100 * np.mean([r['to_default'] for r in rel]):.1f} cm from its default position; the layouts move it "
