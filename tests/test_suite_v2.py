@@ -9,7 +9,7 @@ import pytest
 
 from mosar.envs.expert import ScriptedExpert, run_expert_episode
 from mosar.envs.scenes import TASKS
-from mosar.envs.tabletop import EnvConfig, TabletopEnv, env_config_for
+from mosar.envs.tabletop import EnvConfig, TabletopEnv, env_config_for, grip_for_opening
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import load_policy, save_policy
 from mosar.pretrain import ChunkDataset, apply_drift, batch_prompts, merge_demos, sloppy_drift
@@ -63,8 +63,8 @@ def test_the_weld_waits_for_the_closing_command_to_be_held():
     assert env.attached is None, "assist_close_steps not reached: no weld yet"
 
 
-def _steps_to_weld(suite: str, task: str) -> int:
-    env = TabletopEnv(task, EnvConfig(suite=suite), seed=1000, env_index=0, render=False)
+def _steps_to_weld(suite: str, task: str, **kw) -> int:
+    env = TabletopEnv(task, EnvConfig(suite=suite, **kw), seed=1000, env_index=0, render=False)
     env.reset()
     expert = ScriptedExpert(env)
     _run_until(env, expert, "close")
@@ -79,17 +79,31 @@ def test_v3_engages_while_the_gripper_closes_v2_once_the_command_passed_the_widt
     """v3's rule (OmniGibson's): both pads touch while the command drives them closer, one step; v2
     waits until the command has been below the object's width for two steps. A bowl's flared wall meets
     the pads wider than its grasp width: on v2 the pads squeeze it on for steps before the weld."""
-    v2, v3 = _steps_to_weld("v2", "BowlStackingLeftOnRight"), _steps_to_weld("v3", "BowlStackingLeftOnRight")
-    assert v3 < v2, (v3, v2)
+    bowl = "BowlStackingLeftOnRight"
+    v2, v3 = _steps_to_weld("v2", bowl), _steps_to_weld("v3", bowl)
+    v3_width = _steps_to_weld("v3", bowl, engage="width")  # v3 with the rule ignored: only the step count differs
+    assert v3 < v3_width and v3 < v2, (v3, v3_width, v2)
     env = TabletopEnv(TASK, EnvConfig(suite="v3"), seed=1000, env_index=0, render=False)
     assert env.config.engage == "closing" and env.config.assist_close_steps == 1
     env.reset()
     for _ in range(3):  # a constant open command: not closing
         env.step(np.array([0.0, 0.0, 0.5, 0.0, -1.0]))
     assert env._squeeze["bbq_sauce"] == 0
-    for _ in range(4):  # closing in the air: the pads follow the command, nothing blocks them, nothing is welded
+    for _ in range(4):  # closing in the air: the pads follow the command, nothing blocks them, nothing counts
         env.step(np.array([0.0, 0.0, 0.5, 0.0, 1.0]))
-        assert env.attached is None
+        assert env._squeeze["bbq_sauce"] == 0 and env.attached is None
+    # pads on the bottle (the weld held back): a command that does not drive them >= 2 mm closer does not count
+    env = TabletopEnv(TASK, EnvConfig(suite="v3", assist_close_steps=50), seed=1000, env_index=0, render=False)
+    env.reset()
+    expert = ScriptedExpert(env)
+    _run_until(env, expert, "lift")
+    a = expert.act().copy()
+    for opening, counts in [(0.0405, None)] + [(0.0405, False)] * 2 + [(0.030, None), (0.030, True)]:
+        a[4] = grip_for_opening(opening)  # the bottle holds the pads at ~4.1 cm
+        env.step(a)
+        assert all(env.pads_touching("bbq_sauce"))
+        if counts is not None:
+            assert (env._squeeze["bbq_sauce"] > 0) == counts, (opening, env._squeeze, env.finger_opening())
     with pytest.raises(ValueError, match="unknown assisted-grasp rule 'suction'"):
         EnvConfig(engage="suction")
 
@@ -115,6 +129,8 @@ def test_a_checkpoint_records_its_suite_and_one_without_it_is_v1(tmp_path):
     on_v3 = env_config_for(load_policy(d), suite="v3")  # calibrate --suite: the same frames, v3's grasp rule
     assert on_v3.suite == "v3" and on_v3.engage == "closing" and on_v3.image_size == 32
     assert env_config_for(load_policy(d), suite="").suite == "v2"
+    with pytest.raises(ValueError, match="a suite-v2 policy cannot act in suite v1: its external camera differs"):
+        env_config_for(load_policy(d), suite="v1")
     info = json.loads((d / "config.json").read_text())
     del info["config"]["suite"]
     assert BuiltinVLAConfig.from_dict(info["config"]).suite == "v1"

@@ -12,7 +12,8 @@ Suite versions (``EnvConfig.suite``; every evaluation file records the one it ra
 - ``v2``: *assisted grasp* as OmniGibson's assisted mode — when the gripper command has
   squeezed below the object's width for ``assist_close_steps`` control steps and both finger pads touch
   a movable object, a weld equality constraint (declared inactive per object) attaches it to the hand at
-  its current relative pose; the weld is released as soon as the command opens past the held pads.
+  its current relative pose; the weld is released as soon as the command opens 1 cm past the held pads
+  (``RELEASE_MARGIN``).
   Physics at 60 Hz (the paper's rate), and an external camera that frames the workspace (objects span
   several pixels at 64 x 64).
 - ``v1``: friction grasps only (nothing welded), physics at 240 Hz (MuJoCo's friction grasps of small
@@ -115,8 +116,12 @@ class EnvConfig:
 
 def env_config_for(policy, **overrides) -> EnvConfig:
     """The env settings a policy acts in: its camera size and the suite version it was trained on (or
-    ``suite=``, when given and not empty: a v2 policy on v3, which renders the same)."""
-    suite = overrides.pop("suite", "") or getattr(policy.cfg, "suite", SUITE)
+    ``suite=``, when given and not empty, and only a suite its camera renders alike: a v2 policy on v3)."""
+    own = getattr(policy.cfg, "suite", SUITE)
+    suite = overrides.pop("suite", "") or own
+    if SUITES[check_suite(suite)]["camera"] != SUITES[own]["camera"]:
+        raise ValueError(f"a suite-{own} policy cannot act in suite {suite}: its external camera differs "
+                         f"(suites that render alike: {', '.join(k for k, v in SUITES.items() if v['camera'] == SUITES[own]['camera'])})")
     return EnvConfig(image_size=policy.cfg.image_size, suite=suite, **overrides)
 
 
@@ -334,7 +339,7 @@ class TabletopEnv:
         self._hand = name2id(mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._weld = {o.name: name2id(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{o.name}") for o in self.scene.objects
                       if self.config.grasp == "assisted" and o.movable}
-        self._squeeze = dict.fromkeys(self._weld, 0)  # consecutive control steps squeezing below each object's width
+        self._squeeze = dict.fromkeys(self._weld, 0)  # consecutive control steps squeezing each object (the suite's rule)
         self.attached: str | None = None  # the object the assisted grasp holds
         self._hold = 0.0  # pad opening when the weld engaged: the fingers close no further while it holds
         self._qadr = {}
@@ -409,7 +414,7 @@ class TabletopEnv:
         self._target = other._target.copy()
         self.steps, self.succeeded, self.instruction = other.steps, other.succeeded, other.instruction
 
-    # ---- assisted grasp (suite v2)
+    # ---- assisted grasp (suites v2 and v3)
     def pads_touching(self, name: str) -> tuple[bool, bool]:
         """Whether the (left, right) finger pad touches object ``name``."""
         b, gb = self._body[name], self.model.geom_bodyid
@@ -445,14 +450,19 @@ class TabletopEnv:
 
     def _assist(self, grip: float) -> None:
         """After a control step whose gripper command is ``grip``: count the steps each object has been
-        squeezed (v2's rule: the command below its width; v3's: the command closer than the pads are), and
-        engage the weld of one squeezed for ``assist_close_steps`` steps that both pads touch. (The release happens in ``step``, before the fingers move.)"""
+        squeezed (v2's rule: the command below its width; v3's: the command at least ``CLOSING_MARGIN``
+        closer than the pads are, both pads on the object), and engage the weld of one squeezed for
+        ``assist_close_steps`` steps that both pads touch. (The release happens in ``step``, before the
+        fingers move.)"""
         if not self._weld:
             return
         opening = FINGER_MAX * (1.0 - grip)  # commanded distance between the pads (m)
         closing = opening < self.finger_opening() - CLOSING_MARGIN  # the command drives the pads closer than they are
         for name in self._weld:
-            squeezing = closing if self.config.engage == "closing" else opening < self._specs[name].grasp_width
+            if self.config.engage == "closing":  # closing on this object: both its pads on it
+                squeezing = closing and all(self.pads_touching(name))
+            else:
+                squeezing = opening < self._specs[name].grasp_width
             self._squeeze[name] = self._squeeze[name] + 1 if squeezing else 0
         if self.attached is not None:
             return

@@ -100,7 +100,8 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     results = run_episodes(policy, reqs, env_config, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
     summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0,
-                                 "open_loop_steps": k_exec, "suite": env_config.suite}
+                                 "open_loop_steps": k_exec, "suite": env_config.suite,
+                                 "policy_suite": getattr(policy.cfg, "suite", env_config.suite)}
     table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
     for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
         table.add_column(c)
