@@ -1,7 +1,7 @@
 """Where a base lets go of what it carries: the placement probe behind the bowl task's failures.
 
-Teacher-prompt episodes of one task (deterministic sampler, the checkpoint's own suite and open-loop
-horizon); for each, whether the weld ever engaged, and where the TCP was (x, y) when it first let go:
+Teacher-prompt episodes of one task (deterministic sampler with an evaluation's Euler steps, the
+checkpoint's own suite and open-loop horizon); for each, whether the weld ever engaged, and where the TCP was (x, y) when it first let go:
 its distance to the goal object's position in that layout and to the goal object's default position.
 A base that reads the scene places near the first; one that ignores it, near the second.
 
@@ -19,24 +19,25 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.envs.scenes import SCENES, TASKS  # noqa: E402
+from mosar.envs.scenes import TASKS  # noqa: E402
 from mosar.envs.tabletop import TabletopEnv, env_config_for  # noqa: E402
+from mosar.eval.run import eval_settings  # noqa: E402
 from mosar.policy.act import executed_steps, policy_actions  # noqa: E402
 from mosar.policy.checkpoint import load_policy  # noqa: E402
 
 
-def episode(policy, task: str, env_index: int, noise_seed: int, suite: str = "", seed: int = 7) -> dict:
+def episode(policy, task: str, env_index: int, noise_seed: int, suite: str = "", seed: int = 7, num_steps: int = 10) -> dict:
     spec = TASKS[task]
     goal = spec.goal.target
-    default = np.asarray([o.pos for o in SCENES[spec.scene].objects if o.name == goal][0])
     env = TabletopEnv(task, env_config_for(policy, suite=suite), seed=seed, env_index=env_index)
+    default = np.asarray(env.spec(goal).pos)
     obs = env.reset()
     start = env.object_position(goal)[:2].copy()
     gen = torch.Generator().manual_seed(noise_seed)
     k, done, held, released = executed_steps(policy), False, False, None
     while not done:
         chunk = policy_actions(policy, {c: np.asarray(obs[c])[None] for c in ("external", "wrist", "state")},
-                               [spec.instructions["specific"]], gen, 10)[0]
+                               [spec.instructions["specific"]], gen, num_steps)[0]
         for a in chunk[:k]:
             obs, _, term, trunc, _ = env.step(a)
             done = term or trunc
@@ -66,7 +67,8 @@ def main() -> None:
         raise SystemExit(f"unknown task {a.task!r}; tasks: {', '.join(TASKS)}")
     torch.set_num_threads(1)
     policy = load_policy(a.checkpoint).eval()
-    rows = [episode(policy, a.task, i % 10, i, a.suite, a.seed) for i in range(a.episodes)]
+    num_steps, _ = eval_settings(a.checkpoint, policy)  # the Euler steps an evaluation of it would use
+    rows = [episode(policy, a.task, i % 10, i, a.suite, a.seed, num_steps) for i in range(a.episodes)]
     rel = [r for r in rows if r["released"]]
     print(f"{a.task}, {a.episodes} teacher episodes of {a.checkpoint} (layout seed {a.seed}): {sum(r['success'] for r in rows)} succeed, "
           f"{sum(not r['grasped'] for r in rows)} never grasp, {sum(r['grasped'] and not r['released'] for r in rows)} "

@@ -118,10 +118,11 @@ def env_config_for(policy, **overrides) -> EnvConfig:
     """The env settings a policy acts in: its camera size and the suite version it was trained on (or
     ``suite=``, when given and not empty, and only a suite its camera renders alike: a v2 policy on v3)."""
     own = getattr(policy.cfg, "suite", SUITE)
-    suite = overrides.pop("suite", "") or own
-    if SUITES[check_suite(suite)]["camera"] != SUITES[own]["camera"]:
+    suite = check_suite(overrides.pop("suite", "") or own)
+    alike = [k for k, v in SUITES.items() if v["camera"] == SUITES[own]["camera"]]
+    if suite not in alike:
         raise ValueError(f"a suite-{own} policy cannot act in suite {suite}: its external camera differs "
-                         f"(suites that render alike: {', '.join(k for k, v in SUITES.items() if v['camera'] == SUITES[own]['camera'])})")
+                         f"(suites that render alike: {', '.join(alike)})")
     return EnvConfig(image_size=policy.cfg.image_size, suite=suite, **overrides)
 
 
@@ -415,17 +416,24 @@ class TabletopEnv:
         self.steps, self.succeeded, self.instruction = other.steps, other.succeeded, other.instruction
 
     # ---- assisted grasp (suites v2 and v3)
+    def _pad_contacts(self) -> dict[int, list[bool]]:
+        """Body id -> [left pad touches it, right pad touches it], from one pass over the contacts."""
+        gb, out = self.model.geom_bodyid, {}
+        for c in self.data.contact[: self.data.ncon]:
+            for pad, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if pad in self._pad:
+                    out.setdefault(int(gb[other]), [False, False])[self._pad[pad]] = True
+        return out
+
     def pads_touching(self, name: str) -> tuple[bool, bool]:
         """Whether the (left, right) finger pad touches object ``name``."""
-        b, gb = self._body[name], self.model.geom_bodyid
-        pads = [False, False]
-        for c in self.data.contact[: self.data.ncon]:
-            g1, g2 = c.geom1, c.geom2
-            if gb[g1] == b and g2 in self._pad:
-                pads[self._pad[g2]] = True
-            elif gb[g2] == b and g1 in self._pad:
-                pads[self._pad[g1]] = True
-        return pads[0], pads[1]
+        left, right = self._pad_contacts().get(self._body[name], (False, False))
+        return left, right
+
+    def _between_pads(self) -> set[str]:
+        """The weldable objects both finger pads touch."""
+        touched = self._pad_contacts()
+        return {name for name in self._weld if all(touched.get(self._body[name], (False, False)))}
 
     def _attach(self, name: str) -> None:
         """Engage ``name``'s weld at the object's current pose relative to the hand (written into the
@@ -457,19 +465,23 @@ class TabletopEnv:
         if not self._weld:
             return
         opening = FINGER_MAX * (1.0 - grip)  # commanded distance between the pads (m)
-        closing = opening < self.finger_opening() - CLOSING_MARGIN  # the command drives the pads closer than they are
-        for name in self._weld:
-            if self.config.engage == "closing":  # closing on this object: both its pads on it
-                squeezing = closing and all(self.pads_touching(name))
-            else:
-                squeezing = opening < self._specs[name].grasp_width
-            self._squeeze[name] = self._squeeze[name] + 1 if squeezing else 0
+        both = None  # the objects both pads touch: one pass over the contacts, only when needed
+        if self.config.engage == "closing":  # the command drives the pads closer than they are, onto the object
+            both = self._between_pads() if opening < self.finger_opening() - CLOSING_MARGIN else set()
+            squeezing = {name: name in both for name in self._weld}
+        else:
+            squeezing = {name: opening < self._specs[name].grasp_width for name in self._weld}
+        for name, now in squeezing.items():
+            self._squeeze[name] = self._squeeze[name] + 1 if now else 0
         if self.attached is not None:
             return
-        for name, n in self._squeeze.items():
-            if n >= self.config.assist_close_steps and all(self.pads_touching(name)):
-                self._attach(name)
-                return
+        ready = [name for name, n in self._squeeze.items() if n >= self.config.assist_close_steps]
+        if ready:
+            both = self._between_pads() if both is None else both
+            for name in ready:
+                if name in both:
+                    self._attach(name)
+                    return
 
     # ---- reset / step
     def reset(self, instruction: str | None = None, episode: int | None = None) -> dict:
