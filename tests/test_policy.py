@@ -263,3 +263,15 @@ def test_a_prompts_encoding_does_not_depend_on_what_was_encoded_with_it(policy):
     n = int(mask_alone[0].sum())
     assert torch.equal(mask_together[-1, :n], mask_alone[0, :n]) and not mask_together[-1, n:].any()
     assert torch.equal(together[-1, :n], alone[0, :n])
+
+
+def test_a_base_moved_to_another_resolution_keeps_every_weight(policy):
+    from mosar.policy.builtin import at_resolution
+
+    moved = at_resolution(policy, 48)
+    assert moved.cfg.image_size == 48 and tuple(moved.vision.coords.shape[-2:]) == (48, 48)
+    old = policy.state_dict()
+    assert all(torch.equal(v, old[k]) for k, v in moved.state_dict().items()), "every weight is carried over"
+    images = {cam: torch.zeros(2, 48, 48, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}
+    assert moved.encode_vision(images).shape == policy.encode_vision(
+        {cam: torch.zeros(2, 32, 32, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}).shape

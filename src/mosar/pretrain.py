@@ -29,7 +29,7 @@ from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.dagger import collect_dagger_job
 from mosar.recovery import collect_recovery_job
 from mosar.flow.distill import distillation_loss, sample_distill_time
-from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig, at_resolution
 
 
 @dataclass(frozen=True)
@@ -316,9 +316,11 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     torch.manual_seed(cfg.seed)
     if cfg.init:
         policy = load_policy(cfg.init)
-        if (policy.cfg.chunk_horizon, policy.cfg.image_size) != (cfg.chunk_horizon, cfg.image_size):
-            raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon} and image_size "
-                             f"{policy.cfg.image_size}; this run asks for {cfg.chunk_horizon} and {cfg.image_size}")
+        if policy.cfg.chunk_horizon != cfg.chunk_horizon:
+            raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon}; this run asks "
+                             f"for {cfg.chunk_horizon}")
+        if policy.cfg.image_size != cfg.image_size:
+            policy = at_resolution(policy, cfg.image_size)
         console.print(f"starting from {cfg.init}")
     else:
         policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size, suite=cfg.suite))

@@ -200,3 +200,13 @@ class BuiltinVLA(GroupModes, nn.Module):
 
     def value(self, prefix: Prefix) -> Tensor:
         return self.value_head(prefix.pooled).squeeze(-1)
+
+
+def at_resolution(policy: BuiltinVLA, image_size: int) -> BuiltinVLA:
+    """The same weights acting on ``image_size``-pixel cameras. Every weight is independent of the
+    resolution: the CNN is convolutional, its grid pooling adaptive and its spatial softmax returns
+    normalised coordinates; only the coordinate channels (a buffer) are rebuilt. A base fine-tuned this
+    way starts from what it learned at its old resolution."""
+    moved = BuiltinVLA(BuiltinVLAConfig(**{**policy.cfg.to_dict(), "image_size": image_size}))
+    moved.load_state_dict(policy.state_dict())
+    return moved.to(next(policy.parameters()).device)
