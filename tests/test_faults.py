@@ -3,6 +3,7 @@ back to the previous kept iteration) and SIGTERM / SIGINT during training (the i
 is dropped, the checkpoint kept, the exit code says so, --resume continues)."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from mosar.io import read_metrics
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.checkpointing import SignalGuard, TrainingInterrupted
 from mosar.method.trainer import Trainer
@@ -70,6 +72,12 @@ def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base,
     assert [m["iteration"] for m in history] == [1, 2]
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2]
+    def no_bare_nan(token):
+        raise ValueError(f"metrics.jsonl holds a bare {token}: not JSON")
+    tr.log({"iteration": 3, "task/r_T_raw": float("nan")})  # a rate with no episodes
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1], parse_constant=no_bare_nan)["task/r_T_raw"] is None  # strict parsers (jq, JS) read it
+    assert math.isnan(read_metrics(tmp_path / "run" / "metrics.jsonl")[-1]["task/r_T_raw"])
     for d in ("iter_0002", "iter_0003"):
         _flip_byte(tmp_path / "run" / d / "model.safetensors")
     with pytest.raises(ValueError, match="no kept iteration is intact"):

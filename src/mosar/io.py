@@ -29,6 +29,18 @@ def write_json_atomic(path: str | Path, data) -> None:
     os.replace(tmp, path)
 
 
+def metrics_line(metrics: dict) -> str:
+    """One line of a JSON-lines log in strict JSON: a non-finite number (a rate with no episodes) is null,
+    so jq, pandas and every strict parser read the log; :func:`read_metrics` turns null back into NaN."""
+    return json.dumps(strict_json(metrics), allow_nan=False)
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    """The records of a JSON-lines log, each top-level null read as NaN (written by :func:`metrics_line`)."""
+    lines, _ = read_metrics_lines(path)
+    return [{k: float("nan") if v is None else v for k, v in json.loads(line).items()} for line in lines]
+
+
 def read_metrics_lines(path: str | Path) -> tuple[list[str], str]:
     """The lines of a JSON-lines log and its torn last line (``""`` if none): a line that does not parse
     and ends the file is what a kill during its write leaves; one that does not parse elsewhere is an

@@ -3,7 +3,6 @@ paired t, prompts won / lost, bootstrap CI), PNG plots, and the paper's numbers 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -13,6 +12,7 @@ from mosar.data import paper_results
 from mosar.eval.stats import compare, per_prompt_rates
 from mosar.envs.outcomes import OUTCOMES
 from mosar.eval.summary import markdown, outcome_shares, read_episodes, summarise
+from mosar.io import read_metrics, write_json_atomic
 
 TASK_SHORT = {"SauceBottlesCrate": "Sauce", "MustardInRightBin": "Mustard", "LargerObjectRaisinBoxInBin": "RaisinBox",
               "BowlStackingLeftOnRight": "BowlStacking"}
@@ -149,7 +149,7 @@ def _plot_training(metrics_path: Path, out: Path, prefix: str = "") -> list[str]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = [json.loads(l) for l in metrics_path.read_text().splitlines() if l.strip()]
+    lines = read_metrics(metrics_path)
     if not lines:
         return []
     it = [m["iteration"] for m in lines]
@@ -253,5 +253,5 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
         lines += ["", markdown(summaries[n], f"Run `{n}`").replace("# Run", "## Run", 1)]
     lines += [""] + _paper_table() + [""]
     (out_dir / "report.md").write_text("\n".join(lines))
-    (out_dir / "comparisons.json").write_text(json.dumps(comparisons, indent=2))
+    write_json_atomic(out_dir / "comparisons.json", comparisons)
     return out_dir / "report.md"

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from mosar.io import read_metrics_lines
+from mosar.io import metrics_line, read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import barrier
 from mosar.method.drift import Probe
@@ -176,7 +176,7 @@ class Checkpointing:
         if self.rank > 0:
             return
         with open(self.out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(metrics) + "\n")
+            f.write(metrics_line(metrics) + "\n")
         if self.cfg.tensorboard:
             if self.writer is None:
                 from torch.utils.tensorboard import SummaryWriter
