@@ -1,0 +1,114 @@
+"""How well a base fits the expert where the expert went: underfitting or compounding error?
+
+The base's deterministic chunk (teacher instruction, the checkpoint's Euler steps) against the expert's chunk
+at frames the *expert* visited, on two splits: frames of its own training demonstrations, and frames of
+fresh clean demonstrations on the evaluation's layouts (seed 7, never trained on); and at the states the
+*policy* visits on those layouts, acting under the teacher instruction, each labelled with the chunk the
+expert resumed there would run (DAgger's label, ``mosar.dagger``). Per split and task: the
+error of the executed part of the chunk's TCP target (x-y in cm: median and 90th percentile over frames; z;
+and over x, y, z and yaw as a share of the expert actions' own spread: 1 - R^2), and how often the gripper command has the wrong sign. A base
+that fits the expert's states but not its own suffers compounding error; one with a large error on the training frames underfits; one that fits the training frames only
+does not generalise over layouts.
+
+    python benchmarks/bc_fit.py --checkpoint runs/base_v7f/base --demos runs/base_v7f/demos.npz
+    python benchmarks/bc_fit.py --checkpoint src/mosar/data/base     # training layouts re-collected (seed 1000)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from mosar.envs.scenes import TASKS  # noqa: E402
+from mosar.envs.tabletop import WORKSPACE_HIGH, WORKSPACE_LOW  # noqa: E402
+from mosar.dagger import collect_dagger_job  # noqa: E402
+from mosar.eval.run import eval_settings  # noqa: E402
+from mosar.policy.act import executed_steps, policy_actions  # noqa: E402
+from mosar.policy.checkpoint import load_policy  # noqa: E402
+from mosar.pretrain import ChunkDataset, PretrainConfig, collect_demos  # noqa: E402
+
+
+HALF_RANGE = (WORKSPACE_HIGH - WORKSPACE_LOW) / 2  # metres (x, y, z) and radians (yaw) per normalised unit
+
+
+def fit(policy, demos: dict, tasks: list[str], frames: int, num_steps: int, seed: int) -> dict[str, dict]:
+    """Per task: RMS error of the executed chunk steps (x, y, z, yaw), 1 - R^2, gripper sign errors."""
+    ds = ChunkDataset(demos, policy.chunk_horizon)
+    k = executed_steps(policy)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for ti, task in enumerate(tasks):
+        rows = np.flatnonzero(ds.frame_task == ti)
+        if not len(rows):
+            continue
+        idx = np.sort(rng.choice(rows, size=min(frames, len(rows)), replace=False))
+        expert = ds.chunk(idx)[:, :k]
+        pred = np.concatenate([
+            policy_actions(policy, {c: demos[c][part] for c in ("external", "wrist", "state")},
+                           [TASKS[task].instructions["specific"]] * len(part), torch.Generator().manual_seed(seed), num_steps)[:, :k]
+            for part in np.array_split(idx, max(1, len(idx) // 64))])
+        err = pred[..., :4] - expert[..., :4]
+        spread = expert[..., :4].reshape(-1, 4).var(0).sum()
+        metres = err[..., :3] * HALF_RANGE[:3]  # normalised -> physical target error
+        xy = np.linalg.norm(metres[..., :2], axis=-1).mean(-1)  # per frame, over the executed steps
+        out[task] = {"frames": len(idx), "unexplained": float((err ** 2).reshape(-1, 4).mean(0).sum() / spread),
+                     "xy_median": float(np.median(xy)), "xy_p90": float(np.quantile(xy, 0.9)),
+                     "z_median": float(np.median(np.abs(metres[..., 2]).mean(-1))),
+                     "gripper_wrong": float((np.sign(pred[..., 4]) != np.sign(expert[..., 4])).mean())}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--demos", default="", help="the base's training demonstrations (OUT/demos.npz of mosar pretrain); "
+                    "default: fresh clean expert episodes on the demonstrations' layouts (seed 1000, env indices 0..N-1)")
+    ap.add_argument("--frames", type=int, default=300, help="frames per task and split")
+    ap.add_argument("--heldout-episodes", type=int, default=4, help="clean expert episodes per task on each split's layouts")
+    ap.add_argument("--heldout-seed", type=int, default=7, help="their layout seed (7: the calibration's first)")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    if a.demos and not Path(a.demos).exists():
+        raise SystemExit(f"no demonstrations at {a.demos!r} (expected OUT/demos.npz of mosar pretrain)")
+    torch.set_num_threads(2)
+    policy = load_policy(a.checkpoint).eval()
+    num_steps, _ = eval_settings(a.checkpoint, policy)
+    tasks = list(TASKS)
+    clean = lambda seed, tmp: collect_demos(PretrainConfig(  # noqa: E731
+        out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, episodes_per_task=a.heldout_episodes, demo_seed=seed,
+        noise_fraction=0.0, workers=2, chunk_horizon=policy.chunk_horizon), Path(tmp) / f"clean_{seed}.npz", progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        if a.demos:
+            with np.load(a.demos) as z:
+                train = {key: z[key] for key in ("external", "wrist", "state", "action", "lengths", "episode_task")}
+            if train["external"].shape[1] != policy.cfg.image_size:
+                raise SystemExit(f"{a.demos} holds {train['external'].shape[1]}-px frames; {a.checkpoint} sees {policy.cfg.image_size} px")
+        else:
+            train = clean(PretrainConfig().demo_seed, tmp)
+        held = clean(a.heldout_seed, tmp)
+        own = collect_demos(PretrainConfig(  # the policy acts; at each re-plan the expert, resumed there, labels its chunk
+            out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed,
+            workers=2, chunk_horizon=policy.chunk_horizon), Path(tmp) / "own.npz", False, collect_dagger_job, a.heldout_episodes)
+        own["episode_dagger"] = np.ones(len(own["lengths"]), dtype=bool)  # each frame carries its own expert chunk
+    splits = {"training " + ("frames" if a.demos else "layouts (seed 1000)"): fit(policy, train, tasks, a.frames, num_steps, a.seed),
+              f"held-out layouts (seed {a.heldout_seed})": fit(policy, held, tasks, a.frames, num_steps, a.seed),
+              f"the policy's own states (seed {a.heldout_seed})": fit(policy, own, tasks, a.frames, num_steps, a.seed)}
+    print(f"{a.checkpoint}: the executed {executed_steps(policy)} steps of its teacher-prompt chunk against the expert's")
+    print("| task | split | frames | target error x-y, median / 90th pct (cm) | z median (cm) | 1 - R^2 (x, y, z, yaw) | gripper sign wrong |")
+    print("|---|---|---|---|---|---|---|")
+    for split, res in splits.items():
+        for task, r in res.items():
+            print(f"| {task} | {split} | {r['frames']} | {100 * r['xy_median']:.1f} / {100 * r['xy_p90']:.1f} | "
+                  f"{100 * r['z_median']:.1f} | {r['unexplained']:.3f} | {100 * r['gripper_wrong']:.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
