@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,8 @@ HALF_RANGE = (WORKSPACE_HIGH - WORKSPACE_LOW) / 2  # metres (x, y, z) and radian
 
 
 def fit(policy, demos: dict, tasks: list[str], frames: int, num_steps: int, seed: int) -> dict[str, dict]:
-    """Per task: RMS error of the executed chunk steps (x, y, z, yaw), 1 - R^2, gripper sign errors."""
+    """Per task, over the executed chunk steps: x-y target error (m; median, 90th percentile), z error (median),
+    1 - R^2 over x, y, z and yaw, and the share of steps whose gripper command has the wrong sign."""
     ds = ChunkDataset(demos, policy.chunk_horizon)
     k = executed_steps(policy)
     rng = np.random.default_rng(seed)
@@ -82,21 +84,21 @@ def main() -> None:
     policy = load_policy(a.checkpoint).eval()
     num_steps, _ = eval_settings(a.checkpoint, policy)
     tasks = list(TASKS)
-    clean = lambda seed, tmp: collect_demos(PretrainConfig(  # noqa: E731
-        out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, episodes_per_task=a.heldout_episodes, demo_seed=seed,
-        noise_fraction=0.0, workers=2, chunk_horizon=policy.chunk_horizon), Path(tmp) / f"clean_{seed}.npz", progress=False)
     with tempfile.TemporaryDirectory() as tmp:
+        run = PretrainConfig(out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, workers=2,
+                             chunk_horizon=policy.chunk_horizon, episodes_per_task=a.heldout_episodes, noise_fraction=0.0)
+        clean = lambda seed: collect_demos(replace(run, demo_seed=seed), Path(tmp) / f"clean_{seed}.npz", progress=False)  # noqa: E731
         if a.demos:
             with np.load(a.demos) as z:
                 train = {key: z[key] for key in ("external", "wrist", "state", "action", "lengths", "episode_task")}
             if train["external"].shape[1] != policy.cfg.image_size:
                 raise SystemExit(f"{a.demos} holds {train['external'].shape[1]}-px frames; {a.checkpoint} sees {policy.cfg.image_size} px")
         else:
-            train = clean(PretrainConfig().demo_seed, tmp)
-        held = clean(a.heldout_seed, tmp)
-        own = collect_demos(PretrainConfig(  # the policy acts; at each re-plan the expert, resumed there, labels its chunk
-            out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed,
-            workers=2, chunk_horizon=policy.chunk_horizon), Path(tmp) / "own.npz", False, collect_dagger_job, a.heldout_episodes)
+            train = clean(PretrainConfig().demo_seed)
+        held = clean(a.heldout_seed)
+        # the policy acts; at each re-plan the expert, resumed there, labels its chunk
+        own = collect_demos(replace(run, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed), Path(tmp) / "own.npz", False,
+                            collect_dagger_job, a.heldout_episodes)
         own["episode_dagger"] = np.ones(len(own["lengths"]), dtype=bool)  # each frame carries its own expert chunk
     splits = {"training " + ("frames" if a.demos else "layouts (seed 1000)"): fit(policy, train, tasks, a.frames, num_steps, a.seed),
               f"held-out layouts (seed {a.heldout_seed})": fit(policy, held, tasks, a.frames, num_steps, a.seed),
