@@ -5,6 +5,7 @@ instruction in pretraining."""
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from mosar.dagger import dagger_episode, expert_chunk
@@ -12,7 +13,7 @@ from mosar.envs.expert import ScriptedExpert
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
-from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, merge_demos, pretrain
+from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, dagger_success, merge_demos, pretrain, sample_frames
 
 TASK = "MustardInRightBin"
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
@@ -75,3 +76,52 @@ def test_dagger_frames_keep_their_own_chunks_and_the_specific_instruction(tmp_pa
                          workers=1, batch_size=8, steps=1, init=str(init), dagger_episodes_per_task=1, recovery_num_steps=2)
     meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
     assert 0 < meta["dagger_frames"] < meta["frames"]
+
+
+def test_a_dagger_share_draws_that_share_of_each_batch_from_the_dagger_frames():
+    z = lambda k: np.zeros((k, 2, 2, 3), np.uint8)
+    demos = {"external": z(90), "wrist": z(90), "state": np.zeros((90, 6), np.float32), "action": np.zeros((90, 5), np.float32),
+             "lengths": np.array([90]), "episode_task": np.array([0]), "tried": np.asarray(1)}
+    dag = {"external": z(10), "wrist": z(10), "state": np.zeros((10, 6), np.float32), "action": np.ones((10, 5), np.float32),
+           "dagger_chunk": np.ones((10, 4, 5), np.float32), "lengths": np.array([10]), "episode_task": np.array([0]),
+           "tried": np.asarray(1)}
+    ds = ChunkDataset(merge_demos(demos, dag, "episode_dagger"), 4)
+    gen = torch.Generator().manual_seed(0)
+    for share, want in ((0.0, 0.10), (0.5, 0.5), (0.8, 0.8)):  # share 0: uniform, so the DAgger frames' 10 % of the data
+        idx = sample_frames(ds, 20_000, share, gen)
+        assert idx.min() >= 0 and idx.max() < ds.n
+        got = ds.frame_dagger[idx].mean()
+        assert abs(got - want) < 0.02, (share, got)
+        assert len(np.unique(idx[ds.frame_dagger[idx]])) == 10 and len(np.unique(idx[~ds.frame_dagger[idx]])) == 90
+
+
+def test_dagger_success_is_each_tasks_share_of_successful_rollouts():
+    dag = {"episode_success": np.array([1, 0, 0, 1, 1, 1, 0], bool), "episode_task": np.array([0, 0, 0, 1, 1, 2, 2])}
+    got = dagger_success(dag, ("a", "b", "c", "d"))
+    want = {}
+    for i, t in enumerate("abcd"):  # independent: count by hand over the episodes
+        mine = [s for s, k in zip(dag["episode_success"], dag["episode_task"]) if k == i]
+        if mine:
+            want[t] = sum(mine) / len(mine)
+    assert got.keys() == want.keys() and all(abs(got[t] - want[t]) < 1e-12 for t in want)
+
+
+def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_rounds(tmp_path):
+    torch.manual_seed(0)
+    init = save_policy(tmp_path / "init", BuiltinVLA(CFG).eval())
+    base = dict(tasks=(TASK,), episodes_per_task=1, image_size=32, chunk_horizon=4, workers=1, batch_size=8, steps=1,
+                init=str(init), dagger_episodes_per_task=1, recovery_num_steps=2)
+    first = json.loads((pretrain(PretrainConfig(out=str(tmp_path / "r1"), **base), progress=False) / "meta.json").read_text())
+    with np.load(tmp_path / "r1" / "dagger.npz") as z:
+        assert z["episode_success"].shape == z["lengths"].shape == (1,)
+        assert first["dagger_rollout_success"] == {TASK: float(z["episode_success"][0])}
+    again = PretrainConfig(out=str(tmp_path / "r2"), dagger_seed=4001, dagger_share=0.5,
+                           dagger_data=(str(tmp_path / "r1" / "dagger.npz"),), **base)
+    second = json.loads((pretrain(again, progress=False) / "meta.json").read_text())
+    with np.load(tmp_path / "r2" / "dagger.npz") as z:
+        mine = int(z["lengths"].sum())
+    assert second["dagger_frames"] == mine + first["dagger_frames"]
+    with pytest.raises(FileNotFoundError, match="nowhere.npz"):
+        PretrainConfig(dagger_data=("nowhere.npz",))
+    with pytest.raises(ValueError, match="dagger_share 0.5 needs DAgger frames"):
+        PretrainConfig(dagger_share=0.5)

@@ -44,7 +44,9 @@ def expert_chunk(shadow, env, horizon: int) -> np.ndarray:
 
 
 def dagger_episode(env, shadow, policy, prompt: str, generator: torch.Generator, num_steps: int) -> dict:
-    """One episode of the policy; every re-planning state labelled with the expert's chunk."""
+    """One episode of the policy; every re-planning state labelled with the expert's chunk. ``success``:
+    whether the policy's own episode succeeded (DAgger's rollouts are teacher-instruction rollouts of the
+    policy, so each round measures the policy it labels at no extra cost)."""
     obs = env.reset(instruction=prompt)
     k = executed_steps(policy)
     ep: dict[str, list] = {key: [] for key in FRAME_KEYS}
@@ -59,7 +61,7 @@ def dagger_episode(env, shadow, policy, prompt: str, generator: torch.Generator,
         chunk = policy_actions(policy, batch, [prompt], [generator], num_steps)[0][:k]
         obs, _, term, trunc, _ = env.step_chunk(chunk)
         done = term or trunc
-    return {key: np.stack(v) for key, v in ep.items()}
+    return {**{key: np.stack(v) for key, v in ep.items()}, "success": bool(env.succeeded)}
 
 
 def collect_dagger_job(args) -> dict:
@@ -69,7 +71,7 @@ def collect_dagger_job(args) -> dict:
     from mosar.envs.tabletop import TabletopEnv  # startup
 
     frames: dict[str, list] = {key: [] for key in FRAME_KEYS}
-    lengths = []
+    lengths, successes = [], []
     for i in indices:
         env = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i)
         shadow = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i, render=False)
@@ -79,4 +81,5 @@ def collect_dagger_job(args) -> dict:
         for key in FRAME_KEYS:
             frames[key].append(ep[key])
         lengths.append(len(ep["action"]))
-    return worker_share(task, frames, lengths, len(indices))
+        successes.append(ep["success"])
+    return {**worker_share(task, frames, lengths, len(indices)), "episode_success": np.asarray(successes, dtype=bool)}

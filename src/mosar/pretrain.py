@@ -70,6 +70,8 @@ class PretrainConfig:
     dagger_episodes_per_task: int = 0  # DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan
     dagger_policy: str = ""  # the policy DAgger rolls out (default: init)
     dagger_seed: int = 4000  # layout seed of the DAgger episodes
+    dagger_data: tuple[str, ...] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
+    dagger_share: float = 0.0  # share of each batch drawn from the DAgger frames (0: every frame alike)
     sloppy_episodes_per_task: int = 0  # demonstrations of a sloppy operator, labelled with pool phrasings only
     sloppy_std: float = 0.05  # std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)
     sloppy_rho: float = 0.9  # AR(1) coefficient of that noise (per control step)
@@ -101,6 +103,13 @@ class PretrainConfig:
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
         if self.dagger_episodes_per_task < 0 or (self.dagger_episodes_per_task and not (self.dagger_policy or self.init)):
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
+        if not 0.0 <= self.dagger_share < 1.0:
+            raise ValueError(f"dagger_share must be in [0, 1), got {self.dagger_share}")
+        for f in self.dagger_data:
+            if not Path(f).is_file():
+                raise FileNotFoundError(f"dagger_data file {f!r} not found (expected an earlier run's dagger.npz)")
+        if self.dagger_share and not (self.dagger_episodes_per_task or self.dagger_data):
+            raise ValueError(f"dagger_share {self.dagger_share} needs DAgger frames: --dagger-episodes-per-task or --dagger-data")
         if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
             raise FileNotFoundError(f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)")
         if self.lr <= 0 or not math.isfinite(self.lr):
@@ -200,6 +209,8 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
         "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
         "tried": np.asarray(sum(p["tried"] for p in parts)),
     }
+    if "episode_success" in parts[0]:  # DAgger: whether each policy episode succeeded
+        data["episode_success"] = np.concatenate([p["episode_success"] for p in parts])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, **data)
@@ -253,6 +264,26 @@ class ChunkDataset:
         return out
 
 
+def sample_frames(ds: ChunkDataset, batch: int, dagger_share: float, gen: torch.Generator) -> np.ndarray:
+    """A batch of frame indices: uniform over every frame when ``dagger_share`` is 0, else each sample a
+    DAgger frame with probability ``dagger_share`` (uniform among them) and another frame otherwise."""
+    if not dagger_share:
+        return torch.randint(0, ds.n, (batch,), generator=gen).numpy()
+    dag, rest = np.flatnonzero(ds.frame_dagger), np.flatnonzero(~ds.frame_dagger)
+    if not len(dag) or not len(rest):
+        raise ValueError(f"dagger_share {dagger_share} needs both DAgger and other frames ({len(dag)} and {len(rest)} here)")
+    use = (torch.rand(batch, generator=gen) < dagger_share).numpy()
+    pick_dag = dag[torch.randint(0, len(dag), (batch,), generator=gen).numpy()]
+    pick_rest = rest[torch.randint(0, len(rest), (batch,), generator=gen).numpy()]
+    return np.where(use, pick_dag, pick_rest)
+
+
+def dagger_success(dag: dict, tasks: tuple[str, ...]) -> dict[str, float]:
+    """Per task, the share of the DAgger rollouts (the policy under the specific instruction) that succeeded."""
+    ok, task = np.asarray(dag["episode_success"], dtype=float), np.asarray(dag["episode_task"])
+    return {t: float(ok[task == i].mean()) for i, t in enumerate(tasks) if (task == i).any()}
+
+
 def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
                   pools: list[tuple[str, ...]], specific: list[str]) -> list[str]:
     """The instruction of each sampled frame: its task's specific instruction where ``use_specific``
@@ -294,6 +325,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, "
                   f"{int(demos['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
     demos["episode_recovery"] = np.zeros(len(demos["lengths"]), dtype=bool)
+    rollout_success: dict[str, float] = {}
     if cfg.recovery_episodes_per_task:
         rec = collect_demos(cfg, out / "recovery.npz", progress, collect_recovery_job, cfg.recovery_episodes_per_task,
                             "collecting recovery demonstrations")
@@ -305,7 +337,16 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                             "collecting DAgger labels")
         console.print(f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
                       f"expert's chunk ({time.perf_counter() - t0:.0f} s)")
+        if "episode_success" in dag:
+            rollout_success = dagger_success(dag, cfg.tasks)
+            console.print("DAgger rollouts (specific instruction) succeeded: " + ", ".join(
+                f"{t} {100 * v:.0f} %" for t, v in rollout_success.items()) + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %")
         demos = merge_demos(demos, dag, "episode_dagger")
+    for f in cfg.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
+        with np.load(f, allow_pickle=False) as z:
+            earlier = {k: z[k] for k in z.files}
+        demos = merge_demos(demos, earlier, "episode_dagger")
+        console.print(f"DAgger frames from {f}: {int(earlier['lengths'].sum())}")
     if cfg.sloppy_episodes_per_task:
         slop = collect_demos(cfg, out / "sloppy.npz", progress, _collect_job, cfg.sloppy_episodes_per_task,
                              "collecting sloppy demonstrations", extra=(True,))
@@ -355,7 +396,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         tid = bar.add_task("pretrain", total=cfg.steps, completed=step, loss=float("nan"))
         running = None
         while step < cfg.steps:
-            idx = torch.randint(0, ds.n, (cfg.batch_size,), generator=gen).numpy()
+            idx = sample_frames(ds, cfg.batch_size, cfg.dagger_share, gen)
             prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
             use_specific = (torch.rand(cfg.batch_size, generator=gen) < cfg.specific_share).numpy()
             prompts = batch_prompts(ds, idx, prompt_pick, use_specific, pools, specific)
@@ -389,7 +430,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
-            "dagger_frames": int(ds.frame_dagger.sum())}
+            "dagger_frames": int(ds.frame_dagger.sum()), "dagger_rollout_success": rollout_success}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)
