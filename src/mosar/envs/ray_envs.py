@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mosar.envs.vector import (BatchStep, EnvSpec, _check_actions, _collate, _EnvGroup, _instructions, count_restart, next_episodes,
+from mosar.envs.vector import (BatchStep, EnvSpec, check_actions, collate, EnvGroup, batch_instructions, count_restart, next_episodes,
                                stack_obs)
 
 
@@ -31,14 +31,14 @@ class _EnvActor:
 
     def __init__(self, specs, config, seed, render) -> None:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        self.group = _EnvGroup(specs, config, seed, render)
+        self.group = EnvGroup(specs, config, seed, render)
 
     def ping(self) -> int:
         return len(self.group.envs)
 
     def rebuild(self, specs, config, seed, render) -> None:
         self.group.close()
-        self.group = _EnvGroup(specs, config, seed, render)
+        self.group = EnvGroup(specs, config, seed, render)
 
     def reset(self, instructions, episode):
         return self.group.reset(instructions, episode)
@@ -130,7 +130,7 @@ class RayEnvs:
         self._call("rebuild", lambda i, sl: (self.specs[sl], *self._args))
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
-        instr = _instructions(instructions, self.num_envs)
+        instr = batch_instructions(instructions, self.num_envs)
         self.window_restarts = 0  # a new batch of episodes: a new restart budget
         nxt = next_episodes(self._episodes, episode)
         parts = self._call("reset", lambda i, sl: (instr[sl], nxt[i]))
@@ -139,9 +139,9 @@ class RayEnvs:
         return stack_obs([o for items in parts for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        a = _check_actions(actions, self.num_envs)
+        a = check_actions(actions, self.num_envs)
         parts = self._call("step_chunk", lambda i, sl: (a[sl],))
-        return _collate([r for items in parts for r in items])
+        return collate([r for items in parts for r in items])
 
     def close(self) -> None:
         for a in self._actors:

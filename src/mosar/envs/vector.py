@@ -74,7 +74,7 @@ def stack_obs(items: list[dict]) -> dict:
     return out
 
 
-class _EnvGroup:
+class EnvGroup:
     """The envs one worker owns; also the serial backend's engine."""
 
     def __init__(self, specs: Sequence[EnvSpec], config, seed: int, render: bool) -> None:
@@ -109,7 +109,7 @@ class _EnvGroup:
             env.close()
 
 
-def _collate(results: list[tuple]) -> BatchStep:
+def collate(results: list[tuple]) -> BatchStep:
     obs, r, term, trunc, succ, execd, steps, also, outcome = zip(*results)
     return BatchStep(
         obs=stack_obs(list(obs)),
@@ -124,7 +124,7 @@ def _collate(results: list[tuple]) -> BatchStep:
     )
 
 
-def _check_actions(actions: np.ndarray, n: int) -> np.ndarray:
+def check_actions(actions: np.ndarray, n: int) -> np.ndarray:
     from mosar.envs.tabletop import ACTION_DIM  # lazy: MuJoCo loads in the env workers
 
     a = np.asarray(actions, dtype=np.float64)
@@ -142,7 +142,7 @@ def next_episodes(last: Sequence[int | None], episode: int | None) -> list[int]:
     return [episode if episode is not None else (0 if e is None else e + 1) for e in last]
 
 
-def _instructions(instructions: Sequence[str] | None, n: int) -> list[str | None]:
+def batch_instructions(instructions: Sequence[str] | None, n: int) -> list[str | None]:
     if instructions is None:
         return [None] * n
     if len(instructions) != n:
@@ -162,13 +162,13 @@ class SerialEnvs:
             self._group.close()
         self.specs = list(specs)
         self.num_envs = len(self.specs)
-        self._group = _EnvGroup(self.specs, *self._args)
+        self._group = EnvGroup(self.specs, *self._args)
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
-        return stack_obs(self._group.reset(_instructions(instructions, self.num_envs), episode))
+        return stack_obs(self._group.reset(batch_instructions(instructions, self.num_envs), episode))
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        return _collate(self._group.step_chunk(_check_actions(actions, self.num_envs)))
+        return collate(self._group.step_chunk(check_actions(actions, self.num_envs)))
 
     @property
     def envs(self):
@@ -182,7 +182,7 @@ def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - ru
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
-        group = _EnvGroup(specs, config, seed, render)
+        group = EnvGroup(specs, config, seed, render)
         conn.send(("ok", None))
     except Exception as err:
         conn.send(("error", f"{type(err).__name__}: {err}"))
@@ -196,7 +196,7 @@ def _worker(conn, specs, config, seed, render) -> None:  # pragma: no cover - ru
                 conn.send(("ok", group.step_chunk(payload)))
             elif cmd == "build":
                 group.close()
-                group = _EnvGroup(payload, config, seed, render)
+                group = EnvGroup(payload, config, seed, render)
                 conn.send(("ok", None))
             elif cmd == "close":
                 group.close()
@@ -322,7 +322,7 @@ class SubprocEnvs:
         self._call(lambda w, sl: ("build", self.specs[sl]))
 
     def reset(self, instructions: Sequence[str] | None = None, episode: int | None = None) -> dict:
-        instr = _instructions(instructions, self.num_envs)
+        instr = batch_instructions(instructions, self.num_envs)
         nxt = next_episodes(self._episodes, episode)
         self.window_restarts = 0  # a new batch of episodes: a new restart budget
         replies = self._call(lambda w, sl: ("reset", (instr[sl], nxt[w])))
@@ -331,9 +331,9 @@ class SubprocEnvs:
         return stack_obs([o for items in replies for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        a = _check_actions(actions, self.num_envs)
+        a = check_actions(actions, self.num_envs)
         replies = self._call(lambda w, sl: ("step", a[sl]))
-        return _collate([r for items in replies for r in items])
+        return collate([r for items in replies for r in items])
 
     def close(self) -> None:
         for conn in self._conns:
