@@ -13,7 +13,7 @@ from mosar.envs.expert import ScriptedExpert
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
-from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, dagger_success, merge_demos, pretrain, sample_frames
+from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, check_dagger_data, dagger_success, merge_demos, pretrain, sample_frames
 
 TASK = "MustardInRightBin"
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
@@ -114,14 +114,43 @@ def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_roun
     first = json.loads((pretrain(PretrainConfig(out=str(tmp_path / "r1"), **base), progress=False) / "meta.json").read_text())
     with np.load(tmp_path / "r1" / "dagger.npz") as z:
         assert z["episode_success"].shape == z["lengths"].shape == (1,)
-        assert first["dagger_rollout_success"] == {TASK: float(z["episode_success"][0])}
+        assert first["dagger_policy_rollout_success"] == {TASK: float(z["episode_success"][0])}
+        assert first["dagger_policy"] == str(init) and [str(t) for t in z["tasks"]] == [TASK] and str(z["suite"]) == PretrainConfig().suite
     again = PretrainConfig(out=str(tmp_path / "r2"), dagger_seed=4001, dagger_share=0.5,
                            dagger_data=(str(tmp_path / "r1" / "dagger.npz"),), **base)
     second = json.loads((pretrain(again, progress=False) / "meta.json").read_text())
     with np.load(tmp_path / "r2" / "dagger.npz") as z:
         mine = int(z["lengths"].sum())
     assert second["dagger_frames"] == mine + first["dagger_frames"]
+    r1 = str(tmp_path / "r1" / "dagger.npz")
+    refusals = [(dict(dagger_data=(r1, r1)), "twice"), (dict(dagger_data=(str(tmp_path / "r1" / "demos.npz"),)), "no DAgger chunk"),
+                (dict(dagger_data=(r1,), image_size=48), "32 x 32 images"), (dict(dagger_data=(r1,), chunk_horizon=8), "chunks of 4"),
+                (dict(dagger_data=(r1,), tasks=(TASK, "MustardInLeftBin")), "collected for tasks"),
+                (dict(dagger_data=(r1,), suite="v1" if PretrainConfig().suite != "v1" else "v2"), f"suite {PretrainConfig().suite}"), (dict(dagger_data=(r1,), out=str(tmp_path / "r1")), "own dagger.npz")]
+    for change, message in refusals:  # each before any collection (the run dir stays empty of new files)
+        cfg = PretrainConfig(**{**base, "out": str(tmp_path / "bad"), "init": "", "dagger_episodes_per_task": 0, **change})
+        with pytest.raises(ValueError, match=message):
+            check_dagger_data(cfg)
     with pytest.raises(FileNotFoundError, match="nowhere.npz"):
         PretrainConfig(dagger_data=("nowhere.npz",))
     with pytest.raises(ValueError, match="dagger_share 0.5 needs DAgger frames"):
         PretrainConfig(dagger_share=0.5)
+
+
+def test_frames_of_several_dagger_files_keep_each_files_own_chunk_labels():
+    z = lambda k: np.zeros((k, 2, 2, 3), np.uint8)
+    part = lambda n, value: {"external": z(n), "wrist": z(n), "state": np.zeros((n, 6), np.float32),
+                             "action": np.full((n, 5), value, np.float32), "lengths": np.array([n]),
+                             "episode_task": np.array([0]), "tried": np.asarray(1),
+                             "dagger_chunk": value + np.arange(n * 4 * 5, dtype=np.float32).reshape(n, 4, 5) / 1000}
+    demos = {k: v for k, v in part(5, 0.0).items() if k != "dagger_chunk"}
+    files = [part(3, 10.0), part(2, 20.0), part(4, 30.0)]
+    merged = demos
+    for f in files:
+        merged = merge_demos(merged, f, "episode_dagger")
+    ds = ChunkDataset(merged, 4)
+    start = 5
+    for f in files:  # independent: each file's frames sit after the earlier ones, in order
+        n = len(f["action"])
+        np.testing.assert_array_equal(ds.chunk(np.arange(start, start + n)), f["dagger_chunk"])
+        start += n

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
@@ -208,6 +209,7 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
         "lengths": np.concatenate([p["lengths"] for p in parts]),
         "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
         "tried": np.asarray(sum(p["tried"] for p in parts)),
+        "tasks": np.asarray(cfg.tasks), "suite": np.asarray(cfg.suite),  # what episode_task indexes; where it was collected
     }
     if "episode_success" in parts[0]:  # DAgger: whether each policy episode succeeded
         data["episode_success"] = np.concatenate([p["episode_success"] for p in parts])
@@ -232,6 +234,52 @@ def merge_demos(demos: dict, more: dict, flag: str = "episode_recovery") -> dict
     if chunks:
         out["dagger_chunk"] = np.concatenate(chunks)
     return out
+
+
+def npz_header(path: str | Path, key: str) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of one array of an ``.npz`` without reading it (its ``.npy`` header only)."""
+    with zipfile.ZipFile(path) as zf, zf.open(f"{key}.npy") as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(f)
+    return shape, dtype
+
+
+def check_dagger_data(cfg: PretrainConfig) -> None:
+    """Every ``--dagger-data`` file is an earlier round's ``dagger.npz`` this run can aggregate: a chunk label
+    per frame, at least this run's horizon, the same image size, tasks (in order) and suite; none listed twice,
+    and not this run's own. Read from the files' headers before any collection starts."""
+    own = (Path(cfg.out) / "dagger.npz").resolve()
+    seen = set()
+    for f in cfg.dagger_data:
+        where = Path(f).resolve()
+        if where == own:
+            raise ValueError(f"--dagger-data {f!r} is this run's own dagger.npz (it is aggregated already)")
+        if where in seen:
+            raise ValueError(f"--dagger-data lists {f!r} twice")
+        seen.add(where)
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                names = set(z.files)
+                meta = {k: z[k] for k in ("lengths", "tasks", "suite") if k in names}
+        except (OSError, ValueError, zipfile.BadZipFile) as e:
+            raise ValueError(f"--dagger-data {f!r} is not a readable .npz ({e})") from None
+        if "dagger_chunk" not in names or "lengths" not in names:
+            raise ValueError(f"--dagger-data {f!r} has no DAgger chunk labels (keys: {sorted(names)}); pass a dagger.npz")
+        (frames, horizon, _), _ = npz_header(f, "dagger_chunk")
+        (n_img, h, w, _), _ = npz_header(f, "external")
+        if frames != int(meta["lengths"].sum()) or n_img != frames:
+            raise ValueError(f"--dagger-data {f!r}: {frames} chunk labels and {n_img} frames for {int(meta['lengths'].sum())} "
+                             "states; the file is damaged")
+        if horizon < cfg.chunk_horizon:
+            raise ValueError(f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.chunk_horizon}")
+        if (h, w) != (cfg.image_size, cfg.image_size):
+            raise ValueError(f"--dagger-data {f!r} has {h} x {w} images; this run's --image-size is {cfg.image_size}")
+        if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
+            raise ValueError(f"--dagger-data {f!r} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
+                             f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed)")
+        if "suite" in meta and str(meta["suite"]) != cfg.suite:
+            raise ValueError(f"--dagger-data {f!r} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}")
 
 
 class ChunkDataset:
@@ -320,6 +368,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
     dev = resolve_device(cfg.device)  # an unusable device fails before the demonstrations are collected
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    check_dagger_data(cfg)  # before any collection: a wrong file fails now, not after an hour
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
     console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, "
@@ -337,9 +386,9 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                             "collecting DAgger labels")
         console.print(f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
                       f"expert's chunk ({time.perf_counter() - t0:.0f} s)")
-        if "episode_success" in dag:
+        if "episode_success" in dag and len(dag["lengths"]):
             rollout_success = dagger_success(dag, cfg.tasks)
-            console.print("DAgger rollouts (specific instruction) succeeded: " + ", ".join(
+            console.print(f"DAgger rollouts of {cfg.dagger_policy or cfg.init} (specific instruction) succeeded: " + ", ".join(
                 f"{t} {100 * v:.0f} %" for t, v in rollout_success.items()) + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %")
         demos = merge_demos(demos, dag, "episode_dagger")
     for f in cfg.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
@@ -430,7 +479,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
-            "dagger_frames": int(ds.frame_dagger.sum()), "dagger_rollout_success": rollout_success}
+            "dagger_frames": int(ds.frame_dagger.sum()), "dagger_policy_rollout_success": rollout_success,  # the DAgger policy's (not this base's), on dagger_seed's layouts
+            "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else ""}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)
