@@ -56,3 +56,16 @@ def test_value_warmup_trains_the_value_loss_only(make):
     before = expert(tr)
     tr.iteration_step()  # past the warm-up: the actor moves
     assert not all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"]))
+
+
+
+def test_each_ppo_iteration_logs_the_prompt_it_rolled_out(make):
+    """--rl-prompts train rolls out one of the task's ten training prompts per iteration: the log names it,
+    else a rollout success (which varies 3x between prompts) cannot be read; --rl-prompts teacher logs the teacher."""
+    tr = make(method="ppo", iterations=1)
+    m = tr.iteration_step()
+    assert set(m["rl_prompt"]) == set(tr.cfg.tasks)
+    assert all(m["rl_prompt"][t] in {p.text for p in tr.prompt_sets[t].train} for t in tr.cfg.tasks)
+    tr = make(method="ppo", rl_prompts="teacher", iterations=1)
+    m = tr.iteration_step()
+    assert m["rl_prompt"] == {t: tr.teacher_prompts[k] for k, t in enumerate(tr.cfg.tasks)}

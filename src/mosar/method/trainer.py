@@ -451,6 +451,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 metrics.update({f"{task}/r_T": st.r_teacher, f"{task}/r_S": st.r_student, f"{task}/delta": st.delta,
                                 f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
             metrics[f"{task}/w"] = weights[k]
+        if cfg.method in ("ppo", "grpo"):  # the one prompt each task rolled out (--rl-prompts train draws one per iteration)
+            metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
         if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
             metrics["teacher"] = self.selector.log()
             metrics["teacher_changes"] = [h for h in self.selector.history if h["iteration"] == self.iteration]
