@@ -14,10 +14,11 @@ from dataclasses import replace
 import pytest
 import torch
 
-from mosar.io import read_metrics
+from mosar.io import exclusive_dir, read_metrics
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.checkpointing import SignalGuard, TrainingInterrupted
 from mosar.method.trainer import Trainer
+from mosar.pretrain import PretrainConfig, pretrain
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, save_policy, verify_checkpoint
 
@@ -158,3 +159,38 @@ def test_sigterm_during_training_keeps_the_checkpoint_and_resume_finishes(tiny_b
     assert done.returncode == 0, done.stderr
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2, 3]
+
+
+def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
+    """A second trainer (or pretraining) on a run that another process still writes (a resume started before the first had
+    died) is refused at once with the holder's pid, instead of both appending to one log; a lock file left by
+    a process that has exited does not block."""
+    run = tmp_path / "run"
+    run.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom mosar.io import exclusive_dir\n"
+                               "with exclusive_dir(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)", str(run)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
+        tr = Trainer(cfg, progress=False)
+        try:
+            with pytest.raises(ValueError, match=f"in use by another training run \\(pid {holder.pid}\\)"):
+                tr.run()
+            assert not (run / "metrics.jsonl").exists()  # refused before it wrote anything
+        finally:
+            tr.close()
+        with pytest.raises(ValueError, match=f"in use by another pretraining run \\(pid {holder.pid}\\)"):
+            pretrain(PretrainConfig(out=str(run), tasks=("MustardInRightBin",), episodes_per_task=1), progress=False)
+        assert not (run / "demos.npz").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (run / ".lock").read_text().strip() == str(holder.pid)  # stale: its holder is gone
+    tr = Trainer(cfg, progress=False)
+    try:
+        assert [m["iteration"] for m in tr.run()] == [0]
+    finally:
+        tr.close()
+    with exclusive_dir(run):  # released at the end of run(): the directory is free again
+        pass

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -68,3 +71,30 @@ def check_writable_dir(path: str | Path, what: str = "--out") -> Path:
     except OSError as e:
         raise ValueError(f"{what} {str(p)!r} is not a writable directory ({type(e).__name__}: {e.strerror or e})") from None
     return p
+
+
+@contextlib.contextmanager
+def exclusive_dir(path: str | Path, what: str = "run") -> Iterator[None]:
+    """Hold an exclusive lock on directory ``path`` (``path/.lock``, flock) while the body writes there: a
+    second process that resumes the same run while the first still writes fails at once, naming the
+    holder's pid, instead of both appending to one log. The kernel drops the lock when its holder exits,
+    killed or not, so a stale lock file never blocks a resume."""
+    lock = Path(path) / ".lock"
+    f = open(lock, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise ValueError(f"{str(path)!r} is in use by another {what} (pid {holder}): wait for it to end, or stop it "
+                         f"(kill {holder}) and resume") from None
+    try:
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        yield
+    finally:
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
+from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite
 from mosar.policy.checkpoint import load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy
@@ -358,7 +359,13 @@ def _shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------------ training
 def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
-    """Run (or resume) pretraining; returns the base checkpoint directory ``out/base``."""
+    """Run (or resume) pretraining; returns the base checkpoint directory ``out/base``. One process at a time
+    per ``out`` (a second one is refused, naming the first's pid)."""
+    with exclusive_dir(check_writable_dir(cfg.out), "pretraining run"):
+        return _pretrain(cfg, progress)
+
+
+def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from mosar.io import metrics_line, read_metrics_lines
+from mosar.io import exclusive_dir, metrics_line, read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import barrier
 from mosar.method.drift import Probe
@@ -192,6 +192,10 @@ class Checkpointing:
 
         console = Console()
         self.out.mkdir(parents=True, exist_ok=True)
+        with exclusive_dir(self.out, "training run") if self.rank == 0 else contextlib.nullcontext():
+            return self._run(console)
+
+    def _run(self, console) -> list[dict]:
         if self.cfg.resume and self.load():
             console.print(f"resumed {self.out} at iteration {self.iteration}")
             # drop log lines of iterations after the checkpoint (an interrupted iteration), a torn last line too
