@@ -24,6 +24,8 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -116,6 +118,27 @@ def main() -> None:
                 line += f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}"
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {a.seeds})")
+    plot_rollouts({c: [rollout_success(ev / f"s{s}" / c) for s in a.seeds] for c in controls}, root / "rollout_success.png",
+                  f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
+
+
+def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:
+    """Rollout success per iteration of each advantage control (one line per seed): the runs side by side."""
+    matplotlib.use("Agg")
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for (c, per_seed), color in zip(curves.items(), ("k", "tab:orange", "tab:red")):
+        for i, ys in enumerate(per_seed):
+            ax.plot(range(len(ys)), ys, "-o", ms=3, color=color, alpha=1.0 if i == 0 else 0.5,
+                    label=("true" if c == "none" else c) if i == 0 else None)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("rollout success (hybrid sampler)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"plot: {path}")
 
 
 if __name__ == "__main__":
