@@ -106,8 +106,9 @@ def main() -> None:
     print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
           + "".join(f" | vs {c:<6} {'t':>6}" for c in a.controls))
     print(f"{'base':<10} {'':>15} {'':>8} | {100 * np.mean(list(b.values())):>7.1f}")
+    curves = {c: [rollout_success(ev / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: table and plot
     for c in controls:
-        per = [rollout_success(ev / f"s{seed}" / c) for seed in a.seeds]
+        per = curves[c]
         first, last = np.mean([p[:5] for p in per]), np.mean([p[-5:] for p in per])
         d = compare(b, runs[c])
         line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
@@ -118,8 +119,7 @@ def main() -> None:
                 line += f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}"
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {a.seeds})")
-    plot_rollouts({c: [rollout_success(ev / f"s{s}" / c) for s in a.seeds] for c in controls}, root / "rollout_success.png",
-                  f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
+    plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:

@@ -58,7 +58,6 @@ def test_value_warmup_trains_the_value_loss_only(make):
     assert not all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"]))
 
 
-
 def test_each_ppo_iteration_logs_the_prompt_it_rolled_out(make):
     """--rl-prompts train rolls out one of the task's ten training prompts per iteration: the log names it,
     else a rollout success (which varies 3x between prompts) cannot be read; --rl-prompts teacher logs the teacher."""

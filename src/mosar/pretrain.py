@@ -373,8 +373,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     dev = resolve_device(cfg.device)  # an unusable device fails before the demonstrations are collected
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(cfg.out)  # made and checked writable by pretrain()
     check_dagger_data(cfg)  # before any collection: a wrong file fails now, not after an hour
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
