@@ -40,23 +40,24 @@ def metrics_line(metrics: dict) -> str:
 
 def read_metrics(path: str | Path) -> list[dict]:
     """The records of a JSON-lines log, each top-level null read as NaN (written by :func:`metrics_line`)."""
-    lines, _ = read_metrics_lines(path)
-    return [{k: float("nan") if v is None else v for k, v in json.loads(line).items()} for line in lines]
+    records, _ = read_metrics_lines(path)
+    return [{k: float("nan") if v is None else v for k, v in record.items()} for _, record in records]
 
 
-def read_metrics_lines(path: str | Path) -> tuple[list[str], str]:
-    """The lines of a JSON-lines log and its torn last line (``""`` if none): a line that does not parse
-    and ends the file is what a kill during its write leaves; one that does not parse elsewhere is an
-    error naming its line number."""
+def read_metrics_lines(path: str | Path) -> tuple[list[tuple[str, dict]], str]:
+    """The (line, record) pairs of a JSON-lines log, each line parsed once, and its torn last line (``""``
+    if none): a line that does not parse and ends the file is what a kill during its write leaves; one that
+    does not parse elsewhere is an error naming its line number."""
     lines = [line for line in Path(path).read_text(errors="replace").splitlines() if line.strip()]
+    records = []
     for i, line in enumerate(lines):
         try:
-            json.loads(line)
+            records.append((line, json.loads(line)))
         except json.JSONDecodeError:
             if i == len(lines) - 1:
-                return lines[:-1], line
+                return records, line
             raise ValueError(f"{str(path)!r} line {i + 1} is not JSON: {line[:60]!r}") from None
-    return lines, ""
+    return records, ""
 
 
 def check_writable_dir(path: str | Path, what: str = "--out") -> Path:

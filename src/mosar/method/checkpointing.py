@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 
 import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mosar.io import exclusive_dir, metrics_line, read_metrics_lines
 from mosar.method.config import TrainConfig, legacy_config
@@ -201,10 +202,10 @@ class Checkpointing:
             # drop log lines of iterations after the checkpoint (an interrupted iteration), a torn last line too
             path = self.out / "metrics.jsonl"
             if path.exists() and self.rank == 0:
-                lines, torn = read_metrics_lines(path)
+                records, torn = read_metrics_lines(path)
                 if torn:
                     console.print(f"[yellow]{path}: dropped a torn last line (the interrupted iteration's): {torn[:60]!r}[/]")
-                lines = [l for l in lines if json.loads(l)["iteration"] < self.iteration]
+                lines = [line for line, record in records if record["iteration"] < self.iteration]
                 path.write_text("".join(l + "\n" for l in lines))
         elif (self.out / "latest").exists():
             raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
@@ -213,8 +214,6 @@ class Checkpointing:
             (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         barrier()
         history = []
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
         bar = Progress(TextColumn(f"{self.cfg.method} iterations"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                        console=console, disable=not self.progress, transient=True)
         task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
