@@ -6,6 +6,7 @@ A mixin of ``Trainer``."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -15,6 +16,9 @@ from mosar.envs.scenes import TASKS
 from mosar.eval.protocols import load_prompt_file
 from mosar.method.dist import all_reduce_sum
 from mosar.method.teacher_select import TeacherSelector
+
+if TYPE_CHECKING:  # the trainer imports this module
+    from mosar.method.trainer import Rollout
 
 
 @dataclass
@@ -105,7 +109,7 @@ class Schedule:
                 out[k * n + j] = plans[k * n + perm[j]]
         return out
 
-    def opsd_m_teachers(self, raw, plans: list[EnvPlan]) -> dict[int, str]:
+    def opsd_m_teachers(self, raw: Rollout, plans: list[EnvPlan]) -> dict[int, str]:
         """OPSD-M: the prompt of the pair with the higher rollout success teaches, the other learns."""
         teachers = {}
         for k in range(len(self.cfg.tasks)):
@@ -123,7 +127,7 @@ class Schedule:
                 plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
         return teachers
 
-    def observe_teachers(self, raw, plans: list[EnvPlan]) -> None:
+    def observe_teachers(self, raw: Rollout, plans: list[EnvPlan]) -> None:
         """``teacher_selection auto``: this iteration's success of every candidate rolled out (over every
         rank's envs) to the selector, which may choose the next iteration's teacher."""
         sel = self.selector
