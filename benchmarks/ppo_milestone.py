@@ -7,7 +7,9 @@ and layouts, at every seed of ``--seeds``; then the base and every run evaluated
 those prompts (deterministic sampler) and paired per episode, pooled over the seeds. The milestone: the
 true-advantage run >= 15 points above the base within <= 30 iterations and >= 10 above the random
 control (pooled, t >= 3). The RL batch options (``--rollouts-per-state``, ``--drop-uniform-groups``,
-``--value-warmup``) are TrainConfig's. Every stage resumes; ``--report-only`` re-prints the table from the
+``--value-warmup``) are TrainConfig's. ``--hybrid-eval`` evaluates the base and every run a second time
+with the rollouts' ODE-SDE sampler (``OUT/eval_hybrid``): the stochastic policy PPO optimises, beside
+the deterministic chunk the paper evaluates. Every stage resumes; ``--report-only`` re-prints the table from the
 evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``.
 
     python benchmarks/ppo_milestone.py --task MustardInRightBin --envs 256 --rollouts-per-state 8 --drop-uniform-groups
@@ -74,6 +76,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
     ap.add_argument("--out", default="runs/ppo_milestone")
+    ap.add_argument("--hybrid-eval", action="store_true",
+                    help="also evaluate the base and every run with the rollouts' ODE-SDE sampler (OUT/eval_hybrid): the policy PPO optimises")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="print the table from OUT's episode files and training logs alone")
     a = ap.parse_args()
@@ -90,23 +94,36 @@ def main() -> None:
             for s in a.seeds for c in controls}  # every config validated before any training
     protocol = "trained" if a.prompts == "train" else "teacher"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
-    ev = root / "eval"
+    samplers = {"eval": dict(sampler="euler"), "eval_hybrid": dict(sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window,
+                                                                   noise_level=CPU_TRAIN.noise_level)}
+    samplers = {k: v for k, v in samplers.items() if k == "eval" or a.hybrid_eval}
     if not a.report_only:
-        evaluate(base, [protocol], str(ev / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **kw)
+        for name, smp in samplers.items():
+            evaluate(base, [protocol], str(root / name / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **kw, **smp)
         for (s, c), cfg in cfgs.items():
             train_to_end(cfg, not a.no_progress)
-            evaluate(cfg.out, [protocol], str(ev / f"s{s}" / c), **kw)
-            shutil.copyfile(Path(cfg.out) / "metrics.jsonl", ev / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
+            for name, smp in samplers.items():
+                evaluate(cfg.out, [protocol], str(root / name / f"s{s}" / c), **kw, **smp)
+                shutil.copyfile(Path(cfg.out) / "metrics.jsonl", root / name / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
     print(f"\n{a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
           f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}), lr {a.lr:g}, "
           f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
+    curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
+    for name in samplers if not a.report_only else [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:
+        print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
+        table(root / name, protocol, controls, a.controls, a.seeds, curves)
+    plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
+
+
+def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], seeds: list[int],
+          curves: dict[str, list[list[float]]]) -> None:
+    """Each run's evaluation against the base's (paired per episode, pooled over seeds) and against each control."""
     rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
     b = episode_rates(rows(ev / "base"))
-    runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in a.seeds]) for c in controls}
+    runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in seeds]) for c in controls}
     print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
-          + "".join(f" | vs {c:<6} {'t':>6}" for c in a.controls))
+          + "".join(f" | vs {c:<6} {'t':>6}" for c in ctl_names))
     print(f"{'base':<10} {'':>15} {'':>8} | {100 * np.mean(list(b.values())):>7.1f}")
-    curves = {c: [rollout_success(ev / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: table and plot
     for c in controls:
         per = curves[c]
         first, last = np.mean([p[:5] for p in per]), np.mean([p[-5:] for p in per])
@@ -114,12 +131,11 @@ def main() -> None:
         line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
                f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
         if c == "none":
-            for ctl in a.controls:
+            for ctl in ctl_names:
                 dc = compare(runs[ctl], runs["none"])
                 line += f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}"
         print(line)
-    print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {a.seeds})")
-    plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
+    print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:

@@ -28,7 +28,9 @@ def write_episodes(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_episodes(path: Path) -> list[dict]:
+def read_episodes(path: str | Path) -> list[dict]:
+    """The rows of an ``episodes.csv`` (success and steps as ints)."""
+    path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no episodes.csv at {str(path)!r}; run mosar eval first")
     with open(path, newline="") as f:
