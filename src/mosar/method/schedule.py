@@ -17,8 +17,8 @@ from mosar.eval.protocols import load_prompt_file
 from mosar.method.dist import all_reduce_sum
 from mosar.method.teacher_select import TeacherSelector
 
-if TYPE_CHECKING:  # the trainer imports this module
-    from mosar.method.trainer import Rollout
+if TYPE_CHECKING:
+    from mosar.method.trainer import Rollout  # cycle: the trainer imports this module (annotations only)
 
 
 @dataclass
