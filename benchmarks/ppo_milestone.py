@@ -64,6 +64,8 @@ def main() -> None:
     ap.add_argument("--prompts", default="train", choices=["train", "teacher"], help="PPO's and the evaluation's prompts")
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--envs", type=int, default=256, help="episodes per iteration")
+    ap.add_argument("--method", default="ppo", choices=["ppo", "grpo"],
+                    help="grpo: group-standardised episode success as the advantage, groups of --rollouts-per-state (no value head)")
     ap.add_argument("--rollouts-per-state", type=int, default=1)
     ap.add_argument("--drop-uniform-groups", action="store_true")
     ap.add_argument("--value-warmup", type=int, default=0)
@@ -87,10 +89,12 @@ def main() -> None:
         extra |= {"rl_anchor": a.anchor, "anchor_scope": "expert" if a.expert_only else "all"}
     root = Path(a.out)
     controls = ["none", *a.controls]
-    cfgs = {(s, c): replace(CPU_TRAIN, method="ppo", tasks=(a.task,), envs_per_task=a.envs, rl_prompts=a.prompts,
+    groups = dict(rollouts_per_state=a.rollouts_per_state) if a.method == "ppo" else \
+        dict(rollouts_per_state=1, grpo_group_size=a.rollouts_per_state)  # GRPO's groups: k rollouts of one initial state
+    cfgs = {(s, c): replace(CPU_TRAIN, method=a.method, tasks=(a.task,), envs_per_task=a.envs, rl_prompts=a.prompts,
                             iterations=a.iterations, baseline_lr=a.lr, advantage_control=c, seed=s, checkpoint=base,
-                            out=str(root / f"s{s}" / c), tensorboard=False, rollouts_per_state=a.rollouts_per_state,
-                            drop_uniform_groups=a.drop_uniform_groups, value_warmup=a.value_warmup, **extra)
+                            out=str(root / f"s{s}" / c), tensorboard=False, drop_uniform_groups=a.drop_uniform_groups,
+                            value_warmup=a.value_warmup, **groups, **extra)
             for s in a.seeds for c in controls}  # every config validated before any training
     protocol = "trained" if a.prompts == "train" else "teacher"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
@@ -105,7 +109,7 @@ def main() -> None:
             for name, smp in samplers.items():
                 evaluate(cfg.out, [protocol], str(root / name / f"s{s}" / c), **kw, **smp)
                 shutil.copyfile(Path(cfg.out) / "metrics.jsonl", root / name / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
-    print(f"\n{a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
+    print(f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
           f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}), lr {a.lr:g}, "
           f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
     curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
