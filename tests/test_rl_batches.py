@@ -1,10 +1,13 @@
 """RL batches that carry a signal: k rollouts of one initial state, groups whose episodes all succeeded or
 all failed dropped from the actor loss, and a value-head warm-up before the first policy step."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
+from mosar.method.config import SMOKE_TRAIN
 from mosar.rl.advantages import mixed_group_mask
 
 
@@ -44,6 +47,13 @@ def test_uniform_groups_get_no_actor_advantage_and_mixed_ones_are_normalised_alo
     assert float(kept.mean()) == pytest.approx(0.0, abs=1e-5) and float(kept.std()) == pytest.approx(1.0, abs=1e-4)
     with pytest.raises(ValueError, match="drop_uniform_groups needs groups"):
         make(method="ppo", drop_uniform_groups=True)
+
+
+def test_a_grpo_group_of_one_is_refused_before_any_work():
+    """Groups of one standardise every advantage to 0: a GRPO run would train on no signal, silently."""
+    with pytest.raises(ValueError, match="grpo_group_size 1 must be >= 2"):
+        replace(SMOKE_TRAIN, method="grpo", grpo_group_size=1)
+    assert replace(SMOKE_TRAIN, method="grpo", grpo_group_size=2).grpo_group_size == 2
 
 
 def test_value_warmup_trains_the_value_loss_only(make):

@@ -169,6 +169,8 @@ class TrainConfig:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
             raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar) and >= 0")
+        if self.method == "grpo" and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
+            raise ValueError(f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)")
         if self.method == "grpo" and self.envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
