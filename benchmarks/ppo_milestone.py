@@ -44,7 +44,7 @@ from mosar.method.trainer import train_to_end  # noqa: E402
 def rollout_success(eval_dir: Path) -> list[float]:
     """Rollout success per iteration, from the training log that travels with the evaluation."""
     rows = [json.loads(l) for l in (eval_dir / "train_metrics.jsonl").read_text().splitlines() if l.strip()]
-    return [float(r["success"]) for r in rows]  # rollout success of the iteration (all PPO envs use the teacher prompt)
+    return [float(r["success"]) for r in rows]  # rollout success of the iteration (every env rolls out that iteration's prompt)
 
 
 def episode_rates(rows: list[dict]) -> dict[tuple, float]:
@@ -113,7 +113,7 @@ def main() -> None:
           f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}), lr {a.lr:g}, "
           f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
     curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
-    for name in samplers if not a.report_only else [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:
+    for name in [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:  # what was evaluated, now or before
         print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
         table(root / name, protocol, controls, a.controls, a.seeds, curves)
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
