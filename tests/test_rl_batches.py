@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN
-from mosar.rl.advantages import mixed_group_mask
+from mosar.rl.advantages import grpo_advantages, mixed_group_mask, shuffle_within_groups
 
 
 def test_mixed_group_mask_against_a_direct_computation():
@@ -54,6 +54,36 @@ def test_a_grpo_group_of_one_is_refused_before_any_work():
     with pytest.raises(ValueError, match="grpo_group_size 1 must be >= 2"):
         replace(SMOKE_TRAIN, method="grpo", grpo_group_size=1)
     assert replace(SMOKE_TRAIN, method="grpo", grpo_group_size=2).grpo_group_size == 2
+
+
+def test_shuffle_within_groups_keeps_each_groups_values_and_severs_their_link_to_the_episodes():
+    """GRPO's matched control: the same advantage values per group (the true run's update size and structure),
+    assigned to the group's episodes at random -- uncorrelated with what each episode did."""
+    rng = np.random.default_rng(0)
+    adv = grpo_advantages(torch.from_numpy(rng.random(8 * 2000) < 0.6), 8)
+    got = shuffle_within_groups(adv, 8, torch.Generator().manual_seed(0))
+    assert torch.allclose(got.reshape(-1, 8).sort(dim=1).values, adv.reshape(-1, 8).sort(dim=1).values)
+    corr = float(np.corrcoef(adv.numpy(), got.numpy())[0, 1])
+    assert abs(corr) < 0.05, corr  # the identity gives 1; keeping any of the link gives far more than 0.05
+    with pytest.raises(ValueError, match="divisible by group_size=3"):
+        shuffle_within_groups(adv[:10], 3)
+
+
+def test_the_grpo_shuffle_control_trains_on_the_true_values_of_other_episodes(make):
+    with pytest.raises(ValueError, match="'shuffle' permutes GRPO's group advantages; method 'ppo'"):
+        make(method="ppo", advantage_control="shuffle")
+    batches = {}
+    for control in ("none", "shuffle"):
+        tr = make(method="grpo", grpo_group_size=4, advantage_control=control, iterations=1)
+        plans, _ = tr.plan()
+        raw = tr.rollout(plans)
+        raw.success = np.array([True, False, False, False, True, True, False, True])
+        b = tr.build_batch(raw, plans)
+        env = b.env.numpy()
+        batches[control] = np.array([float(b.actor_adv[np.flatnonzero(env == e)[0]]) for e in range(8)])
+    true, shuffled = batches["none"], batches["shuffle"]
+    assert np.allclose(np.sort(true.reshape(2, 4), 1), np.sort(shuffled.reshape(2, 4), 1), atol=1e-6)
+    assert not np.allclose(true, shuffled)
 
 
 def test_value_warmup_trains_the_value_loss_only(make):

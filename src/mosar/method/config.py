@@ -78,7 +78,8 @@ class TrainConfig:
     ray_address: str = "local"  # env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT
     threads: int = 0  # torch threads (0: default)
     device: str = "cpu"  # auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)
-    advantage_control: str = "none"  # diagnostics: none | negate | random (actor advantages replaced; must not help)
+    advantage_control: str = "none"  # diagnostics: none | negate | random | shuffle (GRPO: each group's advantages
+    # permuted among its episodes) -- actor advantages replaced; must not help
     controller: str = "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
     drift_target: float = 1e-4  # controller == drift: target mean squared change of the Euler chunk per iteration
     probe_per_cell: int = 8  # drift probe: stored observations per task x condition (0: off)
@@ -98,8 +99,11 @@ class TrainConfig:
             raise ValueError(f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train")
         if self.ablation == "shared-optimizer" and self.rl_freeze:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
-        if self.advantage_control not in ("none", "negate", "random"):
-            raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random")
+        if self.advantage_control not in ("none", "negate", "random", "shuffle"):
+            raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random, shuffle")
+        if self.advantage_control == "shuffle" and self.method != "grpo":
+            raise ValueError(f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
+                             "(use 'random')")
         if self.controller not in ("clip", "drift"):
             raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
         if not self.drift_target > 0:

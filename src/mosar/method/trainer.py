@@ -31,7 +31,7 @@ from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import sample_actions_hybrid
-from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, scale_actor_advantages
+from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, scale_actor_advantages, shuffle_within_groups
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
@@ -204,7 +204,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         env, chunk = raw.env.numpy(), raw.chunk.numpy()
         if cfg.method == "grpo":
             ret_env = raw.success.astype(np.float32)
-            adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size).numpy()
+            adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size)
+            if cfg.advantage_control == "shuffle":  # the control: the same values, tied to other episodes of the group
+                adv_env = shuffle_within_groups(adv_env, cfg.grpo_group_size, self.gen)
+            adv_env = adv_env.numpy()
             adv = torch.from_numpy(adv_env[env])
             returns = torch.from_numpy(ret_env[env])
         else:

@@ -80,6 +80,19 @@ def grpo_advantages(returns: Tensor, group_size: int, eps: float = 1e-8) -> Tens
     return ((g - mean) / (std + eps)).reshape(-1)
 
 
+def shuffle_within_groups(adv: Tensor, group_size: int, generator: torch.Generator | None = None) -> Tensor:
+    """A control for GRPO (no equation of the paper): each group's advantages permuted at random among its
+    ``group_size`` adjacent episodes. Every group keeps the same values, so the update has the true run's
+    magnitude and structure (one advantage per episode, the same groups kept), but which episode gets which
+    value no longer depends on what it did. ``adv`` is ``(B,)`` with B a multiple of the group size."""
+    if adv.dim() != 1 or adv.numel() % group_size != 0:
+        raise ValueError(f"shuffle_within_groups: adv must be 1-D with a length divisible by group_size={group_size}, "
+                         f"got {tuple(adv.shape)}")
+    g = adv.reshape(-1, group_size)
+    perm = torch.argsort(torch.rand(g.shape, generator=generator), dim=1)
+    return torch.gather(g, 1, perm).reshape(-1)
+
+
 def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
     """Which episodes belong to a group of ``group_size`` adjacent episodes (k rollouts of one initial
     state) whose outcomes are mixed: a group that all succeeded or all failed carries no signal about
