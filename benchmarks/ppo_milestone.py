@@ -2,7 +2,8 @@
 
 PPO on one training task, its rollouts under the task's 10 training prompts (``--prompts train``, one per
 iteration as App. A.5) or its teacher prompt (``--prompts teacher``), once with the true advantages and
-once with each control (random / negated advantages, which must not help), every run from the same base
+once with each control (random / negated advantages, which must not help; with ``--method grpo``,
+``shuffle``: each group's advantages permuted among its episodes), every run from the same base
 and layouts, at every seed of ``--seeds``; then the base and every run evaluated on the same episodes of
 those prompts (deterministic sampler) and paired per episode, pooled over the seeds. The milestone: the
 true-advantage run >= 15 points above the base within <= 30 iterations and >= 10 above the random
@@ -13,6 +14,7 @@ the deterministic chunk the paper evaluates. Every stage resumes; ``--report-onl
 evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``.
 
     python benchmarks/ppo_milestone.py --task MustardInRightBin --envs 256 --rollouts-per-state 8 --drop-uniform-groups
+    python benchmarks/ppo_milestone.py --method grpo --envs 128 --rollouts-per-state 8 --drop-uniform-groups --controls shuffle
     python benchmarks/ppo_milestone.py --prompts teacher --envs 32 --seeds 0      # the earlier, smaller form
     python benchmarks/ppo_milestone.py --out results/ppo_milestone/v7 --report-only
 """
@@ -70,7 +72,7 @@ def main() -> None:
     ap.add_argument("--drop-uniform-groups", action="store_true")
     ap.add_argument("--value-warmup", type=int, default=0)
     ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
-    ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one")
+    ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one (random | negate; grpo also shuffle)")
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
     ap.add_argument("--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)")
     ap.add_argument("--reps", type=int, default=3, help="evaluation episodes per prompt and layout seed (--prompts train)")
