@@ -37,7 +37,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
-from mosar.eval.stats import compare  # noqa: E402
+from mosar.eval.stats import PairedComparison, compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
 from mosar.method.trainer import train_to_end  # noqa: E402
@@ -117,13 +117,17 @@ def main() -> None:
     curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
     for name in [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:  # what was evaluated, now or before
         print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
-        table(root / name, protocol, controls, a.controls, a.seeds, curves)
+        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, a.seeds, curves)
+        if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
+            met, lines = milestone_verdict(vs_base, vs_controls, len(a.seeds), a.iterations)
+            print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
 
 
 def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], seeds: list[int],
-          curves: dict[str, list[list[float]]]) -> None:
-    """Each run's evaluation against the base's (paired per episode, pooled over seeds) and against each control."""
+          curves: dict[str, list[list[float]]]) -> tuple[PairedComparison, dict[str, PairedComparison]]:
+    """Each run's evaluation against the base's (paired per episode, pooled over seeds) and against each control;
+    returns the true run's comparisons (with the base, with each control)."""
     rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
     b = episode_rates(rows(ev / "base"))
     runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in seeds]) for c in controls}
@@ -137,11 +141,25 @@ def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], se
         line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
                f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
         if c == "none":
-            for ctl in ctl_names:
-                dc = compare(runs[ctl], runs["none"])
-                line += f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}"
+            true_vs = (d, {ctl: compare(runs[ctl], runs["none"]) for ctl in ctl_names})
+            line += "".join(f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in true_vs[1].values())
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
+    return true_vs
+
+
+def milestone_verdict(vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: int,
+                      iterations: int) -> tuple[bool, list[str]]:
+    """The milestone's four conditions, each with its measured value: the true run >= 15 points over the base
+    and >= 10 over every control, each at t >= 3, from >= 2 seeds pooled, within <= 30 iterations."""
+    checks = [(f"true - base {100 * vs_base.mean_difference:+.1f} points, t {vs_base.t_statistic:.2f} (need >= +15, t >= 3)",
+               vs_base.mean_difference >= 0.15 and vs_base.t_statistic >= 3)]
+    checks += [(f"true - {c} {100 * d.mean_difference:+.1f} points, t {d.t_statistic:.2f} (need >= +10, t >= 3)",
+                d.mean_difference >= 0.10 and d.t_statistic >= 3) for c, d in vs_controls.items()]
+    if not vs_controls:
+        checks.append(("no control run (need one, e.g. --controls random)", False))
+    checks += [(f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2), (f"{iterations} iterations (need <= 30)", iterations <= 30)]
+    return all(ok for _, ok in checks), [f"  {'met ' if ok else 'MISS'} {text}" for text, ok in checks]
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:

@@ -1,0 +1,32 @@
+"""benchmarks/ppo_milestone.py: the milestone's verdict names each condition with its measured value and is
+met only when every one holds."""
+
+import importlib.util
+from pathlib import Path
+
+from mosar.eval.stats import PairedComparison
+
+spec = importlib.util.spec_from_file_location("ppo_milestone", Path(__file__).parents[1] / "benchmarks" / "ppo_milestone.py")
+ppo_milestone = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(ppo_milestone)
+
+
+def _d(mean: float, t: float) -> PairedComparison:
+    return PairedComparison(320, mean, t, 0, 0, 0, mean - 0.05, mean + 0.05)
+
+
+def test_the_milestone_is_met_only_when_every_condition_holds():
+    verdict = ppo_milestone.milestone_verdict
+    ok_base, ok_ctl = _d(0.16, 3.5), {"random": _d(0.11, 3.2)}
+    met, lines = verdict(ok_base, ok_ctl, 2, 30)
+    assert met and len(lines) == 4 and all(line.startswith("  met") for line in lines)
+    assert "+16.0 points, t 3.50" in lines[0]
+    misses = [verdict(_d(0.14, 3.5), ok_ctl, 2, 30),  # below +15 over the base
+              verdict(_d(0.16, 2.9), ok_ctl, 2, 30),  # t below 3
+              verdict(ok_base, {"random": _d(0.09, 3.2)}, 2, 30),  # below +10 over the control
+              verdict(ok_base, ok_ctl | {"shuffle": _d(0.12, 2.5)}, 2, 30),  # one control of two not beaten at t >= 3
+              verdict(ok_base, {}, 2, 30),  # no control at all
+              verdict(ok_base, ok_ctl, 1, 30),  # one seed
+              verdict(ok_base, ok_ctl, 2, 31)]  # too many iterations
+    for met, lines in misses:
+        assert not met and sum(line.startswith("  MISS") for line in lines) == 1, lines
