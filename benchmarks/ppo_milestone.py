@@ -119,7 +119,8 @@ def main() -> None:
         print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
         vs_base, vs_controls = table(root / name, protocol, controls, a.controls, a.seeds, curves)
         if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
-            met, lines = milestone_verdict(vs_base, vs_controls, len(a.seeds), a.iterations)
+            ran = max(len(c) for c in curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
+            met, lines = milestone_verdict(vs_base, vs_controls, len(set(a.seeds)), ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
 
@@ -148,16 +149,21 @@ def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], se
     return true_vs
 
 
+RANDOM_CONTROLS = ("random", "shuffle")  # shuffle: GRPO's group advantages permuted at random among the group's episodes
+
+
 def milestone_verdict(vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: int,
                       iterations: int) -> tuple[bool, list[str]]:
-    """The milestone's four conditions, each with its measured value: the true run >= 15 points over the base
-    and >= 10 over every control, each at t >= 3, from >= 2 seeds pooled, within <= 30 iterations."""
+    """The milestone's conditions, each with its measured value: the true run >= 15 points over the base and >= 10
+    over every control (one of them random: ``random``, or GRPO's matched ``shuffle``), each at t >= 3, from >= 2
+    distinct seeds pooled, within <= 30 iterations (as the runs' training logs count them)."""
+    tol = 1e-9  # +15.0 computed as 0.1499999... still meets it
     checks = [(f"true - base {100 * vs_base.mean_difference:+.1f} points, t {vs_base.t_statistic:.2f} (need >= +15, t >= 3)",
-               vs_base.mean_difference >= 0.15 and vs_base.t_statistic >= 3)]
+               vs_base.mean_difference >= 0.15 - tol and vs_base.t_statistic >= 3)]
     checks += [(f"true - {c} {100 * d.mean_difference:+.1f} points, t {d.t_statistic:.2f} (need >= +10, t >= 3)",
-                d.mean_difference >= 0.10 and d.t_statistic >= 3) for c, d in vs_controls.items()]
-    if not vs_controls:
-        checks.append(("no control run (need one, e.g. --controls random)", False))
+                d.mean_difference >= 0.10 - tol and d.t_statistic >= 3) for c, d in vs_controls.items()]
+    if not set(vs_controls) & set(RANDOM_CONTROLS):
+        checks.append((f"no random-advantage control (need one of {', '.join(RANDOM_CONTROLS)})", False))
     checks += [(f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2), (f"{iterations} iterations (need <= 30)", iterations <= 30)]
     return all(ok for _, ok in checks), [f"  {'met ' if ok else 'MISS'} {text}" for text, ok in checks]
 

@@ -21,11 +21,13 @@ def test_the_milestone_is_met_only_when_every_condition_holds():
     met, lines = verdict(ok_base, ok_ctl, 2, 30)
     assert met and len(lines) == 4 and all(line.startswith("  met") for line in lines)
     assert "+16.0 points, t 3.50" in lines[0]
+    assert verdict(_d(0.15 - 1e-12, 3.0), {"shuffle": _d(0.10 - 1e-12, 3.0)}, 2, 30)[0]  # the bounds themselves meet it
     misses = [verdict(_d(0.14, 3.5), ok_ctl, 2, 30),  # below +15 over the base
               verdict(_d(0.16, 2.9), ok_ctl, 2, 30),  # t below 3
               verdict(ok_base, {"random": _d(0.09, 3.2)}, 2, 30),  # below +10 over the control
               verdict(ok_base, ok_ctl | {"shuffle": _d(0.12, 2.5)}, 2, 30),  # one control of two not beaten at t >= 3
               verdict(ok_base, {}, 2, 30),  # no control at all
+              verdict(ok_base, {"negate": _d(0.5, 9.0)}, 2, 30),  # beating the negated run is no random control
               verdict(ok_base, ok_ctl, 1, 30),  # one seed
               verdict(ok_base, ok_ctl, 2, 31)]  # too many iterations
     for met, lines in misses:

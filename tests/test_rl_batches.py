@@ -72,18 +72,27 @@ def test_shuffle_within_groups_keeps_each_groups_values_and_severs_their_link_to
 def test_the_grpo_shuffle_control_trains_on_the_true_values_of_other_episodes(make):
     with pytest.raises(ValueError, match="'shuffle' permutes GRPO's group advantages; method 'ppo'"):
         make(method="ppo", advantage_control="shuffle")
+    def per_episode(b):  # one advantage per episode, the same on every chunk
+        env, adv = b.env.numpy(), b.actor_adv.numpy()
+        assert all(np.ptp(adv[env == e]) == 0 for e in range(8))
+        return np.array([adv[env == e][0] for e in range(8)])
+
     batches = {}
     for control in ("none", "shuffle"):
         tr = make(method="grpo", grpo_group_size=4, advantage_control=control, iterations=1)
         plans, _ = tr.plan()
         raw = tr.rollout(plans)
         raw.success = np.array([True, False, False, False, True, True, False, True])
-        b = tr.build_batch(raw, plans)
-        env = b.env.numpy()
-        batches[control] = np.array([float(b.actor_adv[np.flatnonzero(env == e)[0]]) for e in range(8)])
-    true, shuffled = batches["none"], batches["shuffle"]
-    assert np.allclose(np.sort(true.reshape(2, 4), 1), np.sort(shuffled.reshape(2, 4), 1), atol=1e-6)
-    assert not np.allclose(true, shuffled)
+        tr.gen.manual_seed(7)
+        batches[control] = [per_episode(tr.build_batch(raw, plans)) for _ in range(5)]  # 5 permutations in a row
+        tr.gen.manual_seed(7)
+        torch.manual_seed(999)  # a shuffle drawn from torch's global generator would not repeat
+        assert np.array_equal(batches[control][0], per_episode(tr.build_batch(raw, plans))), "drawn from the run's generator"
+    true = batches["none"][0]
+    assert all(np.array_equal(true, t) for t in batches["none"])
+    for shuffled in batches["shuffle"]:
+        assert np.allclose(np.sort(true.reshape(2, 4), 1), np.sort(shuffled.reshape(2, 4), 1), atol=1e-6)
+    assert any(not np.allclose(true, shuffled) for shuffled in batches["shuffle"])  # identical 5 times: p = 16^-5
 
 
 def test_value_warmup_trains_the_value_loss_only(make):
