@@ -117,10 +117,16 @@ def main() -> None:
     curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
     for name in [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:  # what was evaluated, now or before
         print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
-        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, a.seeds, curves)
+        seeds = [s for s in a.seeds if all((root / name / f"s{s}" / c / "episodes.csv").exists() for c in controls)]
+        if seeds != a.seeds:  # e.g. --hybrid-eval given for some seeds' runs only: each table says what it pools
+            print(f"(seeds {sorted(set(a.seeds) - set(seeds))} lack this evaluation for some run: left out of this table)")
+        if not seeds:
+            continue
+        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, seeds,
+                                     {c: [curves[c][a.seeds.index(s)] for s in seeds] for c in controls})
         if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
             ran = max(len(c) for c in curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
-            met, lines = milestone_verdict(vs_base, vs_controls, len(set(a.seeds)), ran)
+            met, lines = milestone_verdict(vs_base, vs_controls, len(set(seeds)), ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
 
