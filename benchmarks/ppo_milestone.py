@@ -122,10 +122,10 @@ def main() -> None:
             print(f"(seeds {sorted(set(a.seeds) - set(seeds))} lack this evaluation for some run: left out of this table)")
         if not seeds:
             continue
-        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, seeds,
-                                     {c: [curves[c][a.seeds.index(s)] for s in seeds] for c in controls})
+        pooled_curves = {c: [curves[c][a.seeds.index(s)] for s in seeds] for c in controls}
+        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, seeds, pooled_curves)
         if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
-            ran = max(len(c) for c in curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
+            ran = max(len(c) for c in pooled_curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
             met, lines = milestone_verdict(vs_base, vs_controls, len(set(seeds)), ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
@@ -138,21 +138,22 @@ def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], se
     rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
     b = episode_rates(rows(ev / "base"))
     runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in seeds]) for c in controls}
+    vs_base = {c: compare(b, runs[c]) for c in controls}
+    vs_controls = {ctl: compare(runs[ctl], runs["none"]) for ctl in ctl_names}  # the true run against each control
     print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
           + "".join(f" | vs {c:<6} {'t':>6}" for c in ctl_names))
     print(f"{'base':<10} {'':>15} {'':>8} | {100 * np.mean(list(b.values())):>7.1f}")
     for c in controls:
         per = curves[c]
         first, last = np.mean([p[:5] for p in per]), np.mean([p[-5:] for p in per])
-        d = compare(b, runs[c])
+        d = vs_base[c]
         line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
                f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
         if c == "none":
-            true_vs = (d, {ctl: compare(runs[ctl], runs["none"]) for ctl in ctl_names})
-            line += "".join(f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in true_vs[1].values())
+            line += "".join(f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in vs_controls.values())
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
-    return true_vs
+    return vs_base["none"], vs_controls
 
 
 RANDOM_CONTROLS = ("random", "shuffle")  # shuffle: GRPO's group advantages permuted at random among the group's episodes

@@ -207,8 +207,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size)
             if cfg.advantage_control == "shuffle":  # the control: the same values, tied to other episodes of the group
                 adv_env = shuffle_within_groups(adv_env, cfg.grpo_group_size, self.gen)
-            adv_env = adv_env.numpy()
-            adv = torch.from_numpy(adv_env[env])
+            adv = adv_env[raw.env]
             returns = torch.from_numpy(ret_env[env])
         else:
             values = raw.values

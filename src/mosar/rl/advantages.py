@@ -67,14 +67,18 @@ def scale_actor_advantages(normalized: Tensor, is_student: Tensor, alpha_s: floa
     return normalized.to(torch.float32) * scale
 
 
+def _by_group(x: Tensor, group_size: int, what: str) -> Tensor:
+    """``x`` ``(B,)`` as ``(B / group_size, group_size)``: one row per group of adjacent episodes."""
+    if x.dim() != 1 or x.numel() % group_size != 0:
+        raise ValueError(f"{what} must be 1-D with a length divisible by group_size={group_size}, got {tuple(x.shape)}")
+    return x.reshape(-1, group_size)
+
+
 def grpo_advantages(returns: Tensor, group_size: int, eps: float = 1e-8) -> Tensor:
     """GRPO advantages (App. A.5): episode returns standardised within groups of ``group_size``
     adjacent environments that share a layout, ``(R - mean_g) / (std_g + eps)`` with the population
     std (as Flow-GRPO). ``returns`` is ``(B,)`` with B a multiple of the group size."""
-    r = returns.to(torch.float32)
-    if r.dim() != 1 or r.numel() % group_size != 0:
-        raise ValueError(f"grpo: returns must be 1-D with a length divisible by group_size={group_size}, got {tuple(r.shape)}")
-    g = r.reshape(-1, group_size)
+    g = _by_group(returns.to(torch.float32), group_size, "grpo: returns")
     mean = g.mean(dim=1, keepdim=True)
     std = g.std(dim=1, unbiased=False, keepdim=True)
     return ((g - mean) / (std + eps)).reshape(-1)
@@ -85,10 +89,7 @@ def shuffle_within_groups(adv: Tensor, group_size: int, generator: torch.Generat
     ``group_size`` adjacent episodes. Every group keeps the same values, so the update has the true run's
     magnitude and structure (one advantage per episode, the same groups kept), but which episode gets which
     value no longer depends on what it did. ``adv`` is ``(B,)`` with B a multiple of the group size."""
-    if adv.dim() != 1 or adv.numel() % group_size != 0:
-        raise ValueError(f"shuffle_within_groups: adv must be 1-D with a length divisible by group_size={group_size}, "
-                         f"got {tuple(adv.shape)}")
-    g = adv.reshape(-1, group_size)
+    g = _by_group(adv, group_size, "shuffle_within_groups: adv")
     perm = torch.argsort(torch.rand(g.shape, generator=generator), dim=1)
     return torch.gather(g, 1, perm).reshape(-1)
 
@@ -98,10 +99,6 @@ def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
     state) whose outcomes are mixed: a group that all succeeded or all failed carries no signal about
     which actions were better (DAPO's dynamic sampling, SimpleVLA-RL's filter). ``success`` is ``(B,)``
     with B a multiple of the group size; returns a bool ``(B,)``."""
-    s = success.to(torch.float32)
-    if s.dim() != 1 or s.numel() % group_size != 0:
-        raise ValueError(f"mixed_group_mask: success must be 1-D with a length divisible by group_size={group_size}, "
-                         f"got {tuple(s.shape)}")
-    mean = s.reshape(-1, group_size).mean(dim=1)
+    mean = _by_group(success.to(torch.float32), group_size, "mixed_group_mask: success").mean(dim=1)
     mixed = (mean > 0) & (mean < 1)
     return mixed.repeat_interleave(group_size)
