@@ -13,7 +13,7 @@ from mosar.envs.expert import ScriptedExpert
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
-from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, check_dagger_data, dagger_success, merge_demos, pretrain, sample_frames
+from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, check_dagger_data, policy_rollout_success, merge_demos, pretrain, sample_frames
 
 TASK = "MustardInRightBin"
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
@@ -97,7 +97,7 @@ def test_a_dagger_share_draws_that_share_of_each_batch_from_the_dagger_frames():
 
 def test_dagger_success_is_each_tasks_share_of_successful_rollouts():
     dag = {"episode_success": np.array([1, 0, 0, 1, 1, 1, 0], bool), "episode_task": np.array([0, 0, 0, 1, 1, 2, 2])}
-    got = dagger_success(dag, ("a", "b", "c", "d"))
+    got = policy_rollout_success(dag, ("a", "b", "c", "d"))
     want = {}
     for i, t in enumerate("abcd"):  # independent: count by hand over the episodes
         mine = [s for s, k in zip(dag["episode_success"], dag["episode_task"]) if k == i]

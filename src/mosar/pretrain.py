@@ -30,6 +30,7 @@ from mosar.policy.checkpoint import load_policy, policy_state, read_metadata, re
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.dagger import collect_dagger_job
 from mosar.recovery import collect_recovery_job
+from mosar.self_imitation import collect_self_job
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig, at_resolution
 
@@ -74,6 +75,11 @@ class PretrainConfig:
     dagger_seed: int = 4000  # layout seed of the DAgger episodes
     dagger_data: tuple[str, ...] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
     dagger_share: float = 0.0  # share of each batch drawn from the DAgger frames (0: every frame alike)
+    self_episodes_per_task: int = 0  # self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.self_imitation)
+    self_policy: str = ""  # the policy those rollouts are drawn from (default: init)
+    self_seed: int = 5000  # layout seed of the self-imitation rollouts
+    self_noise: float = 0.5  # noise level nu of their hybrid ODE-SDE sampler (0: the deterministic sampler)
+    self_window: int = 3  # its stochastic-step window J (of recovery_num_steps Euler steps)
     sloppy_episodes_per_task: int = 0  # demonstrations of a sloppy operator, labelled with pool phrasings only
     sloppy_std: float = 0.05  # std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)
     sloppy_rho: float = 0.9  # AR(1) coefficient of that noise (per control step)
@@ -105,6 +111,13 @@ class PretrainConfig:
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
         if self.dagger_episodes_per_task < 0 or (self.dagger_episodes_per_task and not (self.dagger_policy or self.init)):
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
+        if self.self_episodes_per_task < 0 or (self.self_episodes_per_task and not (self.self_policy or self.init)):
+            raise ValueError("self-imitation needs episodes >= 0 and a policy: pass --self-policy or --init")
+        if self.self_noise < 0 or not 1 <= self.self_window <= self.recovery_num_steps:
+            raise ValueError(f"self-imitation sampler: noise >= 0 and window in [1, recovery_num_steps="
+                             f"{self.recovery_num_steps}] expected, got {self.self_noise}, {self.self_window}")
+        if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
+            raise FileNotFoundError(f"self policy {self.self_policy!r} not found (expected a checkpoint directory)")
         if not 0.0 <= self.dagger_share < 1.0:
             raise ValueError(f"dagger_share must be in [0, 1), got {self.dagger_share}")
         for f in self.dagger_data:
@@ -212,8 +225,9 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
         "tried": np.asarray(sum(p["tried"] for p in parts)),
         "tasks": np.asarray(cfg.tasks), "suite": np.asarray(cfg.suite),  # what episode_task indexes; where it was collected
     }
-    if "episode_success" in parts[0]:  # DAgger: whether each policy episode succeeded
+    if "episode_success" in parts[0]:  # DAgger, self-imitation: whether each policy episode succeeded, and its task
         data["episode_success"] = np.concatenate([p["episode_success"] for p in parts])
+        data["success_task"] = np.concatenate([np.full(len(p["episode_success"]), task_ids[p["task"]]) for p in parts])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, **data)
@@ -221,14 +235,17 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     return data
 
 
+EPISODE_FLAGS = ("episode_recovery", "episode_sloppy", "episode_dagger", "episode_self")
+
+
 def merge_demos(demos: dict, more: dict, flag: str = "episode_recovery") -> dict:
     """Demonstrations followed by more (recovery, sloppy or DAgger) demonstrations, flagged per episode
-    (``flag``: ``episode_recovery`` | ``episode_sloppy`` | ``episode_dagger``); DAgger frames bring their
+    (``flag``: ``episode_recovery`` | ``episode_sloppy`` | ``episode_dagger`` | ``episode_self``); DAgger frames bring their
     own chunk labels (``dagger_chunk``, in frame order)."""
     out = {k: np.concatenate([demos[k], more[k]]) for k in ("external", "wrist", "state", "action", "lengths",
                                                            "episode_task")}
     out["tried"] = np.asarray(int(demos["tried"]) + int(more["tried"]))
-    for f in ("episode_recovery", "episode_sloppy", "episode_dagger"):
+    for f in EPISODE_FLAGS:
         mine = demos.get(f, np.zeros(len(demos["lengths"]), dtype=bool))
         out[f] = np.concatenate([mine, np.full(len(more["lengths"]), f == flag)])
     chunks = [d["dagger_chunk"] for d in (demos, more) if "dagger_chunk" in d]
@@ -300,6 +317,8 @@ class ChunkDataset:
         dagger = demos.get("episode_dagger", np.zeros(len(lengths), dtype=bool))
         self.frame_dagger = np.repeat(dagger, lengths)  # DAgger frames: their own chunk label, the specific instruction
         self.dagger_pos = np.cumsum(self.frame_dagger) - 1  # a DAgger frame's row of dagger_chunk
+        own = demos.get("episode_self", np.zeros(len(lengths), dtype=bool))
+        self.frame_self = np.repeat(own, lengths)  # self-imitation frames: the policy's own actions, the specific instruction
         self.horizon = horizon
         self.n = int(lengths.sum())
 
@@ -327,19 +346,22 @@ def sample_frames(ds: ChunkDataset, batch: int, dagger_share: float, gen: torch.
     return np.where(use, pick_dag, pick_rest)
 
 
-def dagger_success(dag: dict, tasks: tuple[str, ...]) -> dict[str, float]:
-    """Per task, the share of the DAgger rollouts (the policy under the specific instruction) that succeeded."""
-    ok, task = np.asarray(dag["episode_success"], dtype=float), np.asarray(dag["episode_task"])
+def policy_rollout_success(dag: dict, tasks: tuple[str, ...]) -> dict[str, float]:
+    """Per task, the share of a policy's rollouts (DAgger or self-imitation, under the specific instruction)
+    that succeeded (``success_task`` names each rollout's task; files without it have one per episode)."""
+    ok = np.asarray(dag["episode_success"], dtype=float)
+    task = np.asarray(dag.get("success_task", dag["episode_task"]))
     return {t: float(ok[task == i].mean()) for i, t in enumerate(tasks) if (task == i).any()}
 
 
 def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
                   pools: list[tuple[str, ...]], specific: list[str]) -> list[str]:
     """The instruction of each sampled frame: its task's specific instruction where ``use_specific``
-    or for a recovery frame (those were collected under it), never for a sloppy frame, else ``pick``'s
+    or for a recovery, DAgger or self-imitation frame (those were collected under it), never for a sloppy frame, else ``pick``'s
     entry of the task's pool."""
     out = []
-    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx] | ds.frame_dagger[idx]) & ~ds.frame_sloppy[idx]):
+    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx] | ds.frame_dagger[idx] | ds.frame_self[idx])
+                          & ~ds.frame_sloppy[idx]):
         task = ds.frame_task[i]
         out.append(specific[task] if sp else pools[task][k % len(pools[task])])
     return out
@@ -393,10 +415,20 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         console.print(f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
                       f"expert's chunk ({time.perf_counter() - t0:.0f} s)")
         if "episode_success" in dag and len(dag["lengths"]):
-            rollout_success = dagger_success(dag, cfg.tasks)
+            rollout_success = policy_rollout_success(dag, cfg.tasks)
             console.print(f"DAgger rollouts of {cfg.dagger_policy or cfg.init} (specific instruction) succeeded: " + ", ".join(
                 f"{t} {100 * v:.0f} %" for t, v in rollout_success.items()) + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %")
         demos = merge_demos(demos, dag, "episode_dagger")
+    self_success: dict[str, float] = {}
+    if cfg.self_episodes_per_task:
+        slf = collect_demos(cfg, out / "self.npz", progress, collect_self_job, cfg.self_episodes_per_task,
+                            "collecting self-imitation rollouts")
+        self_success = policy_rollout_success(slf, cfg.tasks)
+        console.print(f"self-imitation: {len(slf['lengths'])} successful of {int(slf['tried'])} rollouts of "
+                      f"{cfg.self_policy or cfg.init} (hybrid sampler, nu {cfg.self_noise}), {int(slf['lengths'].sum())} frames "
+                      f"({time.perf_counter() - t0:.0f} s); " + ", ".join(f"{t} {100 * v:.0f} %" for t, v in self_success.items())
+                      + f"; mean {100 * np.mean(list(self_success.values())):.1f} %")
+        demos = merge_demos(demos, slf, "episode_self")
     for f in cfg.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
         with np.load(f, allow_pickle=False) as z:
             earlier = {k: z[k] for k in z.files}
@@ -486,7 +518,9 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
             "dagger_frames": int(ds.frame_dagger.sum()), "dagger_policy_rollout_success": rollout_success,  # the DAgger policy's (not this base's), on dagger_seed's layouts
-            "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else ""}
+            "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else "",
+            "self_frames": int(ds.frame_self.sum()), "self_policy_rollout_success": self_success,  # the exploring policy's, on self_seed's layouts
+            "self_policy": cfg.self_policy or cfg.init if cfg.self_episodes_per_task else ""}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
     base = save_policy(out / "base", policy, meta)
