@@ -10,7 +10,7 @@ import torch
 from mosar.envs.scenes import TASKS
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import load_policy, save_policy
+from mosar.policy.checkpoint import load_policy, packaged_base, save_policy
 from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, merge_demos, pretrain
 from mosar.self_imitation import collect_self_job, self_episode
 
@@ -48,18 +48,19 @@ def test_the_hybrid_sampler_explores_and_noise_zero_is_the_deterministic_policy(
 
 
 def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorded():
-    # the packaged base (suite v1) succeeds on some mustard layouts and fails on others under exploration
-    cfg = PretrainConfig(tasks=(TASK,), suite="v1", init="src/mosar/data/base", self_episodes_per_task=6,
+    # the packaged base succeeds on some mustard layouts (and fails on others) under exploration, in its own suite
+    policy = load_policy(packaged_base()).eval()
+    suite, size = policy.cfg.suite, policy.cfg.image_size
+    cfg = PretrainConfig(tasks=(TASK,), suite=suite, image_size=size, init=str(packaged_base()), self_episodes_per_task=6,
                          recovery_num_steps=4, self_window=2, self_noise=0.5)
     part = collect_self_job((TASK, list(range(6)), cfg))
     ok = part["episode_success"]
     assert ok.shape == (6,) and part["tried"] == 6
     assert 0 < ok.sum(), "the packaged base succeeds on some mustard layouts"
     assert len(part["lengths"]) == ok.sum() and part["action"].shape[0] == part["lengths"].sum()
-    policy = load_policy("src/mosar/data/base").eval()
     first = int(np.flatnonzero(ok)[0])  # the first kept episode is that env index's own rollout, re-run here
     gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.self_seed, first, 17]).integers(0, 2**31)))
-    env = TabletopEnv(TASK, EnvConfig(image_size=64, suite="v1"), seed=cfg.self_seed, env_index=first)
+    env = TabletopEnv(TASK, EnvConfig(image_size=size, suite=suite), seed=cfg.self_seed, env_index=first)
     again = self_episode(env, policy, PROMPT, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
     assert again["success"] and len(again["action"]) == part["lengths"][0]
     np.testing.assert_allclose(again["action"], part["action"][: part["lengths"][0]], atol=1e-5)
