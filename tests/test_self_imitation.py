@@ -80,7 +80,7 @@ def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_ro
 
     init = save_policy(tmp_path / "init", _policy())
     cfg = PretrainConfig(out=str(tmp_path / "run"), tasks=(TASK,), episodes_per_task=1, image_size=32, chunk_horizon=4,
-                         workers=1, batch_size=8, steps=1, init=str(init), recovery_num_steps=2, self_window=1)
+                         workers=1, batch_size=8, steps=1, init=str(init), recovery_num_steps=2)
     meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
     assert meta["self_frames"] == 0 and meta["self_policy"] == ""
     with pytest.raises(ValueError, match="self-imitation needs"):

@@ -113,7 +113,7 @@ class PretrainConfig:
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
         if self.self_episodes_per_task < 0 or (self.self_episodes_per_task and not (self.self_policy or self.init)):
             raise ValueError("self-imitation needs episodes >= 0 and a policy: pass --self-policy or --init")
-        if self.self_noise < 0 or not 1 <= self.self_window <= self.recovery_num_steps:
+        if self.self_episodes_per_task and (self.self_noise < 0 or not 1 <= self.self_window <= self.recovery_num_steps):
             raise ValueError(f"self-imitation sampler: noise >= 0 and window in [1, recovery_num_steps="
                              f"{self.recovery_num_steps}] expected, got {self.self_noise}, {self.self_window}")
         if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
