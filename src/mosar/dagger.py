@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from mosar.policy.act import executed_steps, policy_actions
-from mosar.recovery import policy_worker, worker_share
+from mosar.recovery import policy_rollouts
 
 FRAME_KEYS = ("external", "wrist", "state", "action", "dagger_chunk")
 
@@ -67,19 +67,13 @@ def dagger_episode(env, shadow, policy, prompt: str, generator: torch.Generator,
 def collect_dagger_job(args) -> dict:
     """A worker's share of the DAgger frames: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args
-    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.dagger_policy or cfg.init)
-    from mosar.envs.tabletop import TabletopEnv  # startup
 
-    frames: dict[str, list] = {key: [] for key in FRAME_KEYS}
-    lengths, successes = [], []
-    for i in indices:
-        env = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i)
-        shadow = TabletopEnv(task, env_cfg, seed=cfg.dagger_seed, env_index=i, render=False)
-        gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.dagger_seed, i, 13]).integers(0, 2**31)))
-        ep = dagger_episode(env, shadow, policy, prompt, gen, cfg.recovery_num_steps)
-        env.close()
-        for key in FRAME_KEYS:
-            frames[key].append(ep[key])
-        lengths.append(len(ep["action"]))
-        successes.append(ep["success"])
-    return {**worker_share(task, frames, lengths, len(indices)), "episode_success": np.asarray(successes, dtype=bool)}
+    def episode(make_env, policy, prompt, gen):
+        env = make_env()
+        try:
+            return dagger_episode(env, make_env(render=False), policy, prompt, gen, cfg.recovery_num_steps)
+        finally:
+            env.close()
+
+    return policy_rollouts(task, indices, cfg, cfg.dagger_policy or cfg.init, cfg.dagger_seed, 13, episode, FRAME_KEYS,
+                           successes_only=False)

@@ -73,6 +73,29 @@ def worker_share(task: str, frames: dict[str, list], lengths: list[int], tried: 
     return out
 
 
+def policy_rollouts(task: str, indices: list[int], cfg, policy_path: str, seed: int, salt: int, episode,
+                    keys: tuple[str, ...], successes_only: bool) -> dict:
+    """A worker's share of a policy's rollouts (DAgger, self-imitation): for each env index, ``episode(make_env,
+    policy, prompt, generator)`` returns the frames under ``keys`` and ``success`` (``make_env(render=True)``
+    makes that index's env, seed ``seed``; the generator is seeded from ``(seed, index, salt)``). The frames of
+    every episode are kept, or of the successful ones alone; every episode's success is returned."""
+    policy, prompt, env_cfg = policy_worker(task, cfg, policy_path)
+    from mosar.envs.tabletop import TabletopEnv  # startup: MuJoCo loads in the workers
+
+    frames: dict[str, list] = {key: [] for key in keys}
+    lengths, successes = [], []
+    for i in indices:
+        make = lambda render=True, i=i: TabletopEnv(task, env_cfg, seed=seed, env_index=i, render=render)
+        gen = torch.Generator().manual_seed(int(np.random.default_rng([seed, i, salt]).integers(0, 2**31)))
+        ep = episode(make, policy, prompt, gen)
+        successes.append(ep["success"])
+        if ep["success"] or not successes_only:
+            for key in keys:
+                frames[key].append(ep[key])
+            lengths.append(len(ep["action"]))
+    return {**worker_share(task, frames, lengths, len(indices)), "episode_success": np.asarray(successes, dtype=bool)}
+
+
 def collect_recovery_job(args) -> dict:
     """A worker's share of the recovery demonstrations: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from mosar.policy.act import executed_steps, policy_actions
-from mosar.recovery import policy_worker, worker_share
+from mosar.recovery import policy_rollouts
 
 FRAME_KEYS = ("external", "wrist", "state", "action")
 
@@ -52,19 +52,13 @@ def collect_self_job(args) -> dict:
     """A worker's share of the self-imitation frames: ``(task, env indices, PretrainConfig)``; the
     successful episodes' frames, and every episode's success."""
     task, indices, cfg = args
-    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.self_policy or cfg.init)
-    from mosar.envs.tabletop import TabletopEnv  # startup: MuJoCo loads in the workers
 
-    frames: dict[str, list] = {key: [] for key in FRAME_KEYS}
-    lengths, successes = [], []
-    for i in indices:
-        env = TabletopEnv(task, env_cfg, seed=cfg.self_seed, env_index=i)
-        gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.self_seed, i, 17]).integers(0, 2**31)))
-        ep = self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
-        env.close()
-        successes.append(ep["success"])
-        if ep["success"]:
-            for key in FRAME_KEYS:
-                frames[key].append(ep[key])
-            lengths.append(len(ep["action"]))
-    return {**worker_share(task, frames, lengths, len(indices)), "episode_success": np.asarray(successes, dtype=bool)}
+    def episode(make_env, policy, prompt, gen):
+        env = make_env()
+        try:
+            return self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
+        finally:
+            env.close()
+
+    return policy_rollouts(task, indices, cfg, cfg.self_policy or cfg.init, cfg.self_seed, 17, episode, FRAME_KEYS,
+                           successes_only=True)
