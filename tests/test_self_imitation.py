@@ -56,7 +56,7 @@ def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorde
     part = collect_self_job((TASK, list(range(6)), cfg))
     ok = part["episode_success"]
     assert ok.shape == (6,) and part["tried"] == 6
-    assert 0 < ok.sum(), "the packaged base succeeds on some mustard layouts"
+    assert 0 < ok.sum() < len(ok), "the packaged base succeeds on some of these mustard layouts, not all"
     assert len(part["lengths"]) == ok.sum() and part["action"].shape[0] == part["lengths"].sum()
     first = int(np.flatnonzero(ok)[0])  # the first kept episode is that env index's own rollout, re-run here
     gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.self_seed, first, 17]).integers(0, 2**31)))
@@ -85,7 +85,11 @@ def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_ro
     assert meta["self_frames"] == 0 and meta["self_policy"] == ""
     with pytest.raises(ValueError, match="self-imitation needs"):
         PretrainConfig(self_episodes_per_task=2)
-    with pytest.raises(ValueError, match="window in"):
+    with pytest.raises(ValueError, match="self_window must be in .*got 11"):
         PretrainConfig(init=str(init), self_episodes_per_task=2, self_window=11)
+    with pytest.raises(ValueError, match="self_noise must be .*got nan"):
+        PretrainConfig(init=str(init), self_episodes_per_task=2, self_noise=float("nan"))
+    with pytest.raises(ValueError, match="self_episodes_per_task must be >= 0, got -1"):
+        PretrainConfig(self_episodes_per_task=-1)
     with pytest.raises(FileNotFoundError, match="nowhere"):
         PretrainConfig(self_policy="nowhere")

@@ -111,11 +111,14 @@ class PretrainConfig:
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
         if self.dagger_episodes_per_task < 0 or (self.dagger_episodes_per_task and not (self.dagger_policy or self.init)):
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
-        if self.self_episodes_per_task < 0 or (self.self_episodes_per_task and not (self.self_policy or self.init)):
-            raise ValueError("self-imitation needs episodes >= 0 and a policy: pass --self-policy or --init")
-        if self.self_episodes_per_task and (self.self_noise < 0 or not 1 <= self.self_window <= self.recovery_num_steps):
-            raise ValueError(f"self-imitation sampler: noise >= 0 and window in [1, recovery_num_steps="
-                             f"{self.recovery_num_steps}] expected, got {self.self_noise}, {self.self_window}")
+        if self.self_episodes_per_task < 0:
+            raise ValueError(f"self_episodes_per_task must be >= 0, got {self.self_episodes_per_task}")
+        if self.self_episodes_per_task and not (self.self_policy or self.init):
+            raise ValueError("self-imitation needs a policy: pass --self-policy or --init")
+        if self.self_episodes_per_task and not (self.self_noise >= 0 and math.isfinite(self.self_noise)):
+            raise ValueError(f"self_noise must be a finite number >= 0, got {self.self_noise}")
+        if self.self_episodes_per_task and not 1 <= self.self_window <= self.recovery_num_steps:
+            raise ValueError(f"self_window must be in [1, recovery_num_steps={self.recovery_num_steps}], got {self.self_window}")
         if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
             raise FileNotFoundError(f"self policy {self.self_policy!r} not found (expected a checkpoint directory)")
         if not 0.0 <= self.dagger_share < 1.0:

@@ -98,7 +98,7 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
 
 def packaged_base(name: str = "base") -> Path | None:
     """A base checkpoint shipped in the package (``mosar.data/<name>``, made by ``mosar pretrain``): ``base``
-    is the current one, ``base_v4`` the one before suite v2; None when it is not there."""
+    is the current one (v9a), ``base_v4`` the one before it; None when it is not there."""
     from importlib import resources
 
     p = Path(str(resources.files("mosar.data").joinpath(name)))
