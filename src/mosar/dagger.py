@@ -68,12 +68,8 @@ def collect_dagger_job(args) -> dict:
     """A worker's share of the DAgger frames: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args
 
-    def episode(make_env, policy, prompt, gen):
-        env = make_env()
-        try:
-            return dagger_episode(env, make_env(render=False), policy, prompt, gen, cfg.recovery_num_steps)
-        finally:
-            env.close()
+    def episode(env, make_env, policy, prompt, gen):
+        return dagger_episode(env, make_env(render=False), policy, prompt, gen, cfg.recovery_num_steps)
 
     return policy_rollouts(task, indices, cfg, cfg.dagger_policy or cfg.init, cfg.dagger_seed, 13, episode, FRAME_KEYS,
                            successes_only=False)

@@ -75,9 +75,10 @@ def worker_share(task: str, frames: dict[str, list], lengths: list[int], tried: 
 
 def policy_rollouts(task: str, indices: list[int], cfg, policy_path: str, seed: int, salt: int, episode,
                     keys: tuple[str, ...], successes_only: bool) -> dict:
-    """A worker's share of a policy's rollouts (DAgger, self-imitation): for each env index, ``episode(make_env,
-    policy, prompt, generator)`` returns the frames under ``keys`` and ``success`` (``make_env(render=True)``
-    makes that index's env, seed ``seed``; the generator is seeded from ``(seed, index, salt)``). The frames of
+    """A worker's share of a policy's rollouts (DAgger, self-imitation): for each env index, ``episode(env, make_env,
+    policy, prompt, generator)`` returns the frames under ``keys`` and ``success`` (``env`` is that index's env,
+    seed ``seed``, closed afterwards; ``make_env(render)`` makes another; the generator is seeded from
+    ``(seed, index, salt)``). The frames of
     every episode are kept, or of the successful ones alone; every episode's success is returned."""
     policy, prompt, env_cfg = policy_worker(task, cfg, policy_path)
     from mosar.envs.tabletop import TabletopEnv  # startup: MuJoCo loads in the workers
@@ -87,7 +88,11 @@ def policy_rollouts(task: str, indices: list[int], cfg, policy_path: str, seed: 
     for i in indices:
         make = lambda render=True, i=i: TabletopEnv(task, env_cfg, seed=seed, env_index=i, render=render)
         gen = torch.Generator().manual_seed(int(np.random.default_rng([seed, i, salt]).integers(0, 2**31)))
-        ep = episode(make, policy, prompt, gen)
+        env = make()
+        try:
+            ep = episode(env, make, policy, prompt, gen)
+        finally:
+            env.close()
         successes.append(ep["success"])
         if ep["success"] or not successes_only:
             for key in keys:

@@ -53,12 +53,8 @@ def collect_self_job(args) -> dict:
     successful episodes' frames, and every episode's success."""
     task, indices, cfg = args
 
-    def episode(make_env, policy, prompt, gen):
-        env = make_env()
-        try:
-            return self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
-        finally:
-            env.close()
+    def episode(env, make_env, policy, prompt, gen):
+        return self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
 
     return policy_rollouts(task, indices, cfg, cfg.self_policy or cfg.init, cfg.self_seed, 17, episode, FRAME_KEYS,
                            successes_only=True)
