@@ -2,6 +2,7 @@
 the loss, and checkpoint round trips (real MiniLM text encoder, real MuJoCo demonstrations)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -97,6 +98,11 @@ def test_short_pretraining_on_demonstrations_lowers_the_loss(tmp_path):
 
     cfg = PretrainConfig(out=str(tmp_path), tasks=("SauceBottlesCrate",), episodes_per_task=2, image_size=32, chunk_horizon=4, workers=1)
     demos = collect_demos(cfg, tmp_path / "demos.npz", progress=False)
+    other_suite = "v1" if cfg.suite != "v1" else "v2"  # a resumed run reuses the file only for its own tasks and suite
+    for change, message in ((dict(suite=other_suite), f"collected on suite {cfg.suite}"),
+                            (dict(tasks=("MustardInRightBin",)), "collected for tasks")):
+        with pytest.raises(ValueError, match=message):
+            collect_demos(replace(cfg, **change), tmp_path / "demos.npz", progress=False)
     ds = ChunkDataset(demos, 4)
     assert ds.n == int(demos["lengths"].sum()) > 40
     torch.manual_seed(0)

@@ -204,7 +204,9 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     ``(task, env indices, cfg, *extra)``."""
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            data = {k: z[k] for k in z.files}
+        check_demos_match(data, cfg, f"{str(path)!r} (kept from an earlier run; remove it or pick another --out)")
+        return data
     from rich.progress import Progress
 
     episodes = cfg.episodes_per_task if episodes is None else episodes
@@ -236,6 +238,17 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     np.savez(tmp, **data)
     os.replace(tmp, path)
     return data
+
+
+def check_demos_match(meta: dict, cfg: PretrainConfig, what: str) -> None:
+    """Demonstrations (a resumed run's file, an earlier round's ``--dagger-data``) must have been collected
+    for this run's tasks, in order, and suite (files older than those keys are taken as they are); else
+    ValueError beginning with ``what``."""
+    if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
+        raise ValueError(f"{what} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
+                         f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed)")
+    if "suite" in meta and str(meta["suite"]) != cfg.suite:
+        raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}")
 
 
 EPISODE_FLAGS = ("episode_recovery", "episode_sloppy", "episode_dagger", "episode_self")
@@ -296,11 +309,7 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
             raise ValueError(f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.chunk_horizon}")
         if (h, w) != (cfg.image_size, cfg.image_size):
             raise ValueError(f"--dagger-data {f!r} has {h} x {w} images; this run's --image-size is {cfg.image_size}")
-        if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
-            raise ValueError(f"--dagger-data {f!r} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
-                             f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed)")
-        if "suite" in meta and str(meta["suite"]) != cfg.suite:
-            raise ValueError(f"--dagger-data {f!r} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}")
+        check_demos_match(meta, cfg, f"--dagger-data {f!r}")
 
 
 class ChunkDataset:
