@@ -3,6 +3,7 @@ the loss, and checkpoint round trips (real MiniLM text encoder, real MuJoCo demo
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,6 +178,18 @@ def test_packaged_base_checkpoint_loads():
     assert pol.cfg.chunk_horizon == 8 and pol.cfg.image_size == 64
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "base" and meta["pretrain_config"]["seed"] == 0
+
+
+def test_a_packaged_base_is_found_by_its_bare_name(tmp_path, monkeypatch):
+    from mosar.policy.checkpoint import packaged_base, resolve_checkpoint
+
+    monkeypatch.chdir(tmp_path)  # no ./base_v4 here: the name means the packaged base
+    assert resolve_checkpoint("base_v4") == packaged_base("base_v4") != packaged_base("base")
+    assert json.loads((resolve_checkpoint("base_v4") / "meta.json").read_text())["kind"] == "base"
+    (tmp_path / "base_v4").mkdir()  # a directory of that name here wins
+    assert resolve_checkpoint("base_v4") == Path("base_v4")
+    with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
+        load_policy("base_v9z")  # neither here nor packaged
 
 
 def test_prefix_repeat_matches_repeated_inputs(policy):

@@ -123,8 +123,12 @@ def read_pointer(pointer: Path) -> str | None:
 def resolve_checkpoint(path: str | Path) -> Path:
     """A policy directory from what a user may pass: the directory itself, a ``mosar train`` run
     directory (its ``latest`` iteration) or that run's ``latest`` pointer file. An unreadable ``latest``
-    falls back, with a message, to the newest ``iter_*`` directory."""
+    falls back, with a message, to the newest ``iter_*`` directory. A bare name that is no path here but a
+    packaged base (``base``, ``base_v4``) is that packaged base, so that ``--checkpoint base_v4`` works from
+    any directory and from an installed wheel."""
     d = Path(path)
+    if not d.exists() and len(d.parts) == 1 and (shipped := packaged_base(d.name)) is not None:
+        return shipped
     if d.is_file() and d.name == "latest":
         d = d.parent
     if d.is_dir() and not (d / WEIGHTS).exists() and (d / "latest").is_file():
