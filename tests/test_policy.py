@@ -228,6 +228,12 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     del state["config"]["train_language_lora"]  # a state written before the field existed resumes with its default
     torch.save(state, tmp_path / "run" / "pretrain_state.pt")
     assert json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())["loss_history"][-1][0] == 4
+    other = load_policy(init)  # other weights at the same --init path: the run's start is no longer what the path holds
+    with torch.no_grad():
+        next(other.expert.parameters()).add_(1e-3)
+    save_policy(init, other)
+    with pytest.raises(ValueError, match="other weights than those now at --init"):
+        pretrain(PretrainConfig(steps=5, **common), progress=False)
     lora = lambda pol: {n: p for n, p in pol.named_parameters() if "lora_" in n}  # noqa: E731
     assert all(torch.equal(p, before[n]) for n, p in lora(first).items()), "plain pretraining leaves the text encoder's LoRA as it was"
     tuned = pretrain(PretrainConfig(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)), progress=False)

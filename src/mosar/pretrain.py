@@ -26,7 +26,7 @@ from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite
-from mosar.policy.checkpoint import load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy
+from mosar.policy.checkpoint import WEIGHTS, load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy, sha256_file
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.dagger import collect_dagger_job
 from mosar.recovery import collect_recovery_job
@@ -473,6 +473,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     gen = torch.Generator().manual_seed(cfg.seed)
     state_path = out / "pretrain_state.pt"
     step, history = 0, []
+    init_sha = sha256_file(resolve_checkpoint(cfg.init) / WEIGHTS) if cfg.init else ""  # which weights, not only which path
     if state_path.exists():
         st = torch.load(state_path, weights_only=False, map_location=dev)
         free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
@@ -482,6 +483,9 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         if mine != theirs:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
+        if st.get("init_sha256", init_sha) != init_sha:
+            raise ValueError(f"{state_path} was started from other weights than those now at --init {cfg.init!r} "
+                             f"(SHA-256 {st['init_sha256'][:12]}..., now {init_sha[:12]}...); use a new --out")
         policy.load_state_dict(st["policy"], strict=False)
         opt.load_state_dict(st["optimizer"])
         gen.set_state(st["generator"])
@@ -525,7 +529,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
                 torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                            "step": step, "history": history, "config": asdict(cfg)}, tmp)
+                            "step": step, "history": history, "config": asdict(cfg), "init_sha256": init_sha}, tmp)
                 os.replace(tmp, state_path)
     meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
             "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
