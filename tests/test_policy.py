@@ -185,6 +185,7 @@ def test_a_packaged_base_is_found_by_its_bare_name(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)  # no ./base_v4 here: the name means the packaged base
     assert resolve_checkpoint("base_v4") == packaged_base("base_v4") != packaged_base("base")
+    assert resolve_checkpoint("./base_v4") == Path("base_v4")  # a path, not a name: a typo is not the packaged base
     assert json.loads((resolve_checkpoint("base_v4") / "meta.json").read_text())["kind"] == "base"
     (tmp_path / "base_v4").mkdir()  # a directory of that name here wins
     assert resolve_checkpoint("base_v4") == Path("base_v4")
@@ -226,6 +227,7 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
         pretrain(PretrainConfig(steps=4, **dict(common, specific_share=0.5)), progress=False)
     state = torch.load(tmp_path / "run" / "pretrain_state.pt", weights_only=False)
     del state["config"]["train_language_lora"]  # a state written before the field existed resumes with its default
+    del state["init_sha256"]  # and one written before the init's hash was kept resumes (and records it from now on)
     torch.save(state, tmp_path / "run" / "pretrain_state.pt")
     assert json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())["loss_history"][-1][0] == 4
     other = load_policy(init)  # other weights at the same --init path: the run's start is no longer what the path holds

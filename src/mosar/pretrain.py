@@ -205,7 +205,7 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-        check_demos_match(data, cfg, f"{str(path)!r} (kept from an earlier run; remove it or pick another --out)")
+        check_demos_match(data, cfg, f"{str(path)!r}, kept from an earlier run,", "; remove it or pick another --out")
         return data
     from rich.progress import Progress
 
@@ -240,15 +240,18 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     return data
 
 
-def check_demos_match(meta: dict, cfg: PretrainConfig, what: str) -> None:
+def check_demos_match(meta: dict, cfg: PretrainConfig, what: str, advice: str = "") -> None:
     """Demonstrations (a resumed run's file, an earlier round's ``--dagger-data``) must have been collected
-    for this run's tasks, in order, and suite (files older than those keys are taken as they are); else
-    ValueError beginning with ``what``."""
+    for this run's tasks, in order, suite and image size (keys a file lacks are not checked); else
+    ValueError beginning with ``what`` and ending with ``advice``."""
     if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
         raise ValueError(f"{what} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
-                         f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed)")
+                         f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed){advice}")
     if "suite" in meta and str(meta["suite"]) != cfg.suite:
-        raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}")
+        raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}{advice}")
+    if "external" in meta and tuple(meta["external"].shape[1:3]) != (cfg.image_size, cfg.image_size):
+        h, w = meta["external"].shape[1:3]
+        raise ValueError(f"{what} has {h} x {w} images; this run's --image-size is {cfg.image_size}{advice}")
 
 
 EPISODE_FLAGS = ("episode_recovery", "episode_sloppy", "episode_dagger", "episode_self")
@@ -399,6 +402,27 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> Path:
         return _pretrain(cfg, progress)
 
 
+def resume_state(cfg: PretrainConfig, state_path: Path, init_dir: Path | None, init_sha: str, dev) -> dict | None:
+    """The state an interrupted run resumes from (None for a new run), refused with ValueError when it was
+    written with another configuration (``out``, ``workers``, ``threads``, ``steps``, ``checkpoint_every`` and
+    ``device`` may change) or started from other ``--init`` weights than those now at that path (states
+    written before the hash was kept are taken as they are)."""
+    if not state_path.exists():
+        return None
+    st = torch.load(state_path, weights_only=False, map_location=dev)
+    free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
+    mine = {k: v for k, v in asdict(cfg).items() if k not in free}
+    older = {k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]}  # fields added since: their defaults
+    theirs = {k: v for k, v in {**older, **st["config"]}.items() if k not in free}
+    if mine != theirs:
+        diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+        raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
+    if st.get("init_sha256", init_sha) != init_sha:
+        raise ValueError(f"{state_path} was started from other weights than those now at --init {cfg.init!r} ({init_dir}; "
+                         f"SHA-256 {st['init_sha256'][:12]}..., now {init_sha[:12]}...); use a new --out")
+    return st
+
+
 def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -408,6 +432,12 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         torch.set_num_threads(cfg.threads)
     dev = resolve_device(cfg.device)  # an unusable device fails before the demonstrations are collected
     out = Path(cfg.out)  # made and checked writable by pretrain()
+    init_dir = resolve_checkpoint(cfg.init) if cfg.init else None  # resolved once: loaded, hashed and recorded alike
+    if init_dir is not None and not (init_dir / WEIGHTS).is_file():
+        raise FileNotFoundError(f"init checkpoint {cfg.init!r} ({init_dir}) has no {WEIGHTS}")
+    init_sha = sha256_file(init_dir / WEIGHTS) if init_dir is not None else ""  # which weights, not only which path
+    state_path = out / "pretrain_state.pt"
+    st = resume_state(cfg, state_path, init_dir, init_sha, dev)  # before any collection, as the checks below
     check_dagger_data(cfg)  # before any collection: a wrong file fails now, not after an hour
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
@@ -454,8 +484,8 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         demos = merge_demos(demos, slop, "episode_sloppy")
     ds = ChunkDataset(demos, cfg.chunk_horizon)
     torch.manual_seed(cfg.seed)
-    if cfg.init:
-        policy = load_policy(cfg.init)
+    if init_dir is not None:
+        policy = load_policy(init_dir)
         if policy.cfg.chunk_horizon != cfg.chunk_horizon:
             raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon}; this run asks "
                              f"for {cfg.chunk_horizon}")
@@ -471,21 +501,8 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     sched = lambda s: min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     gen = torch.Generator().manual_seed(cfg.seed)
-    state_path = out / "pretrain_state.pt"
     step, history = 0, []
-    init_sha = sha256_file(resolve_checkpoint(cfg.init) / WEIGHTS) if cfg.init else ""  # which weights, not only which path
-    if state_path.exists():
-        st = torch.load(state_path, weights_only=False, map_location=dev)
-        free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
-        mine = {k: v for k, v in asdict(cfg).items() if k not in free}
-        older = {k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]}  # fields added since: their defaults
-        theirs = {k: v for k, v in {**older, **st["config"]}.items() if k not in free}
-        if mine != theirs:
-            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
-            raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
-        if st.get("init_sha256", init_sha) != init_sha:
-            raise ValueError(f"{state_path} was started from other weights than those now at --init {cfg.init!r} "
-                             f"(SHA-256 {st['init_sha256'][:12]}..., now {init_sha[:12]}...); use a new --out")
+    if st is not None:
         policy.load_state_dict(st["policy"], strict=False)
         opt.load_state_dict(st["optimizer"])
         gen.set_state(st["generator"])
@@ -538,7 +555,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             "self_frames": int(ds.frame_self.sum()), "self_policy_rollout_success": self_success,  # the exploring policy's, on self_seed's layouts
             "self_policy": cfg.self_policy or cfg.init if cfg.self_episodes_per_task else ""}
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
-        meta["init_meta"] = read_metadata(resolve_checkpoint(cfg.init))
+        meta["init_meta"] = read_metadata(init_dir)
     base = save_policy(out / "base", policy, meta)
     console.print(f"base checkpoint: {base} (final loss {history[-1][1]:.4f}, {time.perf_counter() - t0:.0f} s)")
     return base

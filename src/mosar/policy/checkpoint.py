@@ -120,14 +120,21 @@ def read_pointer(pointer: Path) -> str | None:
     return name if re.fullmatch(r"iter_\d{4,}", name) else None
 
 
+_ANNOUNCED: set[str] = set()
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """A policy directory from what a user may pass: the directory itself, a ``mosar train`` run
     directory (its ``latest`` iteration) or that run's ``latest`` pointer file. An unreadable ``latest``
-    falls back, with a message, to the newest ``iter_*`` directory. A bare name that is no path here but a
-    packaged base (``base``, ``base_v4``) is that packaged base, so that ``--checkpoint base_v4`` works from
-    any directory and from an installed wheel."""
+    falls back, with a message, to the newest ``iter_*`` directory. A bare name (no ``/``, no leading ``.``)
+    that names no path here but a packaged base (``base``, ``base_v4``) is that packaged base, with a
+    message, so that ``--checkpoint base_v4`` works in any directory and from an installed wheel."""
     d = Path(path)
-    if not d.exists() and len(d.parts) == 1 and (shipped := packaged_base(d.name)) is not None:
+    bare = isinstance(path, str) and "/" not in path and not path.startswith(".")
+    if bare and not d.exists() and (shipped := packaged_base(path)) is not None:
+        if path not in _ANNOUNCED:  # once per process, however often the name is resolved
+            _ANNOUNCED.add(path)
+            print(f"mosar: no {path!r} here; using the packaged base {str(shipped)!r}", file=sys.stderr)
         return shipped
     if d.is_file() and d.name == "latest":
         d = d.parent
