@@ -1,0 +1,113 @@
+"""Where does an RL-trained policy's chunk move away from the base's? Per action channel, split by
+whether the gripper holds the task's object.
+
+The base rolls out deterministically (Euler, its open-loop steps) on a task's evaluation layouts under
+its training prompts; at every re-planning state, the base's and each run's deterministic chunk are
+computed from the same x_1. Printed per run: the mean |change| of the executed steps' targets per channel
+(x, y, z in cm, yaw in degrees, grip in command units of [-1, 1]) at states where the object is held and not,
+and at held states the base's and the run's mean gripper command with the share of states where the
+run's command opens by more than 0.05 (the study's RL runs drop more objects: is it the grip?).
+
+    python benchmarks/chunk_drift.py --runs runs/study_v9/runs/ppo_s0 runs/study_v9/runs/opsd-s_s0 --episodes 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from mosar.data import task_prompts  # noqa: E402
+from mosar.envs.outcomes import held  # noqa: E402
+from mosar.envs.scenes import TASKS  # noqa: E402
+from mosar.envs.tabletop import WORKSPACE_HIGH, WORKSPACE_LOW, TabletopEnv  # noqa: E402
+from mosar.eval.run import eval_settings  # noqa: E402
+from mosar.policy.act import executed_steps, policy_actions  # noqa: E402
+from mosar.policy.checkpoint import load_policy, packaged_base  # noqa: E402
+
+CHANNELS = ("x cm", "y cm", "z cm", "yaw °", "grip")
+#: normalised unit -> cm (x, y, z), degrees (yaw), command units (grip): the actions are absolute targets
+SCALE = np.concatenate([100 * (WORKSPACE_HIGH - WORKSPACE_LOW)[:3] / 2, [np.degrees((WORKSPACE_HIGH - WORKSPACE_LOW)[3] / 2), 1.0]])
+
+
+def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, env_cfg) -> tuple[list, list, list]:
+    """The base's re-planning states (observation batch of one, prompt, x_1) and whether it held the object."""
+    prompts = [p.text for p in task_prompts(task).train]
+    obs_list, prompt_list, noise_list, holding = [], [], [], []
+    k = executed_steps(policy)
+    for i in range(episodes):
+        prompt = prompts[i % len(prompts)]
+        env = TabletopEnv(task, env_cfg, seed=seed, env_index=i)
+        gen = torch.Generator().manual_seed(1000 * seed + i)
+        try:
+            obs, done = env.reset(instruction=prompt), False
+            while not done:
+                batch = {key: obs[key][None].copy() for key in ("external", "wrist", "state")}
+                noise = torch.randn((1, policy.chunk_horizon, policy.action_dim), generator=gen)
+                obs_list.append(batch), prompt_list.append(prompt), noise_list.append(noise)
+                holding.append(any(held(env, n) for n in TASKS[task].pick))
+                chunk = policy_actions(policy, batch, [prompt], gen, num_steps, noise=noise)[0][:k]
+                for a in chunk:
+                    obs, _, term, trunc, _ = env.step(a)
+                    done = term or trunc
+                    if done:
+                        break
+        finally:
+            env.close()
+    return obs_list, prompt_list, noise_list, holding
+
+
+def chunks(policy, states, num_steps: int) -> np.ndarray:
+    k = executed_steps(policy)
+    return np.stack([policy_actions(policy, o, [p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", default=str(packaged_base()))
+    ap.add_argument("--runs", nargs="+", required=True, help="policy or training-run directories to compare")
+    ap.add_argument("--tasks", nargs="+", default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin",
+                                                    "BowlStackingLeftOnRight"])
+    ap.add_argument("--episodes", type=int, default=8, help="base episodes per task (layouts 0..N-1 of --seed)")
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args()
+    for t in args.tasks:
+        if t not in TASKS:
+            raise SystemExit(f"unknown task {t!r}")
+    torch.set_num_threads(1)
+    base = load_policy(args.base).eval()
+    runs = {r: load_policy(r).eval() for r in args.runs}  # every path fails now, before any rollout
+    num_steps, env_cfg = eval_settings(args.base, base)
+    per_run: dict[str, list] = {r: [] for r in runs}
+    base_all, hold_all = [], []
+    for task in args.tasks:
+        states = probe_states(base, task, args.episodes, args.seed, num_steps, env_cfg)
+        ref = chunks(base, states[:3], num_steps)
+        base_all.append(ref), hold_all.append(np.asarray(states[3]))
+        for r, pol in runs.items():
+            per_run[r].append(chunks(pol, states[:3], num_steps))
+        print(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %", flush=True)
+    ref, hold = np.concatenate(base_all), np.concatenate(hold_all)
+    print(f"\n{len(hold)} states ({int(hold.sum())} held); mean |change| of the executed steps' targets per channel")
+    print(f"{'run':<40} {'state':<9} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
+    for r in runs:
+        got = np.concatenate(per_run[r])
+        for name, sel in (("held", hold), ("not held", ~hold)):
+            if not sel.any():
+                continue
+            d = np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE
+            line = f"{r[-40:]:<40} {name:<9} " + " ".join(f"{v:6.3f}" for v in d)
+            if name == "held":
+                gb, gr = ref[sel][..., 4].mean(), got[sel][..., 4].mean()
+                opens = np.mean((ref[sel][..., 4] - got[sel][..., 4]) > 0.05)
+                line += f"   {gb:+.3f} -> {gr:+.3f}   {100 * opens:.1f} %"
+            print(line)
+
+
+if __name__ == "__main__":
+    main()
