@@ -67,6 +67,30 @@ def chunks(policy, states, num_steps: int) -> np.ndarray:
     return np.stack([policy_actions(policy, o, [p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)])
 
 
+def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print) -> dict:
+    """{run: {"held" | "not held": per-channel mean |change| (SCALE units)}, plus "grip" at held states:
+    (base's mean command, run's mean command, share of states where the run's opens by > 0.05)}."""
+    per_run: dict[str, list] = {r: [] for r in runs}
+    base_all, hold_all = [], []
+    for task in tasks:
+        states = probe_states(base, task, episodes, seed, num_steps, env_cfg)
+        base_all.append(chunks(base, states[:3], num_steps)), hold_all.append(np.asarray(states[3]))
+        for r, pol in runs.items():
+            per_run[r].append(chunks(pol, states[:3], num_steps))
+        log(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %")
+    ref, hold = np.concatenate(base_all), np.concatenate(hold_all)
+    table = {"states": len(hold), "held": int(hold.sum())}
+    for r in runs:
+        got = np.concatenate(per_run[r])
+        row = {name: np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE for name, sel in (("held", hold), ("not held", ~hold))
+               if sel.any()}
+        if hold.any():
+            row["grip"] = (float(ref[hold][..., 4].mean()), float(got[hold][..., 4].mean()),
+                           float(np.mean((ref[hold][..., 4] - got[hold][..., 4]) > 0.05)))
+        table[r] = row
+    return table
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default=str(packaged_base()))
@@ -83,30 +107,17 @@ def main() -> None:
     base = load_policy(args.base).eval()
     runs = {r: load_policy(r).eval() for r in args.runs}  # every path fails now, before any rollout
     num_steps, env_cfg = eval_settings(args.base, base)
-    per_run: dict[str, list] = {r: [] for r in runs}
-    base_all, hold_all = [], []
-    for task in args.tasks:
-        states = probe_states(base, task, args.episodes, args.seed, num_steps, env_cfg)
-        ref = chunks(base, states[:3], num_steps)
-        base_all.append(ref), hold_all.append(np.asarray(states[3]))
-        for r, pol in runs.items():
-            per_run[r].append(chunks(pol, states[:3], num_steps))
-        print(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %", flush=True)
-    ref, hold = np.concatenate(base_all), np.concatenate(hold_all)
-    print(f"\n{len(hold)} states ({int(hold.sum())} held); mean |change| of the executed steps' targets per channel")
+    table = drift_table(base, runs, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True))
+    print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel")
     print(f"{'run':<40} {'state':<9} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
     for r in runs:
-        got = np.concatenate(per_run[r])
-        for name, sel in (("held", hold), ("not held", ~hold)):
-            if not sel.any():
-                continue
-            d = np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE
-            line = f"{r[-40:]:<40} {name:<9} " + " ".join(f"{v:6.3f}" for v in d)
-            if name == "held":
-                gb, gr = ref[sel][..., 4].mean(), got[sel][..., 4].mean()
-                opens = np.mean((ref[sel][..., 4] - got[sel][..., 4]) > 0.05)
-                line += f"   {gb:+.3f} -> {gr:+.3f}   {100 * opens:.1f} %"
-            print(line)
+        for name in ("held", "not held"):
+            if name in table[r]:
+                line = f"{r[-40:]:<40} {name:<9} " + " ".join(f"{v:6.3f}" for v in table[r][name])
+                if name == "held":
+                    gb, gr, opens = table[r]["grip"]
+                    line += f"   {gb:+.3f} -> {gr:+.3f}   {100 * opens:.1f} %"
+                print(line)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,36 @@
+"""benchmarks/chunk_drift.py: per-channel change of a policy's chunk against the base's, at the base's
+states (real MuJoCo, the packaged base)."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from mosar.eval.run import eval_settings
+from mosar.policy.checkpoint import load_policy, packaged_base
+
+spec = importlib.util.spec_from_file_location("chunk_drift", Path(__file__).parents[1] / "benchmarks" / "chunk_drift.py")
+drift = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(drift)
+
+
+def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z_only(monkeypatch):
+    base = load_policy(packaged_base()).eval()
+    num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=60)  # long enough to grasp
+    shifted = object()  # stands for a policy whose every z target is 0.1 normalised units (1.6 cm) higher
+    real = drift.policy_actions
+
+    def actions(policy, *args, **kw):
+        if policy is shifted:
+            return real(base, *args, **kw) + np.array([0.0, 0.0, 0.1, 0.0, 0.0], dtype=np.float32)
+        return real(policy, *args, **kw)
+
+    monkeypatch.setattr(drift, "policy_actions", actions)
+    monkeypatch.setattr(drift, "executed_steps", lambda policy: 4)
+    table = drift.drift_table(base, {"self": base, "z": shifted}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg,
+                              log=lambda m: None)
+    assert table["states"] > 5 and 0 < table["held"] < table["states"]
+    for name in ("held", "not held"):
+        assert np.allclose(table["self"][name], 0.0, atol=1e-6), name
+        assert np.allclose(table["z"][name], [0.0, 0.0, 1.6, 0.0, 0.0], atol=1e-4), name  # cm: z's half range is 16 cm
+    assert table["self"]["grip"][2] == 0.0 and table["z"]["grip"][:2] == table["self"]["grip"][:2]
