@@ -35,10 +35,11 @@ CHANNELS = ("x cm", "y cm", "z cm", "yaw °", "grip")
 SCALE = np.concatenate([100 * (WORKSPACE_HIGH - WORKSPACE_LOW)[:3] / 2, [np.degrees((WORKSPACE_HIGH - WORKSPACE_LOW)[3] / 2), 1.0]])
 
 
-def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, env_cfg) -> tuple[list, list, list]:
-    """The base's re-planning states (observation batch of one, prompt, x_1) and whether it held the object."""
+def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, env_cfg) -> tuple[list, list, list, list, np.ndarray]:
+    """The base's re-planning states (observation batch of one, prompt, x_1), whether it held the object
+    there, and the executed steps of the chunk it computed there (the reference the runs are compared with)."""
     prompts = [p.text for p in task_prompts(task).train]
-    obs_list, prompt_list, noise_list, holding = [], [], [], []
+    obs_list, prompt_list, noise_list, holding, executed = [], [], [], [], []
     k = executed_steps(policy)
     for i in range(episodes):
         prompt = prompts[i % len(prompts)]
@@ -52,6 +53,7 @@ def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, en
                 obs_list.append(batch), prompt_list.append(prompt), noise_list.append(noise)
                 holding.append(any(held(env, n) for n in TASKS[task].pick))
                 chunk = policy_actions(policy, batch, [prompt], gen, num_steps, noise=noise)[0][:k]
+                executed.append(chunk)
                 for a in chunk:
                     obs, _, term, trunc, _ = env.step(a)
                     done = term or trunc
@@ -59,7 +61,7 @@ def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, en
                         break
         finally:
             env.close()
-    return obs_list, prompt_list, noise_list, holding
+    return obs_list, prompt_list, noise_list, holding, np.stack(executed)
 
 
 def chunks(policy, states, num_steps: int) -> np.ndarray:
@@ -74,7 +76,7 @@ def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: in
     base_all, hold_all = [], []
     for task in tasks:
         states = probe_states(base, task, episodes, seed, num_steps, env_cfg)
-        base_all.append(chunks(base, states[:3], num_steps)), hold_all.append(np.asarray(states[3]))
+        base_all.append(states[4]), hold_all.append(np.asarray(states[3]))  # the base's chunks, computed while it acted
         for r, pol in runs.items():
             per_run[r].append(chunks(pol, states[:3], num_steps))
         log(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %")

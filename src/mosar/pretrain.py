@@ -240,18 +240,20 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     return data
 
 
-def check_demos_match(meta: dict, cfg: PretrainConfig, what: str, advice: str = "") -> None:
+def check_demos_match(meta: dict, cfg: PretrainConfig, what: str, advice: str = "",
+                      image_hw: tuple[int, int] | None = None) -> None:
     """Demonstrations (a resumed run's file, an earlier round's ``--dagger-data``) must have been collected
-    for this run's tasks, in order, suite and image size (keys a file lacks are not checked); else
-    ValueError beginning with ``what`` and ending with ``advice``."""
+    for this run's tasks, in order, suite and image size (``image_hw``, else ``meta["external"]``'s; keys a
+    file lacks are not checked); else ValueError beginning with ``what`` and ending with ``advice``."""
     if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
         raise ValueError(f"{what} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
                          f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed){advice}")
     if "suite" in meta and str(meta["suite"]) != cfg.suite:
         raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}{advice}")
-    if "external" in meta and tuple(meta["external"].shape[1:3]) != (cfg.image_size, cfg.image_size):
-        h, w = meta["external"].shape[1:3]
-        raise ValueError(f"{what} has {h} x {w} images; this run's --image-size is {cfg.image_size}{advice}")
+    if image_hw is None and "external" in meta:
+        image_hw = tuple(meta["external"].shape[1:3])
+    if image_hw is not None and tuple(image_hw) != (cfg.image_size, cfg.image_size):
+        raise ValueError(f"{what} has {image_hw[0]} x {image_hw[1]} images; this run's --image-size is {cfg.image_size}{advice}")
 
 
 EPISODE_FLAGS = ("episode_recovery", "episode_sloppy", "episode_dagger", "episode_self")
@@ -310,9 +312,7 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
                              "states; the file is damaged")
         if horizon < cfg.chunk_horizon:
             raise ValueError(f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.chunk_horizon}")
-        if (h, w) != (cfg.image_size, cfg.image_size):
-            raise ValueError(f"--dagger-data {f!r} has {h} x {w} images; this run's --image-size is {cfg.image_size}")
-        check_demos_match(meta, cfg, f"--dagger-data {f!r}")
+        check_demos_match(meta, cfg, f"--dagger-data {f!r}", image_hw=(h, w))  # the header's size: no image is read
 
 
 class ChunkDataset:
