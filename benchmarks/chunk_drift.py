@@ -64,21 +64,31 @@ def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, en
     return obs_list, prompt_list, noise_list, holding, np.stack(executed)
 
 
-def chunks(policy, states, num_steps: int) -> np.ndarray:
+def chunks(policy, states, num_steps: int, prompt: str | None = None) -> np.ndarray:
+    """The policy's executed steps at each state from its x_1, under the state's prompt (or ``prompt``)."""
     k = executed_steps(policy)
-    return np.stack([policy_actions(policy, o, [p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)])
+    return np.stack([policy_actions(policy, o, [prompt or p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)])
 
 
-def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print) -> dict:
+#: the row of the base under its task's teacher prompt (Table A4's specific instruction): the frozen teacher's target
+TEACHER_ROW = "base, teacher prompt"
+
+
+def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print,
+                teacher_row: bool = False) -> dict:
     """{run: {"held" | "not held": per-channel mean |change| (SCALE units)}, plus "grip" at held states:
-    (base's mean command, run's mean command, share of states where the run's opens by > 0.05)}."""
+    (base's mean command, run's mean command, share of states where the run's opens by > 0.05)}.
+    ``teacher_row`` adds the row ``TEACHER_ROW``: the base itself under the task's teacher prompt at the same
+    states and x_1 (where distillation from the frozen base pulls the training prompts' chunks)."""
+    runs = {**runs, TEACHER_ROW: base} if teacher_row else dict(runs)
     per_run: dict[str, list] = {r: [] for r in runs}
     base_all, hold_all = [], []
     for task in tasks:
         states = probe_states(base, task, episodes, seed, num_steps, env_cfg)
         base_all.append(states[4]), hold_all.append(np.asarray(states[3]))  # the base's chunks, computed while it acted
         for r, pol in runs.items():
-            per_run[r].append(chunks(pol, states[:3], num_steps))
+            prompt = TASKS[task].instructions["specific"] if r == TEACHER_ROW else None
+            per_run[r].append(chunks(pol, states[:3], num_steps, prompt))
         log(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %")
     ref, hold = np.concatenate(base_all), np.concatenate(hold_all)
     table = {"states": len(hold), "held": int(hold.sum())}
@@ -97,12 +107,15 @@ def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: in
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default=str(packaged_base()))
-    ap.add_argument("--runs", nargs="+", required=True, help="policy or training-run directories to compare")
+    ap.add_argument("--runs", nargs="*", default=[], help="policy or training-run directories to compare")
+    ap.add_argument("--teacher-row", action="store_true", help="add the base under each task's teacher prompt as a row")
     ap.add_argument("--tasks", nargs="+", default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin",
                                                     "BowlStackingLeftOnRight"])
     ap.add_argument("--episodes", type=int, default=8, help="base episodes per task (layouts 0..N-1 of --seed)")
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
+    if not args.runs and not args.teacher_row:
+        raise SystemExit("nothing to compare: give --runs and/or --teacher-row")
     for t in args.tasks:
         if t not in TASKS:
             raise SystemExit(f"unknown task {t!r}")
@@ -110,10 +123,11 @@ def main() -> None:
     base = load_policy(args.base).eval()
     runs = {r: load_policy(r).eval() for r in args.runs}  # every path fails now, before any rollout
     num_steps, env_cfg = eval_settings(args.base, base)
-    table = drift_table(base, runs, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True))
+    table = drift_table(base, runs, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True),
+                        teacher_row=args.teacher_row)
     print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel")
     print(f"{'run':<40} {'state':<12} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
-    for r in runs:
+    for r in [*runs, *([TEACHER_ROW] if args.teacher_row else [])]:
         for name in ("held", "held, signed", "not held"):
             if name in table[r]:
                 line = f"{r[-40:]:<40} {name:<12} " + " ".join(f"{v:+6.3f}" if "signed" in name else f"{v:6.3f}" for v in table[r][name])

@@ -34,3 +34,23 @@ def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z
         assert np.allclose(table["self"][name], 0.0, atol=1e-6), name
         assert np.allclose(table["z"][name], [0.0, 0.0, 1.6, 0.0, 0.0], atol=1e-4), name  # cm: z's half range is 16 cm
     assert table["self"]["grip"][2] == 0.0 and table["z"]["grip"][:2] == table["self"]["grip"][:2]
+
+
+def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkeypatch):
+    from mosar.envs.scenes import TASKS
+
+    base = load_policy(packaged_base()).eval()
+    num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
+    seen = []
+    real = drift.policy_actions
+
+    def actions(policy, obs, prompts, *args, **kw):
+        seen.append(prompts[0])
+        return real(policy, obs, prompts, *args, **kw)
+
+    monkeypatch.setattr(drift, "policy_actions", actions)
+    table = drift.drift_table(base, {}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None, teacher_row=True)
+    teacher = TASKS["MustardInRightBin"].instructions["specific"]
+    n = table["states"]
+    assert seen[n:] == [teacher] * n and teacher not in seen[:n]  # the base acted under a training prompt
+    assert table[drift.TEACHER_ROW]["not held"].sum() > 1e-3  # another prompt, another chunk
