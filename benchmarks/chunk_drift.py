@@ -75,19 +75,24 @@ TEACHER_ROW = "base, teacher prompt"
 
 
 def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print,
-                teacher_row: bool = False) -> dict:
+                teacher_row: bool = False, instruction: str | None = None) -> dict:
     """{run: {"held" | "not held": per-channel mean |change| (SCALE units)}, plus "grip" at held states:
     (base's mean command, run's mean command, share of states where the run's opens by > 0.05)}.
     ``teacher_row`` adds the row ``TEACHER_ROW``: the base itself under the task's teacher prompt at the same
-    states and x_1 (where distillation from the frozen base pulls the training prompts' chunks)."""
+    states and x_1 (where distillation from the frozen base pulls the training prompts' chunks).
+    ``instruction`` (a Table A4 key: vague, default, specific) compares the runs and the base under that
+    instruction of the task instead of the episode's training prompt (OPSD-S distils the vague one)."""
     runs = {**runs, TEACHER_ROW: base} if teacher_row else dict(runs)
     per_run: dict[str, list] = {r: [] for r in runs}
     base_all, hold_all = [], []
     for task in tasks:
         states = probe_states(base, task, episodes, seed, num_steps, env_cfg)
-        base_all.append(states[4]), hold_all.append(np.asarray(states[3]))  # the base's chunks, computed while it acted
+        fixed = TASKS[task].instructions[instruction] if instruction else None
+        # the reference: the base's chunks computed while it acted, or under the fixed instruction
+        base_all.append(chunks(base, states[:3], num_steps, fixed) if fixed else states[4])
+        hold_all.append(np.asarray(states[3]))
         for r, pol in runs.items():
-            prompt = TASKS[task].instructions["specific"] if r == TEACHER_ROW else None
+            prompt = TASKS[task].instructions["specific"] if r == TEACHER_ROW else fixed
             per_run[r].append(chunks(pol, states[:3], num_steps, prompt))
         log(f"{task}: {len(states[3])} states, held at {100 * np.mean(states[3]):.0f} %")
     ref, hold = np.concatenate(base_all), np.concatenate(hold_all)
@@ -109,6 +114,8 @@ def main() -> None:
     ap.add_argument("--base", default=str(packaged_base()))
     ap.add_argument("--runs", nargs="*", default=[], help="policy or training-run directories to compare")
     ap.add_argument("--teacher-row", action="store_true", help="add the base under each task's teacher prompt as a row")
+    ap.add_argument("--instruction", choices=["vague", "default", "specific"], default=None,
+                    help="compare under this Table A4 instruction of each task (default: the base's training prompt of the episode)")
     ap.add_argument("--tasks", nargs="+", default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin",
                                                     "BowlStackingLeftOnRight"])
     ap.add_argument("--episodes", type=int, default=8, help="base episodes per task (layouts 0..N-1 of --seed)")
@@ -124,8 +131,9 @@ def main() -> None:
     runs = {r: load_policy(r).eval() for r in args.runs}  # every path fails now, before any rollout
     num_steps, env_cfg = eval_settings(args.base, base)
     table = drift_table(base, runs, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True),
-                        teacher_row=args.teacher_row)
-    print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel")
+                        teacher_row=args.teacher_row, instruction=args.instruction)
+    under = f"under each task's {args.instruction} instruction" if args.instruction else "under the episode's training prompt"
+    print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel, {under}")
     print(f"{'run':<40} {'state':<12} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
     for r in [*runs, *([TEACHER_ROW] if args.teacher_row else [])]:
         for name in ("held", "held, signed", "not held"):

@@ -54,3 +54,23 @@ def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkey
     n = table["states"]
     assert seen[n:] == [teacher] * n and teacher not in seen[:n]  # the base acted under a training prompt
     assert table[drift.TEACHER_ROW]["not held"].sum() > 1e-3  # another prompt, another chunk
+
+
+def test_under_a_fixed_instruction_the_base_is_its_own_reference(monkeypatch):
+    from mosar.envs.scenes import TASKS
+
+    base = load_policy(packaged_base()).eval()
+    num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
+    seen = []
+    real = drift.policy_actions
+
+    def actions(policy, obs, prompts, *args, **kw):
+        seen.append(prompts[0])
+        return real(policy, obs, prompts, *args, **kw)
+
+    monkeypatch.setattr(drift, "policy_actions", actions)
+    table = drift.drift_table(base, {"self": base}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None,
+                              instruction="vague")
+    n = table["states"]
+    assert seen[n:] == [TASKS["MustardInRightBin"].instructions["vague"]] * (2 * n)  # the reference and the run
+    assert np.allclose(table["self"]["not held"], 0.0, atol=1e-6)  # the reference is the base under the same prompt
