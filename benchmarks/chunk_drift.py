@@ -3,7 +3,7 @@ whether the gripper holds the task's object.
 
 The base rolls out deterministically (Euler, its open-loop steps) on a task's evaluation layouts under
 its training prompts; at every re-planning state, the base's and each run's deterministic chunk are
-computed from the same x_1. Printed per run: the mean |change| (and, at held states, the signed mean) of the executed steps' targets per channel
+computed from the same x_1. Printed per run: the mean |change| and the signed mean of the executed steps' targets per channel
 (x, y, z in cm, yaw in degrees, grip in command units of [-1, 1]) at states where the object is held and not,
 and at held states the base's and the run's mean gripper command with the share of states where the
 run's command opens by more than 0.05 (the study's RL runs drop more objects: is it the grip?).
@@ -101,8 +101,10 @@ def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: in
         got = np.concatenate(per_run[r])
         row = {name: np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE for name, sel in (("held", hold), ("not held", ~hold))
                if sel.any()}
+        for name, sel in (("held, signed", hold), ("not held, signed", ~hold)):  # a direction shared by the states
+            if sel.any():
+                row[name] = (got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE
         if hold.any():
-            row["held, signed"] = (got[hold] - ref[hold]).mean(axis=(0, 1)) * SCALE  # a direction shared by the states
             row["grip"] = (float(ref[hold][..., 4].mean()), float(got[hold][..., 4].mean()),
                            float(np.mean((ref[hold][..., 4] - got[hold][..., 4]) > 0.05)))
         table[r] = row
@@ -134,11 +136,11 @@ def main() -> None:
                         teacher_row=args.teacher_row, instruction=args.instruction)
     under = f"under each task's {args.instruction} instruction" if args.instruction else "under the episode's training prompt"
     print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel, {under}")
-    print(f"{'run':<40} {'state':<12} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
+    print(f"{'run':<40} {'state':<16} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
     for r in [*runs, *([TEACHER_ROW] if args.teacher_row else [])]:
-        for name in ("held", "held, signed", "not held"):
+        for name in ("held", "held, signed", "not held", "not held, signed"):
             if name in table[r]:
-                line = f"{r[-40:]:<40} {name:<12} " + " ".join(f"{v:+6.3f}" if "signed" in name else f"{v:6.3f}" for v in table[r][name])
+                line = f"{r[-40:]:<40} {name:<16} " + " ".join(f"{v:+6.3f}" if "signed" in name else f"{v:6.3f}" for v in table[r][name])
                 if name == "held":
                     gb, gr, opens = table[r]["grip"]
                     line += f"   {gb:+.3f} -> {gr:+.3f}   {100 * opens:.1f} %"

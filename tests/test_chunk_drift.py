@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mosar.envs.scenes import TASKS
 from mosar.eval.run import eval_settings
 from mosar.policy.checkpoint import load_policy, packaged_base
 
@@ -30,14 +31,13 @@ def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z
     table = drift.drift_table(base, {"self": base, "z": shifted}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg,
                               log=lambda m: None)
     assert table["states"] > 5 and 0 < table["held"] < table["states"]
-    for name in ("held", "not held"):
+    for name in ("held", "not held", "held, signed", "not held, signed"):
         assert np.allclose(table["self"][name], 0.0, atol=1e-6), name
         assert np.allclose(table["z"][name], [0.0, 0.0, 1.6, 0.0, 0.0], atol=1e-4), name  # cm: z's half range is 16 cm
     assert table["self"]["grip"][2] == 0.0 and table["z"]["grip"][:2] == table["self"]["grip"][:2]
 
 
 def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkeypatch):
-    from mosar.envs.scenes import TASKS
 
     base = load_policy(packaged_base()).eval()
     num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
@@ -57,7 +57,6 @@ def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkey
 
 
 def test_under_a_fixed_instruction_the_base_is_its_own_reference(monkeypatch):
-    from mosar.envs.scenes import TASKS
 
     base = load_policy(packaged_base()).eval()
     num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
