@@ -96,6 +96,27 @@ def distill(base, student, vision, state, student_prompts, teacher_prompts, loss
             on_report(step + 1, float(per.detach().mean()))
 
 
+def probe(base, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print):
+    """The base's re-planning states on ``tasks`` as distillation inputs: ((obs, prompts, x_1), the base's
+    chunks there, held mask, vision features, proprio state, each state's teacher (specific) prompt)."""
+    obs, prompts, noise, hold, ref, task_of = [], [], [], [], [], []
+    for task in tasks:
+        st = probe_states(base, task, episodes, seed, num_steps, env_cfg)
+        obs += st[0]
+        prompts += st[1]
+        noise += st[2]
+        hold += st[3]
+        ref.append(st[4])
+        task_of += [task] * len(st[1])
+        log(f"{task}: {len(st[1])} states, held at {100 * np.mean(st[3]):.0f} %")
+    with torch.no_grad():
+        cams = [obs_to_torch(o, base.cfg.cameras) for o in obs]
+        vision = torch.cat([base.encode_vision(im) for im, _ in cams])
+        state = torch.cat([s for _, s in cams])
+    specific = [TASKS[t].instructions["specific"] for t in task_of]
+    return (obs, prompts, noise), np.concatenate(ref), np.asarray(hold), vision, state, specific
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default=str(packaged_base()))
@@ -118,22 +139,9 @@ def main() -> None:
     base = load_policy(args.base).eval()
     base.requires_grad_(False)
     num_steps, env_cfg = eval_settings(args.base, base)
-    obs, prompts, noise, hold, ref, task_of = [], [], [], [], [], []
-    for task in args.tasks:
-        st = probe_states(base, task, args.episodes, args.seed, num_steps, env_cfg)
-        obs += st[0]
-        prompts += st[1]
-        noise += st[2]
-        hold += st[3]
-        ref.append(st[4])
-        task_of += [task] * len(st[1])
-        print(f"{task}: {len(st[1])} states, held at {100 * np.mean(st[3]):.0f} %", flush=True)
-    states, ref, hold = (obs, prompts, noise), np.concatenate(ref), np.asarray(hold)
-    with torch.no_grad():
-        cams = [obs_to_torch(o, base.cfg.cameras) for o in obs]
-        vision = torch.cat([base.encode_vision(im) for im, _ in cams])
-        state = torch.cat([s for _, s in cams])
-    specific = [TASKS[t].instructions["specific"] for t in task_of]
+    states, ref, hold, vision, state, specific = probe(base, args.tasks, args.episodes, args.seed, num_steps, env_cfg,
+                                                      log=lambda m: print(m, flush=True))
+    obs, prompts, noise = states
     print(f"\n{len(hold)} states ({int(hold.sum())} held); signed mean change of the executed steps' targets against the base, "
           f"under the episode's training prompt; lr {args.lr:g}, {args.steps_per_iteration} steps per iteration")
     print(f"{'condition':<22} {'step':>5} {'loss':>7} {'state':<9} " + " ".join(f"{c:>6}" for c in CHANNELS))
