@@ -89,6 +89,22 @@ def test_summary_and_report_from_fixture_runs(tmp_path):
         report([str(tmp_path / "nothing")], str(tmp_path / "r2"))
 
 
+def test_report_reads_a_studys_training_log_beside_its_episodes(tmp_path):
+    from mosar.eval.report import training_log
+
+    _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1})
+    study_eval = tmp_path / "eval" / "mosar_s0"  # mosar study copies each run's log here as train_metrics.jsonl
+    _fixture_run(study_eval, {("SauceBottlesCrate", "p1"): 3})
+    log = study_eval / "train_metrics.jsonl"
+    log.write_text("\n".join(json.dumps({"iteration": i, "success": 0.2 * i, "clip_fraction": 0.0, "s": 1.0}) for i in range(3)) + "\n")
+    assert training_log(str(study_eval)) == log and training_log(str(log)) == log
+    out = report([str(tmp_path / "base"), str(study_eval)], str(tmp_path / "r"), train_logs=[str(study_eval)])
+    assert (tmp_path / "r" / "training_curves.png").stat().st_size > 1000 and "training_curves.png" in out.read_text()
+    with pytest.raises(FileNotFoundError, match="no training log at .*nowhere"):
+        report([str(tmp_path / "base")], str(tmp_path / "r3"), train_logs=[str(tmp_path / "nowhere")])
+    assert not (tmp_path / "r3").exists()  # refused before writing anything
+
+
 def test_tiny_evaluation_end_to_end(tmp_path):
     from mosar.eval.run import evaluate
     from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig

@@ -206,12 +206,24 @@ def _paper_table() -> list[str]:
     return lines
 
 
+def training_log(path: str) -> Path:
+    """A training log: a ``.jsonl`` file, a training run (``metrics.jsonl``) or a study's evaluation directory,
+    which carries its run's log as ``train_metrics.jsonl``."""
+    p = Path(path)
+    for cand in (p, p / "metrics.jsonl", p / "train_metrics.jsonl"):
+        if cand.is_file():
+            return cand
+    raise FileNotFoundError(f"no training log at {path!r} (a .jsonl file, a run with metrics.jsonl, or a study "
+                            "evaluation with train_metrics.jsonl)")
+
+
 def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels: Sequence[str] = ()) -> Path:
     """Compare evaluation directories (each with episodes.csv); the first is the reference."""
     if len(runs) < 1:
         raise ValueError("mosar report needs at least one evaluation directory")
     if labels and len(labels) != len(runs):
         raise ValueError(f"got {len(labels)} labels for {len(runs)} runs")
+    logs = [training_log(t) for t in train_logs]  # a missing log fails before any work
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = list(labels) or [_label(Path(r)) for r in runs]
@@ -242,11 +254,8 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
             plots.append(f"prompt_distribution_{p}.png")
     if plot_outcomes(rows_by_run, out_dir / "outcomes.png"):
         plots.append("outcomes.png")
-    for tl in train_logs:
-        mp = Path(tl) / "metrics.jsonl"
-        if not mp.exists():
-            raise FileNotFoundError(f"no metrics.jsonl in training run {tl!r}")
-        plots += _plot_training(mp, out_dir, prefix="" if len(train_logs) == 1 else f"{Path(tl).name}_")
+    for log in logs:  # prefixed by the directory holding each log
+        plots += _plot_training(log, out_dir, prefix="" if len(logs) == 1 else f"{log.parent.name}_")
     if plots:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
     for n in names:
