@@ -37,8 +37,8 @@ def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z
     assert table["self"]["grip"][2] == 0.0 and table["z"]["grip"][:2] == table["self"]["grip"][:2]
 
 
-def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkeypatch):
-
+def _recording_prompts(monkeypatch):
+    """The packaged base, short-episode settings, and the list of prompts every chunk is computed under."""
     base = load_policy(packaged_base()).eval()
     num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
     seen = []
@@ -49,6 +49,11 @@ def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkey
         return real(policy, obs, prompts, *args, **kw)
 
     monkeypatch.setattr(drift, "policy_actions", actions)
+    return base, num_steps, env_cfg, seen
+
+
+def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkeypatch):
+    base, num_steps, env_cfg, seen = _recording_prompts(monkeypatch)
     table = drift.drift_table(base, {}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None, teacher_row=True)
     teacher = TASKS["MustardInRightBin"].instructions["specific"]
     n = table["states"]
@@ -57,17 +62,7 @@ def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkey
 
 
 def test_under_a_fixed_instruction_the_base_is_its_own_reference(monkeypatch):
-
-    base = load_policy(packaged_base()).eval()
-    num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
-    seen = []
-    real = drift.policy_actions
-
-    def actions(policy, obs, prompts, *args, **kw):
-        seen.append(prompts[0])
-        return real(policy, obs, prompts, *args, **kw)
-
-    monkeypatch.setattr(drift, "policy_actions", actions)
+    base, num_steps, env_cfg, seen = _recording_prompts(monkeypatch)
     table = drift.drift_table(base, {"self": base}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None,
                               instruction="vague")
     n = table["states"]
