@@ -12,8 +12,8 @@ are compared with the base's (signed mean of the executed steps' targets, cm / d
 ``--report-every`` steps. Conditions (``--conditions``):
 
 - ``teacher``: a_T under the task's specific (Table A4) instruction — MOSAR's frozen-teacher distillation;
-- ``self``: a_T under the student's own prompt — the teacher is the student: any move is Eq. 2 fitting the
-  field to its own Euler samples, not a pull towards a teacher;
+- ``self``: a_T from the frozen base under the student's own prompt — the target is the student's own
+  starting chunk: any move is Eq. 2 fitting the field to Euler samples, not a pull towards a teacher;
 - ``teacher-velocity``: the velocity loss (``mosar.flow.distill.velocity_distillation_loss``);
 - ``teacher-no-decay``: ``teacher`` with AdamW's weight decay 0;
 - ``teacher-expert`` / ``teacher-language``: ``teacher`` training the expert only / the LoRA and prefix only.
@@ -56,10 +56,14 @@ CONDITIONS = {
 }
 
 
-def signed_drift(policy, states, reference: np.ndarray, hold: np.ndarray, num_steps: int) -> dict[str, np.ndarray]:
+def signed_change(got: np.ndarray, reference: np.ndarray, hold: np.ndarray) -> dict[str, np.ndarray]:
     """Signed mean change of the executed steps' targets against ``reference``, held and not held (SCALE units)."""
-    got = chunks(policy, states, num_steps)
     return {name: (got[sel] - reference[sel]).mean(axis=(0, 1)) * SCALE for name, sel in (("held", hold), ("not held", ~hold))}
+
+
+def signed_drift(policy, states, reference: np.ndarray, hold: np.ndarray, num_steps: int) -> dict[str, np.ndarray]:
+    """``signed_change`` of the policy's chunks at ``states`` (under their own prompts)."""
+    return signed_change(chunks(policy, states, num_steps), reference, hold)
 
 
 def distill(base, student, vision, state, student_prompts, teacher_prompts, loss: str, weight_decay: float,
@@ -74,19 +78,19 @@ def distill(base, student, vision, state, student_prompts, teacher_prompts, loss
         p.requires_grad_(True)
     opt = make_adamw(params, lr, AdamWConfig(weight_decay=weight_decay))
     shape = (len(student_prompts), base.chunk_horizon, base.action_dim)
+    with torch.no_grad():  # the frozen teacher's prefix at fixed inputs: computed once
+        tprefix = base.encode_prefix(vision, state, teacher_prompts)
+    teacher_field = lambda x, tt: base.velocity(tprefix, x, tt)  # noqa: E731
     targets = None
     for step in range(steps):
         if step % per_iteration == 0:  # a_T = sg[pi_base(o, p_T; x_1)], fresh x_1
             with torch.no_grad():
-                prefix = base.encode_prefix(vision, state, teacher_prompts)
-                targets = euler_sample(lambda x, t: base.velocity(prefix, x, t), torch.randn(shape, generator=gen), num_steps)
+                targets = euler_sample(teacher_field, torch.randn(shape, generator=gen), num_steps)
         eps, t = torch.randn(shape, generator=gen), sample_distill_time(shape[0], gen)
         prefix = student.encode_prefix(vision, state, student_prompts)
         field = lambda x, tt: student.velocity(prefix, x, tt)  # noqa: E731
-        if loss == "velocity":
-            with torch.no_grad():
-                tprefix = base.encode_prefix(vision, state, teacher_prompts)
-            per = velocity_distillation_loss(field, lambda x, tt: base.velocity(tprefix, x, tt), targets, eps, t)
+        if loss == "velocity":  # the loss evaluates the teacher's field without gradient
+            per = velocity_distillation_loss(field, teacher_field, targets, eps, t)
         else:
             per = distillation_loss(field, targets, eps, t)
         opt.zero_grad(set_to_none=True)
@@ -151,8 +155,7 @@ def main() -> None:
             print(f"{name:<22} {step:>5} {loss:>7.4f} {k:<9} " + " ".join(f"{x:+6.3f}" for x in v), flush=True)
 
     teacher_chunks = chunks(base, (obs, specific, noise), num_steps)
-    row("(base, teacher prompt)", 0, float("nan"), {n: (teacher_chunks[s] - ref[s]).mean(axis=(0, 1)) * SCALE
-                                                    for n, s in (("held", hold), ("not held", ~hold))})
+    row("(base, teacher prompt)", 0, float("nan"), signed_change(teacher_chunks, ref, hold))
     for name in args.conditions:
         tp, loss, wd, groups = CONDITIONS[name]
         student = copy.deepcopy(base)

@@ -8,7 +8,7 @@ import torch
 
 from mosar.envs.tabletop import EnvConfig
 from mosar.eval import protocols as P
-from mosar.eval.report import report
+from mosar.eval.report import report, training_log
 from mosar.eval.summary import COLUMNS, read_episodes, summarise, write_episodes
 
 
@@ -90,8 +90,6 @@ def test_summary_and_report_from_fixture_runs(tmp_path):
 
 
 def test_report_reads_a_studys_training_log_beside_its_episodes(tmp_path):
-    from mosar.eval.report import training_log
-
     _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1})
     study_eval = tmp_path / "eval" / "mosar_s0"  # mosar study copies each run's log here as train_metrics.jsonl
     _fixture_run(study_eval, {("SauceBottlesCrate", "p1"): 3})
