@@ -117,3 +117,43 @@ def test_each_ppo_iteration_logs_the_prompt_it_rolled_out(make):
     tr = make(method="ppo", rl_prompts="teacher", iterations=1)
     m = tr.iteration_step()
     assert m["rl_prompt"] == {t: tr.teacher_prompts[k] for k, t in enumerate(tr.cfg.tasks)}
+
+
+def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_the_students(make):
+    """``rl_advantage group`` (not in the paper): MOSAR's RL step on GRPO's advantages. Each group of rollouts of
+    one initial state holds one condition, so the teacher's group is standardised among teacher episodes; the
+    students' advantages are then scaled by alpha_S (App. B.3) as with GAE, and no value head is trained."""
+    tr = make(rl_advantage="group", iterations=1)
+    assert tr.group_size == tr.cfg.grpo_group_size == 2 and not tr.cfg.uses_value
+    n, g = tr.cfg.envs_per_task, tr.group_size
+    teacher_groups = set()
+    for i in range(6):
+        tr.iteration = i
+        plans, _ = tr.plan()
+        for start in range(0, len(plans), g):
+            assert len({plans[j].is_student for j in range(start, start + g)}) == 1, "a group mixes teacher and students"
+        teacher_groups.add(tuple(j // g for j in range(n) if not plans[j].is_student))
+    assert len(teacher_groups) > 1, "the teacher's group moves over the layouts"
+    tr.iteration = 0
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    raw.success = np.array([True, False, True, True, False, True, False, False])  # groups: mixed, all, mixed, none
+    b = tr.build_batch(raw, plans)
+    by_hand = {0: 1.0, 1: -1.0, 2: 0.0, 3: 0.0, 4: -1.0, 5: 1.0, 6: 0.0, 7: 0.0}  # (R - mean) / std of groups of two
+    want = torch.tensor([by_hand[int(e)] * (tr.cfg.alpha_s if plans[int(e)].is_student else 1.0) for e in b.env])
+    torch.testing.assert_close(b.actor_adv, want, atol=1e-5, rtol=0)
+    value = [p.detach().clone() for p in tr.policy.value_head.parameters()]
+    expert = [p.detach().clone() for p in tr.policy.parameter_groups()["expert"]]
+    m = tr.rl_step(b, torch.arange(len(b)), first=True)  # U_R on these advantages
+    assert all(torch.equal(a, p) for a, p in zip(value, tr.policy.value_head.parameters())), "no value head is trained"
+    assert not all(torch.equal(a, p) for a, p in zip(expert, tr.policy.parameter_groups()["expert"])), "the actor moves"
+    assert m["value_loss"] == 0.0
+
+
+def test_group_advantages_are_refused_where_they_cannot_apply():
+    for kw, msg in [(dict(method="ppo", rl_advantage="group"), "method 'ppo' does not take it"),
+                    (dict(rl_advantage="group", ablation="no-rl"), "the no-rl ablation does not take"),
+                    (dict(rl_advantage="group", grpo_group_size=4), "must divide teacher_envs_per_task 2"),
+                    (dict(rl_advantage="groups"), "unknown rl_advantage 'groups'")]:
+        with pytest.raises(ValueError, match=msg):
+            replace(SMOKE_TRAIN, **kw)

@@ -66,6 +66,8 @@ class TrainConfig:
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
+    rl_advantage: str = "gae"  # MOSAR's RL step: gae (App. B.3, the value head) | group (GRPO's, App. A.5: each episode's
+    # success standardised within its group of grpo_group_size rollouts of one initial state; no value head; not in the paper)
     teacher_selection: str = "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
     teacher_candidates: str = "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
     teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
@@ -101,7 +103,14 @@ class TrainConfig:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
         if self.advantage_control not in ("none", "negate", "random", "shuffle"):
             raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random, shuffle")
-        if self.advantage_control == "shuffle" and self.method != "grpo":
+        if self.rl_advantage not in ("gae", "group"):
+            raise ValueError(f"unknown rl_advantage {self.rl_advantage!r}; choices: gae, group")
+        if self.rl_advantage == "group" and self.method != "mosar":
+            raise ValueError(f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {self.method!r} "
+                             f"{'has them already' if self.method == 'grpo' else 'does not take it (use method grpo)'}")
+        if self.rl_advantage == "group" and self.ablation == "no-rl":
+            raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
+        if self.advantage_control == "shuffle" and not self.group_advantages:
             raise ValueError(f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
                              "(use 'random')")
         if self.controller not in ("clip", "drift"):
@@ -165,18 +174,21 @@ class TrainConfig:
                     raise ValueError(f"teacher candidates file {self.teacher_candidates!r} has no prompts for {sorted(missing)}")
         if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
             raise ValueError(f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}")
-        if self.method == "grpo" and self.rollouts_per_state != 1:
-            raise ValueError("grpo groups its rollouts by grpo_group_size; leave rollouts_per_state at 1")
-        if self.drop_uniform_groups and self.method != "grpo" and self.rollouts_per_state < 2:
+        if self.group_advantages and self.rollouts_per_state != 1:
+            raise ValueError("group advantages group the rollouts by grpo_group_size; leave rollouts_per_state at 1")
+        if self.drop_uniform_groups and not self.group_advantages and self.rollouts_per_state < 2:
             raise ValueError("drop_uniform_groups needs groups: set rollouts_per_state >= 2")
         if self.drop_uniform_groups and not self.uses_rl:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
             raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar) and >= 0")
-        if self.method == "grpo" and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
+        if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
             raise ValueError(f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)")
-        if self.method == "grpo" and self.envs_per_task % self.grpo_group_size:
+        if self.group_advantages and self.envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
+        if self.group_advantages and self.method == "mosar" and self.teacher_envs_per_task % self.grpo_group_size:
+            raise ValueError(f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
+                             " a group holds one prompt condition (the teacher's, or the students')")
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -204,8 +216,13 @@ class TrainConfig:
         return self.uses_distillation and (self.teacher == "frozen" or (self.teacher == "auto" and self.method != "mosar"))
 
     @property
+    def group_advantages(self) -> bool:
+        """Whether the RL step's advantage is GRPO's group-standardised episode success (App. A.5) rather than GAE."""
+        return self.uses_rl and (self.method == "grpo" or self.rl_advantage == "group")
+
+    @property
     def uses_value(self) -> bool:
-        return self.uses_rl and self.method != "grpo"
+        return self.uses_rl and not self.group_advantages
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -291,6 +308,8 @@ VARIANT_LABELS = {
     "mosar-rl-expert-anchor": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)}),
     # the teacher prompt chosen from the rollouts among the task's training prompts (--teacher-selection auto)
     "mosar-auto-teacher": ("mosar", "none", {"teacher_selection": "auto"}),
+    # the RL step on GRPO's group advantages (8 rollouts of one initial state under one condition, no value head)
+    "mosar-grpo": ("mosar", "none", {"rl_advantage": "group"}),
 }
 RUN_LABELS = {**PAPER_LABELS, **VARIANT_LABELS}
 

@@ -100,13 +100,16 @@ class Schedule:
     def _shuffle_roles(self, plans: list[EnvPlan]) -> list[EnvPlan]:
         """Deal each task's roles (teacher / student prompts, OPSD-M halves) over its envs in a fresh
         order every iteration, so no condition keeps a fixed set of layouts. The order is a function
-        of (seed, iteration, task) only: every method sees the same one."""
+        of (seed, iteration, task) only: every method sees the same one. With group advantages the roles move
+        in blocks of a group (the rollouts of one initial state), so a group holds one condition: MOSAR's
+        teacher prompt, or its students'."""
         cfg, n = self.cfg, self.cfg.envs_per_task
+        block = self.group_size if cfg.group_advantages else 1
         out = list(plans)
         for k in range(len(cfg.tasks)):
-            perm = np.random.default_rng([cfg.seed, 29, self.iteration, k]).permutation(n)
+            perm = np.random.default_rng([cfg.seed, 29, self.iteration, k]).permutation(n // block)
             for j in range(n):
-                out[k * n + j] = plans[k * n + perm[j]]
+                out[k * n + j] = plans[k * n + perm[j // block] * block + j % block]
         return out
 
     def opsd_m_teachers(self, raw: Rollout, plans: list[EnvPlan]) -> dict[int, str]:

@@ -122,7 +122,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.np_rng = np.random.default_rng([cfg.seed, 17])
         self._build_optimizers()
         self._set_rates()
-        self.group_size = cfg.grpo_group_size if cfg.method == "grpo" else cfg.rollouts_per_state
+        self.group_size = cfg.grpo_group_size if cfg.group_advantages else cfg.rollouts_per_state
         specs = []
         for k, task in enumerate(cfg.tasks):
             for j in range(cfg.envs_per_task):
@@ -199,10 +199,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                        values=values, final_value=final_value, success=success)
 
     def build_batch(self, raw: Rollout, plans: list[EnvPlan]) -> Batch:
-        """GAE (or GRPO group advantages), batch normalisation and alpha_S scaling (App. B.3)."""
+        """GAE (or GRPO group advantages: GRPO, MOSAR with ``rl_advantage`` group), batch normalisation and
+        alpha_S scaling (App. B.3)."""
         cfg = self.cfg
         env, chunk = raw.env.numpy(), raw.chunk.numpy()
-        if cfg.method == "grpo":
+        if cfg.group_advantages:
             ret_env = raw.success.astype(np.float32)
             adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size)
             if cfg.advantage_control == "shuffle":  # the control: the same values, tied to other episodes of the group
@@ -224,7 +225,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         keep = torch.ones(len(env), dtype=torch.bool)
         if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
             keep = mixed_group_mask(torch.from_numpy(raw.success), self.group_size)[torch.from_numpy(env)]
-        if cfg.method == "grpo":
+        if cfg.group_advantages:
             actor_adv = adv.to(torch.float32)
         else:
             actor_adv = torch.zeros(len(env), dtype=torch.float32)
