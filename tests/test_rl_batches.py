@@ -125,6 +125,7 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
     students' advantages are then scaled by alpha_S (App. B.3) as with GAE, and no value head is trained."""
     tr = make(rl_advantage="group", iterations=1)
     assert tr.group_size == tr.cfg.grpo_group_size == 2 and not tr.cfg.uses_value
+    assert [s.env_index for s in tr.envs.specs][:4] == [0, 0, 1, 1], "a group shares its initial state"
     n, g = tr.cfg.envs_per_task, tr.group_size
     teacher_groups = set()
     for i in range(6):
@@ -141,6 +142,7 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
     b = tr.build_batch(raw, plans)
     by_hand = {0: 1.0, 1: -1.0, 2: 0.0, 3: 0.0, 4: -1.0, 5: 1.0, 6: 0.0, 7: 0.0}  # (R - mean) / std of groups of two
     want = torch.tensor([by_hand[int(e)] * (tr.cfg.alpha_s if plans[int(e)].is_student else 1.0) for e in b.env])
+    assert (want[b.is_student] != 0).any() and (want[~b.is_student] != 0).any()  # both scalings are checked, not zeros
     torch.testing.assert_close(b.actor_adv, want, atol=1e-5, rtol=0)
     value = [p.detach().clone() for p in tr.policy.value_head.parameters()]
     expert = [p.detach().clone() for p in tr.policy.parameter_groups()["expert"]]
@@ -148,12 +150,17 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
     assert all(torch.equal(a, p) for a, p in zip(value, tr.policy.value_head.parameters())), "no value head is trained"
     assert not all(torch.equal(a, p) for a, p in zip(expert, tr.policy.parameter_groups()["expert"])), "the actor moves"
     assert m["value_loss"] == 0.0
+    m = tr.iteration_step()  # one whole iteration end to end: rollouts, gate, U_R, teacher targets, U_D, controller
+    assert np.isfinite(m["actor_loss"]) and m["value_loss"] == 0.0 and m["iteration"] == 0
 
 
 def test_group_advantages_are_refused_where_they_cannot_apply():
     for kw, msg in [(dict(method="ppo", rl_advantage="group"), "method 'ppo' does not take it"),
                     (dict(rl_advantage="group", ablation="no-rl"), "the no-rl ablation does not take"),
                     (dict(rl_advantage="group", grpo_group_size=4), "must divide teacher_envs_per_task 2"),
-                    (dict(rl_advantage="groups"), "unknown rl_advantage 'groups'")]:
+                    (dict(rl_advantage="groups"), "unknown rl_advantage 'groups'"),
+                    (dict(rl_advantage="group", teacher_selection="auto"), "would mix prompts within a group"),
+                    (dict(advantage_control="shuffle"), "has none \\(use 'random', or rl_advantage group\\)"),
+                    (dict(rl_advantage="group", value_warmup=1), "mosar with rl_advantage gae")]:
         with pytest.raises(ValueError, match=msg):
             replace(SMOKE_TRAIN, **kw)

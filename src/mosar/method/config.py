@@ -71,7 +71,8 @@ class TrainConfig:
     teacher_selection: str = "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
     teacher_candidates: str = "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
     teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
-    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); GRPO uses grpo_group_size
+    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages (GRPO,
+    # MOSAR with rl_advantage group) use grpo_group_size
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     max_grad_norm: float = _P.adamw.max_grad_norm
@@ -112,7 +113,7 @@ class TrainConfig:
             raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
         if self.advantage_control == "shuffle" and not self.group_advantages:
             raise ValueError(f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
-                             "(use 'random')")
+                             f"(use 'random'{', or rl_advantage group' if self.method == 'mosar' else ''})")
         if self.controller not in ("clip", "drift"):
             raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
         if not self.drift_target > 0:
@@ -161,6 +162,9 @@ class TrainConfig:
             raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
         if self.teacher_selection not in ("fixed", "auto"):
             raise ValueError(f"unknown teacher_selection {self.teacher_selection!r}; choices: fixed, auto")
+        if self.teacher_selection == "auto" and self.rl_advantage == "group":  # exploration deals prompts env by env
+            raise ValueError("teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
+                             "rl_advantage 'group': use one of them")
         if self.teacher_selection == "auto":
             if self.method != "mosar":
                 raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {self.method!r} has none")
@@ -181,7 +185,7 @@ class TrainConfig:
         if self.drop_uniform_groups and not self.uses_rl:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
-            raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar) and >= 0")
+            raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0")
         if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
             raise ValueError(f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)")
         if self.group_advantages and self.envs_per_task % self.grpo_group_size:
