@@ -66,13 +66,11 @@ class TrainConfig:
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
-    rl_advantage: str = "gae"  # MOSAR's RL step: gae (App. B.3, the value head) | group (GRPO's, App. A.5: each episode's
-    # success standardised within its group of grpo_group_size rollouts of one initial state; no value head; not in the paper)
+    rl_advantage: str = "gae"  # MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)
     teacher_selection: str = "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
     teacher_candidates: str = "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
     teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
-    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages (GRPO,
-    # MOSAR with rl_advantage group) use grpo_group_size
+    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     max_grad_norm: float = _P.adamw.max_grad_norm
