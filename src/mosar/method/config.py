@@ -223,6 +223,11 @@ class TrainConfig:
         return self.uses_rl and (self.method == "grpo" or self.rl_advantage == "group")
 
     @property
+    def group_size(self) -> int:
+        """Envs of a task that share one initial state: GRPO's groups with group advantages, else rollouts_per_state."""
+        return self.grpo_group_size if self.group_advantages else self.rollouts_per_state
+
+    @property
     def uses_value(self) -> bool:
         return self.uses_rl and not self.group_advantages
 

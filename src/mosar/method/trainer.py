@@ -122,7 +122,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.np_rng = np.random.default_rng([cfg.seed, 17])
         self._build_optimizers()
         self._set_rates()
-        self.group_size = cfg.grpo_group_size if cfg.group_advantages else cfg.rollouts_per_state
+        self.group_size = cfg.group_size
         specs = []
         for k, task in enumerate(cfg.tasks):
             for j in range(cfg.envs_per_task):
