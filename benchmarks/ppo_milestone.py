@@ -49,6 +49,18 @@ def rollout_success(eval_dir: Path) -> list[float]:
     return [float(r["success"]) for r in rows]  # rollout success of the iteration (every env rolls out that iteration's prompt)
 
 
+def prompt_trend(eval_dir: Path) -> list[float]:
+    """Per training prompt drawn at two iterations or more, its rollout success at the last draw minus the first:
+    the within-prompt change, which the iteration curve mixes with which prompt each iteration drew (prompts
+    differ by up to 50 points at one policy). Empty where the log names no prompt (``--prompts teacher``, old logs)."""
+    draws: dict[str, list[float]] = {}
+    for line in (eval_dir / "train_metrics.jsonl").read_text().splitlines():
+        r = json.loads(line) if line.strip() else {}
+        for task, prompt in (r.get("rl_prompt") or {}).items():
+            draws.setdefault(f"{task}: {prompt}", []).append(float(r["success"]))
+    return [d[-1] - d[0] for d in draws.values() if len(d) >= 2]
+
+
 def episode_rates(rows: list[dict]) -> dict[tuple, float]:
     """Success per episode (task, prompt, seed, layout)."""
     return {(r["task"], r["prompt"], r["seed"], r["layout"]): float(r["success"]) for r in rows}
@@ -153,6 +165,11 @@ def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], se
             line += "".join(f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in vs_controls.values())
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
+    for c in controls:  # the rollouts' change within each prompt, last draw - first, over the seeds' runs
+        deltas = [x for s in seeds for x in prompt_trend(ev / f"s{s}" / c)]
+        if len(deltas) >= 2:
+            print(f"rollout success within a prompt, last draw - first ({'true' if c == 'none' else c}): "
+                  f"{np.mean(deltas):+.3f} +- {np.std(deltas, ddof=1) / np.sqrt(len(deltas)):.3f} over {len(deltas)} prompt-runs")
     return vs_base["none"], vs_controls
 
 

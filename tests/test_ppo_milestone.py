@@ -2,6 +2,7 @@
 met only when every one holds."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 from mosar.eval.stats import PairedComparison
@@ -32,3 +33,12 @@ def test_the_milestone_is_met_only_when_every_condition_holds():
               verdict(ok_base, ok_ctl, 2, 31)]  # too many iterations
     for met, lines in misses:
         assert not met and sum(line.startswith("  MISS") for line in lines) == 1, lines
+
+
+def test_prompt_trend_is_last_draw_minus_first_per_prompt(tmp_path):
+    draws = [("a", 0.2), ("b", 0.5), ("a", 0.3), ("c", 0.9), ("a", 0.6), ("b", 0.4)]  # c drawn once: no trend
+    (tmp_path / "train_metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": i, "success": s, "rl_prompt": {"T": p}}) + "\n" for i, (p, s) in enumerate(draws)))
+    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == sorted([0.6 - 0.2, 0.4 - 0.5])
+    (tmp_path / "train_metrics.jsonl").write_text(json.dumps({"iteration": 0, "success": 0.5}) + "\n")
+    assert ppo_milestone.prompt_trend(tmp_path) == []  # a log without prompts
