@@ -11,7 +11,8 @@ control (pooled, t >= 3). The RL batch options (``--rollouts-per-state``, ``--dr
 ``--value-warmup``) are TrainConfig's. ``--hybrid-eval`` evaluates the base and every run a second time
 with the rollouts' ODE-SDE sampler (``OUT/eval_hybrid``): the stochastic policy PPO optimises, beside
 the deterministic chunk the paper evaluates. Every stage resumes; ``--report-only`` re-prints the table from the
-evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``.
+evaluations (which carry their training logs) alone, e.g. from the committed ``results/ppo_milestone/``; a run
+whose evaluation is there whole (copied under ``--out``, say) is kept, not retrained.
 
     python benchmarks/ppo_milestone.py --task MustardInRightBin --envs 256 --rollouts-per-state 8 --drop-uniform-groups
     python benchmarks/ppo_milestone.py --method grpo --envs 128 --rollouts-per-state 8 --drop-uniform-groups --controls shuffle
@@ -47,6 +48,14 @@ def rollout_success(eval_dir: Path) -> list[float]:
     """Rollout success per iteration, from the training log that travels with the evaluation."""
     rows = [json.loads(l) for l in (eval_dir / "train_metrics.jsonl").read_text().splitlines() if l.strip()]
     return [float(r["success"]) for r in rows]  # rollout success of the iteration (every env rolls out that iteration's prompt)
+
+
+def evaluated_run(eval_dir: Path, iterations: int) -> bool:
+    """Whether a run was trained to its end and evaluated: its training log is copied beside the evaluation
+    only after the evaluation is complete."""
+    log = eval_dir / "train_metrics.jsonl"
+    return (eval_dir / "summary.json").exists() and log.exists() and \
+        sum(1 for line in log.read_text().splitlines() if line.strip()) >= iterations
 
 
 def prompt_trend(eval_dir: Path) -> list[float]:
@@ -119,6 +128,9 @@ def main() -> None:
         for name, smp in samplers.items():
             evaluate(base, [protocol], str(root / name / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **kw, **smp)
         for (s, c), cfg in cfgs.items():
+            if all(evaluated_run(root / name / f"s{s}" / c, a.iterations) for name in samplers):
+                print(f"s{s}/{c}: trained and evaluated before ({root / 'eval' / f's{s}' / c}): kept")
+                continue  # e.g. a committed run copied under --out, whose checkpoints are not kept
             train_to_end(cfg, not a.no_progress)
             for name, smp in samplers.items():
                 evaluate(cfg.out, [protocol], str(root / name / f"s{s}" / c), **kw, **smp)

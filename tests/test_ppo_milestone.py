@@ -42,3 +42,13 @@ def test_prompt_trend_is_last_draw_minus_first_per_prompt(tmp_path):
     assert sorted(ppo_milestone.prompt_trend(tmp_path)) == sorted([0.6 - 0.2, 0.4 - 0.5])
     (tmp_path / "train_metrics.jsonl").write_text(json.dumps({"iteration": 0, "success": 0.5}) + "\n")
     assert ppo_milestone.prompt_trend(tmp_path) == []  # a log without prompts
+
+
+def test_a_run_counts_as_done_only_with_its_evaluation_and_whole_log(tmp_path):
+    done = ppo_milestone.evaluated_run
+    assert not done(tmp_path, 3)
+    (tmp_path / "summary.json").write_text("{}")
+    assert not done(tmp_path, 3)  # evaluated, log not yet copied: the run is retrained/resumed
+    (tmp_path / "train_metrics.jsonl").write_text("".join(json.dumps({"iteration": i}) + "\n" for i in range(2)))
+    assert not done(tmp_path, 3)  # a log shorter than the run asked for
+    assert done(tmp_path, 2)
