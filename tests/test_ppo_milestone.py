@@ -5,6 +5,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 from mosar.eval.stats import PairedComparison
 
 spec = importlib.util.spec_from_file_location("ppo_milestone", Path(__file__).parents[1] / "benchmarks" / "ppo_milestone.py")
@@ -39,7 +41,7 @@ def test_prompt_trend_is_last_draw_minus_first_per_prompt(tmp_path):
     draws = [("a", 0.2), ("b", 0.5), ("a", 0.3), ("c", 0.9), ("a", 0.6), ("b", 0.4)]  # c drawn once: no trend
     (tmp_path / "train_metrics.jsonl").write_text("".join(
         json.dumps({"iteration": i, "success": s, "rl_prompt": {"T": p}}) + "\n" for i, (p, s) in enumerate(draws)))
-    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == sorted([0.6 - 0.2, 0.4 - 0.5])
+    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == pytest.approx([-0.1, 0.4], abs=1e-9)  # a wrong draw is off by >= 0.1
     (tmp_path / "train_metrics.jsonl").write_text(json.dumps({"iteration": 0, "success": 0.5}) + "\n")
     assert ppo_milestone.prompt_trend(tmp_path) == []  # a log without prompts
 
