@@ -61,7 +61,7 @@ def evaluated_run(eval_dir: Path, iterations: int) -> bool:
 def prompt_trend(eval_dir: Path) -> list[float]:
     """Per training prompt drawn at two iterations or more, its rollout success at the last draw minus the first:
     the within-prompt change, which the iteration curve mixes with which prompt each iteration drew (prompts
-    differ by up to 50 points at one policy). Empty where the log names no prompt (``--prompts teacher``, old logs)."""
+    differ by up to 55 points at one policy on the raisin box). Empty where the log names no prompt (``--prompts teacher``, old logs)."""
     draws: dict[str, list[float]] = {}
     for line in (eval_dir / "train_metrics.jsonl").read_text().splitlines():
         r = json.loads(line) if line.strip() else {}
