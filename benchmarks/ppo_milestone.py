@@ -23,7 +23,6 @@ whose evaluation is there whole (copied under ``--out``, say) is kept, not retra
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 from dataclasses import replace
@@ -36,6 +35,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from mosar.io import read_metrics  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import PairedComparison, compare  # noqa: E402
@@ -46,16 +46,14 @@ from mosar.method.trainer import train_to_end  # noqa: E402
 
 def rollout_success(eval_dir: Path) -> list[float]:
     """Rollout success per iteration, from the training log that travels with the evaluation."""
-    rows = [json.loads(l) for l in (eval_dir / "train_metrics.jsonl").read_text().splitlines() if l.strip()]
-    return [float(r["success"]) for r in rows]  # rollout success of the iteration (every env rolls out that iteration's prompt)
+    return [float(r["success"]) for r in read_metrics(eval_dir / "train_metrics.jsonl")]  # rollout success of the iteration (every env rolls out that iteration's prompt)
 
 
 def evaluated_run(eval_dir: Path, iterations: int) -> bool:
     """Whether a run was trained to its end and evaluated: its training log is copied beside the evaluation
     only after the evaluation is complete."""
     log = eval_dir / "train_metrics.jsonl"
-    return (eval_dir / "summary.json").exists() and log.exists() and \
-        sum(1 for line in log.read_text().splitlines() if line.strip()) >= iterations
+    return (eval_dir / "summary.json").exists() and log.exists() and len(read_metrics(log)) >= iterations
 
 
 def prompt_trend(eval_dir: Path) -> list[float]:
@@ -63,8 +61,7 @@ def prompt_trend(eval_dir: Path) -> list[float]:
     the within-prompt change, which the iteration curve mixes with which prompt each iteration drew (prompts
     differ by up to 55 points at one policy on the raisin box). Empty where the log names no prompt (``--prompts teacher``, old logs)."""
     draws: dict[str, list[float]] = {}
-    for line in (eval_dir / "train_metrics.jsonl").read_text().splitlines():
-        r = json.loads(line) if line.strip() else {}
+    for r in read_metrics(eval_dir / "train_metrics.jsonl"):
         for task, prompt in (r.get("rl_prompt") or {}).items():
             draws.setdefault(f"{task}: {prompt}", []).append(float(r["success"]))
     return [d[-1] - d[0] for d in draws.values() if len(d) >= 2]
