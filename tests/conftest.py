@@ -25,7 +25,8 @@ def make(tiny_base, tmp_path):
     made = []
 
     def _make(**kw):
-        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
+        kw = {"checkpoint": tiny_base, **kw}
+        tr = Trainer(replace(SMOKE_TRAIN, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
         made.append(tr)
         return tr
 

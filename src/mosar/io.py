@@ -32,6 +32,15 @@ def write_json_atomic(path: str | Path, data) -> None:
     os.replace(tmp, path)
 
 
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write text via a temporary file and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def metrics_line(metrics: dict) -> str:
     """One line of a JSON-lines log in strict JSON: a non-finite number (a rate with no episodes) is null,
     so jq, pandas and every strict parser read the log; :func:`read_metrics` turns null back into NaN."""

@@ -179,11 +179,19 @@ def hybrid_sample(
 
 
 def transition_logprob(
-    velocity_fn: VelocityFn, x_t: Tensor, x_next: Tensor, t: Tensor, num_steps: int, noise_level: float
+    velocity_fn: VelocityFn, x_t: Tensor, x_next: Tensor, t: Tensor, num_steps: int, noise_level: float,
+    steps: int | None = None,
 ) -> Tensor:
     """Re-evaluate the log-prob (Eq. A3) of a stored stochastic transition under the current
-    velocity field; differentiable in the field's parameters. Returns ``(B,)`` float32."""
+    velocity field; differentiable in the field's parameters. Returns ``(B,)`` float32.
+
+    ``steps``: the density of the first ``steps`` control steps of the chunk only (its marginal, the
+    transition being isotropic): the steps the env executes before re-planning; None: all H (Eq. A3)."""
     delta = 1.0 / num_steps
     v = velocity_fn(x_t, t)
     mean, std = sde_mean_std(x_t, v, t, delta, noise_level)
+    if steps is not None:
+        if not 1 <= steps <= x_next.shape[1]:
+            raise ValueError(f"steps must be in [1, H={x_next.shape[1]}], got {steps}")
+        x_next, mean = x_next[:, :steps], mean[:, :steps]
     return gaussian_logprob(x_next, mean, std)

@@ -73,6 +73,9 @@ class TrainConfig:
     rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
+    rollout_waves: int = 1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
+    logp_steps: str = "all"  # the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)
+    baseline_controller: bool = False  # PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
     env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
@@ -191,6 +194,13 @@ class TrainConfig:
         if self.group_advantages and self.method == "mosar" and self.teacher_envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
                              " a group holds one prompt condition (the teacher's, or the students')")
+        if self.logp_steps not in ("all", "executed"):
+            raise ValueError(f"unknown logp_steps {self.logp_steps!r}; choices: all, executed")
+        if self.rollout_waves < 1:
+            raise ValueError(f"rollout_waves must be >= 1, got {self.rollout_waves}")
+        if self.baseline_controller and self.method not in ("ppo", "grpo"):
+            raise ValueError(f"baseline_controller scales PPO's / GRPO's step size; method {self.method!r} "
+                             f"{'has its controller already' if self.method == 'mosar' else 'takes no RL step'}")
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -226,6 +236,14 @@ class TrainConfig:
     def group_size(self) -> int:
         """Envs of a task that share one initial state: GRPO's groups with group advantages, else rollouts_per_state."""
         return self.grpo_group_size if self.group_advantages else self.rollouts_per_state
+
+    @property
+    def uses_controller(self) -> bool:
+        """Whether the step-size controller sets s each iteration: MOSAR's RL step (App. A.3; not in the
+        shared-optimizer ablation), PPO / GRPO with ``baseline_controller``."""
+        if not self.uses_rl:
+            return False
+        return self.ablation != "shared-optimizer" if self.method == "mosar" else self.baseline_controller
 
     @property
     def uses_value(self) -> bool:

@@ -116,7 +116,7 @@ class Optimizers:
                 eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
         else:
             c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
-            eta_r = eta_d = cfg.baseline_lr * c
+            eta_r = eta_d = cfg.baseline_lr * c * (self.scale if cfg.uses_controller else 1.0)
         self.step_sizes = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
         return self.step_sizes
 

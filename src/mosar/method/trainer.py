@@ -90,6 +90,19 @@ class Batch:
         return self.task.shape[0]
 
 
+def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
+    """Rollout waves of the same ``n_env`` envs as one rollout of ``len(waves) * n_env`` episodes: wave w's env e
+    becomes env ``w * n_env + e`` (a group of k adjacent envs stays a group)."""
+    per_sample = ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "chunk")
+    out = {k: torch.cat([getattr(r, k) for r in waves]) for k in per_sample}
+    out["env"] = torch.cat([r.env + w * n_env for w, r in enumerate(waves)])
+    for k in ("rewards", "term", "trunc", "valid", "values"):  # (L, n_env) each
+        out[k] = np.concatenate([getattr(r, k) for r in waves], axis=1)
+    for k in ("final_value", "success"):
+        out[k] = np.concatenate([getattr(r, k) for r in waves])
+    return Rollout(**out)
+
+
 class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
         self.cfg = cfg
@@ -129,6 +142,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
+        self.logp_steps = self.k_exec if cfg.logp_steps == "executed" else None  # the PPO ratio's chunk steps (None: all H)
+        # whether U_R leaves the whole prefix pathway (language LoRA, prefix transformer) alone: frozen or kept out of
+        # its AdamW, with the value loss detached from it; then its forward runs without a graph (3x cheaper on CPU)
+        prefix_path = {"language_lora", "prefix"} & set(self.policy.parameter_groups())
+        self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (cfg.value_detach or not cfg.uses_value)
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
@@ -143,10 +161,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
 
     # ------------------------------------------------------------------ rollouts
     @torch.no_grad()
-    def rollout(self, plans: list[EnvPlan]) -> Rollout:
-        """One fixed-budget episode per env with the hybrid sampler; returns the raw samples."""
+    def rollout(self, plans: list[EnvPlan], episode: int | None = None) -> Rollout:
+        """One fixed-budget episode per env with the hybrid sampler (the envs' reset number ``episode``, default
+        the iteration); returns the raw samples."""
         cfg, pol = self.cfg, self.policy
-        obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration)
+        obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration if episode is None else episode)
         n_env, L = self.num_envs, cfg.episode_chunks
         active = np.ones(n_env, dtype=bool)
         rec: dict[str, list] = {k: [] for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk")}
@@ -168,6 +187,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 prefix = pol.encode_prefix(vision, state, prompts)
                 v = pol.value(prefix).float() if cfg.uses_value else torch.zeros(len(idx), device=dev)
                 hs = sample_actions_hybrid(pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen)
+                logp = hs.logp if self.logp_steps is None else transition_logprob(  # the executed steps' density only
+                    lambda x, t: pol.velocity(prefix, x, t), hs.x_t, hs.x_next, hs.t, cfg.num_denoise_steps, cfg.noise_level,
+                    self.logp_steps)
             if not torch.isfinite(hs.actions).all():
                 raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
             acts = np.zeros((n_env, self.H, self.D))
@@ -175,7 +197,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             step = self.envs.step_chunk(np.ascontiguousarray(acts[:, : self.k_exec]))
             obs = step.obs
             for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
-                             ("actions", hs.actions.float()), ("logp", hs.logp), ("value", v)):
+                             ("actions", hs.actions.float()), ("logp", logp), ("value", v)):
                 rec[key].append(val)
             rec["env"].append(torch.as_tensor(idx))
             rec["chunk"].append(torch.full((len(idx),), c))
@@ -279,8 +301,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         cfg = self.cfg
         prompts = [b.prompts[i] for i in mb.tolist()]
         with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
-            prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
-            logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level)
+            with torch.set_grad_enabled(not self.rl_prefix_fixed):  # U_R trains no prefix parameter: no graph through it
+                prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
+            logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level,
+                                      self.logp_steps)
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
@@ -377,9 +401,13 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     # ------------------------------------------------------------------ one iteration
     def collect(self) -> tuple[list[EnvPlan], dict[int, str], Rollout, dict[int, float], Batch]:
         """Alg. 1 lines 1-9: prompt schedule, rollouts, gate update, the batch B."""
-        plans, teachers = self.plan()
-        plans = [plans[i] for i in self.own]  # this rank's envs
-        raw = self.rollout(plans)
+        waves, plans, teachers = [], [], {}
+        for w in range(self.cfg.rollout_waves):  # each wave: a fresh prompt plan, every env's next reset
+            wave_plans, teachers = self.plan()
+            wave_plans = [wave_plans[i] for i in self.own]  # this rank's envs
+            waves.append(self.rollout(wave_plans, episode=self.iteration * self.cfg.rollout_waves + w))
+            plans += wave_plans
+        raw = waves[0] if len(waves) == 1 else concat_rollouts(waves, self.num_envs)
         if self.cfg.method == "opsd-m":
             teachers = self.opsd_m_teachers(raw, plans)
         weights = self.update_gate(raw, plans)
@@ -459,9 +487,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
             metrics["teacher"] = self.selector.log()
             metrics["teacher_changes"] = [h for h in self.selector.history if h["iteration"] == self.iteration]
-        if cfg.uses_rl and cfg.method == "mosar" and cfg.ablation != "shared-optimizer":
+        if cfg.uses_controller:
             # App. A.3: s <- s sqrt(f*/f) on the clip fraction; or, as an option, on the measured drift
-            # of the deterministic policy (the same rule with the drift and its target)
+            # of the deterministic policy (the same rule with the drift and its target); PPO / GRPO with
+            # baseline_controller: the same rule on their cosine rate (a trust region; not in the paper)
             if cfg.controller == "drift":
                 f, target = metrics.get("drift", 0.0), cfg.drift_target
             else:

@@ -1,0 +1,120 @@
+"""The RL levers of issue 43: rollout waves (more episodes per update), the ratio's log-prob over the executed
+chunk steps, PPO / GRPO under the step-size controller; and the split-half gradient-signal statistics."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from mosar.flow.sampling import sde_mean_std, transition_logprob
+from mosar.method.config import SMOKE_TRAIN
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+from mosar.policy.checkpoint import save_policy
+from mosar.rl.signal import CountSketch, cosine, episodes_for_cosine, split_half_cosines, split_half_snr
+
+
+def test_the_executed_steps_log_prob_is_the_gaussian_marginal_over_those_steps():
+    g = torch.Generator().manual_seed(0)
+    x_t, x_next = torch.randn(3, 8, 5, generator=g), torch.randn(3, 8, 5, generator=g)
+    t = torch.tensor([1.0, 0.9, 0.8])
+    w = torch.randn(5, 5, generator=g)
+    field = lambda x, tt: x @ w * tt[:, None, None]  # noqa: E731
+    mean, std = sde_mean_std(x_t, field(x_t, t), t, 0.1, 0.5)
+    by_hand = []  # independent: a sum of per-element univariate normal log-densities over the first 4 steps
+    for i in range(3):
+        d = torch.distributions.Normal(mean[i, :4], std[i])
+        by_hand.append(float(d.log_prob(x_next[i, :4]).sum()))
+    got = transition_logprob(field, x_t, x_next, t, 10, 0.5, steps=4)
+    torch.testing.assert_close(got, torch.tensor(by_hand), rtol=1e-5, atol=1e-3)
+    full = transition_logprob(field, x_t, x_next, t, 10, 0.5)
+    assert (full - got).abs().min() > 1.0, "the other 4 steps are dropped"
+    with pytest.raises(ValueError, match="steps must be in \\[1, H=8\\], got 9"):
+        transition_logprob(field, x_t, x_next, t, 10, 0.5, steps=9)
+
+
+def test_rollout_waves_give_one_update_every_waves_episodes_at_fresh_resets(make):
+    tr = make(method="grpo", grpo_group_size=2, rollout_waves=3, iterations=1)
+    resets = []
+    real_reset = tr.envs.reset
+    tr.envs.reset = lambda prompts, episode=None: resets.append(episode) or real_reset(prompts, episode=episode)
+    tr.iteration = 2
+    plans, _, raw, _, batch = tr.collect()
+    n = tr.num_envs
+    assert resets == [6, 7, 8], "wave w of iteration i resets the envs at episode i * waves + w"
+    assert len(plans) == len(raw.success) == 3 * n and raw.rewards.shape[1] == 3 * n
+    assert sorted(set(batch.env.tolist())) == list(range(3 * n)), "every wave's env is an episode of its own"
+    tr.iteration = 0
+    m = tr.iteration_step()
+    assert np.isfinite(m["actor_loss"]) and 0 <= m["success"] <= 1
+
+
+@pytest.fixture(scope="module")
+def open_loop_base(tmp_path_factory):
+    """The tiny base, executing 2 of its 4 chunk steps before re-planning."""
+    torch.manual_seed(0)
+    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4,
+                                         open_loop_steps=2))
+    return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
+
+
+def test_executed_steps_ratio_is_on_policy_and_differs_from_the_full_chunk(make, open_loop_base):
+    tr = make(method="ppo", logp_steps="executed", iterations=1, checkpoint=open_loop_base)
+    assert tr.logp_steps == tr.k_exec < tr.H
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    b = tr.build_batch(raw, plans)
+    m = tr.rl_step(b, torch.arange(len(b)), first=True)  # raises if the stored log-prob is not the recomputed one
+    assert m["ratio_dev"] < 1e-3
+    full = make(method="ppo", iterations=1, checkpoint=open_loop_base)
+    raw_full = full.rollout(full.plan()[0])
+    assert raw.logp.mean() > raw_full.logp.mean() + 1.0, "fewer dimensions: a larger log-density"
+
+
+def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
+    for method in ("ppo", "grpo"):
+        tr = make(method=method, baseline_controller=True, controller="drift", drift_target=1.0, iterations=3,
+                  **({"grpo_group_size": 2} if method == "grpo" else {}))
+        tr.iteration_step()  # drift << target: s grows by the cap
+        assert tr.scale == pytest.approx(tr.cfg.controller_max_factor)
+        rates = tr._set_rates()
+        assert rates["eta_R"] == pytest.approx(tr.cfg.baseline_lr * rates["cosine"] * tr.scale)
+        off = make(method=method, iterations=3, **({"grpo_group_size": 2} if method == "grpo" else {}))
+        off.iteration_step()
+        assert off.scale == 1.0, "without the option the paper's baselines keep their cosine rate"
+    for kw, msg in [(dict(baseline_controller=True), "method 'mosar' has its controller already"),
+                    (dict(method="opsd-s", baseline_controller=True), "takes no RL step"),
+                    (dict(logp_steps="first"), "unknown logp_steps 'first'"),
+                    (dict(rollout_waves=0), "rollout_waves must be >= 1")]:
+        with pytest.raises(ValueError, match=msg):
+            replace(SMOKE_TRAIN, **kw)
+
+
+def test_count_sketch_keeps_cosines():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(200_000, generator=g)
+    b = 0.6 * a + 0.8 * torch.randn(200_000, generator=g)
+    sk = CountSketch(200_000, 2**16, seed=1)
+    assert abs(cosine(sk(a), sk(b)) - cosine(a, b)) < 0.02
+    with pytest.raises(ValueError, match="got a vector of shape \\(5,\\)"):
+        sk(torch.zeros(5))
+
+
+def test_split_half_cosine_matches_its_signal_to_noise_formula():
+    """Per-episode vectors s + n_e with |s|^2 / E|n_e|^2 = r: two halves of m episodes have E cos ~ m r / (m r + 1)."""
+    rng = np.random.default_rng(0)
+    dim, r, groups, k = 4000, 0.02, 128, 4
+    s = torch.randn(dim, dtype=torch.float64)
+    s = s / s.norm() * math.sqrt(r * dim)  # E|n_e|^2 = dim
+    u = s + torch.from_numpy(rng.standard_normal((groups * k, dim)))
+    gid = np.repeat(np.arange(groups), k)
+    c = split_half_cosines(u.float(), gid, 64, 200, rng)  # 32 groups = 128 episodes per half
+    want = 128 * r / (128 * r + 1)
+    assert abs(c.mean() - want) < 0.04, (c.mean(), want)
+    assert split_half_snr(c.mean(), 128) == pytest.approx(r, rel=0.25)
+    noise = split_half_cosines(torch.from_numpy(rng.standard_normal((groups * k, dim))).float(), gid, 64, 200, rng)
+    assert abs(noise.mean()) < 0.02
+    assert episodes_for_cosine(r) == pytest.approx(2 / r) and episodes_for_cosine(0.0) == math.inf
+    with pytest.raises(ValueError, match="groups_per_draw must be in \\[2, 128\\]"):
+        split_half_cosines(u.float(), gid, 129, 1, rng)
