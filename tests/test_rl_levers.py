@@ -12,6 +12,7 @@ from mosar.flow.sampling import sde_mean_std, transition_logprob
 from mosar.method.config import SMOKE_TRAIN
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
+from mosar.rl.advantages import explained_variance
 from mosar.rl.signal import CountSketch, cosine, episodes_for_cosine, split_half_cosines, split_half_snr
 
 
@@ -118,3 +119,20 @@ def test_split_half_cosine_matches_its_signal_to_noise_formula():
     assert episodes_for_cosine(r) == pytest.approx(2 / r) and episodes_for_cosine(0.0) == math.inf
     with pytest.raises(ValueError, match="groups_per_draw must be in \\[2, 128\\]"):
         split_half_cosines(u.float(), gid, 129, 1, rng)
+
+
+def test_explained_variance_against_its_definition():
+    g = torch.Generator().manual_seed(0)
+    r = torch.randn(1000, generator=g)
+    assert explained_variance(r, r) == pytest.approx(1.0)
+    assert explained_variance(torch.zeros(1000), r) == pytest.approx(0.0, abs=1e-9)
+    v = r + 0.5 * torch.randn(1000, generator=g)
+    want = 1 - np.var((r - v).numpy(), ddof=1) / np.var(r.numpy(), ddof=1)
+    assert explained_variance(v, r) == pytest.approx(want, rel=1e-6)
+    assert math.isnan(explained_variance(r, torch.ones(1000)))
+
+
+def test_ppo_logs_its_critics_explained_variance(make):
+    m = make(method="ppo", iterations=1).iteration_step()
+    assert "value_explained_variance" in m
+    assert "value_explained_variance" not in make(method="grpo", grpo_group_size=2, iterations=1).iteration_step()

@@ -31,7 +31,7 @@ from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import sample_actions_hybrid
-from mosar.rl.advantages import gae, grpo_advantages, mixed_group_mask, scale_actor_advantages, shuffle_within_groups
+from mosar.rl.advantages import explained_variance, gae, grpo_advantages, mixed_group_mask, scale_actor_advantages, shuffle_within_groups
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
@@ -462,6 +462,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw.success.sum()),
                                                                len(raw.success)])).tolist()  # over every rank
         metrics = {"iteration": self.iteration, "samples": int(samples), "success": hits / episodes, "s": self.scale, **rates}
+        if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
+            metrics["value_explained_variance"] = explained_variance(batch.value.cpu(), batch.returns.cpu())
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:

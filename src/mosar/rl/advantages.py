@@ -102,3 +102,11 @@ def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
     mean = _by_group(success.to(torch.float32), group_size, "mixed_group_mask: success").mean(dim=1)
     mixed = (mean > 0) & (mean < 1)
     return mixed.repeat_interleave(group_size)
+
+
+def explained_variance(values: Tensor, returns: Tensor) -> float:
+    """How much of the returns' variance the critic explains, ``1 - Var(R - V) / Var(R)`` (1: perfect, 0: no
+    better than a constant, < 0: worse); NaN when the returns do not vary. A diagnostic, not in the paper."""
+    r, v = returns.to(torch.float64), values.to(torch.float64)
+    var = r.var()
+    return float(1.0 - (r - v).var() / var) if var > 0 else float("nan")
