@@ -136,3 +136,19 @@ def test_ppo_logs_its_critics_explained_variance(make):
     m = make(method="ppo", iterations=1).iteration_step()
     assert "value_explained_variance" in m
     assert "value_explained_variance" not in make(method="grpo", grpo_group_size=2, iterations=1).iteration_step()
+
+
+def test_grpo_with_drop_uniform_groups_keeps_only_the_mixed_groups_samples(make):
+    kept, full = (make(method="grpo", grpo_group_size=2, drop_uniform_groups=drop) for drop in (True, False))
+    assert kept.drops_uniform_samples and not full.drops_uniform_samples
+    plans, _ = kept.plan()
+    raw = kept.rollout(plans)
+    raw.success = np.array([1, 0, 0, 0, 1, 1, 0, 1], dtype=raw.success.dtype)  # groups 0 and 3 mixed
+    b, b_full = kept.build_batch(raw, plans), full.build_batch(raw, plans)
+    assert len(b_full) == len(raw.env)
+    assert set(b.env.tolist()) == {0, 1, 6, 7} and len(b) == int(np.isin(raw.env, [0, 1, 6, 7]).sum())
+    assert (b.actor_adv != 0).all() and b.vision.shape[0] == len(b) == len(b.prompts)
+    assert torch.equal(b.actor_adv, b_full.actor_adv[b_full.actor_adv != 0]), "the same advantages, in order"
+    raw.success[:] = 0  # every group uniform: too few samples to drop to, the batch stays whole
+    assert len(kept.build_batch(raw, plans)) == len(raw.env)
+    assert not make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True).drops_uniform_samples  # the critic needs them

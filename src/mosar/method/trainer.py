@@ -7,7 +7,7 @@ teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with it
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +89,12 @@ class Batch:
     def __len__(self) -> int:
         return self.task.shape[0]
 
+    def subset(self, keep: Tensor) -> "Batch":
+        """The samples where the bool ``keep`` is true (the rest freed)."""
+        idx = torch.nonzero(keep).squeeze(1)
+        return Batch(**{f.name: ([v[i] for i in idx.tolist()] if isinstance(v, list) else v[idx.to(v.device)])
+                        for f in fields(self) for v in [getattr(self, f.name)]})
+
 
 def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
     """Rollout waves of the same ``n_env`` envs as one rollout of ``len(waves) * n_env`` episodes: wave w's env e
@@ -147,6 +153,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         # its AdamW, with the value loss detached from it; then its forward runs without a graph (3x cheaper on CPU)
         prefix_path = {"language_lora", "prefix"} & set(self.policy.parameter_groups())
         self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (cfg.value_detach or not cfg.uses_value)
+        # drop_uniform_groups where the loss is the actor's alone (no critic, anchor or distillation): the
+        # zero-advantage samples leave the batch, so the update costs only the groups that carry signal
+        self.drops_uniform_samples = (cfg.drop_uniform_groups and not cfg.uses_value and not cfg.uses_distillation
+                                      and cfg.rl_anchor == 0)
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
@@ -259,9 +269,12 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         dev = self.device
-        return Batch(raw.vision, raw.state, [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
-                     is_student, raw.x_t, raw.x_next, raw.t, raw.actions, raw.logp, raw.value, returns.to(dev),
-                     actor_adv.to(dev), raw.env)
+        batch = Batch(raw.vision, raw.state, [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
+                      is_student, raw.x_t, raw.x_next, raw.t, raw.actions, raw.logp, raw.value, returns.to(dev),
+                      actor_adv.to(dev), raw.env)
+        if self.drops_uniform_samples and int(keep.sum()) >= cfg.num_minibatches:
+            batch = batch.subset(keep)  # a zero-advantage sample adds nothing to the actor-only loss: neither kept nor computed
+        return batch
 
     # ------------------------------------------------------------------ gate
     def update_gate(self, raw: Rollout, plans: list[EnvPlan]) -> dict[int, float]:
