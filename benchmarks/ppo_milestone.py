@@ -89,6 +89,11 @@ def main() -> None:
     ap.add_argument("--rollouts-per-state", type=int, default=1)
     ap.add_argument("--drop-uniform-groups", action="store_true")
     ap.add_argument("--value-warmup", type=int, default=0)
+    ap.add_argument("--rollout-waves", type=int, default=1, help="rollout waves per update: --envs x waves episodes per actor update")
+    ap.add_argument("--logp-steps", default="all", choices=["all", "executed"], help="the ratio's log-prob over all H chunk steps or the executed ones")
+    ap.add_argument("--epochs", type=int, default=CPU_TRAIN.epochs)
+    ap.add_argument("--num-minibatches", type=int, default=CPU_TRAIN.num_minibatches)
+    ap.add_argument("--baseline-controller", action="store_true", help="the step size scaled by the drift controller (a trust region)")
     ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
     ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one (random | negate; grpo also shuffle)")
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
@@ -114,7 +119,9 @@ def main() -> None:
     cfgs = {(s, c): replace(CPU_TRAIN, method=a.method, tasks=(a.task,), envs_per_task=a.envs, rl_prompts=a.prompts,
                             iterations=a.iterations, baseline_lr=a.lr, advantage_control=c, seed=s, checkpoint=base,
                             out=str(root / f"s{s}" / c), tensorboard=False, drop_uniform_groups=a.drop_uniform_groups,
-                            value_warmup=a.value_warmup, **groups, **extra)
+                            value_warmup=a.value_warmup, rollout_waves=a.rollout_waves,
+                            logp_steps=a.logp_steps, epochs=a.epochs, num_minibatches=a.num_minibatches,
+                            baseline_controller=a.baseline_controller, **groups, **extra)
             for s in a.seeds for c in controls}  # every config validated before any training
     protocol = "trained" if a.prompts == "train" else "teacher"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)

@@ -49,6 +49,7 @@ def test_rollout_waves_give_one_update_every_waves_episodes_at_fresh_resets(make
     tr.iteration = 0
     m = tr.iteration_step()
     assert np.isfinite(m["actor_loss"]) and 0 <= m["success"] <= 1
+    assert "rl_prompt" not in m and len(m["rl_prompt_waves"]) == 3, "each wave's prompt logged, none credited alone"
 
 
 @pytest.fixture(scope="module")

@@ -498,7 +498,12 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                                 f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
             metrics[f"{task}/w"] = weights[k]
         if cfg.method in ("ppo", "grpo"):  # the one prompt each task rolled out (--rl-prompts train draws one per iteration)
-            metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
+            n = len(plans) // cfg.rollout_waves
+            if cfg.rollout_waves == 1:
+                metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
+            else:  # each wave drew its own: the iteration's success is theirs together, not one prompt's
+                metrics["rl_prompt_waves"] = [{cfg.tasks[p.task]: p.prompt for p in plans[w * n:(w + 1) * n]}
+                                              for w in range(cfg.rollout_waves)]
         if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
             metrics["teacher"] = self.selector.log()
             metrics["teacher_changes"] = [h for h in self.selector.history if h["iteration"] == self.iteration]
