@@ -35,7 +35,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.io import read_metrics  # noqa: E402
+from mosar.io import read_metrics, write_json_atomic  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import PairedComparison, compare  # noqa: E402
@@ -156,6 +156,9 @@ def main() -> None:
             ran = max(len(c) for c in pooled_curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
             met, lines = milestone_verdict(vs_base, vs_controls, len(set(seeds)), ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
+            settings = {k: v for k, v in vars(a).items() if k not in ("out", "report_only", "no_progress", "checkpoint")}
+            write_json_atomic(root / "summary.json", milestone_summary(vs_base, vs_controls, seeds, ran, met, settings))
+            print(f"summary: {root / 'summary.json'}")
     plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
 
 
@@ -206,6 +209,16 @@ def milestone_verdict(vs_base: PairedComparison, vs_controls: dict[str, PairedCo
         checks.append((f"no random-advantage control (need one of {', '.join(RANDOM_CONTROLS)})", False))
     checks += [(f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2), (f"{iterations} iterations (need <= 30)", iterations <= 30)]
     return all(ok for _, ok in checks), [f"  {'met ' if ok else 'MISS'} {text}" for text, ok in checks]
+
+
+def milestone_summary(vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: list[int],
+                      iterations: int, met: bool, settings: dict) -> dict:
+    """The attempt's numbers in points (the true run against the base and against each control, paired per
+    episode, seeds pooled) with the settings that made them: what ``summary.json`` beside its README holds."""
+    return {"gain": 100 * vs_base.mean_difference, "t": vs_base.t_statistic,
+            "gain_vs_control": {c: 100 * d.mean_difference for c, d in vs_controls.items()},
+            "t_vs_control": {c: d.t_statistic for c, d in vs_controls.items()},
+            "pairs": vs_base.prompts, "seeds": list(seeds), "iterations": iterations, "met": met, "settings": settings}
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:

@@ -54,3 +54,11 @@ def test_a_run_counts_as_done_only_with_its_evaluation_and_whole_log(tmp_path):
     (tmp_path / "train_metrics.jsonl").write_text("".join(json.dumps({"iteration": i}) + "\n" for i in range(2)))
     assert not done(tmp_path, 3)  # a log shorter than the run asked for
     assert done(tmp_path, 2)
+
+
+def test_the_summary_holds_the_gains_in_points_with_the_settings():
+    s = ppo_milestone.milestone_summary(_d(0.16, 3.5), {"shuffle": _d(0.12, 3.1)}, [0, 1], 8, True, {"lr": 4e-6})
+    assert s["gain"] == pytest.approx(16.0) and s["t"] == pytest.approx(3.5)
+    assert s["gain_vs_control"] == {"shuffle": pytest.approx(12.0)} and s["t_vs_control"] == {"shuffle": pytest.approx(3.1)}
+    assert s["seeds"] == [0, 1] and s["iterations"] == 8 and s["met"] and s["settings"] == {"lr": 4e-6}
+    json.dumps(s)  # written as JSON
