@@ -123,6 +123,51 @@ def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a
     assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [0, 1, 2]
 
 
+def test_a_torn_last_log_line_of_a_checkpointed_iteration_is_restored_from_its_checkpoint(tiny_base, tmp_path, capsys):
+    """The log line is written after the checkpoint: a torn last line is a finished iteration's record, which
+    resume puts back from the checkpoint instead of deleting it (issue 45, case 7)."""
+    run = tmp_path / "run"
+    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=3)
+    tr = Trainer(cfg, progress=False)
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    (run / "metrics.jsonl").write_text("".join(line + "\n" for line in lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    tr = Trainer(replace(cfg, iterations=4, resume=True), progress=False)
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    out = capsys.readouterr().out
+    assert "dropped a torn last line" in out and "restored iteration 2's record from its checkpoint" in out
+    records = read_metrics(run / "metrics.jsonl")
+    assert [r["iteration"] for r in records] == [0, 1, 2, 3]
+    assert records[2] == json.loads(lines[2]), "the restored record is the one the run wrote"
+
+
+def test_resume_refuses_weights_that_do_not_match_the_policy(tiny_base, tmp_path):
+    """A renamed tensor in a run without checksums.json is refused by name, not skipped (issue 45, case 8)."""
+    from safetensors.torch import load_file, save_file
+
+    run = tmp_path / "run"
+    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
+    tr = Trainer(cfg, progress=False)
+    try:
+        tr.run()
+    finally:
+        tr.close()
+    for d in run.glob("iter_*"):
+        (d / "checksums.json").unlink()
+        weights = load_file(d / "model.safetensors")
+        key = sorted(weights)[0]
+        weights[key + "_renamed"] = weights.pop(key)
+        save_file(weights, d / "model.safetensors")
+    with pytest.raises(ValueError, match="does not match its config: missing .*unexpected"):
+        Trainer(replace(cfg, iterations=2, resume=True), progress=False).load()
+
+
 def test_a_signal_outside_a_critical_section_interrupts_and_inside_one_waits():
     guard = SignalGuard()
     with guard:

@@ -17,11 +17,12 @@ from pathlib import Path
 import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from mosar.io import exclusive_dir, metrics_line, read_metrics_lines
+from mosar.io import exclusive_dir, metrics_line, read_metrics_lines, write_text_atomic
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import barrier
 from mosar.method.drift import Probe
-from mosar.policy.checkpoint import CorruptCheckpoint, read_pointer, read_weights, save_policy, verify_checkpoint, write_checksums
+from mosar.policy.checkpoint import (CorruptCheckpoint, load_matching_state, read_pointer, read_weights, save_policy,
+                                    verify_checkpoint, write_checksums)
 
 
 class TrainingInterrupted(Exception):
@@ -74,8 +75,9 @@ class Checkpointing:
     """save / resume_candidates / load / log and the run loop (resume, progress, signals) of ``Trainer``,
     which provides the state they write and ``iteration_step``."""
 
-    def save(self) -> Path:
-        """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer."""
+    def save(self, metrics: dict | None = None) -> Path:
+        """Atomic checkpoint of iteration ``self.iteration``: out/iter_XXXX/ then the 'latest' pointer. ``metrics``:
+        the record of the iteration just finished, kept in the checkpoint so that resume can restore its log line."""
         d = self.out / f"iter_{self.iteration:04d}"
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
         if self.rank > 0:  # data-parallel: a rank's own sampler state goes beside rank 0's checkpoint
@@ -97,7 +99,7 @@ class Checkpointing:
                  "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
                  "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
                  "probe": self.probe.state_dict() if self.probe is not None else None,
-                 "selector": self.selector.state_dict() if self.selector is not None else None}
+                 "selector": self.selector.state_dict() if self.selector is not None else None, "metrics": metrics}
         torch.save(state, tmp / "trainer_state.pt")
         for r in range(1, self.world):
             os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
@@ -153,7 +155,7 @@ class Checkpointing:
         if mine != theirs:
             diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
             raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
-        self.policy.load_state_dict(weights, strict=False)
+        load_matching_state(self.policy, weights, d)  # a renamed or missing tensor is refused, not skipped
         self._build_optimizers()
         if state["opt_r"] is not None:
             self.opt_r.load_state_dict(state["opt_r"])
@@ -162,6 +164,7 @@ class Checkpointing:
         self.gate.load_state_dict(state["gate"])
         self.scale = state["scale"]
         self.iteration = state["iteration"]
+        self.checkpointed_metrics = state.get("metrics")  # the last finished iteration's record (None: older checkpoints)
         self.gen.set_state(state["gen"])
         self.np_rng.bit_generator.state = state["np_rng"]
         self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
@@ -188,6 +191,22 @@ class Checkpointing:
                     self.writer.add_scalar(k, v, metrics["iteration"])
             self.writer.flush()
 
+    def _repair_log(self, console) -> None:
+        """The log as the checkpoint left it: lines of iterations after it (an interrupted iteration) dropped, a torn
+        last line dropped, and the checkpointed iteration's record restored from the checkpoint when it is missing
+        (the log line is written after the checkpoint, so a torn last line can be that finished iteration's)."""
+        path = self.out / "metrics.jsonl"
+        records, torn = read_metrics_lines(path) if path.exists() else ([], "")
+        if torn:
+            console.print(f"[yellow]{path}: dropped a torn last line: {torn[:60]!r}[/]")
+        lines = [line for line, record in records if record["iteration"] < self.iteration]
+        last = self.checkpointed_metrics
+        if last is not None and last.get("iteration") == self.iteration - 1 and \
+                not any(record["iteration"] == self.iteration - 1 for _, record in records):
+            lines.append(metrics_line(last))
+            console.print(f"[yellow]{path}: restored iteration {self.iteration - 1}'s record from its checkpoint[/]")
+        write_text_atomic(path, "".join(line + "\n" for line in lines))
+
     def run(self) -> list[dict]:
         from rich.console import Console
 
@@ -199,14 +218,8 @@ class Checkpointing:
     def _run(self, console) -> list[dict]:
         if self.cfg.resume and self.load():
             console.print(f"resumed {self.out} at iteration {self.iteration}")
-            # drop log lines of iterations after the checkpoint (an interrupted iteration), a torn last line too
-            path = self.out / "metrics.jsonl"
-            if path.exists() and self.rank == 0:
-                records, torn = read_metrics_lines(path)
-                if torn:
-                    console.print(f"[yellow]{path}: dropped a torn last line (the interrupted iteration's): {torn[:60]!r}[/]")
-                lines = [line for line, record in records if record["iteration"] < self.iteration]
-                path.write_text("".join(l + "\n" for l in lines))
+            if self.rank == 0:
+                self._repair_log(console)
         elif (self.out / "latest").exists():
             raise ValueError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
         elif self.rank == 0:
@@ -226,7 +239,7 @@ class Checkpointing:
                     bar.stop()
                     raise
                 with self._guard.critical():  # a signal here waits until the checkpoint and its log line are written
-                    self.save()
+                    self.save(m)
                     self.log(m)
                 history.append(m)
                 if self.rank == 0:

@@ -182,15 +182,21 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     else:
         raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
                          f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}")
-    state = read_weights(d, map_location)
+    load_matching_state(policy, read_weights(d, map_location), d)
+    return policy
+
+
+def load_matching_state(policy, state: dict[str, torch.Tensor], source: str | Path) -> None:
+    """Load ``state`` into ``policy`` only if it holds exactly the tensors ``policy_state`` saves (the frozen
+    pretrained text encoder is not among them: it comes with the package), each of its shape; otherwise a
+    ``ValueError`` naming ``source`` and the first offending keys."""
     expected = policy_state(policy)
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     bad_shape = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
     if missing or unexpected or bad_shape:
         raise ValueError(
-            f"checkpoint {str(d)!r} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}, "
+            f"checkpoint {str(source)!r} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}, "
             f"wrong shape {bad_shape[:5]}"
         )
-    policy.load_state_dict(state, strict=False)
-    return policy
+    policy.load_state_dict(state, strict=False)  # strict=False only for the text encoder's frozen base, checked above
