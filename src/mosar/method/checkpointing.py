@@ -99,7 +99,8 @@ class Checkpointing:
                  "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
                  "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
                  "probe": self.probe.state_dict() if self.probe is not None else None,
-                 "selector": self.selector.state_dict() if self.selector is not None else None, "metrics": metrics}
+                 "selector": self.selector.state_dict() if self.selector is not None else None, "metrics": metrics,
+                 "held_teacher": self.held_teacher.state_dict() if self.held_teacher is not None else None}
         torch.save(state, tmp / "trainer_state.pt")
         for r in range(1, self.world):
             os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
@@ -170,6 +171,8 @@ class Checkpointing:
         self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
         if self.selector is not None and state.get("selector"):
             self.selector.load_state_dict(state["selector"])
+        if self.held_teacher is not None:  # the ratchet's snapshot / the EMA, as the interrupted run held it
+            self.held_teacher.load_state_dict(state["held_teacher"])
         if self.rank > 0:
             mine = torch.load(d / f"rank{self.rank}_state.pt", weights_only=False)
             self.gen.set_state(mine["gen"])

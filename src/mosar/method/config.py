@@ -60,7 +60,8 @@ class TrainConfig:
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
     distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
-    teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current
+    teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)
+    teacher_ema_tau: float = 0.9  # teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration
     rl_anchor: float = 0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
     anchor_prompt: str = "own"  # rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
@@ -121,8 +122,14 @@ class TrainConfig:
             raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
         if self.distill_loss not in ("flow", "velocity"):
             raise ValueError(f"unknown distill_loss {self.distill_loss!r}; choices: flow, velocity")
-        if self.teacher not in ("auto", "frozen", "current"):
-            raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current")
+        if self.teacher not in ("auto", "frozen", "current", "ratchet", "ema"):
+            raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current, ratchet, ema")
+        if self.teacher == "ratchet" and (self.method != "mosar" or self.teacher_selection == "auto"):
+            raise ValueError("teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
+                             f"with teacher_selection hand only (got method {self.method!r}, teacher_selection "
+                             f"{self.teacher_selection!r})")
+        if not 0.0 <= self.teacher_ema_tau < 1.0:
+            raise ValueError(f"teacher_ema_tau must be in [0, 1), got {self.teacher_ema_tau}")
         if self.teacher != "auto" and self.method not in ("opsd-s", "opsd-m", "mosar"):
             raise ValueError(f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}")
         if not (self.rl_anchor >= 0 and math.isfinite(self.rl_anchor)):

@@ -24,6 +24,7 @@ from mosar.method.anchor import Anchor
 from mosar.method.checkpointing import Checkpointing, SignalGuard
 from mosar.method.config import TrainConfig
 from mosar.method.schedule import EnvPlan, Schedule
+from mosar.method.teacher_update import HeldTeacher
 from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, init_from_env, mean_over_ranks,
                                normalize_over_ranks)
 from mosar.method.drift import Probe, snapshot, update_norms
@@ -130,6 +131,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             self.reference.requires_grad_(False)
             self.reference.eval()
         self.frozen_teacher = self.reference if cfg.frozen_teacher else None
+        # teacher ratchet / ema: a held copy of the trainable parameters relabels (mosar.method.teacher_update)
+        self.held_teacher = HeldTeacher.of(self.policy, cfg.teacher, cfg.teacher_ema_tau) \
+            if cfg.teacher in ("ratchet", "ema") and cfg.uses_distillation else None
+        self.teacher_policy = self.frozen_teacher or (self.held_teacher.policy if self.held_teacher else None)
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
         self.teacher_prompts = [TASKS[t].instructions["specific"] for t in cfg.tasks]  # p_T of each task index
@@ -349,7 +354,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         """a_T = sg[pi(o, p_T; x_1)], fresh x_1, deterministic sampler, under the task's teacher
         prompt, at the current parameters (theta_{i+1/2}) for MOSAR, the frozen initial policy for OPSD
         (``teacher`` frozen / current overrides either)."""
-        policy = self.frozen_teacher or self.policy
+        policy = self.teacher_policy or self.policy
         prompts = [teachers[int(b.task[i])] for i in idx.tolist()]
         x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(self.device)
         with autocast(self.device):
@@ -376,7 +381,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 if teachers is None:
                     raise ValueError("distill_loss 'velocity' needs the teacher prompts")
                 with torch.no_grad():  # the teacher's field at the same points: sg[v(x_t, t | o, p_T)]
-                    _, teacher_fn = self._velocity(self.frozen_teacher or self.policy, b.vision[idx], b.state[idx],
+                    _, teacher_fn = self._velocity(self.teacher_policy or self.policy, b.vision[idx], b.state[idx],
                                                    [teachers[int(b.task[i])] for i in idx.tolist()])
                 per = velocity_distillation_loss(field_fn, teacher_fn, targets, eps, t)  # fp32
             else:
@@ -435,6 +440,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         rates = self._set_rates()
         plans, teachers, raw, weights, batch = self.collect()
         times["rollout"] = time.perf_counter() - t0
+        if self.held_teacher is not None:  # ratchet: the rollouts just made judge the current policy against the snapshot
+            te = [i for i, p in enumerate(plans) if p.condition == "teacher"]
+            hits, n = all_reduce_sum(torch.tensor([float(raw.success[te].sum()), float(len(te))])).tolist()
+            self.held_teacher.observe(self.iteration, hits, n, self.policy)
         if self.probe is None and cfg.probe_per_cell:
             self.probe = Probe.from_batch(batch, plans, cfg.tasks, cfg.probe_per_cell, self.H, self.D, cfg.seed + 101)
             self.probe.measure(self.policy, cfg.num_denoise_steps)
@@ -475,6 +484,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw.success.sum()),
                                                                len(raw.success)])).tolist()  # over every rank
         metrics = {"iteration": self.iteration, "samples": int(samples), "success": hits / episodes, "s": self.scale, **rates}
+        if self.held_teacher is not None:
+            self.held_teacher.after_iteration(self.policy)  # ema: one average step toward the updated policy
+            metrics.update(self.held_teacher.log())
         if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
             metrics["value_explained_variance"] = explained_variance(batch.value.cpu(), batch.returns.cpu())
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
