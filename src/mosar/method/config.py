@@ -342,6 +342,9 @@ VARIANT_LABELS = {
     "mosar-auto-teacher": ("mosar", "none", {"teacher_selection": "auto"}),
     # the RL step on GRPO's group advantages (8 rollouts of one initial state under one condition, no value head)
     "mosar-grpo": ("mosar", "none", {"rl_advantage": "group"}),
+    # teachers that only move forward (issue 44): a snapshot replaced on a confirmed gain; an average of the policy
+    "mosar-ratchet-teacher": ("mosar", "none", {"teacher": "ratchet"}),
+    "mosar-ema-teacher": ("mosar", "none", {"teacher": "ema"}),
 }
 RUN_LABELS = {**PAPER_LABELS, **VARIANT_LABELS}
 
