@@ -225,3 +225,28 @@ def test_remote_evaluation_scores_what_in_process_evaluation_scores(policy, tmp_
         [(r["steps"], r["outcome"], r["success"]) for r in remote]
     with pytest.raises(ConnectionError, match="no policy server"):
         evaluate("", out=str(tmp_path / "none"), server="ws://127.0.0.1:1", **kw)
+
+
+def test_a_server_evaluation_is_keyed_on_the_weights_served_not_the_path(policy, tmp_path):
+    """Serve a policy, evaluate into OUT; serve other weights under the same checkpoint string: the evaluation into
+    the same OUT is refused (issue 45, case 1), and the metadata names the weights' hash and the device."""
+    import copy
+
+    from mosar.eval.run import evaluate
+
+    kw = dict(protocols=("teacher",), trials=1, tasks=("MustardInRightBin",), workers=1, progress=False, num_steps=3,
+              time_limit=4)
+    out = str(tmp_path / "remote")
+    with PolicyServer(policy, "run/latest", port=0, num_steps=3) as s:
+        meta = s.metadata
+        evaluate("", out=out, server=s.uri, **kw)
+    assert len(meta["weights_sha256"]) == 64 and meta["device"] == "cpu"
+    other = copy.deepcopy(policy)
+    with torch.no_grad():
+        next(p for p in other.parameters() if p.requires_grad).add_(1e-3)
+    with PolicyServer(other, "run/latest", port=0, num_steps=3) as s:
+        assert s.metadata["weights_sha256"] != meta["weights_sha256"]
+        with pytest.raises(ValueError, match="holds episodes of another evaluation"):
+            evaluate("", out=out, server=s.uri, **{**kw, "trials": 2})
+    with PolicyServer(copy.deepcopy(policy), "run/latest", port=0, num_steps=3) as s:
+        assert s.metadata["weights_sha256"] == meta["weights_sha256"], "the same weights: the same identity"

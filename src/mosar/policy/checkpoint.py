@@ -69,6 +69,17 @@ def policy_state(policy) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items() if not _is_frozen_text_base(k)}
 
 
+def state_digest(policy) -> str:
+    """SHA-256 of the weights a checkpoint of ``policy`` would hold (``policy_state``: names, dtypes, shapes and
+    bytes), computed from the policy in memory: what a server serves, whatever path it was started with."""
+    h = hashlib.sha256()
+    for name, t in sorted(policy_state(policy).items()):
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
 def _atomic_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     tmp.write_bytes(data)

@@ -33,6 +33,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
 from mosar.policy.act import policy_actions
+from mosar.policy.checkpoint import state_digest
 from mosar.suites import SUITE
 from mosar.serve.wire import packb, unpackb
 
@@ -66,7 +67,10 @@ def policy_metadata(policy, checkpoint: str, num_steps: int) -> dict:
     """What a client needs to know to build observations and read actions."""
     text = getattr(policy, "text", None)
     tokens = {"prompt_tokens_read": int(text.max_tokens)} if hasattr(text, "max_tokens") else {}
+    first = next(iter(policy.parameters()), None)
     return {**tokens,"policy": getattr(policy, "architecture", type(policy).__name__), "checkpoint": str(checkpoint),
+            "weights_sha256": state_digest(policy),  # what is served, not the path it was started with
+            "device": str(first.device) if first is not None else "cpu",
             "chunk_horizon": int(policy.chunk_horizon), "action_dim": int(policy.action_dim),
             "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
             "cameras": list(policy.cfg.cameras), "image_size": int(policy.cfg.image_size),
