@@ -149,6 +149,14 @@ def test_tiny_evaluation_end_to_end(tmp_path):
         evaluate(str(other), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
     assert evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)["episodes"] == 5
     assert (tmp_path / "ev" / "identity.json").exists()
+    # another prompt file into the same directory: refused, not reported as one run's prompts (issue 45, case 2)
+    other_prompts = tmp_path / "q.yaml"
+    other_prompts.write_text("BowlStackingLeftOnRight:\n  - {text: 'put one bowl onto the other', type: S-LANG}\n")
+    with pytest.raises(ValueError, match="differs in prompts"):
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(other_prompts), reps=1, workers=1, progress=False)
+    (tmp_path / "ev" / "identity.json").write_text("[1]")
+    with pytest.raises(ValueError, match="identity.json' is not an evaluation identity"):
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
 
 
 def test_episode_noise_does_not_depend_on_the_batch():

@@ -9,7 +9,7 @@ from typing import Sequence
 
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
-from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity
+from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity, prompts_digest
 from mosar.eval.rollout import EpisodeResult, run_episodes
 from mosar.io import check_writable_dir, write_json_atomic
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
@@ -115,7 +115,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
     sampler_label = sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"
     digest = ("server " + json.dumps(policy.metadata, sort_keys=True)) if server else checkpoint_digest(resolve_checkpoint(checkpoint))
-    identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit)
+    identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit,
+                             prompts_digest(prompts))
     kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
     legacy_match = bool(kept) and (kept.get("checkpoint"), kept.get("num_steps"), kept.get("open_loop_steps"),
                                    kept.get("sampler", "euler")) == (checkpoint, num_steps, k_exec, sampler_label)
