@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -226,3 +227,25 @@ def test_episodes_are_written_as_waves_end_and_a_cut_protocol_resumes_where_it_s
                      workers=1, progress=False, time_limit=8)
     assert again["episodes"] == full["episodes"] == 2
     assert read_episodes(tmp_path / "ev" / "episodes.csv") == rows
+
+
+def test_report_keeps_every_run_and_says_when_settings_differ(tmp_path, capsys):
+    """Two runs whose directories share a name are both reported (issue 45, case 3); duplicate labels are refused;
+    runs evaluated under other settings (identity.json) are compared with a warning."""
+    from mosar.eval.identity import eval_identity
+    from mosar.eval.report import report
+
+    _fixture_run(tmp_path / "X" / "a" / "eval", {("SauceBottlesCrate", "p1"): 0})
+    _fixture_run(tmp_path / "Y" / "b" / "eval", {("SauceBottlesCrate", "p1"): 4})
+    runs = [str(tmp_path / "X" / "a" / "eval"), str(tmp_path / "Y" / "b" / "eval")]
+    text = report(runs, str(tmp_path / "r")).read_text()
+    assert "| unseen | 0.0 | 100.0 |" in text and "`a/eval`" in text and "`b/eval`" in text
+    with pytest.raises(ValueError, match="labels must differ, got x twice"):
+        report(runs, str(tmp_path / "r2"), labels=["x", "x"])
+    with pytest.raises(ValueError, match="given twice"):
+        report([runs[0], runs[0]], str(tmp_path / "r3"))
+    for run, limit in zip(runs, (16, 150)):
+        (Path(run) / "identity.json").write_text(json.dumps(eval_identity("d", "euler", 10, 4, "v1", limit)))
+    text = report(runs, str(tmp_path / "r4")).read_text()
+    assert "**Warning**: `b/eval` was evaluated under other settings than `a/eval`: time_limit 16 vs 150" in text
+    assert "time_limit 16 vs 150" in capsys.readouterr().err

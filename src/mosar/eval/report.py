@@ -3,6 +3,8 @@ paired t, prompts won / lost, bootstrap CI), PNG plots, and the paper's numbers 
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -20,6 +22,50 @@ TASK_SHORT = {"SauceBottlesCrate": "Sauce", "MustardInRightBin": "Mustard", "Lar
 
 def _label(run: Path) -> str:
     return run.name or str(run)
+
+
+def run_labels(runs: Sequence[str]) -> list[str]:
+    """Each run's name in a report: its directory's name, or as many trailing path parts as tell it from the
+    others (``a/eval``, ``b/eval``), so that no two runs share a column."""
+    parts = [Path(r).resolve().parts for r in runs]
+    if len(set(parts)) < len(parts):
+        dup = sorted({str(Path(r)) for r, p in zip(runs, parts) if parts.count(p) > 1})
+        raise ValueError(f"the same evaluation directory is given twice: {', '.join(dup)}")
+    depth = [1] * len(runs)
+    while True:
+        names = ["/".join(p[-d:]) or str(r) for p, d, r in zip(parts, depth, runs)]
+        clash = [i for i, n in enumerate(names) if names.count(n) > 1]
+        if not clash:
+            return names
+        for i in clash:
+            depth[i] += 1
+
+
+#: evaluation settings two runs must share to be compared (from each one's identity.json)
+SETTINGS = ("sampler", "num_steps", "open_loop_steps", "suite", "time_limit", "prompts")
+
+
+def settings_warnings(runs: Sequence[str], names: Sequence[str]) -> list[str]:
+    """One line per run evaluated under settings other than the first run's (its identity.json: sampler, N,
+    open-loop horizon, suite, time limit, prompt file); runs without an identity are not checked."""
+    def settings(run: str) -> dict | None:
+        path = Path(run) / "identity.json"
+        try:
+            kept = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        return {k: kept.get(k) for k in SETTINGS} if isinstance(kept, dict) else None
+
+    ref = settings(runs[0])
+    out = []
+    for run, name in zip(runs[1:], names[1:]):
+        mine = settings(run)
+        if ref is None or mine is None:
+            continue
+        diff = [f"{k} {ref[k]!r} vs {mine[k]!r}" for k in SETTINGS if ref[k] != mine[k]]
+        if diff:
+            out.append(f"`{name}` was evaluated under other settings than `{names[0]}`: {'; '.join(diff)}")
+    return out
 
 
 def _plot_prompt_distribution(rows_by_run: dict[str, list[dict]], protocol: str, path: Path) -> bool:
@@ -223,12 +269,18 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
         raise ValueError("mosar report needs at least one evaluation directory")
     if labels and len(labels) != len(runs):
         raise ValueError(f"got {len(labels)} labels for {len(runs)} runs")
+    if labels and len(set(labels)) < len(labels):
+        raise ValueError(f"labels must differ, got {', '.join(sorted({x for x in labels if list(labels).count(x) > 1}))} twice")
     logs = [training_log(t) for t in train_logs]  # a missing log fails before any work
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = list(labels) or [_label(Path(r)) for r in runs]
+    names = list(labels) or run_labels(runs)
     rows_by_run = {n: read_episodes(Path(r) / "episodes.csv") for n, r in zip(names, runs)}
     lines = ["# MOSAR report", "", "Runs: " + ", ".join(f"`{n}` ({r})" for n, r in zip(names, runs)), ""]
+    warnings = settings_warnings(runs, names)
+    for w in warnings:
+        print(f"mosar report: warning: {w.replace('`', '')}", file=sys.stderr)
+    lines += [f"**Warning**: {w}; their differences mix the setting with the policy." for w in warnings] + ([""] if warnings else [])
     summaries = {n: summarise(rows) for n, rows in rows_by_run.items()}
     protocols = [p for p in dict.fromkeys(p for s in summaries.values() for p in s)]
     lines += ["## Success by protocol (%)", "", "| Protocol | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
