@@ -12,10 +12,11 @@ import torch
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.eval.study_report import pooled_rates
+from mosar.eval.summary import read_episodes, write_episodes
 from mosar.study import CORE, SIZES, build_report, evaluated, plan_runs, resolve_methods, run_configs, study
 
 
-def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
+def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, capsys):
     torch.manual_seed(0)
     policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
     base = str(save_policy(tmp_path / "base", policy))
@@ -43,6 +44,19 @@ def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path):
     strip = lambda r: json.loads(json.dumps({m: {p: {k: v for k, v in e.items() if k != "train_seconds_per_run"} for p, e in d.items()}
                                              for m, d in r.items()}))
     assert strip(again) == strip(result)
+    # another study's tasks into the same --out: refused before any work, never reported as this one's (issue 45, 4)
+    with pytest.raises(ValueError, match="holds a study on tasks SauceBottlesCrate, not MustardInRightBin"):
+        study(str(out), "quick", "core", base=base, workers=1, progress=False, tasks=["MustardInRightBin"])
+    # a half-evaluated run is paired with a warning, not silently
+    path = out / "eval" / "ppo_s0" / "episodes.csv"
+    rows = read_episodes(path)
+    first = next(r["prompt"] for r in rows if r["protocol"] == "unseen")
+    write_episodes(path, [r for r in rows if not (r["protocol"] == "unseen" and r["prompt"] == first)])  # one prompt unrun
+    capsys.readouterr()
+    partial = study(str(out), "quick", "core", report_only=True, progress=False)
+    n = result["ppo"]["unseen"]["pairs_vs_base"]
+    assert partial["ppo"]["unseen"]["incomplete_vs_base"] == [n - 1, n]
+    assert f"ppo pairs {n - 1} of base's {n} unseen prompts" in capsys.readouterr().err
 
 
 def test_pooling_averages_seeds_per_prompt_then_pairs():

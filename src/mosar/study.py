@@ -148,12 +148,27 @@ def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root:
     return configs
 
 
-def evaluated(eval_dir: Path, protocols: Sequence[str]) -> bool:
-    """Whether a run's evaluation is complete: its training log is there and its episodes cover every protocol."""
+def evaluated(eval_dir: Path, protocols: Sequence[str], tasks: Sequence[str] | None = None) -> bool:
+    """Whether a run's evaluation is complete: its training log is there and its episodes cover every protocol
+    (and, given ``tasks``, were made on those training tasks: ``check_study_tasks``)."""
     path = eval_dir / "episodes.csv"
     if not (path.exists() and (eval_dir / "train_metrics.jsonl").exists()):
         return False
+    if tasks is not None:
+        check_study_tasks(eval_dir, tasks)
     return set(protocols) <= {r["protocol"] for r in read_episodes(path)}
+
+
+def check_study_tasks(eval_dir: Path, tasks: Sequence[str]) -> None:
+    """Refuse an evaluation directory whose trained / unseen episodes are on other training tasks than ``tasks``:
+    a study on other tasks lives there, and its runs would be reported as this one's."""
+    path = eval_dir / "episodes.csv"
+    if not path.exists():
+        return
+    there = sorted({r["task"] for r in read_episodes(path) if r["protocol"] in ("trained", "unseen")})
+    if there and set(there) != set(tasks):
+        raise ValueError(f"{str(eval_dir)!r} holds a study on tasks {', '.join(there)}, not {', '.join(sorted(tasks))}: "
+                         f"choose another --out")
 
 
 def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
@@ -168,6 +183,8 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     tasks = sz.tasks or preset.tasks
     runs = plan_runs(sz, names)
     configs = run_configs(sz, runs, base, root, workers, device)  # every configuration validated before training any
+    for d in [root / "eval" / "base", *(root / "eval" / f"{m}_s{s}" for m, s in runs)]:
+        check_study_tasks(d, tasks)  # another study's runs are never reported as this one's
     eval_kw = dict(trials=sz.trials, reps=sz.reps, prompts=prompts, workers=workers, tasks=tasks, progress=progress,
                    time_limit=sz.time_limit, seeds=sz.eval_seeds, device=device)
     t0 = time.perf_counter()
@@ -175,7 +192,7 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)
     for (m, s), cfg in configs.items():
         run_dir, eval_dir = Path(cfg.out), root / "eval" / f"{m}_s{s}"
-        if evaluated(eval_dir, protocols):  # e.g. a fresh clone of committed results: runs/ is not in git
+        if evaluated(eval_dir, protocols, tasks):  # e.g. a fresh clone of committed results: runs/ is not in git
             console.print(f"[bold]skip[/] {m} seed {s}: {eval_dir} already holds its training log and every protocol")
             continue
         console.print(f"[bold]train[/] {m} seed {s} -> {run_dir}")

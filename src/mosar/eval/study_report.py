@@ -5,6 +5,7 @@ per-episode, success averaged over seeds) and are paired with the base and with 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -90,6 +91,10 @@ def build_report(root: Path, labels: Sequence[str], ablations: Sequence[str], na
                     c = compare(rates[ref][p], r)
                     entry |= {f"diff_vs_{tag}": c.mean_difference, f"t_vs_{tag}": c.t_statistic, f"won_lost_vs_{tag}": [c.won, c.lost],
                               f"ci_vs_{tag}": [c.ci_low, c.ci_high], f"pairs_vs_{tag}": c.prompts}
+                    if c.prompts < len(rates[ref][p]):  # e.g. a half-evaluated run: say so, do not pair silently
+                        print(f"mosar study: warning: {m} pairs {c.prompts} of {ref}'s {len(rates[ref][p])} {p} "
+                              f"{'prompts' if p in PROMPT_LEVEL else 'episodes'} (an incomplete evaluation?)", file=sys.stderr)
+                        entry[f"incomplete_vs_{tag}"] = [c.prompts, len(rates[ref][p])]
             rows = [row for rs in evals[m].values() for row in rs if row["protocol"] == p]
             entry["outcomes"] = outcome_shares(rows)
             entry["language_share_of_failures"] = language_share_of_failures(rows)
