@@ -9,6 +9,7 @@ import torch
 
 from mosar.data import task_prompts
 from mosar.envs.scenes import TRAINING_TASKS
+from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import load_policy, save_policy
 from mosar.policy.pi05 import PI05_TINY, Pi05Config, Pi05Policy, lerobot_state_dict, load_lerobot_state_dict
 from mosar.policy.pi05.modeling import joint_attention_mask, time_embedding
@@ -190,7 +191,7 @@ def test_one_mosar_iteration_of_a_tiny_pi05_on_the_embedded_suite(tokenizer_dir,
     assert isinstance(load_policy(tmp_path / "run"), Pi05Policy)  # the run's checkpoint is a pi0.5 again
 
 
-def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path):
+def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path, capsys):
     from safetensors.torch import save_file
 
     from mosar.cli import main
@@ -217,6 +218,12 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
     src = _randomised(tokenizer_dir, seed=3)
     assert torch.equal(imported.model.time_mlp_in.weight, src.model.time_mlp_in.weight)
     assert main(["train", "--policy", "pi05", "--checkpoint", str(lerobot), "--out", str(tmp_path / "r2")]) == 2  # no tokenizer
+    builtin = save_policy(tmp_path / "builtin", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1,
+                                                                            expert_layers=1, chunk_horizon=4)))
+    capsys.readouterr()
+    assert main(["train", "--policy", "pi05", "--checkpoint", str(builtin), "--out", str(tmp_path / "r3")]) == 2
+    assert "holds a 'mosar-builtin-vla/1' policy, not 'mosar-pi05/1'" in capsys.readouterr().err  # issue 45, case 5
+    assert not (tmp_path / "r3" / "latest").exists()
     # served over openpi's protocol like any MOSAR policy
     with PolicyServer(trained, checkpoint=str(out), port=0, num_steps=3) as server:
         from openpi_client.websocket_client_policy import WebsocketClientPolicy

@@ -250,9 +250,14 @@ def _pop_option(args: list[str], flag: str, default: str) -> str:
 def _pi05_train_config(cfg, tokenizer: str, size: str):
     """``--policy pi05``: a MOSAR pi0.5 checkpoint is used as it is; a LeRobot pi05 directory is
     imported once into ``OUT/pi05_base`` (with ``--tokenizer``) and training starts from there."""
+    from mosar.policy.pi05 import ARCHITECTURE as PI05_ARCHITECTURE  # startup
     from mosar.policy.pi05.convert import is_mosar_checkpoint, make_pi05_checkpoint  # startup
 
     if is_mosar_checkpoint(cfg.checkpoint):
+        arch = json.loads((Path(cfg.checkpoint) / "config.json").read_text()).get("architecture")
+        if arch != PI05_ARCHITECTURE:  # e.g. the built-in VLA: it would train without a word about --policy
+            raise ValueError(f"--policy pi05 but --checkpoint {cfg.checkpoint!r} holds a {arch!r} policy, not "
+                             f"{PI05_ARCHITECTURE!r}; drop --policy pi05 to post-train it, or pass a pi0.5 checkpoint")
         return cfg
     if not tokenizer:
         raise ValueError(f"--checkpoint {cfg.checkpoint!r} is not a MOSAR checkpoint; importing LeRobot pi05 weights needs --tokenizer DIR")

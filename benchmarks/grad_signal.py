@@ -1,0 +1,269 @@
+"""Which RL setting carries signal? The split-half gradient cosine on real rollout batches, against its null.
+
+One pool of real episodes of the base (the trainer's own rollout: hybrid sampler, ``--waves`` waves of
+``--envs`` envs, k = ``--rollouts-per-state`` rollouts of each initial state, one of the task's training
+prompts per wave as App. A.5), then for each setting every episode's advantage-weighted score gradient
+``u_e = grad sum_t A_{e,t} log p_{e,t}`` (count-sketched, ``mosar.rl.signal``), and for batches of
+``--episodes`` episodes the cosine between the gradients of two random halves of the groups
+(``--draws`` draws), beside the same with the advantages' link to the episodes broken (group advantages
+shuffled within their groups; critic advantages given random signs). The grid:
+
+- ``adv``: ``group`` (GRPO: success standardised within the k rollouts of a state) or ``critic`` (GAE(0.99,
+  0.95) on a value head fitted to the episodes' discounted successes, cross-fitted on the other half of the
+  groups, normalised over the pool; its explained variance is printed);
+- ``k``: rollouts per state (group advantages on the first k of each group of the pool);
+- ``logp``: the chunk's log-prob over all H steps (Eq. A3) or the ``executed`` steps only;
+- ``params``: which parameters the gradient is over (``expert``; ``expert+lora``).
+
+The stochastic window J and the noise level change the rollouts: ``--window`` makes a pool with another J.
+Prints a table and writes ``OUT/signal.json`` and ``OUT/signal.md``; the pool is kept in ``OUT/pool.pt``
+(a second run with other settings reuses it).
+
+    python benchmarks/grad_signal.py --task LargerObjectRaisinBoxInBin --waves 8 --envs 128 --out runs/grad_signal
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.progress import Progress
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from mosar.flow.sampling import transition_logprob  # noqa: E402
+from mosar.io import write_json_atomic, write_text_atomic  # noqa: E402
+from mosar.method.config import CPU_TRAIN  # noqa: E402
+from mosar.method.trainer import Trainer  # noqa: E402
+from mosar.policy.checkpoint import packaged_base  # noqa: E402
+from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, shuffle_within_groups  # noqa: E402
+from mosar.rl.signal import CountSketch, episodes_for_cosine, split_half_cosines, split_half_snr  # noqa: E402
+
+
+def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
+    """``waves`` rollouts of the (unchanged) base, each at its own layouts and training prompt."""
+    keep = ("vision", "state", "x_t", "x_next", "t", "env", "chunk")
+    parts: dict[str, list] = {k: [] for k in (*keep, "prompt", "episode")}
+    ep_success, ep_group, ep_chunks, ep_term = [], [], [], []
+    n = trainer.num_envs
+    bar = progress.add_task("rollout waves", total=waves)
+    for w in range(waves):
+        trainer.iteration = w
+        plans, _ = trainer.plan()
+        raw = trainer.rollout(plans)
+        for k in keep:
+            parts[k].append(getattr(raw, k))
+        parts["prompt"] += [plans[e].prompt for e in raw.env.tolist()]
+        parts["episode"].append(raw.env + w * n)
+        ep_success.append(raw.success.astype(np.float32))
+        ep_group.append(w * (n // trainer.group_size) + np.arange(n) // trainer.group_size)
+        ep_chunks.append(raw.valid.sum(0))
+        ep_term.append(raw.term.any(0))
+        progress.advance(bar)
+    pool = {k: torch.cat(v) for k, v in parts.items() if k != "prompt"}
+    pool.update(prompt=parts["prompt"], success=np.concatenate(ep_success), group=np.concatenate(ep_group),
+                chunks=np.concatenate(ep_chunks), terminated=np.concatenate(ep_term), group_size=trainer.group_size)
+    return pool
+
+
+def discounted_returns(pool: dict, gamma: float) -> torch.Tensor:
+    """Per sample the episode's discounted success, gamma^(chunks left - 1) * success (reward at the last chunk)."""
+    last = torch.from_numpy(pool["chunks"])[pool["episode"]] - 1
+    succ = torch.from_numpy(pool["success"])[pool["episode"]]
+    return succ * gamma ** (last - pool["chunk"]).float()
+
+
+@torch.no_grad()
+def pooled_features(policy, pool: dict, batch: int = 512) -> torch.Tensor:
+    out = []
+    for i in range(0, len(pool["episode"]), batch):
+        sl = slice(i, i + batch)
+        out.append(policy.encode_prefix(pool["vision"][sl], pool["state"][sl], pool["prompt"][sl]).pooled.float())
+    return torch.cat(out)
+
+
+def fit_critic(policy, feats: torch.Tensor, returns: torch.Tensor, train: torch.Tensor, steps: int, seed: int):
+    """A copy of the policy's value head fitted (Adam, MSE) on the ``train`` samples; returns the head."""
+    torch.manual_seed(seed)
+    head = copy.deepcopy(policy.value_head).requires_grad_(True)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
+    idx = torch.nonzero(train).squeeze(1)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        mb = idx[torch.randint(len(idx), (256,), generator=g)]
+        loss = (head(feats[mb]).squeeze(-1) - returns[mb]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return head
+
+
+def critic_advantages(policy, pool: dict, gamma: float, lam: float, steps: int, seed: int) -> tuple[torch.Tensor, float]:
+    """GAE advantages per sample from a value head cross-fitted on the other half of the groups, normalised
+    over the pool; and the critic's explained variance of the discounted returns (held-out halves)."""
+    feats = pooled_features(policy, pool)
+    ret = discounted_returns(pool, gamma)
+    fold = torch.from_numpy(pool["group"] % 2 == 1)[pool["episode"]]
+    values = torch.zeros_like(ret)
+    for f in (False, True):
+        head = fit_critic(policy, feats, ret, fold != f, steps, seed)
+        with torch.no_grad():
+            values[fold == f] = head(feats[fold == f]).squeeze(-1)
+    ev = 1.0 - float((ret - values).var() / ret.var())
+    adv = torch.zeros_like(ret)
+    for e in torch.unique(pool["episode"]).tolist():  # one (T, 1) GAE per episode
+        rows = torch.nonzero(pool["episode"] == e).squeeze(1)
+        rows = rows[torch.argsort(pool["chunk"][rows])]
+        v = values[rows][:, None]
+        r = torch.zeros_like(v)
+        term = torch.zeros_like(v, dtype=torch.bool)
+        if pool["terminated"][e]:
+            r[-1], term[-1] = float(pool["success"][e]), True
+        nv = torch.cat([v[1:], torch.zeros(1, 1)])  # the time limit ends the task: nothing after it
+        trunc = ~term
+        trunc[:-1] = False
+        a, _ = gae(r, v, nv, term, trunc, gamma, lam)
+        adv[rows] = a[:, 0]
+    return normalize_advantages(adv), ev
+
+
+def episode_gradients(policy, pool: dict, weights: torch.Tensor | None, params: list, sketch: CountSketch,
+                      steps: int | None, cfg, with_lora: bool, progress: Progress, label: str) -> torch.Tensor:
+    """Per episode the sketch of ``grad sum_t w_t log p_t`` (``weights`` None: w = 1, the score sum)."""
+    episodes = torch.unique(pool["episode"]).tolist()
+    out = torch.zeros(len(episodes), sketch.buckets)
+    bar = progress.add_task(label, total=len(episodes))
+    for j, e in enumerate(episodes):
+        rows = torch.nonzero(pool["episode"] == e).squeeze(1)
+        prompts = [pool["prompt"][i] for i in rows.tolist()]
+        with torch.set_grad_enabled(with_lora):
+            prefix = policy.encode_prefix(pool["vision"][rows], pool["state"][rows], prompts)
+        logp = transition_logprob(lambda x, t: policy.velocity(prefix, x, t), pool["x_t"][rows], pool["x_next"][rows],
+                                  pool["t"][rows], cfg.num_denoise_steps, cfg.noise_level, steps)
+        w = torch.ones(len(rows)) if weights is None else weights[rows]
+        grads = torch.autograd.grad((w * logp).sum(), params, allow_unused=True)
+        flat = torch.cat([(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params)])
+        out[j] = sketch(flat)
+        progress.advance(bar)
+    return out
+
+
+def summarise(cos: np.ndarray, null: np.ndarray, episodes: int) -> dict:
+    snr = split_half_snr(float(cos.mean()), episodes / 2)
+    return {"episodes": episodes, "cos": float(cos.mean()), "cos_sd": float(cos.std(ddof=1)), "null": float(null.mean()),
+            "null_sd": float(null.std(ddof=1)), "snr_per_episode": snr, "episodes_for_cos_0.5": episodes_for_cosine(snr)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="LargerObjectRaisinBoxInBin")
+    ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
+    ap.add_argument("--waves", type=int, default=8)
+    ap.add_argument("--envs", type=int, default=128, help="envs per wave")
+    ap.add_argument("--rollouts-per-state", type=int, default=8)
+    ap.add_argument("--window", type=int, default=CPU_TRAIN.stochastic_window, help="stochastic window J of the rollouts")
+    ap.add_argument("--episodes", type=int, nargs="+", default=[128, 256, 512, 1024], help="batch sizes to score")
+    ap.add_argument("--ks", type=int, nargs="+", default=[2, 4, 8], help="rollouts per state for group advantages")
+    ap.add_argument("--params", nargs="+", default=["expert", "expert+lora"], choices=["expert", "expert+lora"])
+    ap.add_argument("--logp", nargs="+", default=["all", "executed"], choices=["all", "executed"])
+    ap.add_argument("--advs", nargs="+", default=["group", "critic"], choices=["group", "critic"])
+    ap.add_argument("--draws", type=int, default=40)
+    ap.add_argument("--buckets", type=int, default=2**16)
+    ap.add_argument("--critic-steps", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/grad_signal")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = replace(CPU_TRAIN, method="grpo", tasks=(a.task,), envs_per_task=a.envs, grpo_group_size=a.rollouts_per_state,
+                  stochastic_window=a.window, checkpoint=a.checkpoint or str(packaged_base()), out=str(out / "trainer"),
+                  seed=a.seed, tensorboard=False, probe_per_cell=0)
+    trainer = Trainer(cfg, progress=False)
+    policy = trainer.policy
+    rng = np.random.default_rng(a.seed)
+    t0 = time.perf_counter()
+    with Progress() as progress:
+        pool_path = out / f"pool_J{a.window}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
+        if pool_path.exists():
+            pool = torch.load(pool_path, weights_only=False)
+        else:
+            pool = collect_pool(trainer, a.waves, progress)
+            torch.save(pool, pool_path)
+        trainer.close()
+        t_pool = time.perf_counter() - t0
+        n_ep = len(pool["success"])
+        print(f"pool: {n_ep} episodes, {len(pool['episode'])} transitions, success {pool['success'].mean():.3f}, "
+              f"{t_pool:.0f} s")
+        k_pool = pool["group_size"]
+        groups = pool["group"]
+        rows = []
+        critic = {}
+        if "critic" in a.advs:
+            adv_c, ev = critic_advantages(policy, pool, cfg.gamma, cfg.gae_lambda, a.critic_steps, a.seed)
+            critic = {"adv": adv_c, "explained_variance": ev}
+            print(f"critic (cross-fitted value head): explained variance {ev:.3f} of the discounted returns")
+        sketch = None
+        for pname in a.params:
+            names = ["expert"] + (["language_lora"] if pname == "expert+lora" else [])
+            params = [p for g in names for p in policy.parameter_groups()[g]]
+            for p in params:
+                p.requires_grad_(True)
+            sketch = CountSketch(sum(p.numel() for p in params), a.buckets, a.seed)
+            for scope in a.logp:
+                steps = trainer.k_exec if scope == "executed" else None
+                t1 = time.perf_counter()
+                score = episode_gradients(policy, pool, None, params, sketch, steps, cfg, pname != "expert", progress,
+                                          f"score {pname} {scope}")
+                sec = time.perf_counter() - t1
+                if "group" in a.advs:
+                    succ = torch.from_numpy(pool["success"])
+                    for k in a.ks:
+                        sel = np.nonzero(np.arange(n_ep) % k_pool < k)[0]  # the first k rollouts of each state
+                        adv = grpo_advantages(succ[sel], k)
+                        null = shuffle_within_groups(adv, k, torch.Generator().manual_seed(a.seed))
+                        u, u0 = adv[:, None] * score[sel], null[:, None] * score[sel]
+                        for n in a.episodes:
+                            if n > len(sel):
+                                continue
+                            c = split_half_cosines(u, groups[sel], n // k, a.draws, rng)
+                            c0 = split_half_cosines(u0, groups[sel], n // k, a.draws, rng)
+                            rows.append({"adv": "group", "k": k, "logp": scope, "params": pname, **summarise(c, c0, n),
+                                         "seconds_per_episode": sec / n_ep})
+                if "critic" in a.advs:
+                    t1 = time.perf_counter()
+                    u = episode_gradients(policy, pool, critic["adv"], params, sketch, steps, cfg, pname != "expert",
+                                          progress, f"critic {pname} {scope}")
+                    sec = time.perf_counter() - t1
+                    signs = torch.from_numpy(rng.choice([-1.0, 1.0], n_ep).astype(np.float32))
+                    for n in a.episodes:
+                        if n > n_ep:
+                            continue
+                        c = split_half_cosines(u, groups, n // k_pool, a.draws, rng)
+                        c0 = split_half_cosines(signs[:, None] * u, groups, n // k_pool, a.draws, rng)
+                        rows.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, **summarise(c, c0, n),
+                                     "seconds_per_episode": sec / n_ep})
+    meta = {"task": a.task, "checkpoint": cfg.checkpoint, "window": a.window, "waves": a.waves, "envs": a.envs,
+            "rollouts_per_state": k_pool, "pool_episodes": n_ep, "pool_success": float(pool["success"].mean()),
+            "draws": a.draws, "buckets": a.buckets, "seed": a.seed, "pool_seconds": t_pool,
+            "critic_explained_variance": critic.get("explained_variance")}
+    write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows})
+    lines = ["| adv | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['adv']} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
+                     f"{r['cos_sd']:.3f} | {r['null']:+.3f} ± {r['null_sd']:.3f} | {r['snr_per_episode']:.2e} | "
+                     f"{r['episodes_for_cos_0.5']:.0f} |")
+    table = "\n".join(lines)
+    write_text_atomic(out / f"signal_J{a.window}.md", table + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
