@@ -249,3 +249,20 @@ def test_report_keeps_every_run_and_says_when_settings_differ(tmp_path, capsys):
     text = report(runs, str(tmp_path / "r4")).read_text()
     assert "**Warning**: `b/eval` was evaluated under other settings than `a/eval`: time_limit 16 vs 150" in text
     assert "time_limit 16 vs 150" in capsys.readouterr().err
+
+
+def test_a_second_evaluation_into_a_busy_out_fails_at_once(tmp_path):
+    """Two evaluations into one --out lost rows (issue 45, case 6): the second now fails, naming the holder."""
+    from mosar.eval.run import evaluate
+    from mosar.io import exclusive_dir
+    from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
+    from mosar.policy.checkpoint import save_policy
+
+    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1,
+                                                                  chunk_horizon=4)))
+    out = tmp_path / "ev"
+    out.mkdir()
+    with exclusive_dir(out, "evaluation"):  # as another process's running evaluation holds it
+        with pytest.raises(ValueError, match="is in use by another evaluation"):
+            evaluate(str(ck), ["teacher"], str(out), trials=1, tasks=["MustardInRightBin"], workers=1, progress=False)
+    assert not (out / "episodes.csv").exists()

@@ -11,7 +11,7 @@ from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity, prompts_digest
 from mosar.eval.rollout import EpisodeResult, run_episodes
-from mosar.io import check_writable_dir, write_json_atomic
+from mosar.io import check_writable_dir, exclusive_dir, write_json_atomic
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 from mosar.policy.device import resolve_device
 from mosar.constants import PAPER_ROBOLAB
@@ -111,42 +111,43 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         sde = (stochastic_window, noise_level)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "episodes.csv"
-    rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
-    sampler_label = sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"
-    digest = ("server " + json.dumps(policy.metadata, sort_keys=True)) if server else checkpoint_digest(resolve_checkpoint(checkpoint))
-    identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit,
-                             prompts_digest(prompts))
-    kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
-    legacy_match = bool(kept) and (kept.get("checkpoint"), kept.get("num_steps"), kept.get("open_loop_steps"),
-                                   kept.get("sampler", "euler")) == (checkpoint, num_steps, k_exec, sampler_label)
-    check_identity(out_dir, identity, bool(rows), legacy_match)  # refuses another policy's or setting's episodes
-    done = {episode_key(r) for r in rows}
-    todo = [r for r in reqs if episode_key(EpisodeResult(r, False, 0).row()) not in done]
-    before = float(kept.get("seconds", 0.0)) if rows else 0.0  # seconds spent on the kept episodes by earlier calls
-    t0 = time.perf_counter()
-    backend = None  # one set of env workers for every protocol (reconfigured per wave)
-    try:
-        for proto in dict.fromkeys(r.protocol for r in todo):
-            preqs = [r for r in todo if r.protocol == proto]
-            if backend is None:
-                backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
-            base_rows = list(rows)
-            # written after every wave: an interrupted evaluation (a killed server, Ctrl-C) resumes at that wave
-            on_wave = lambda done_results, base_rows=base_rows: write_episodes(path, base_rows + [r.row() for r in done_results])
-            results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
-                                   open_loop_steps=k_exec, sde=sde, on_wave=on_wave)
-            rows += [r.row() for r in results]
-            write_episodes(path, rows)
-    finally:
-        if backend is not None:
-            backend.close()
-        if server:
-            policy.close()
-    summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
-               "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec, "suite": env_config.suite,
-               "sampler": sampler_label}
-    write_json_atomic(out_dir / "summary.json", summary)
-    (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
-    Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")
-    return summary
+    with exclusive_dir(out_dir, "evaluation"):  # a second eval into the same --out fails at once, naming this one
+        path = out_dir / "episodes.csv"
+        rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
+        sampler_label = sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"
+        digest = ("server " + json.dumps(policy.metadata, sort_keys=True)) if server else checkpoint_digest(resolve_checkpoint(checkpoint))
+        identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit,
+                                 prompts_digest(prompts))
+        kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
+        legacy_match = bool(kept) and (kept.get("checkpoint"), kept.get("num_steps"), kept.get("open_loop_steps"),
+                                       kept.get("sampler", "euler")) == (checkpoint, num_steps, k_exec, sampler_label)
+        check_identity(out_dir, identity, bool(rows), legacy_match)  # refuses another policy's or setting's episodes
+        done = {episode_key(r) for r in rows}
+        todo = [r for r in reqs if episode_key(EpisodeResult(r, False, 0).row()) not in done]
+        before = float(kept.get("seconds", 0.0)) if rows else 0.0  # seconds spent on the kept episodes by earlier calls
+        t0 = time.perf_counter()
+        backend = None  # one set of env workers for every protocol (reconfigured per wave)
+        try:
+            for proto in dict.fromkeys(r.protocol for r in todo):
+                preqs = [r for r in todo if r.protocol == proto]
+                if backend is None:
+                    backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
+                base_rows = list(rows)
+                # written after every wave: an interrupted evaluation (a killed server, Ctrl-C) resumes at that wave
+                on_wave = lambda done_results, base_rows=base_rows: write_episodes(path, base_rows + [r.row() for r in done_results])
+                results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
+                                       open_loop_steps=k_exec, sde=sde, on_wave=on_wave)
+                rows += [r.row() for r in results]
+                write_episodes(path, rows)
+        finally:
+            if backend is not None:
+                backend.close()
+            if server:
+                policy.close()
+        summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
+                   "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec, "suite": env_config.suite,
+                   "sampler": sampler_label}
+        write_json_atomic(out_dir / "summary.json", summary)
+        (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
+        Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")
+        return summary
