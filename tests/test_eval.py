@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mosar.envs.tabletop import EnvConfig
 from mosar.eval import protocols as P
@@ -42,6 +44,10 @@ def test_prompt_file_validation(tmp_path):
         "SauceBottlesCrate: []\n": "non-empty list",
         "[1, 2]\n": "must map task names",
         "SauceBottlesCrate: [\n": "not valid YAML",
+        "SauceBottlesCrate:\n  - {text: ok, type: [a]}\n": r"unknown type \['a'\]",  # a list, not a TypeError
+        'SauceBottlesCrate:\n  - "bad \\ud800 text"\n': "lone surrogate",
+        "SauceBottlesCrate:\n  - &a ok\n  - *a\n": "aliases .* are not allowed",
+        "SauceBottlesCrate:\n  - " + "x" * 1001 + "\n": "1,001 characters; at most 1000",
     }
     for i, (text, msg) in enumerate(cases.items()):
         f = tmp_path / f"bad{i}.yaml"
@@ -50,6 +56,15 @@ def test_prompt_file_validation(tmp_path):
             P.load_prompt_file(f)
     with pytest.raises(FileNotFoundError):
         P.load_prompt_file(tmp_path / "missing.yaml")
+    big = tmp_path / "big.yaml"
+    big.write_text("SauceBottlesCrate:\n" + "  - 'put the sauce in the crate'\n" * 40_000)
+    with pytest.raises(ValueError, match="bytes; at most 1,048,576 are read"):
+        P.load_prompt_file(big)
+    bomb = tmp_path / "bomb.yaml"  # the 435-byte billion-laughs shape: refused at its first alias, in no time
+    bomb.write_text("a: &a ['x','x','x','x','x','x','x','x','x']\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
+                    "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\nSauceBottlesCrate: [*d]\n")
+    with pytest.raises(ValueError, match="aliases"):
+        P.load_prompt_file(bomb)
     with pytest.raises(ValueError, match="unknown protocol"):
         P.build("everything")
 
@@ -266,3 +281,27 @@ def test_a_second_evaluation_into_a_busy_out_fails_at_once(tmp_path):
         with pytest.raises(ValueError, match="is in use by another evaluation"):
             evaluate(str(ck), ["teacher"], str(out), trials=1, tasks=["MustardInRightBin"], workers=1, progress=False)
     assert not (out / "episodes.csv").exists()
+
+
+_yaml_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=30),
+                            lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=12), kids, max_size=4),
+                            max_leaves=20)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.dictionaries(st.sampled_from(["SauceBottlesCrate", "MustardInRightBin", "NoSuchTask"]) | st.text(max_size=8),
+                            _yaml_values, max_size=3))
+def test_prompt_file_loading_accepts_or_names_the_problem_in_one_bounded_line(tmp_path, data):
+    """Property: whatever a YAML prompt file holds, loading returns valid prompts or raises ValueError with a short
+    message, never another exception (issue 45's property test for prompt files)."""
+    import yaml
+
+    f = tmp_path / "p.yaml"
+    f.write_text(yaml.safe_dump(data, allow_unicode=True))
+    try:
+        out = P.load_prompt_file(f)
+    except ValueError as e:
+        assert len(str(e)) < 1000 and "\n" not in str(e)
+    else:
+        for task, entries in out.items():
+            assert task in data and all(isinstance(t, str) and t.strip() and ty in P.PROMPT_TYPES for t, ty in entries)

@@ -64,8 +64,10 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
     from mosar.envs.scenes import TASKS, get_task  # startup
     from mosar.envs.tabletop import EnvConfig  # startup
     from mosar.envs.tools import cells_to_dict, evaluate_expert  # startup
-    from mosar.io import write_json_atomic  # startup
+    from mosar.io import check_writable_dir, write_json_atomic  # startup
 
+    if out:
+        check_writable_dir(Path(out).parent, "--out's directory")  # before the episodes, not after them
     names = list(tasks) or list(TASKS)
     for t in names:
         get_task(t)

@@ -25,7 +25,7 @@ from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
 from mosar.eval.summary import language_share_of_failures, write_episodes
 from mosar.eval.rollout import run_episodes
-from mosar.io import write_json_atomic
+from mosar.io import check_writable_dir, write_json_atomic
 from mosar.policy.act import executed_steps
 from mosar.policy.checkpoint import load_policy
 
@@ -92,6 +92,8 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     from rich.console import Console
     from rich.table import Table
 
+    if out:
+        check_writable_dir(out)  # before the episodes, not after them
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     env_config = env_config_for(policy, suite=suite)  # an unknown suite fails here

@@ -81,9 +81,36 @@ def distractors(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 24, seed: i
 PROMPT_TYPES = set(PERTURBATION_TYPES) | set(INSTRUCTION_LEVELS) | {"teacher", "custom"}
 
 
+#: bounds on a user prompt file, checked before it is parsed or any episode is planned
+MAX_PROMPT_FILE_BYTES = 1 << 20  # 1 MiB: ~10,000 prompts of 100 characters
+MAX_PROMPT_CHARS = 1000  # one instruction; the built-in encoder reads far fewer
+MAX_PROMPTS_PER_TASK = 1000
+
+
+def _short(x, limit: int = 80) -> str:
+    """``repr(x)`` cut to ``limit`` characters: an error message never echoes a megabyte of input."""
+    r = repr(x)
+    return r if len(r) <= limit else r[:limit] + f"... ({len(r)} characters)"
+
+
+def _no_alias_loader():
+    """yaml's safe loader without aliases: a 400-byte alias bomb expands to gigabytes; prompt files need none."""
+    import yaml
+
+    class NoAliases(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                mark = self.peek_event().start_mark
+                raise yaml.YAMLError(f"YAML aliases (*name) are not allowed in a prompt file (line {mark.line + 1})")
+            return super().compose_node(parent, index)
+
+    return NoAliases
+
+
 def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
     """A user prompt file (YAML or JSON): ``{task: [{text: ..., type: ...}, ...]}``, validated;
-    an unknown task, an empty text or an unknown type raises naming the entry."""
+    an unknown task, an empty, over-long or non-UTF-8 text or an unknown type raises naming the entry. At most
+    ``MAX_PROMPT_FILE_BYTES``, no YAML aliases, ``MAX_PROMPTS_PER_TASK`` entries of ``MAX_PROMPT_CHARS``."""
     import yaml
 
     p = Path(path)
@@ -91,34 +118,46 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
         raise FileNotFoundError(f"prompt file {str(p)!r} does not exist")
     if p.is_dir():
         raise ValueError(f"prompt file {str(p)!r} is a directory; pass a YAML or JSON file")
+    size = p.stat().st_size
+    if size > MAX_PROMPT_FILE_BYTES:
+        raise ValueError(f"prompt file {str(p)!r} is {size:,} bytes; at most {MAX_PROMPT_FILE_BYTES:,} are read")
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+        data = yaml.load(p.read_text(encoding="utf-8"), Loader=_no_alias_loader())
     except UnicodeDecodeError as err:
         raise ValueError(f"prompt file {str(p)!r} is not UTF-8 text (byte {err.start}); pass a YAML or JSON file") from None
     except yaml.YAMLError as err:
-        raise ValueError(f"prompt file {str(p)!r} is not valid YAML/JSON: {err}") from None
+        raise ValueError(f"prompt file {str(p)!r} is not valid YAML/JSON: {_short(' '.join(str(err).split()), 300)}") from None
     if not isinstance(data, dict) or not data:
         raise ValueError(f"prompt file {str(p)!r} must map task names to lists of {{text, type}} entries")
     out: dict[str, list[tuple[str, str]]] = {}
     for task, entries in data.items():
-        if task not in TASKS:
-            raise ValueError(f"prompt file {str(p)!r}: unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+        if not isinstance(task, str) or task not in TASKS:
+            raise ValueError(f"prompt file {str(p)!r}: unknown task {_short(task)}; known tasks: {', '.join(TASKS)}")
         if not isinstance(entries, list) or not entries:
             raise ValueError(f"prompt file {str(p)!r}: task {task!r} needs a non-empty list of entries")
+        if len(entries) > MAX_PROMPTS_PER_TASK:
+            raise ValueError(f"prompt file {str(p)!r}: task {task!r} has {len(entries)} entries; at most {MAX_PROMPTS_PER_TASK}")
         out[task] = []
         for i, e in enumerate(entries):
             where = f"prompt file {str(p)!r}: {task}[{i}]"
             if isinstance(e, str):
                 e = {"text": e, "type": "custom"}
             if not isinstance(e, dict) or "text" not in e:
-                raise ValueError(f"{where} must be a mapping with 'text' (and optionally 'type'), got {e!r}")
+                raise ValueError(f"{where} must be a mapping with 'text' (and optionally 'type'), got {_short(e)}")
             text, ptype = e.get("text"), e.get("type", "custom")
             if not isinstance(text, str):
-                raise ValueError(f"{where}: 'text' must be a string, got {type(text).__name__} {text!r}")
+                raise ValueError(f"{where}: 'text' must be a string, got {type(text).__name__} {_short(text)}")
             if not text.strip():
                 raise ValueError(f"{where} has an empty text")
-            if ptype not in PROMPT_TYPES:
-                raise ValueError(f"{where} has unknown type {ptype!r}; types: {', '.join(sorted(PROMPT_TYPES))}")
+            if len(text) > MAX_PROMPT_CHARS:
+                raise ValueError(f"{where}: 'text' is {len(text):,} characters; at most {MAX_PROMPT_CHARS}")
+            try:
+                text.encode("utf-8")
+            except UnicodeEncodeError as err:
+                raise ValueError(f"{where}: 'text' holds {_short(text[err.start:err.end])}, which is not valid Unicode "
+                                 f"text (a lone surrogate)") from None
+            if not isinstance(ptype, str) or ptype not in PROMPT_TYPES:
+                raise ValueError(f"{where} has unknown type {_short(ptype)}; types: {', '.join(sorted(PROMPT_TYPES))}")
             out[task].append((text.strip(), ptype))
     return out
 
