@@ -170,6 +170,9 @@ def test_garbage_frames_and_oversized_frames_do_not_take_the_server_down(server)
         assert "expected a binary msgpack frame" in ws.recv()
         ws.send(packb([1, 2, 3]))
         assert "map of keys" in ws.recv()
+        ws.send(packb({**_obs(), "prompt": b"x" * 40_000}))  # a bytes prompt is quoted in the error: capped (issue 45, 10)
+        reply = ws.recv()
+        assert reply.startswith("bad request: 'prompt' must be") and len(reply) < 600 and "characters)" in reply
     with connect(server.uri, max_size=None) as ws:
         unpackb(ws.recv())
         ws.send(b"\x00" * (65 << 10))  # over this server's 64 KiB limit

@@ -46,6 +46,16 @@ ACTION_CONVENTION = ("chunk of H normalised end-effector targets (x, y, z, yaw, 
 VALUE_BOUND = 1e3
 
 
+#: characters of a bad request's message sent back: the message may quote the offending input (a 3 MB prompt)
+MAX_ERROR_CHARS = 500
+
+
+def error_reply(e: Exception) -> str:
+    """The text frame answering a bad request, cut to ``MAX_ERROR_CHARS`` characters (it never echoes megabytes)."""
+    text = f"bad request: {e}"
+    return text if len(text) <= MAX_ERROR_CHARS else text[:MAX_ERROR_CHARS] + f"... ({len(text):,} characters)"
+
+
 class BadRequest(ValueError):
     """An observation the server refuses; its message goes back to the client."""
 
@@ -238,7 +248,7 @@ class PolicyServer:
                 reply = self.infer(obs)
             except BadRequest as e:
                 try:
-                    conn.send(f"bad request: {e}")
+                    conn.send(error_reply(e))
                 except ConnectionClosed:
                     return
                 continue
