@@ -167,6 +167,21 @@ def test_loading_another_architecture_fails_clearly(policy, tmp_path):
         load_policy(d)
     with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
         load_policy(tmp_path / "nothing")
+    # wrong types and sizes in config.json: one line naming the file and the field, at once (issue 45, case 12)
+    good = json.loads((d / "config.json").read_text())["config"]
+    for bad, msg in [({"chunk_horizon": "8"}, "chunk_horizon must be an int, got str '8'"),
+                     ({"width": 128.0}, "width must be an int, got float"), ({"cameras": 5}, "cameras must be a list"),
+                     ({"heads": 0}, r"heads must be in \[1, 64\], got 0"), ({"max_text_tokens": -5}, "max_text_tokens must be in"),
+                     ({"image_size": 8000}, r"image_size must be in \[8, 512\], got 8000"),
+                     ({"cameras": ["external", "top"]}, "cameras must be distinct names among")]:
+        (d / "config.json").write_text(json.dumps({**cfg, "config": {**good, **bad}}))
+        write_checksums(d)
+        with pytest.raises(ValueError, match="config.json': " + msg):
+            load_policy(d)
+    (d / "config.json").write_text("[1]")
+    write_checksums(d)
+    with pytest.raises(ValueError, match="is not a policy config"):
+        load_policy(d)
 
 
 def test_packaged_base_checkpoint_loads():

@@ -185,11 +185,20 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
         raise FileNotFoundError(f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS})")
     verify_checkpoint(d)
     info = json.loads((d / CONFIG).read_text())
+    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
+        raise ValueError(f"{str(d / CONFIG)!r} is not a policy config (a JSON object with 'architecture' and 'config')")
     arch = info.get("architecture")
+    try:  # a wrong type or an out-of-range size: one line naming the file and the field, before any weights load
+        if arch == builtin.ARCHITECTURE:
+            cfg = builtin.BuiltinVLAConfig.from_dict(info["config"])
+        elif arch == pi05.ARCHITECTURE:
+            cfg = pi05.Pi05Config.from_dict(info["config"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{str(d / CONFIG)!r}: {e}") from None
     if arch == builtin.ARCHITECTURE:
-        policy = builtin.BuiltinVLA(builtin.BuiltinVLAConfig.from_dict(info["config"]))
+        policy = builtin.BuiltinVLA(cfg)
     elif arch == pi05.ARCHITECTURE:
-        policy = pi05.Pi05Policy(pi05.Pi05Config.from_dict(info["config"]), tokenizer=d)
+        policy = pi05.Pi05Policy(cfg, tokenizer=d)
     else:
         raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
                          f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}")
