@@ -43,6 +43,18 @@ def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, cap
         (["serve", "--checkpoint", tiny_base, "--port", "70000"], "--port must be in 0..65535, got 70000"),
         (["eval", "--checkpoint", "x", "--server", "ws://127.0.0.1:9", "--out", str(tmp_path / "ev2")], "no policy server at"),
         (["calibrate", "--checkpoint", tiny_base, "--suite", "v9", "--out", str(tmp_path / "cal")], "unknown suite 'v9'"),
+        # issue 45: bad counts, tasks and sizes named at once, not accepted or a traceback
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e3"), "--workers", "-3"], "--workers must be an integer >= 0"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e4"), "--protocols", "ood", "--trials", "-2"],
+         "--trials must be an integer >= 1, got -2"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e5"), "--reps", "-1"], "--reps must be an integer >= 1"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e6"), "--protocols", "teacher", "--tasks", "NoSuch"],
+         "unknown training task 'NoSuch' in --tasks"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e7"), "--protocols", "goal-swap", "--tasks", "NoSuch"],
+         "unknown training task 'NoSuch'"),
+        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e8"), "--protocols", "ood", "--tasks",
+          "MustardInRightBin"], "the ood protocol runs the held-out tasks"),
+        (["serve", "--checkpoint", tiny_base, "--max-message-mb", "inf"], "--max-message-mb must be in"),
     ]
     for argv, message in cases:
         try:

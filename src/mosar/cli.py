@@ -136,6 +136,8 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
     if not checkpoint and not server:
         raise ValueError("pass --checkpoint RUN_OR_DIR or --server ws://HOST:PORT")
 
+    if tasks and "ood" in protocols:
+        raise ValueError("--tasks names training tasks; the ood protocol runs the held-out tasks: evaluate it without --tasks")
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
     evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
@@ -152,6 +154,8 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
     a client may stay silent before it is disconnected; --text-cache: prompts whose features are kept (LRU)."""
     if not 0 <= port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {port}")
+    if not 0.001 <= max_message_mb <= 4096:  # inf and nan fail here too
+        raise ValueError(f"--max-message-mb must be in [0.001, 4096], got {max_message_mb}")
     from mosar.eval.run import eval_settings  # startup
     from mosar.policy.checkpoint import load_policy  # startup
     from mosar.policy.device import resolve_device  # startup

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from mosar.envs.scenes import TRAINING_TASKS
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity, prompts_digest
@@ -27,7 +28,14 @@ WAVE = 48  # envs evaluated at a time
 def build_requests(protocols: Sequence[str], trials: int | None = None, reps: int | None = None, prompts: str | None = None,
                    tasks: Sequence[str] | None = None, seeds: Sequence[int] | None = None) -> list:
     """The episode requests of ``protocols``; ``seeds`` replaces the layout seeds of the prompt
-    protocols (7-10) and, by its first entry, the single seed of the others (7)."""
+    protocols (7-10) and, by its first entry, the single seed of the others (7). ``tasks`` are training tasks
+    (the ``ood`` protocol runs the held-out tasks whatever they are); a bad count or task is named here."""
+    for name, v in (("trials", trials), ("reps", reps)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"--{name} must be an integer >= 1, got {v!r}")
+    for t in tasks or ():
+        if t not in TRAINING_TASKS:
+            raise ValueError(f"unknown training task {t!r} in --tasks; training tasks: {', '.join(TRAINING_TASKS)}")
     reqs = []
     for proto in protocols:
         kw: dict = {}
@@ -92,6 +100,8 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
         raise ValueError(f"unknown sampler {sampler!r}; samplers: euler, hybrid")
     if sampler == "hybrid" and server:
         raise ValueError("sampler 'hybrid' needs a local checkpoint (a server returns Euler chunks)")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"--workers must be an integer >= 0 (0: one per core), got {workers!r}")
     reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
     check_writable_dir(out)
     if server:
