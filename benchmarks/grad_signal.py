@@ -155,6 +155,17 @@ def episode_gradients(policy, pool: dict, weights: torch.Tensor | None, params: 
     return out
 
 
+def cached(path: Path, make) -> torch.Tensor:
+    """The per-episode gradient sketches kept beside the pool: a second run (other batch sizes, draws, nulls)
+    re-reads them instead of recomputing 1,000 backward passes."""
+    if path.exists():
+        return torch.load(path)
+    value = make()
+    torch.save(value, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+    return value
+
+
 def summarise(cos: np.ndarray, null: np.ndarray, episodes: int) -> dict:
     snr = split_half_snr(float(cos.mean()), episodes / 2)
     return {"episodes": episodes, "cos": float(cos.mean()), "cos_sd": float(cos.std(ddof=1)), "null": float(null.mean()),
@@ -219,34 +230,36 @@ def main() -> None:
             for scope in a.logp:
                 steps = trainer.k_exec if scope == "executed" else None
                 t1 = time.perf_counter()
-                score = episode_gradients(policy, pool, None, params, sketch, steps, cfg, pname != "expert", progress,
-                                          f"score {pname} {scope}")
+                score = cached(out / f"{pool_path.stem}_score_{pname}_{scope}_m{a.buckets}.pt", lambda: episode_gradients(
+                    policy, pool, None, params, sketch, steps, cfg, pname != "expert", progress, f"score {pname} {scope}"))
                 sec = time.perf_counter() - t1
                 if "group" in a.advs:
                     succ = torch.from_numpy(pool["success"])
                     for k in a.ks:
                         sel = np.nonzero(np.arange(n_ep) % k_pool < k)[0]  # the first k rollouts of each state
                         adv = grpo_advantages(succ[sel], k)
-                        null = shuffle_within_groups(adv, k, torch.Generator().manual_seed(a.seed))
-                        u, u0 = adv[:, None] * score[sel], null[:, None] * score[sel]
+                        gen = torch.Generator().manual_seed(a.seed)
+                        u = adv[:, None] * score[sel]
+                        u0 = lambda adv=adv, k=k, sel=sel: shuffle_within_groups(adv, k, gen)[:, None] * score[sel]  # noqa: E731
                         for n in a.episodes:
                             if n > len(sel):
                                 continue
                             c = split_half_cosines(u, groups[sel], n // k, a.draws, rng)
-                            c0 = split_half_cosines(u0, groups[sel], n // k, a.draws, rng)
+                            c0 = split_half_cosines(u0, groups[sel], n // k, a.draws, rng)  # a fresh shuffle per draw
                             rows.append({"adv": "group", "k": k, "logp": scope, "params": pname, **summarise(c, c0, n),
                                          "seconds_per_episode": sec / n_ep})
                 if "critic" in a.advs:
                     t1 = time.perf_counter()
-                    u = episode_gradients(policy, pool, critic["adv"], params, sketch, steps, cfg, pname != "expert",
-                                          progress, f"critic {pname} {scope}")
+                    u = cached(out / f"{pool_path.stem}_critic_{pname}_{scope}_m{a.buckets}_s{a.critic_steps}.pt",
+                               lambda: episode_gradients(policy, pool, critic["adv"], params, sketch, steps, cfg,
+                                                         pname != "expert", progress, f"critic {pname} {scope}"))
                     sec = time.perf_counter() - t1
-                    signs = torch.from_numpy(rng.choice([-1.0, 1.0], n_ep).astype(np.float32))
+                    signs = lambda u=u: torch.from_numpy(rng.choice([-1.0, 1.0], n_ep).astype(np.float32))[:, None] * u  # noqa: E731
                     for n in a.episodes:
                         if n > n_ep:
                             continue
                         c = split_half_cosines(u, groups, n // k_pool, a.draws, rng)
-                        c0 = split_half_cosines(signs[:, None] * u, groups, n // k_pool, a.draws, rng)
+                        c0 = split_half_cosines(signs, groups, n // k_pool, a.draws, rng)  # fresh random signs per draw
                         rows.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, **summarise(c, c0, n),
                                      "seconds_per_episode": sec / n_ep})
     meta = {"task": a.task, "checkpoint": cfg.checkpoint, "window": a.window, "waves": a.waves, "envs": a.envs,

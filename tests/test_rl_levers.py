@@ -153,3 +153,13 @@ def test_grpo_with_drop_uniform_groups_keeps_only_the_mixed_groups_samples(make)
     raw.success[:] = 0  # every group uniform: too few samples to drop to, the batch stays whole
     assert len(kept.build_batch(raw, plans)) == len(raw.env)
     assert not make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True).drops_uniform_samples  # the critic needs them
+
+
+def test_a_resampled_null_averages_to_zero_where_one_realisation_need_not():
+    """The null's vectors drawn afresh per draw sample its spread: pure-noise gradients give a mean split-half cosine
+    near 0 (one fixed realisation, re-split, can sit anywhere within that spread)."""
+    g = torch.Generator().manual_seed(0)
+    groups = np.repeat(np.arange(64), 4)
+    fresh = lambda: torch.randn(256, 200, generator=g)  # noqa: E731
+    c = split_half_cosines(fresh, groups, 64, 200, np.random.default_rng(0))
+    assert abs(c.mean()) < 0.02 and 0.03 < c.std() < 0.15

@@ -15,6 +15,8 @@ in expectation with an error ~ 1 / sqrt(m).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -42,21 +44,23 @@ def cosine(a: Tensor, b: Tensor) -> float:
     return float(a @ b) / den if den > 0 else 0.0
 
 
-def split_half_cosines(vectors: Tensor, groups: np.ndarray, groups_per_draw: int, draws: int,
+def split_half_cosines(vectors: Tensor | Callable[[], Tensor], groups: np.ndarray, groups_per_draw: int, draws: int,
                        rng: np.random.Generator) -> np.ndarray:
     """Per draw: ``groups_per_draw`` groups picked at random (without replacement), split into two random
     halves of equal size; the cosine between the sums of the halves' per-episode vectors ``vectors (E, m)``.
-    ``groups (E,)`` names each episode's group."""
+    ``groups (E,)`` names each episode's group. ``vectors`` may be a function drawing fresh vectors per draw
+    (a null: advantages shuffled anew each time, so the draws sample the null's spread, not one realisation)."""
     ids = np.unique(groups)
     if groups_per_draw < 2 or groups_per_draw > len(ids):
         raise ValueError(f"groups_per_draw must be in [2, {len(ids)}], got {groups_per_draw}")
     out = []
     for _ in range(draws):
+        v = vectors() if callable(vectors) else vectors
         pick = rng.permutation(ids)[: groups_per_draw - groups_per_draw % 2]
         half = len(pick) // 2
         a = torch.from_numpy(np.isin(groups, pick[:half]))
         b = torch.from_numpy(np.isin(groups, pick[half:]))
-        out.append(cosine(vectors[a].sum(0), vectors[b].sum(0)))
+        out.append(cosine(v[a].sum(0), v[b].sum(0)))
     return np.asarray(out)
 
 
