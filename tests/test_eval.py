@@ -305,3 +305,17 @@ def test_prompt_file_loading_accepts_or_names_the_problem_in_one_bounded_line(tm
     else:
         for task, entries in out.items():
             assert task in data and all(isinstance(t, str) and t.strip() and ty in P.PROMPT_TYPES for t, ty in entries)
+
+
+def test_report_on_a_torn_or_foreign_csv_names_the_file_in_one_line(tmp_path):
+    from mosar.eval.report import report
+
+    rows = _fixture_run(tmp_path / "a", {("SauceBottlesCrate", "p1"): 2})
+    text = (tmp_path / "a" / "episodes.csv").read_text()
+    (tmp_path / "a" / "episodes.csv").write_text(text[: len(text) - 12])  # a write killed mid-line
+    with pytest.raises(ValueError, match=r"episodes.csv', row \d+: success / steps must be integers"):
+        report([str(tmp_path / "a")], str(tmp_path / "r"))
+    (tmp_path / "a" / "episodes.csv").write_text("task,prompt\nA,b\n")
+    with pytest.raises(ValueError, match="lacks the column.*protocol, success, steps"):
+        report([str(tmp_path / "a")], str(tmp_path / "r"))
+    assert rows

@@ -28,16 +28,31 @@ def write_episodes(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+#: the columns every consumer of an episodes.csv reads
+REQUIRED_COLUMNS = ("task", "protocol", "success", "steps")
+
+
 def read_episodes(path: str | Path) -> list[dict]:
     """The rows of an ``episodes.csv`` (success and steps as ints)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no episodes.csv at {str(path)!r}; run mosar eval first")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    for r in rows:
-        r["success"] = int(r["success"])
-        r["steps"] = int(r["steps"])
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{str(path)!r} lacks the column(s) {', '.join(missing)}: not an episodes.csv of mosar eval")
+            rows = list(reader)
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"{str(path)!r} is not a readable episodes.csv ({type(e).__name__}: {str(e)[:120]})") from None
+    for i, r in enumerate(rows):
+        try:
+            r["success"] = int(r["success"])
+            r["steps"] = int(r["steps"])
+        except (TypeError, ValueError):  # a torn last line (a killed write) or a hand edit
+            raise ValueError(f"{str(path)!r}, row {i + 2}: success / steps must be integers, got "
+                             f"{str(r.get('success'))[:20]!r} / {str(r.get('steps'))[:20]!r} (a torn or edited file?)") from None
         r.setdefault("outcome", "")
     return rows
 
