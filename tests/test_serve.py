@@ -253,3 +253,17 @@ def test_a_server_evaluation_is_keyed_on_the_weights_served_not_the_path(policy,
             evaluate("", out=out, server=s.uri, **{**kw, "trials": 2})
     with PolicyServer(copy.deepcopy(policy), "run/latest", port=0, num_steps=3) as s:
         assert s.metadata["weights_sha256"] == meta["weights_sha256"], "the same weights: the same identity"
+
+
+def test_the_peer_of_a_closed_socket_is_named_not_raised():
+    from mosar.serve.server import peer
+
+    class Closed:
+        @property
+        def remote_address(self):
+            raise OSError(107, "Transport endpoint is not connected")
+
+    class Open:
+        remote_address = ("127.0.0.1", 5)
+
+    assert peer(Closed()) == "(disconnected)" and peer(Open()) == "('127.0.0.1', 5)"

@@ -56,6 +56,14 @@ def error_reply(e: Exception) -> str:
     return text if len(text) <= MAX_ERROR_CHARS else text[:MAX_ERROR_CHARS] + f"... ({len(text):,} characters)"
 
 
+def peer(conn) -> str:
+    """The client's address for a log line; a socket already closed has none (``remote_address`` raises)."""
+    try:
+        return str(conn.remote_address)
+    except OSError:
+        return "(disconnected)"
+
+
 class BadRequest(ValueError):
     """An observation the server refuses; its message goes back to the client."""
 
@@ -225,8 +233,8 @@ class PolicyServer:
     def _serve_connection(self, conn) -> None:
         try:
             conn.send(packb(self.metadata))
-        except ConnectionClosed:
-            print(f"mosar serve: client {conn.remote_address} left before the metadata was sent", flush=True)
+        except (ConnectionClosed, OSError):  # a client that resets right after the handshake
+            print(f"mosar serve: client {peer(conn)} left before the metadata was sent", flush=True)
             return
         prev_total = None
         while True:
