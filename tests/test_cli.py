@@ -81,3 +81,25 @@ def test_bad_prompt_files_are_named_with_what_is_wrong(tmp_path):
         with pytest.raises(ValueError, match=message) as err:
             load_prompt_file(path)
         assert str(path) in str(err.value)
+
+
+def test_ctrl_c_and_sigterm_end_in_one_line_with_the_signals_exit_code(monkeypatch, capsys):
+    """Ctrl-C in eval (48 lines before) and SIGTERM in mosar demo (TrainingInterrupted uncaught): one line each."""
+    import signal
+
+    from mosar import cli
+    from mosar.method.checkpointing import TrainingInterrupted
+
+    def ctrl_c() -> int:
+        raise KeyboardInterrupt
+
+    def sigterm() -> int:
+        raise TrainingInterrupted(signal.SIGTERM)
+
+    monkeypatch.setitem(cli.COMMANDS, "constants", ctrl_c)
+    assert cli.main(["constants"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted; what was written is kept" in err and "Traceback" not in err
+    monkeypatch.setitem(cli.COMMANDS, "constants", sigterm)
+    assert cli.main(["constants"]) == 143
+    assert "interrupted by SIGTERM" in capsys.readouterr().err

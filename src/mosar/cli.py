@@ -326,6 +326,16 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, ConnectionError) as err:  # bad input: one clear line, no traceback
         print(f"mosar: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C in eval, demo, calibrate...: what was written is kept (waves, checkpoints)
+        print("mosar: interrupted; what was written is kept: run the same command again to resume", file=sys.stderr)
+        return 130
+    except Exception as err:
+        ckpt = sys.modules.get("mosar.method.checkpointing")  # loaded whenever a trainer ran (mosar demo)
+        if ckpt is not None and isinstance(err, ckpt.TrainingInterrupted):
+            print(f"mosar: interrupted by {err}; the last checkpoint is kept: run the same command again to resume",
+                  file=sys.stderr)
+            return err.exit_code
+        raise
     return int(code or 0)
 
 
