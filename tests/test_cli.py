@@ -55,6 +55,10 @@ def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, cap
         (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e8"), "--protocols", "ood", "--tasks",
           "MustardInRightBin"], "the ood protocol runs the held-out tasks"),
         (["serve", "--checkpoint", tiny_base, "--max-message-mb", "inf"], "--max-message-mb must be in"),
+        (["demo", "--out", str(blocker / "demo")], "is not a writable directory"),
+        (["calibrate", "--checkpoint", tiny_base, "--out", str(blocker / "cal")], "is not a writable directory"),
+        (["record", "--task", "MustardInRightBin", "--out", str(blocker / "x.gif")], "--out's directory"),
+        (["expert", "--episodes", "1", "--out", str(blocker / "x.json")], "--out's directory"),
     ]
     for argv, message in cases:
         try:

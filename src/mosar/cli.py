@@ -97,6 +97,9 @@ def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 
     from mosar.envs.tools import record_episode  # startup
 
     get_task(task)
+    from mosar.io import check_writable_dir  # startup
+
+    check_writable_dir(Path(out).parent, "--out's directory")  # before the episode, not after it
     success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint)
     print(f"{task}: {'success' if success else 'failure'} after {steps} control steps -> {path}")
     return 0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from mosar.eval.report import report
 from mosar.eval.run import evaluate
+from mosar.io import check_writable_dir
 from mosar.method.config import CPU_TRAIN
 from mosar.method.trainer import train_to_end
 from mosar.policy.checkpoint import load_policy, packaged_base
@@ -25,8 +26,7 @@ def demo(out: str = "runs/demo", base: str | None = None, iterations: int | None
     from rich.console import Console
 
     console = Console()
-    root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
+    root = check_writable_dir(out)  # a read-only --out fails here, before any episode
     t0 = time.perf_counter()
     stamps: dict[str, float] = {}
     if base is None:
