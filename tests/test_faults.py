@@ -239,3 +239,25 @@ def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
         tr.close()
     with exclusive_dir(run):  # released at the end of run(): the directory is free again
         pass
+
+
+def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(tiny_base, tmp_path, monkeypatch, capsys):
+    """ENOSPC while checkpointing iteration 2 (34 lines of traceback before): one line, exit 5, iteration 1 intact."""
+    import errno
+
+    from mosar.cli import main
+
+    real_save = Trainer.save
+
+    def save(self, metrics=None):
+        if self.iteration >= 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.out / "iter_0002"))
+        return real_save(self, metrics)
+
+    monkeypatch.setattr(Trainer, "save", save)
+    out = tmp_path / "run"
+    code = main(["train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(out), "--iterations", "3",
+                 "--threads", "1"])
+    err = capsys.readouterr().err
+    assert code == 5 and "No space left on device" in err and "iter_0001) is intact" in err and "Traceback" not in err
+    load_policy(out)  # the last checkpoint loads

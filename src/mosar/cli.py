@@ -310,6 +310,12 @@ def train_main(argv: list[str]) -> int:
         print(f"mosar train: stopped during iteration {trainer.iteration}: {err}; the last checkpoint ({kept}) is intact, "
               f"continue with --resume", file=sys.stderr)
         return 4
+    except OSError as err:  # disk full, quota, a vanished mount: the checkpoints are written atomically, the last one stands
+        kept = read_pointer(trainer.out / "latest") or "none"
+        print(f"mosar train: stopped during iteration {trainer.iteration}: {err.strerror or err} "
+              f"({err.filename or 'writing the run'}); the last checkpoint ({kept}) is intact, free the space and "
+              f"continue with --resume", file=sys.stderr)
+        return 5
     except TrainingInterrupted as err:
         kept = read_pointer(trainer.out / "latest") or "none"
         print(f"mosar train: interrupted by {err} during iteration {trainer.iteration}; that iteration was dropped, "
