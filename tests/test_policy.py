@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import torch
 
 from mosar.flow.distill import distillation_loss, sample_distill_time
@@ -317,3 +319,20 @@ def test_a_base_moved_to_another_resolution_keeps_every_weight(policy):
     images = {cam: torch.zeros(2, 48, 48, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}
     assert moved.encode_vision(images).shape == policy.encode_vision(
         {cam: torch.zeros(2, 32, 32, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}).shape
+
+
+_ANY = st.none() | st.booleans() | st.integers(-10, 10_000) | st.floats(allow_nan=True) | st.text(max_size=6) | \
+    st.lists(st.integers(-2, 300) | st.text(max_size=8), max_size=4)
+
+
+@settings(max_examples=300, deadline=None)
+@given(changes=st.dictionaries(st.sampled_from(sorted(BuiltinVLAConfig.__dataclass_fields__)), _ANY, max_size=4))
+def test_any_config_json_is_accepted_or_named_in_one_line(changes):
+    """Property (issue 45): whatever a config.json's fields hold, the config is valid or a ValueError names the field,
+    never a TypeError from deep inside (and no size that would take minutes to build)."""
+    try:
+        cfg = BuiltinVLAConfig.from_dict({**BuiltinVLAConfig().to_dict(), **changes})
+    except ValueError as e:
+        assert "\n" not in str(e) and len(str(e)) < 400
+    else:
+        assert 8 <= cfg.image_size <= 512 and cfg.width % cfg.heads == 0 and set(cfg.cameras) <= {"external", "wrist"}
