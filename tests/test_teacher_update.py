@@ -134,3 +134,24 @@ def test_shared_copy_of_a_plain_module():
     m[0].requires_grad_(False)
     c = shared_copy(m)
     assert c[0].weight is m[0].weight and c[1].weight is not m[1].weight and not c[1].weight.requires_grad
+
+
+def test_the_held_copy_of_a_tiny_pi05_shares_its_frozen_weights_and_owns_the_trainable_ones(tmp_path):
+    """The pi0.5 path: the held teacher is a copy of the trainable parameters only."""
+    from mosar.data import task_prompts
+    from mosar.envs.scenes import TRAINING_TASKS
+    from mosar.policy.pi05 import PI05_TINY, Pi05Policy
+    from mosar.policy.pi05.prompt import build_tokenizer
+
+    texts = [p.text for t in TRAINING_TASKS for p in task_prompts(t).train]
+    texts += [f"Task: a, State: {' '.join(map(str, range(i, 256, 7)))};\nAction: " for i in range(7)]
+    torch.manual_seed(0)
+    pol = Pi05Policy(PI05_TINY, build_tokenizer(texts, tmp_path / "tok", 400))
+    pol.set_mode("posttrain")
+    held = HeldTeacher.of(pol, "ema", 0.9)
+    frozen = [p for p in pol.parameters() if not p.requires_grad]
+    ids = {id(p) for p in held.policy.parameters()}
+    assert frozen and all(id(p) in ids for p in frozen)
+    assert sum(t.numel() for _, _, t in trainable_pairs(pol, held.policy)) == sum(p.numel() for p in pol.parameters()
+                                                                                 if p.requires_grad)
+    assert set(held.state_dict()["params"]) == set(held.owned) and held.owned
