@@ -113,7 +113,7 @@ def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
     return 0
 
 
-def calibrate(checkpoint: str = "runs/base/base", trials: int = 40, workers: int = 0, out: str | None = None,
+def calibrate(checkpoint: str = "base", trials: int = 40, workers: int = 0, out: str | None = None,
               open_loop_steps: int | None = None, suite: str = "") -> int:
     """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
     --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own);

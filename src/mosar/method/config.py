@@ -22,7 +22,7 @@ class TrainConfig:
 
     method: str = "mosar"  # mosar | ppo | grpo | opsd-s | opsd-m
     ablation: str = "none"  # MOSAR only: none | shared-optimizer | no-task-weights | no-rl
-    checkpoint: str = "runs/base/base"  # base policy to post-train
+    checkpoint: str = "base"  # base policy to post-train (default: the packaged base; a run or policy directory)
     out: str = "runs/mosar"  # run directory (logs, TensorBoard, checkpoints)
     resume: bool = False  # continue from out/ if it holds a checkpoint
     seed: int = 0  # training seed (layouts, prompts, sampler noise)
