@@ -163,3 +163,14 @@ def test_a_resampled_null_averages_to_zero_where_one_realisation_need_not():
     fresh = lambda: torch.randn(256, 200, generator=g)  # noqa: E731
     c = split_half_cosines(fresh, groups, 64, 200, np.random.default_rng(0))
     assert abs(c.mean()) < 0.02 and 0.03 < c.std() < 0.15
+
+
+def test_explained_variance_from_moments_summed_over_ranks_is_the_whole_batchs():
+    from mosar.rl.advantages import explained_variance_from_moments, explained_variance_moments
+
+    g = torch.Generator().manual_seed(0)
+    r = torch.randn(50, generator=g)
+    v = r + 0.5 * torch.randn(50, generator=g)
+    halves = explained_variance_moments(v[:20], r[:20]) + explained_variance_moments(v[20:], r[20:])  # two ranks
+    assert explained_variance_from_moments(halves) == pytest.approx(explained_variance(v, r), abs=1e-9)
+    assert explained_variance(v, r) == pytest.approx(1 - float((r - v).var() / r.var()), abs=1e-6)  # float32 by hand

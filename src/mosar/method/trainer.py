@@ -32,7 +32,8 @@ from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import sample_actions_hybrid
-from mosar.rl.advantages import explained_variance, gae, grpo_advantages, mixed_group_mask, scale_actor_advantages, shuffle_within_groups
+from mosar.rl.advantages import (explained_variance_from_moments, explained_variance_moments, gae, grpo_advantages,
+                                 mixed_group_mask, scale_actor_advantages, shuffle_within_groups)
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
@@ -488,7 +489,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             self.held_teacher.after_iteration(self.policy)  # ema: one average step toward the updated policy
             metrics.update(self.held_teacher.log())
         if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
-            metrics["value_explained_variance"] = explained_variance(batch.value.cpu(), batch.returns.cpu())
+            moments = all_reduce_sum(explained_variance_moments(batch.value.cpu(), batch.returns.cpu()))  # every rank's samples
+            metrics["value_explained_variance"] = explained_variance_from_moments(moments)
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:

@@ -107,6 +107,23 @@ def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
 def explained_variance(values: Tensor, returns: Tensor) -> float:
     """How much of the returns' variance the critic explains, ``1 - Var(R - V) / Var(R)`` (1: perfect, 0: no
     better than a constant, < 0: worse); NaN when the returns do not vary. A diagnostic, not in the paper."""
-    r, v = returns.to(torch.float64), values.to(torch.float64)
-    var = r.var()
-    return float(1.0 - (r - v).var() / var) if var > 0 else float("nan")
+    return explained_variance_from_moments(explained_variance_moments(values, returns))
+
+
+def explained_variance_moments(values: Tensor, returns: Tensor) -> Tensor:
+    """``[n, sum(R - V), sum((R - V)^2), sum(R), sum(R^2)]`` (float64): what ``explained_variance`` needs, summable
+    over data-parallel ranks."""
+    r, v = returns.to(torch.float64).flatten(), values.to(torch.float64).flatten()
+    d = r - v
+    return torch.stack([torch.tensor(float(len(r)), dtype=torch.float64), d.sum(), (d * d).sum(), r.sum(), (r * r).sum()])
+
+
+def explained_variance_from_moments(m: Tensor) -> float:
+    """``1 - Var(R - V) / Var(R)`` from ``explained_variance_moments`` (summed over ranks), with the unbiased
+    variances; NaN when the returns do not vary or there are fewer than two samples."""
+    n, sd, sdd, sr, srr = (float(x) for x in m)
+    if n < 2:
+        return float("nan")
+    var_r = (srr - sr * sr / n) / (n - 1)
+    var_d = (sdd - sd * sd / n) / (n - 1)
+    return 1.0 - var_d / var_r if var_r > 1e-12 * max(1.0, srr / n) else float("nan")
