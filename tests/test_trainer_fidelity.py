@@ -281,8 +281,8 @@ def test_the_teacher_is_the_frozen_base_or_the_current_policy(make, method, teac
     assert (moved == 0.0) if frozen else (moved > 1e-4)
     with pytest.raises(ValueError, match="teacher 'frozen' applies to the distilling methods"):
         replace(SMOKE_TRAIN, method="ppo", teacher="frozen")
-    with pytest.raises(ValueError, match="unknown teacher 'ema'"):
-        replace(SMOKE_TRAIN, method="opsd-s", teacher="ema")
+    with pytest.raises(ValueError, match="unknown teacher 'median'"):
+        replace(SMOKE_TRAIN, method="opsd-s", teacher="median")
 
 
 def test_a_checkpoint_written_with_opsd_teacher_resumes_under_teacher():
