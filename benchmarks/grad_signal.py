@@ -8,7 +8,8 @@ prompts per wave as App. A.5), then for each setting every episode's advantage-w
 (``--draws`` draws), beside the same with the advantages' link to the episodes broken (group advantages
 shuffled within their groups; critic advantages given random signs). The grid:
 
-- ``adv``: ``group`` (GRPO: success standardised within the k rollouts of a state) or ``critic`` (GAE(0.99,
+- ``adv``: ``group`` (GRPO: success, or with ``--grasp-bonus`` b the score success + b for a failure that held a
+  picked object (``mosar.rl.rewards``), standardised within the k rollouts of a state) or ``critic`` (GAE(0.99,
   0.95) on a value head fitted to the episodes' discounted successes, cross-fitted on the other half of the
   groups, normalised over the pool; its explained variance is printed);
 - ``k``: rollouts per state (group advantages on the first k of each group of the pool);
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+from collections import Counter
 import os
 import time
 from dataclasses import replace
@@ -43,6 +45,7 @@ from mosar.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
 from mosar.method.trainer import Trainer  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
+from mosar.rl.rewards import episode_scores  # noqa: E402
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, shuffle_within_groups  # noqa: E402
 from mosar.rl.signal import CountSketch, episodes_for_cosine, split_half_cosines, split_half_snr  # noqa: E402
 
@@ -51,7 +54,7 @@ def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
     """``waves`` rollouts of the (unchanged) base, each at its own layouts and training prompt."""
     keep = ("vision", "state", "x_t", "x_next", "t", "env", "chunk")
     parts: dict[str, list] = {k: [] for k in (*keep, "prompt", "episode")}
-    ep_success, ep_group, ep_chunks, ep_term = [], [], [], []
+    ep_success, ep_group, ep_chunks, ep_term, ep_outcome = [], [], [], [], []
     n = trainer.num_envs
     bar = progress.add_task("rollout waves", total=waves)
     for w in range(waves):
@@ -66,10 +69,12 @@ def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
         ep_group.append(w * (n // trainer.group_size) + np.arange(n) // trainer.group_size)
         ep_chunks.append(raw.valid.sum(0))
         ep_term.append(raw.term.any(0))
+        ep_outcome += list(raw.outcome)
         progress.advance(bar)
     pool = {k: torch.cat(v) for k, v in parts.items() if k != "prompt"}
     pool.update(prompt=parts["prompt"], success=np.concatenate(ep_success), group=np.concatenate(ep_group),
-                chunks=np.concatenate(ep_chunks), terminated=np.concatenate(ep_term), group_size=trainer.group_size)
+                chunks=np.concatenate(ep_chunks), terminated=np.concatenate(ep_term), group_size=trainer.group_size,
+                outcome=ep_outcome)
     return pool
 
 
@@ -185,6 +190,8 @@ def main() -> None:
     ap.add_argument("--params", nargs="+", default=["expert", "expert+lora"], choices=["expert", "expert+lora"])
     ap.add_argument("--logp", nargs="+", default=["all", "executed"], choices=["all", "executed"])
     ap.add_argument("--advs", nargs="+", default=["group", "critic"], choices=["group", "critic"])
+    ap.add_argument("--grasp-bonus", type=float, nargs="+", default=[0.0],
+                    help="group advantages on success + this bonus for a failure that held a picked object (0: success)")
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--buckets", type=int, default=2**16)
     ap.add_argument("--critic-steps", type=int, default=2000)
@@ -212,6 +219,10 @@ def main() -> None:
         n_ep = len(pool["success"])
         print(f"pool: {n_ep} episodes, {len(pool['episode'])} transitions, success {pool['success'].mean():.3f}, "
               f"{t_pool:.0f} s")
+        outcomes = dict(Counter(pool.get("outcome", [])).most_common())
+        print(f"outcomes: {outcomes}")
+        if any(a.grasp_bonus) and "outcome" not in pool:
+            raise SystemExit(f"{pool_path} has no episode outcomes (made before --grasp-bonus): remove it to roll a new pool")
         k_pool = pool["group_size"]
         groups = pool["group"]
         rows = []
@@ -233,8 +244,8 @@ def main() -> None:
                 score = cached(out / f"{pool_path.stem}_score_{pname}_{scope}_m{a.buckets}.pt", lambda: episode_gradients(
                     policy, pool, None, params, sketch, steps, cfg, pname != "expert", progress, f"score {pname} {scope}"))
                 sec = time.perf_counter() - t1
-                if "group" in a.advs:
-                    succ = torch.from_numpy(pool["success"])
+                for bonus in a.grasp_bonus if "group" in a.advs else []:
+                    succ = torch.from_numpy(episode_scores(pool["success"], pool.get("outcome", [""] * n_ep), bonus))
                     for k in a.ks:
                         sel = np.nonzero(np.arange(n_ep) % k_pool < k)[0]  # the first k rollouts of each state
                         adv = grpo_advantages(succ[sel], k)
@@ -246,7 +257,8 @@ def main() -> None:
                                 continue
                             c = split_half_cosines(u, groups[sel], n // k, a.draws, rng)
                             c0 = split_half_cosines(u0, groups[sel], n // k, a.draws, rng)  # a fresh shuffle per draw
-                            rows.append({"adv": "group", "k": k, "logp": scope, "params": pname, **summarise(c, c0, n),
+                            rows.append({"adv": "group", "k": k, "logp": scope, "params": pname, "grasp_bonus": bonus,
+                                         **summarise(c, c0, n),
                                          "seconds_per_episode": sec / n_ep})
                 if "critic" in a.advs:
                     t1 = time.perf_counter()
@@ -260,17 +272,18 @@ def main() -> None:
                             continue
                         c = split_half_cosines(u, groups, n // k_pool, a.draws, rng)
                         c0 = split_half_cosines(signs, groups, n // k_pool, a.draws, rng)  # fresh random signs per draw
-                        rows.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, **summarise(c, c0, n),
+                        rows.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, "grasp_bonus": 0.0,
+                                     **summarise(c, c0, n),
                                      "seconds_per_episode": sec / n_ep})
     meta = {"task": a.task, "checkpoint": cfg.checkpoint, "window": a.window, "waves": a.waves, "envs": a.envs,
             "rollouts_per_state": k_pool, "pool_episodes": n_ep, "pool_success": float(pool["success"].mean()),
             "draws": a.draws, "buckets": a.buckets, "seed": a.seed, "pool_seconds": t_pool,
-            "critic_explained_variance": critic.get("explained_variance")}
+            "critic_explained_variance": critic.get("explained_variance"), "outcomes": outcomes}
     write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows})
-    lines = ["| adv | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| adv | grasp bonus | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['adv']} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
+        lines.append(f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
                      f"{r['cos_sd']:.3f} | {r['null']:+.3f} ± {r['null_sd']:.3f} | {r['snr_per_episode']:.2e} | "
                      f"{r['episodes_for_cos_0.5']:.0f} |")
     table = "\n".join(lines)

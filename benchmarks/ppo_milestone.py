@@ -89,6 +89,7 @@ def main() -> None:
     ap.add_argument("--rollouts-per-state", type=int, default=1)
     ap.add_argument("--drop-uniform-groups", action="store_true")
     ap.add_argument("--value-warmup", type=int, default=0)
+    ap.add_argument("--grasp-bonus", type=float, default=0.0, help="RL score of a failure that held a picked object (0: success only)")
     ap.add_argument("--rollout-waves", type=int, default=1, help="rollout waves per update: --envs x waves episodes per actor update")
     ap.add_argument("--logp-steps", default="all", choices=["all", "executed"], help="the ratio's log-prob over all H chunk steps or the executed ones")
     ap.add_argument("--epochs", type=int, default=CPU_TRAIN.epochs)
@@ -121,7 +122,7 @@ def main() -> None:
                             out=str(root / f"s{s}" / c), tensorboard=False, drop_uniform_groups=a.drop_uniform_groups,
                             value_warmup=a.value_warmup, rollout_waves=a.rollout_waves,
                             logp_steps=a.logp_steps, epochs=a.epochs, num_minibatches=a.num_minibatches,
-                            baseline_controller=a.baseline_controller, **groups, **extra)
+                            baseline_controller=a.baseline_controller, grasp_bonus=a.grasp_bonus, **groups, **extra)
             for s in a.seeds for c in controls}  # every config validated before any training
     protocol = "trained" if a.prompts == "train" else "teacher"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
@@ -140,7 +141,8 @@ def main() -> None:
                 evaluate(cfg.out, [protocol], str(root / name / f"s{s}" / c), **kw, **smp)
                 shutil.copyfile(Path(cfg.out) / "metrics.jsonl", root / name / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
     print(f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
-          f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}), lr {a.lr:g}, "
+          f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
+          f"grasp bonus {a.grasp_bonus:g}), lr {a.lr:g}, "
           f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
     curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
     for name in [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:  # what was evaluated, now or before

@@ -9,6 +9,7 @@ from mosar.constants import PAPER_ROBOLAB
 from mosar.data import task_prompts
 from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.method.gate import GateConfig, tau_lo_from_budget
+from mosar.rl.rewards import check_grasp_bonus
 
 METHODS = ("mosar", "ppo", "grpo", "opsd-s", "opsd-m")
 ABLATIONS = ("none", "shared-optimizer", "no-task-weights", "no-rl")
@@ -73,6 +74,7 @@ class TrainConfig:
     teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
     rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
+    grasp_bonus: float = 0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     rollout_waves: int = 1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
     logp_steps: str = "all"  # the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)
@@ -192,6 +194,9 @@ class TrainConfig:
             raise ValueError("drop_uniform_groups needs groups: set rollouts_per_state >= 2")
         if self.drop_uniform_groups and not self.uses_rl:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
+        check_grasp_bonus(self.grasp_bonus)
+        if self.grasp_bonus and not self.uses_rl:
+            raise ValueError(f"grasp_bonus shapes the RL step's reward, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
             raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0")
         if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all

@@ -35,6 +35,7 @@ from mosar.policy.interface import sample_actions_hybrid
 from mosar.rl.advantages import (explained_variance_from_moments, explained_variance_moments, gae, grpo_advantages,
                                  mixed_group_mask, scale_actor_advantages, shuffle_within_groups)
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
+from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
 from mosar.envs.vector import EnvSpec, make_envs
@@ -67,6 +68,7 @@ class Rollout:
     values: np.ndarray
     final_value: np.ndarray  # (n_env,): V of the last observation after a time-limit truncation
     success: np.ndarray  # (n_env,)
+    outcome: np.ndarray | None = None  # (n_env,) object: each episode's outcome (mosar.envs.outcomes; "" if none)
 
 
 @dataclass
@@ -108,6 +110,7 @@ def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
         out[k] = np.concatenate([getattr(r, k) for r in waves], axis=1)
     for k in ("final_value", "success"):
         out[k] = np.concatenate([getattr(r, k) for r in waves])
+    out["outcome"] = np.concatenate([np.full(n_env, "", dtype=object) if r.outcome is None else r.outcome for r in waves])
     return Rollout(**out)
 
 
@@ -192,6 +195,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         values = np.zeros((L, n_env), np.float32)
         final_value = np.zeros(n_env, np.float32)
         success = np.zeros(n_env, bool)
+        outcome = np.full(n_env, "", dtype=object)
         dev = self.device
         for c in range(L):
             idx = np.nonzero(active)[0]
@@ -224,6 +228,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             trunc[c, idx] = step.truncated[idx] | (c == L - 1) & ~step.terminated[idx]
             success[idx] = step.success[idx]
             done_now = idx[term[c, idx] | trunc[c, idx]]
+            if step.outcome:  # a backend that reports outcomes (the built-in envs do)
+                outcome[done_now] = [step.outcome[i] for i in done_now]
             boot = done_now[trunc[c, done_now]]
             if len(boot) and cfg.uses_value:  # value of the final observation after a time-limit truncation
                 im, st = to_device(*obs_to_torch(obs, pol.cfg.cameras, boot), device=dev)
@@ -234,15 +240,34 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             if not active.any():
                 break
         return Rollout(**{k: torch.cat(v) for k, v in rec.items()}, rewards=rewards, term=term, trunc=trunc, valid=valid,
-                       values=values, final_value=final_value, success=success)
+                       values=values, final_value=final_value, success=success, outcome=outcome)
+
+    def episode_scores(self, raw: Rollout) -> np.ndarray:
+        """Each episode's score for the RL step: its success, plus ``grasp_bonus`` for a failure that held a picked
+        object (mosar.rl.rewards; 0 by default, the paper's reward)."""
+        outcomes = raw.outcome if raw.outcome is not None else np.full(len(raw.success), "", dtype=object)
+        return episode_scores(raw.success, list(outcomes), self.cfg.grasp_bonus)
+
+    @staticmethod
+    def chunk_rewards(raw: Rollout, score: np.ndarray) -> np.ndarray:
+        """The per-chunk rewards (L, n_env) for GAE: the env's (+1 at the success) with a failed episode's grasp
+        bonus paid at its last chunk."""
+        bonus = np.where(raw.success, 0.0, score).astype(np.float32)
+        if not bonus.any():
+            return raw.rewards
+        last = raw.valid.shape[0] - 1 - np.argmax(raw.valid[::-1], axis=0)  # each env's last valid chunk
+        rewards = raw.rewards.copy()
+        rewards[last, np.arange(rewards.shape[1])] += bonus
+        return rewards
 
     def build_batch(self, raw: Rollout, plans: list[EnvPlan]) -> Batch:
         """GAE (or GRPO group advantages: GRPO, MOSAR with ``rl_advantage`` group), batch normalisation and
         alpha_S scaling (App. B.3)."""
         cfg = self.cfg
         env, chunk = raw.env.numpy(), raw.chunk.numpy()
+        score = self.episode_scores(raw)
         if cfg.group_advantages:
-            ret_env = raw.success.astype(np.float32)
+            ret_env = score
             adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size)
             if cfg.advantage_control == "shuffle":  # the control: the same values, tied to other episodes of the group
                 adv_env = shuffle_within_groups(adv_env, cfg.grpo_group_size, self.gen)
@@ -254,7 +279,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             next_values[:-1] = values[1:]
             trunc = raw.trunc
             next_values[trunc] = np.broadcast_to(raw.final_value, values.shape)[trunc]
-            a, r = gae(*(torch.from_numpy(x) for x in (raw.rewards, values, next_values, raw.term, trunc)), cfg.gamma, cfg.gae_lambda)
+            a, r = gae(*(torch.from_numpy(x) for x in (self.chunk_rewards(raw, score), values, next_values, raw.term, trunc)),
+                       cfg.gamma, cfg.gae_lambda)
             adv = a[chunk, env]
             returns = r[chunk, env]
         is_student = torch.tensor([plans[e].is_student for e in env])
@@ -262,7 +288,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         # used as they are; GAE advantages are normalised over B (Table A1)
         keep = torch.ones(len(env), dtype=torch.bool)
         if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
-            keep = mixed_group_mask(torch.from_numpy(raw.success), self.group_size)[torch.from_numpy(env)]
+            keep = mixed_group_mask(torch.from_numpy(score), self.group_size)[torch.from_numpy(env)]
         if cfg.group_advantages:
             actor_adv = adv.to(torch.float32)
         else:

@@ -98,9 +98,10 @@ def mixed_group_mask(success: Tensor, group_size: int) -> Tensor:
     """Which episodes belong to a group of ``group_size`` adjacent episodes (k rollouts of one initial
     state) whose outcomes are mixed: a group that all succeeded or all failed carries no signal about
     which actions were better (DAPO's dynamic sampling, SimpleVLA-RL's filter). ``success`` is ``(B,)``
-    with B a multiple of the group size; returns a bool ``(B,)``."""
-    mean = _by_group(success.to(torch.float32), group_size, "mixed_group_mask: success").mean(dim=1)
-    mixed = (mean > 0) & (mean < 1)
+    (0/1, or any episode score: a group is mixed where its scores are not all equal) with B a multiple of
+    the group size; returns a bool ``(B,)``."""
+    g = _by_group(success.to(torch.float32), group_size, "mixed_group_mask: success")
+    mixed = g.amax(dim=1) > g.amin(dim=1)
     return mixed.repeat_interleave(group_size)
 
 
