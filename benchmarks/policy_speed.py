@@ -70,11 +70,10 @@ def main() -> None:
     x_next = torch.randn(b, cfg.chunk_horizon, cfg.action_dim, generator=g)
     t = torch.full((b,), 0.9)
     opt = torch.optim.AdamW([q for q in policy.parameters() if q.requires_grad], lr=1e-6)
-    split = {"text": 0.0, "prefix": 0.0, "expert": 0.0, "backward+step": 0.0}
 
     def step():
         t0 = time.perf_counter()
-        feats = policy.text(prompts)
+        policy.text(prompts)  # the text encoder alone, timed
         t1 = time.perf_counter()
         pre = policy.encode_prefix(vis, state, prompts)  # encodes the 20 unique prompts again, with grad
         t2 = time.perf_counter()
@@ -90,7 +89,6 @@ def main() -> None:
     step()
     runs = [step() for _ in range(max(2, args.repeats // 2))]
     med = [sorted(r[i] for r in runs)[len(runs) // 2] for i in range(4)]
-    total = sum(med[1:]) + med[0]
     print(f"train step, minibatch {b}: {1e3 * (med[1] + med[0] + med[2] + med[3]):.0f} ms "
           f"(text {1e3 * med[0]:.0f}, prefix {1e3 * max(med[1], 0):.0f}, expert {1e3 * med[2]:.0f}, backward+AdamW {1e3 * med[3]:.0f})")
 

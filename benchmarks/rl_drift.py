@@ -85,7 +85,7 @@ def main() -> None:
             gen = torch.Generator().manual_seed(3)
             for step in range(args.steps):
                 mb = torch.randperm(len(batch), generator=gen)[: len(batch) // cfg.num_minibatches]
-                m = tr.rl_step(batch, mb, first=False)
+                tr.rl_step(batch, mb, first=False)
             a1, mu1 = views()
             with torch.no_grad():
                 prefix = pol.encode_prefix(batch.vision, batch.state, batch.prompts)

@@ -15,8 +15,6 @@ import torch
 import torch.multiprocessing as mp
 
 from mosar.method.config import SMOKE_TRAIN
-from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import save_policy
 
 
 def _free_port() -> int:

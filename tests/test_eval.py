@@ -1,6 +1,5 @@
 """Protocols, prompt-file validation, a tiny end-to-end evaluation and report generation."""
 
-import csv
 import json
 from pathlib import Path
 
@@ -81,7 +80,7 @@ def _fixture_run(path, rates):
 
 
 def test_summary_and_report_from_fixture_runs(tmp_path):
-    a = _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 0})
+    _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 0})
     _fixture_run(tmp_path / "mosar", {("SauceBottlesCrate", "p1"): 3, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 4})
     s = summarise(read_episodes(tmp_path / "base" / "episodes.csv"))
     assert s["unseen"]["tasks"]["SauceBottlesCrate"]["success"] == pytest.approx(3 / 8)

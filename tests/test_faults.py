@@ -12,15 +12,13 @@ import time
 from dataclasses import replace
 
 import pytest
-import torch
 
 from mosar.io import exclusive_dir, read_metrics
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.checkpointing import SignalGuard, TrainingInterrupted
 from mosar.method.trainer import Trainer
 from mosar.pretrain import PretrainConfig, pretrain
-from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, save_policy, verify_checkpoint
+from mosar.policy.checkpoint import CorruptCheckpoint, load_policy, verify_checkpoint
 
 
 def _flip_byte(path, offset=-100):

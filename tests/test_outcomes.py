@@ -1,6 +1,5 @@
 """Per-episode outcomes from privileged state (issue 12, part 2), on real MuJoCo episodes."""
 
-import numpy as np
 import pytest
 
 from mosar.envs.expert import ScriptedExpert

@@ -6,7 +6,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 
 from mosar.envs.outcomes import OUTCOMES
 from mosar.method.config import SMOKE_TRAIN

@@ -1,6 +1,5 @@
 """Numeric tests of GAE, advantage scaling, GRPO, the dual-clip PPO loss and the schedules."""
 
-import math
 
 import numpy as np
 import pytest

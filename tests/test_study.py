@@ -13,7 +13,7 @@ from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.eval.study_report import pooled_rates
 from mosar.eval.summary import read_episodes, write_episodes
-from mosar.study import CORE, SIZES, build_report, evaluated, plan_runs, resolve_methods, run_configs, study
+from mosar.study import CORE, SIZES, evaluated, plan_runs, resolve_methods, run_configs, study
 
 
 def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, capsys):

@@ -3,14 +3,11 @@
 import json
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN, TrainConfig
 from mosar.method.trainer import NonFiniteLoss, Trainer
-from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import save_policy
 
 
 def _cfg(base, tmp_path, **kw):
@@ -131,7 +128,7 @@ def test_resume_reproduces_the_next_iteration(tiny_base, tmp_path):
     strip = lambda m: {k: v for k, v in m.items() if not k.startswith("time/")}
     assert strip(resumed[0]) == strip(full[2])
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(l)["iteration"] for l in lines] == [0, 1, 2]
+    assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2]
     with pytest.raises(ValueError, match="--resume"):
         Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "a"), threads=1)).run()
 

@@ -14,8 +14,6 @@ from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample
 from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, legacy_config
-from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import save_policy
 from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
 

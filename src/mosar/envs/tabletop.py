@@ -47,7 +47,7 @@ import mujoco  # noqa: E402
 
 from mosar.envs.outcomes import OutcomeTracker  # noqa: E402
 from mosar.envs.scenes import DISTRACTORS, SCENES, ObjectSpec, SceneSpec, TaskSpec, get_task  # noqa: E402
-from mosar.envs.success import goal_success, task_success
+from mosar.envs.success import goal_success, task_success  # noqa: E402
 
 ACTION_DIM = 5
 STATE_DIM = 6

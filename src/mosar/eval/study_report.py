@@ -63,7 +63,7 @@ def _train_seconds(root: Path, label: str) -> float | None:
         p = root / "runs" / label / "metrics.jsonl"
     if not p.exists():
         return None
-    return float(sum(json.loads(l).get("time/total", 0.0) for l in p.read_text().splitlines() if l.strip()))
+    return float(sum(json.loads(line).get("time/total", 0.0) for line in p.read_text().splitlines() if line.strip()))
 
 
 def build_report(root: Path, labels: Sequence[str], ablations: Sequence[str], names: Sequence[str] | None = None,

@@ -148,10 +148,10 @@ def markdown(summary: dict, title: str) -> str:
             if proto in summary:
                 lines.append(f"| {proto} | {_pct(summary[proto]['prompt_mean'])} | {_pct(summary[proto]['prompt_cv'])} |")
     if "ood" in summary:
-        lines += ["", "## Unseen tasks by instruction specificity (Table 2 shape)", "", "| Task | " + " | ".join(l.capitalize() for l in INSTRUCTION_LEVELS) + " |",
+        lines += ["", "## Unseen tasks by instruction specificity (Table 2 shape)", "", "| Task | " + " | ".join(level.capitalize() for level in INSTRUCTION_LEVELS) + " |",
                   "|---|" + "---|" * len(INSTRUCTION_LEVELS)]
         for t, v in summary["ood"]["tasks"].items():
-            lines.append(f"| {t} | " + " | ".join(_pct(v["by_type"].get(l, float("nan"))) for l in INSTRUCTION_LEVELS) + " |")
+            lines.append(f"| {t} | " + " | ".join(_pct(v["by_type"].get(level, float("nan"))) for level in INSTRUCTION_LEVELS) + " |")
         lines.append(f"| **Overall** | {_pct(summary['ood']['success'])} (all {summary['ood']['episodes']} trials) | | |")
     if "goal-swap" in summary:
         inv = {v: k for k, v in GOAL_SWAP.items()}
