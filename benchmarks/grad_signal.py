@@ -47,7 +47,8 @@ from mosar.method.trainer import Trainer  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.rl.rewards import episode_scores  # noqa: E402
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, shuffle_within_groups  # noqa: E402
-from mosar.rl.signal import CountSketch, episodes_for_cosine, split_half_cosines, split_half_snr  # noqa: E402
+from mosar.rl.signal import (CountSketch, episodes_for_cosine, permutation_signal, snr_from_rho,  # noqa: E402
+                              split_half_cosines, split_half_snr)
 
 
 def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
@@ -193,6 +194,7 @@ def main() -> None:
     ap.add_argument("--grasp-bonus", type=float, nargs="+", default=[0.0],
                     help="group advantages on success + this bonus for a failure that held a picked object (0: success)")
     ap.add_argument("--draws", type=int, default=40)
+    ap.add_argument("--perms", type=int, default=200, help="permutations of the whole-batch test (pairwise_signal)")
     ap.add_argument("--buckets", type=int, default=2**16)
     ap.add_argument("--critic-steps", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
@@ -225,7 +227,7 @@ def main() -> None:
             raise SystemExit(f"{pool_path} has no episode outcomes (made before --grasp-bonus): remove it to roll a new pool")
         k_pool = pool["group_size"]
         groups = pool["group"]
-        rows = []
+        rows, tests = [], []
         critic = {}
         if "critic" in a.advs:
             adv_c, ev = critic_advantages(policy, pool, cfg.gamma, cfg.gae_lambda, a.critic_steps, a.seed)
@@ -252,6 +254,9 @@ def main() -> None:
                         gen = torch.Generator().manual_seed(a.seed)
                         u = adv[:, None] * score[sel]
                         u0 = lambda adv=adv, k=k, sel=sel: shuffle_within_groups(adv, k, gen)[:, None] * score[sel]  # noqa: E731
+                        test = permutation_signal(u, u0, groups[sel], a.perms)  # every episode of the selection at once
+                        tests.append({"adv": "group", "k": k, "logp": scope, "params": pname, "grasp_bonus": bonus,
+                                      "episodes": len(sel), **test, "snr_per_episode": snr_from_rho(test["rho"], k)})
                         for n in a.episodes:
                             if n > len(sel):
                                 continue
@@ -267,6 +272,9 @@ def main() -> None:
                                                          pname != "expert", progress, f"critic {pname} {scope}"))
                     sec = time.perf_counter() - t1
                     signs = lambda u=u: torch.from_numpy(rng.choice([-1.0, 1.0], n_ep).astype(np.float32))[:, None] * u  # noqa: E731
+                    test = permutation_signal(u, signs, groups, a.perms)
+                    tests.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, "grasp_bonus": 0.0,
+                                  "episodes": n_ep, **test, "snr_per_episode": snr_from_rho(test["rho"], k_pool)})
                     for n in a.episodes:
                         if n > n_ep:
                             continue
@@ -279,13 +287,20 @@ def main() -> None:
             "rollouts_per_state": k_pool, "pool_episodes": n_ep, "pool_success": float(pool["success"].mean()),
             "draws": a.draws, "buckets": a.buckets, "seed": a.seed, "pool_seconds": t_pool,
             "critic_explained_variance": critic.get("explained_variance"), "outcomes": outcomes}
-    write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows})
+    write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows, "tests": tests})
     lines = ["| adv | grasp bonus | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
                      f"{r['cos_sd']:.3f} | {r['null']:+.3f} ± {r['null_sd']:.3f} | {r['snr_per_episode']:.2e} | "
                      f"{r['episodes_for_cos_0.5']:.0f} |")
+    lines += ["", "Every episode of the selection at once: pairwise_signal rho (the share of a group gradient's energy the "
+              f"other groups share) against {a.perms} permutations", "",
+              "| adv | grasp bonus | k | log-prob | params | episodes | rho | null | p | per-episode SNR |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in tests:
+        lines.append(f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | "
+                     f"{r['rho']:+.4f} | {r['null_mean']:+.4f} ± {r['null_sd']:.4f} | {r['p']:.3f} | {r['snr_per_episode']:.2e} |")
     table = "\n".join(lines)
     write_text_atomic(out / f"signal_J{a.window}.md", table + "\n")
     print(table)

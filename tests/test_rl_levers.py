@@ -174,3 +174,27 @@ def test_explained_variance_from_moments_summed_over_ranks_is_the_whole_batchs()
     halves = explained_variance_moments(v[:20], r[:20]) + explained_variance_moments(v[20:], r[20:])  # two ranks
     assert explained_variance_from_moments(halves) == pytest.approx(explained_variance(v, r), abs=1e-9)
     assert explained_variance(v, r) == pytest.approx(1 - float((r - v).var() / r.var()), abs=1e-6)  # float32 by hand
+
+
+def test_pairwise_signal_recovers_a_known_signal_share_and_its_permutation_test_tells_it_from_noise():
+    from mosar.rl.signal import group_sums, pairwise_signal, permutation_signal, snr_from_rho
+
+    g = torch.Generator().manual_seed(0)
+    dim, k, m_groups, r = 4000, 4, 100, 0.05
+    groups = np.repeat(np.arange(m_groups), k)
+    s = torch.randn(dim, generator=g)
+    s *= math.sqrt(r * dim) / s.norm()  # |s|^2 = r E|n_e|^2
+    noise = lambda: torch.randn(k * m_groups, dim, generator=g)  # noqa: E731
+    u = s + noise()
+    sums = group_sums(u, groups)
+    torch.testing.assert_close(sums[3], u[12:16].double().sum(0))
+    by_hand = sum(float(a @ b) for i, a in enumerate(sums) for j, b in enumerate(sums) if i != j)  # every pair, one by one
+    assert pairwise_signal(sums) == pytest.approx(by_hand / ((m_groups - 1) * float((sums * sums).sum())), rel=1e-9)
+    want = k * r / (k * r + 1)  # a group's signal share: 0.167
+    assert abs(pairwise_signal(sums) - want) < 0.04
+    assert snr_from_rho(want, k) == pytest.approx(r, rel=1e-9)
+    signs = lambda: u * (torch.randint(0, 2, (k * m_groups, 1), generator=g) * 2 - 1)  # noqa: E731
+    test = permutation_signal(u, signs, groups, 49)
+    assert test["p"] == pytest.approx(0.02) and abs(test["null_mean"]) < 0.01
+    pure = permutation_signal(noise(), noise, groups, 49)
+    assert abs(pure["rho"]) < 0.01 and pure["p"] > 0.02

@@ -75,3 +75,41 @@ def episodes_for_cosine(snr: float, target: float = 0.5) -> float:
     """Episodes per update (two halves) at which the split-half cosine reaches ``target`` for a per-episode
     ratio ``snr``: ``2 n`` with ``n r / (n r + 1) = target``; infinite when no signal was measured."""
     return 2 * target / (1 - target) / snr if snr > 0 else float("inf")
+
+
+def group_sums(vectors: Tensor, groups: np.ndarray) -> Tensor:
+    """Per group the sum of its episodes' vectors: ``(M, m)`` for the M distinct ``groups`` (sorted)."""
+    _, inverse = np.unique(groups, return_inverse=True)
+    idx = torch.from_numpy(inverse.astype(np.int64))
+    return torch.zeros(int(idx.max()) + 1, vectors.shape[1], dtype=torch.float64).index_add_(0, idx, vectors.double())
+
+
+def pairwise_signal(sums: Tensor) -> float:
+    """The share of a group gradient's energy that the other groups share:
+    ``rho = sum_{a != b} g_a . g_b / ((M - 1) sum_a |g_a|^2)`` over the M group sums ``(M, m)``. With
+    ``g_a = s + n_a`` (a common signal, independent zero-mean noise) ``E rho ~ |s|^2 / (|s|^2 + E|n_a|^2)``;
+    pure noise gives 0 on average. It uses every pair of groups of the batch at once (the split-half cosine
+    uses one split per draw), so one batch gives one number and a permutation test its p-value."""
+    m = sums.shape[0]
+    if m < 2:
+        raise ValueError(f"pairwise_signal needs >= 2 groups, got {m}")
+    own = float((sums * sums).sum())
+    total = sums.sum(0)
+    return (float(total @ total) - own) / ((m - 1) * own) if own > 0 else 0.0
+
+
+def permutation_signal(vectors: Tensor, null: Callable[[], Tensor], groups: np.ndarray, perms: int) -> dict:
+    """``pairwise_signal`` of ``vectors (E, m)`` grouped by ``groups``, against ``perms`` draws of ``null()``
+    (the same with the advantages' link to the episodes broken, drawn afresh each time). Returns rho, the
+    null's mean and sd, and the one-sided permutation p-value ``(1 + #{null >= rho}) / (1 + perms)``."""
+    rho = pairwise_signal(group_sums(vectors, groups))
+    nulls = np.array([pairwise_signal(group_sums(null(), groups)) for _ in range(perms)])
+    return {"rho": rho, "null_mean": float(nulls.mean()), "null_sd": float(nulls.std(ddof=1)),
+            "p": float((1 + (nulls >= rho).sum()) / (1 + perms))}
+
+
+def snr_from_rho(rho: float, episodes_per_group: float) -> float:
+    """The per-episode signal-to-noise energy ratio r behind ``rho`` for groups of k episodes
+    (``rho = k r / (k r + 1)``; rho <= 0: no measurable signal, 0)."""
+    c = min(rho, 0.999)
+    return max(c, 0.0) / (1.0 - c) / episodes_per_group
