@@ -53,28 +53,46 @@ def fit(policy, demos: dict, tasks: list[str], frames: int, num_steps: int, seed
             continue
         idx = np.sort(rng.choice(rows, size=min(frames, len(rows)), replace=False))
         expert = ds.chunk(idx)[:, :k]
-        pred = np.concatenate([
-            policy_actions(policy, {c: demos[c][part] for c in ("external", "wrist", "state")},
-                           [TASKS[task].instructions["specific"]] * len(part), torch.Generator().manual_seed(seed), num_steps)[:, :k]
-            for part in np.array_split(idx, max(1, len(idx) // 64))])
+        pred = np.concatenate(
+            [
+                policy_actions(
+                    policy,
+                    {c: demos[c][part] for c in ("external", "wrist", "state")},
+                    [TASKS[task].instructions["specific"]] * len(part),
+                    torch.Generator().manual_seed(seed),
+                    num_steps,
+                )[:, :k]
+                for part in np.array_split(idx, max(1, len(idx) // 64))
+            ]
+        )
         err = pred[..., :4] - expert[..., :4]
         spread = expert[..., :4].reshape(-1, 4).var(0).sum()
         metres = err[..., :3] * HALF_RANGE[:3]  # normalised -> physical target error
         xy = np.linalg.norm(metres[..., :2], axis=-1).mean(-1)  # per frame, over the executed steps
-        out[task] = {"frames": len(idx), "unexplained": float((err ** 2).reshape(-1, 4).mean(0).sum() / spread),
-                     "xy_median": float(np.median(xy)), "xy_p90": float(np.quantile(xy, 0.9)),
-                     "z_median": float(np.median(np.abs(metres[..., 2]).mean(-1))),
-                     "gripper_wrong": float((np.sign(pred[..., 4]) != np.sign(expert[..., 4])).mean())}
+        out[task] = {
+            "frames": len(idx),
+            "unexplained": float((err**2).reshape(-1, 4).mean(0).sum() / spread),
+            "xy_median": float(np.median(xy)),
+            "xy_p90": float(np.quantile(xy, 0.9)),
+            "z_median": float(np.median(np.abs(metres[..., 2]).mean(-1))),
+            "gripper_wrong": float((np.sign(pred[..., 4]) != np.sign(expert[..., 4])).mean()),
+        }
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--demos", default="", help="the base's training demonstrations (OUT/demos.npz of mosar pretrain); "
-                    "default: fresh clean expert episodes on the demonstrations' layouts (seed 1000, env indices 0..N-1)")
+    ap.add_argument(
+        "--demos",
+        default="",
+        help="the base's training demonstrations (OUT/demos.npz of mosar pretrain); "
+        "default: fresh clean expert episodes on the demonstrations' layouts (seed 1000, env indices 0..N-1)",
+    )
     ap.add_argument("--frames", type=int, default=300, help="frames per task and split")
-    ap.add_argument("--heldout-episodes", type=int, default=4, help="clean expert episodes per task on each split's layouts")
+    ap.add_argument(
+        "--heldout-episodes", type=int, default=4, help="clean expert episodes per task on each split's layouts"
+    )
     ap.add_argument("--heldout-seed", type=int, default=7, help="their layout seed (7: the calibration's first)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
@@ -85,31 +103,57 @@ def main() -> None:
     num_steps, _ = eval_settings(a.checkpoint, policy)
     tasks = list(TASKS)
     with tempfile.TemporaryDirectory() as tmp:
-        run = PretrainConfig(out=tmp, suite=policy.cfg.suite, image_size=policy.cfg.image_size, workers=2,
-                             chunk_horizon=policy.chunk_horizon, episodes_per_task=a.heldout_episodes, noise_fraction=0.0)
-        clean = lambda seed: collect_demos(replace(run, demo_seed=seed), Path(tmp) / f"clean_{seed}.npz", progress=False)  # noqa: E731
+        run = PretrainConfig(
+            out=tmp,
+            suite=policy.cfg.suite,
+            image_size=policy.cfg.image_size,
+            workers=2,
+            chunk_horizon=policy.chunk_horizon,
+            episodes_per_task=a.heldout_episodes,
+            noise_fraction=0.0,
+        )
+        clean = lambda seed: collect_demos(
+            replace(run, demo_seed=seed), Path(tmp) / f"clean_{seed}.npz", progress=False
+        )  # noqa: E731
         if a.demos:
             with np.load(a.demos) as z:
                 train = {key: z[key] for key in ("external", "wrist", "state", "action", "lengths", "episode_task")}
             if train["external"].shape[1] != policy.cfg.image_size:
-                raise SystemExit(f"{a.demos} holds {train['external'].shape[1]}-px frames; {a.checkpoint} sees {policy.cfg.image_size} px")
+                raise SystemExit(
+                    f"{a.demos} holds {train['external'].shape[1]}-px frames; {a.checkpoint} sees {policy.cfg.image_size} px"
+                )
         else:
             train = clean(PretrainConfig().demo_seed)
         held = clean(a.heldout_seed)
         # the policy acts; at each re-plan the expert, resumed there, labels its chunk
-        own = collect_demos(replace(run, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed), Path(tmp) / "own.npz", False,
-                            collect_dagger_job, a.heldout_episodes)
+        own = collect_demos(
+            replace(run, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed),
+            Path(tmp) / "own.npz",
+            False,
+            collect_dagger_job,
+            a.heldout_episodes,
+        )
         own["episode_dagger"] = np.ones(len(own["lengths"]), dtype=bool)  # each frame carries its own expert chunk
-    splits = {"training " + ("frames" if a.demos else "layouts (seed 1000)"): fit(policy, train, tasks, a.frames, num_steps, a.seed),
-              f"held-out layouts (seed {a.heldout_seed})": fit(policy, held, tasks, a.frames, num_steps, a.seed),
-              f"the policy's own states (seed {a.heldout_seed})": fit(policy, own, tasks, a.frames, num_steps, a.seed)}
-    print(f"{a.checkpoint}: the executed {executed_steps(policy)} steps of its teacher-prompt chunk against the expert's")
-    print("| task | split | frames | target error x-y, median / 90th pct (cm) | z median (cm) | 1 - R^2 (x, y, z, yaw) | gripper sign wrong |")
+    splits = {
+        "training " + ("frames" if a.demos else "layouts (seed 1000)"): fit(
+            policy, train, tasks, a.frames, num_steps, a.seed
+        ),
+        f"held-out layouts (seed {a.heldout_seed})": fit(policy, held, tasks, a.frames, num_steps, a.seed),
+        f"the policy's own states (seed {a.heldout_seed})": fit(policy, own, tasks, a.frames, num_steps, a.seed),
+    }
+    print(
+        f"{a.checkpoint}: the executed {executed_steps(policy)} steps of its teacher-prompt chunk against the expert's"
+    )
+    print(
+        "| task | split | frames | target error x-y, median / 90th pct (cm) | z median (cm) | 1 - R^2 (x, y, z, yaw) | gripper sign wrong |"
+    )
     print("|---|---|---|---|---|---|---|")
     for split, res in splits.items():
         for task, r in res.items():
-            print(f"| {task} | {split} | {r['frames']} | {100 * r['xy_median']:.1f} / {100 * r['xy_p90']:.1f} | "
-                  f"{100 * r['z_median']:.1f} | {r['unexplained']:.3f} | {100 * r['gripper_wrong']:.1f} % |")
+            print(
+                f"| {task} | {split} | {r['frames']} | {100 * r['xy_median']:.1f} / {100 * r['xy_p90']:.1f} | "
+                f"{100 * r['z_median']:.1f} | {r['unexplained']:.3f} | {100 * r['gripper_wrong']:.1f} % |"
+            )
 
 
 if __name__ == "__main__":

@@ -32,10 +32,14 @@ from mosar.policy.checkpoint import load_policy, packaged_base  # noqa: E402
 
 CHANNELS = ("x cm", "y cm", "z cm", "yaw °", "grip")
 #: normalised unit -> cm (x, y, z), degrees (yaw), command units (grip): the actions are absolute targets
-SCALE = np.concatenate([100 * (WORKSPACE_HIGH - WORKSPACE_LOW)[:3] / 2, [np.degrees((WORKSPACE_HIGH - WORKSPACE_LOW)[3] / 2), 1.0]])
+SCALE = np.concatenate(
+    [100 * (WORKSPACE_HIGH - WORKSPACE_LOW)[:3] / 2, [np.degrees((WORKSPACE_HIGH - WORKSPACE_LOW)[3] / 2), 1.0]]
+)
 
 
-def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, env_cfg) -> tuple[list, list, list, list, np.ndarray]:
+def probe_states(
+    policy, task: str, episodes: int, seed: int, num_steps: int, env_cfg
+) -> tuple[list, list, list, list, np.ndarray]:
     """The base's re-planning states (observation batch of one, prompt, x_1), whether it held the object
     there, and the executed steps of the chunk it computed there (the reference the runs are compared with)."""
     prompts = [p.text for p in task_prompts(task).train]
@@ -67,15 +71,27 @@ def probe_states(policy, task: str, episodes: int, seed: int, num_steps: int, en
 def chunks(policy, states, num_steps: int, prompt: str | None = None) -> np.ndarray:
     """The policy's executed steps at each state from its x_1, under the state's prompt (or ``prompt``)."""
     k = executed_steps(policy)
-    return np.stack([policy_actions(policy, o, [prompt or p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)])
+    return np.stack(
+        [policy_actions(policy, o, [prompt or p], None, num_steps, noise=x)[0][:k] for o, p, x in zip(*states)]
+    )
 
 
 #: the row of the base under its task's teacher prompt (Table A4's specific instruction): the frozen teacher's target
 TEACHER_ROW = "base, teacher prompt"
 
 
-def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=print,
-                teacher_row: bool = False, instruction: str | None = None) -> dict:
+def drift_table(
+    base,
+    runs: dict,
+    tasks,
+    episodes: int,
+    seed: int,
+    num_steps: int,
+    env_cfg,
+    log=print,
+    teacher_row: bool = False,
+    instruction: str | None = None,
+) -> dict:
     """{run: {"held" | "not held": per-channel mean |change| (SCALE units)}, plus "grip" at held states:
     (base's mean command, run's mean command, share of states where the run's opens by > 0.05)}.
     ``teacher_row`` adds the row ``TEACHER_ROW``: the base itself under the task's teacher prompt at the same
@@ -99,14 +115,20 @@ def drift_table(base, runs: dict, tasks, episodes: int, seed: int, num_steps: in
     table = {"states": len(hold), "held": int(hold.sum())}
     for r in runs:
         got = np.concatenate(per_run[r])
-        row = {name: np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE for name, sel in (("held", hold), ("not held", ~hold))
-               if sel.any()}
+        row = {
+            name: np.abs(got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE
+            for name, sel in (("held", hold), ("not held", ~hold))
+            if sel.any()
+        }
         for name, sel in (("held, signed", hold), ("not held, signed", ~hold)):  # a direction shared by the states
             if sel.any():
                 row[name] = (got[sel] - ref[sel]).mean(axis=(0, 1)) * SCALE
         if hold.any():
-            row["grip"] = (float(ref[hold][..., 4].mean()), float(got[hold][..., 4].mean()),
-                           float(np.mean((ref[hold][..., 4] - got[hold][..., 4]) > 0.05)))
+            row["grip"] = (
+                float(ref[hold][..., 4].mean()),
+                float(got[hold][..., 4].mean()),
+                float(np.mean((ref[hold][..., 4] - got[hold][..., 4]) > 0.05)),
+            )
         table[r] = row
     return table
 
@@ -116,10 +138,17 @@ def main() -> None:
     ap.add_argument("--base", default=str(packaged_base()))
     ap.add_argument("--runs", nargs="*", default=[], help="policy or training-run directories to compare")
     ap.add_argument("--teacher-row", action="store_true", help="add the base under each task's teacher prompt as a row")
-    ap.add_argument("--instruction", choices=["vague", "default", "specific"], default=None,
-                    help="compare under this Table A4 instruction of each task (default: the base's training prompt of the episode)")
-    ap.add_argument("--tasks", nargs="+", default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin",
-                                                    "BowlStackingLeftOnRight"])
+    ap.add_argument(
+        "--instruction",
+        choices=["vague", "default", "specific"],
+        default=None,
+        help="compare under this Table A4 instruction of each task (default: the base's training prompt of the episode)",
+    )
+    ap.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin", "BowlStackingLeftOnRight"],
+    )
     ap.add_argument("--episodes", type=int, default=8, help="base episodes per task (layouts 0..N-1 of --seed)")
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
@@ -132,15 +161,33 @@ def main() -> None:
     base = load_policy(args.base).eval()
     runs = {r: load_policy(r).eval() for r in args.runs}  # every path fails now, before any rollout
     num_steps, env_cfg = eval_settings(args.base, base)
-    table = drift_table(base, runs, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True),
-                        teacher_row=args.teacher_row, instruction=args.instruction)
-    under = f"under each task's {args.instruction} instruction" if args.instruction else "under the episode's training prompt"
-    print(f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel, {under}")
+    table = drift_table(
+        base,
+        runs,
+        args.tasks,
+        args.episodes,
+        args.seed,
+        num_steps,
+        env_cfg,
+        log=lambda m: print(m, flush=True),
+        teacher_row=args.teacher_row,
+        instruction=args.instruction,
+    )
+    under = (
+        f"under each task's {args.instruction} instruction"
+        if args.instruction
+        else "under the episode's training prompt"
+    )
+    print(
+        f"\n{table['states']} states ({table['held']} held); mean |change| of the executed steps' targets per channel, {under}"
+    )
     print(f"{'run':<40} {'state':<16} " + " ".join(f"{c:>6}" for c in CHANNELS) + "   grip base -> run   opens > 0.05")
     for r in [*runs, *([TEACHER_ROW] if args.teacher_row else [])]:
         for name in ("held", "held, signed", "not held", "not held, signed"):
             if name in table[r]:
-                line = f"{r[-40:]:<40} {name:<16} " + " ".join(f"{v:+6.3f}" if "signed" in name else f"{v:6.3f}" for v in table[r][name])
+                line = f"{r[-40:]:<40} {name:<16} " + " ".join(
+                    f"{v:+6.3f}" if "signed" in name else f"{v:6.3f}" for v in table[r][name]
+                )
                 if name == "held":
                     gb, gr, opens = table[r]["grip"]
                     line += f"   {gb:+.3f} -> {gr:+.3f}   {100 * opens:.1f} %"

@@ -48,8 +48,13 @@ SETTINGS = {"default": ({}, 0), "passive": ({"OMP_WAIT_POLICY": "PASSIVE"}, 0), 
 
 def one_iteration(method: str, env: dict, threads: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="contention_") as out:
-        res = subprocess.run([sys.executable, "-c", CHILD, method, os.path.join(out, "run"), str(threads)],
-                             env={**os.environ, **env}, capture_output=True, text=True, check=True)
+        res = subprocess.run(
+            [sys.executable, "-c", CHILD, method, os.path.join(out, "run"), str(threads)],
+            env={**os.environ, **env},
+            capture_output=True,
+            text=True,
+            check=True,
+        )
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -73,8 +78,10 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for load, setting, r in rows:
         update = r["time/total"] - r["time/rollout"]
-        print(f"| {load} | {setting} | {r['torch_threads']} | {r['time/total']:.1f} | {r['time/rollout']:.1f} | {update:.1f} | "
-              f"{r['time/total'] / idle:.2f} |")
+        print(
+            f"| {load} | {setting} | {r['torch_threads']} | {r['time/total']:.1f} | {r['time/rollout']:.1f} | {update:.1f} | "
+            f"{r['time/total'] / idle:.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -58,7 +58,10 @@ CONDITIONS = {
 
 def signed_change(got: np.ndarray, reference: np.ndarray, hold: np.ndarray) -> dict[str, np.ndarray]:
     """Signed mean change of the executed steps' targets against ``reference``, held and not held (SCALE units)."""
-    return {name: (got[sel] - reference[sel]).mean(axis=(0, 1)) * SCALE for name, sel in (("held", hold), ("not held", ~hold))}
+    return {
+        name: (got[sel] - reference[sel]).mean(axis=(0, 1)) * SCALE
+        for name, sel in (("held", hold), ("not held", ~hold))
+    }
 
 
 def signed_drift(policy, states, reference: np.ndarray, hold: np.ndarray, num_steps: int) -> dict[str, np.ndarray]:
@@ -66,9 +69,24 @@ def signed_drift(policy, states, reference: np.ndarray, hold: np.ndarray, num_st
     return signed_change(chunks(policy, states, num_steps), reference, hold)
 
 
-def distill(base, student, vision, state, student_prompts, teacher_prompts, loss: str, weight_decay: float,
-            groups: tuple[str, ...], steps: int, per_iteration: int, lr: float, num_steps: int, seed: int,
-            on_report, report_every: int) -> None:
+def distill(
+    base,
+    student,
+    vision,
+    state,
+    student_prompts,
+    teacher_prompts,
+    loss: str,
+    weight_decay: float,
+    groups: tuple[str, ...],
+    steps: int,
+    per_iteration: int,
+    lr: float,
+    num_steps: int,
+    seed: int,
+    on_report,
+    report_every: int,
+) -> None:
     """``steps`` AdamW steps of the distillation objective on every state (one minibatch)."""
     gen = torch.Generator().manual_seed(seed)
     params = [p for g in groups for p in student.parameter_groups()[g]]
@@ -124,13 +142,22 @@ def probe(base, tasks, episodes: int, seed: int, num_steps: int, env_cfg, log=pr
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default=str(packaged_base()))
-    ap.add_argument("--conditions", nargs="+", default=["teacher", "self", "teacher-velocity"], choices=list(CONDITIONS))
-    ap.add_argument("--tasks", nargs="+", default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin",
-                                                    "BowlStackingLeftOnRight"])
+    ap.add_argument(
+        "--conditions", nargs="+", default=["teacher", "self", "teacher-velocity"], choices=list(CONDITIONS)
+    )
+    ap.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["SauceBottlesCrate", "MustardInRightBin", "LargerObjectRaisinBoxInBin", "BowlStackingLeftOnRight"],
+    )
     ap.add_argument("--episodes", type=int, default=4, help="base episodes per task (layouts 0..N-1 of --seed)")
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--steps", type=int, default=224, help="AdamW steps (MOSAR without RL: about 7 distilling iterations x 32)")
-    ap.add_argument("--steps-per-iteration", type=int, default=32, help="teacher targets regenerated this often (E x minibatches)")
+    ap.add_argument(
+        "--steps", type=int, default=224, help="AdamW steps (MOSAR without RL: about 7 distilling iterations x 32)"
+    )
+    ap.add_argument(
+        "--steps-per-iteration", type=int, default=32, help="teacher targets regenerated this often (E x minibatches)"
+    )
     ap.add_argument("--report-every", type=int, default=56)
     ap.add_argument("--lr", type=float, default=1.1e-6, help="eta_D (MOSAR's at the cpu preset's first iterations)")
     args = ap.parse_args()
@@ -143,11 +170,14 @@ def main() -> None:
     base = load_policy(args.base).eval()
     base.requires_grad_(False)
     num_steps, env_cfg = eval_settings(args.base, base)
-    states, ref, hold, vision, state, specific = probe(base, args.tasks, args.episodes, args.seed, num_steps, env_cfg,
-                                                      log=lambda m: print(m, flush=True))
+    states, ref, hold, vision, state, specific = probe(
+        base, args.tasks, args.episodes, args.seed, num_steps, env_cfg, log=lambda m: print(m, flush=True)
+    )
     obs, prompts, noise = states
-    print(f"\n{len(hold)} states ({int(hold.sum())} held); signed mean change of the executed steps' targets against the base, "
-          f"under the episode's training prompt; lr {args.lr:g}, {args.steps_per_iteration} steps per iteration")
+    print(
+        f"\n{len(hold)} states ({int(hold.sum())} held); signed mean change of the executed steps' targets against the base, "
+        f"under the episode's training prompt; lr {args.lr:g}, {args.steps_per_iteration} steps per iteration"
+    )
     print(f"{'condition':<22} {'step':>5} {'loss':>7} {'state':<9} " + " ".join(f"{c:>6}" for c in CHANNELS))
 
     def row(name: str, step: int, loss: float, d: dict) -> None:
@@ -165,8 +195,24 @@ def main() -> None:
             student.eval()
             row(name, step, value, signed_drift(student, states, ref, hold, num_steps))
 
-        distill(base, student, vision, state, prompts, specific if tp == "specific" else prompts, loss, wd, groups,
-                args.steps, args.steps_per_iteration, args.lr, num_steps, args.seed, report, args.report_every)
+        distill(
+            base,
+            student,
+            vision,
+            state,
+            prompts,
+            specific if tp == "specific" else prompts,
+            loss,
+            wd,
+            groups,
+            args.steps,
+            args.steps_per_iteration,
+            args.lr,
+            num_steps,
+            args.seed,
+            report,
+            args.report_every,
+        )
         print(f"  ({name}: {time.perf_counter() - t0:.0f} s)", flush=True)
 
 

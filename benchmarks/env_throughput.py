@@ -92,19 +92,26 @@ def main() -> None:
 
             r[f"batched N={args.envs} W={args.workers} H={h}"] = _timed(batched, args.seconds)
         venv.close()
-        print(f"suite {suite}: task {args.task}, two {cfg.image_size}x{cfg.image_size} cameras, physics {cfg.physics_hz} Hz "
-              f"({n_sub} substeps per control step), grasp {cfg.grasp}")
+        print(
+            f"suite {suite}: task {args.task}, two {cfg.image_size}x{cfg.image_size} cameras, physics {cfg.physics_hz} Hz "
+            f"({n_sub} substeps per control step), grasp {cfg.grasp}"
+        )
 
     suites = list(results)
-    print(f"{'mode':34s}" + "".join(f"{'steps/s ' + s:>16s}" for s in suites)
-          + (f"{suites[-1] + ' / ' + suites[0]:>10s}" if len(suites) > 1 else ""))
+    print(
+        f"{'mode':34s}"
+        + "".join(f"{'steps/s ' + s:>16s}" for s in suites)
+        + (f"{suites[-1] + ' / ' + suites[0]:>10s}" if len(suites) > 1 else "")
+    )
     for k in results[suites[0]]:
         row = f"{k:34s}" + "".join(f"{results[s][k]:16.0f}" for s in suites)
         if len(suites) > 1:
             row += f"{results[suites[-1]][k] / results[suites[0]][k]:10.2f}"
         print(row)
     agg = results[suites[-1]][f"batched N={args.envs} W={args.workers} H=1"]
-    print(f"target >= 250 steps/s aggregate ({suites[-1]}), rendering every step: {'met' if agg >= 250 else 'NOT met'} ({agg:.0f})")
+    print(
+        f"target >= 250 steps/s aggregate ({suites[-1]}), rendering every step: {'met' if agg >= 250 else 'NOT met'} ({agg:.0f})"
+    )
 
 
 if __name__ == "__main__":

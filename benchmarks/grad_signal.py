@@ -47,8 +47,14 @@ from mosar.method.trainer import Trainer  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.rl.rewards import episode_scores  # noqa: E402
 from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, shuffle_within_groups  # noqa: E402
-from mosar.rl.signal import (CountSketch, episodes_for_cosine, permutation_signal, snr_from_rho,  # noqa: E402
-                              split_half_cosines, split_half_snr)
+from mosar.rl.signal import (
+    CountSketch,
+    episodes_for_cosine,
+    permutation_signal,
+    snr_from_rho,  # noqa: E402
+    split_half_cosines,
+    split_half_snr,
+)
 
 
 def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
@@ -73,9 +79,15 @@ def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
         ep_outcome += list(raw.outcome)
         progress.advance(bar)
     pool = {k: torch.cat(v) for k, v in parts.items() if k != "prompt"}
-    pool.update(prompt=parts["prompt"], success=np.concatenate(ep_success), group=np.concatenate(ep_group),
-                chunks=np.concatenate(ep_chunks), terminated=np.concatenate(ep_term), group_size=trainer.group_size,
-                outcome=ep_outcome)
+    pool.update(
+        prompt=parts["prompt"],
+        success=np.concatenate(ep_success),
+        group=np.concatenate(ep_group),
+        chunks=np.concatenate(ep_chunks),
+        terminated=np.concatenate(ep_term),
+        group_size=trainer.group_size,
+        outcome=ep_outcome,
+    )
     return pool
 
 
@@ -111,7 +123,9 @@ def fit_critic(policy, feats: torch.Tensor, returns: torch.Tensor, train: torch.
     return head
 
 
-def critic_advantages(policy, pool: dict, gamma: float, lam: float, steps: int, seed: int) -> tuple[torch.Tensor, float]:
+def critic_advantages(
+    policy, pool: dict, gamma: float, lam: float, steps: int, seed: int
+) -> tuple[torch.Tensor, float]:
     """GAE advantages per sample from a value head cross-fitted on the other half of the groups, normalised
     over the pool; and the critic's explained variance of the discounted returns (held-out halves)."""
     feats = pooled_features(policy, pool)
@@ -140,8 +154,18 @@ def critic_advantages(policy, pool: dict, gamma: float, lam: float, steps: int, 
     return normalize_advantages(adv), ev
 
 
-def episode_gradients(policy, pool: dict, weights: torch.Tensor | None, params: list, sketch: CountSketch,
-                      steps: int | None, cfg, with_lora: bool, progress: Progress, label: str) -> torch.Tensor:
+def episode_gradients(
+    policy,
+    pool: dict,
+    weights: torch.Tensor | None,
+    params: list,
+    sketch: CountSketch,
+    steps: int | None,
+    cfg,
+    with_lora: bool,
+    progress: Progress,
+    label: str,
+) -> torch.Tensor:
     """Per episode the sketch of ``grad sum_t w_t log p_t`` (``weights`` None: w = 1, the score sum)."""
     episodes = torch.unique(pool["episode"]).tolist()
     out = torch.zeros(len(episodes), sketch.buckets)
@@ -151,8 +175,15 @@ def episode_gradients(policy, pool: dict, weights: torch.Tensor | None, params: 
         prompts = [pool["prompt"][i] for i in rows.tolist()]
         with torch.set_grad_enabled(with_lora):
             prefix = policy.encode_prefix(pool["vision"][rows], pool["state"][rows], prompts)
-        logp = transition_logprob(lambda x, t: policy.velocity(prefix, x, t), pool["x_t"][rows], pool["x_next"][rows],
-                                  pool["t"][rows], cfg.num_denoise_steps, cfg.noise_level, steps)
+        logp = transition_logprob(
+            lambda x, t: policy.velocity(prefix, x, t),
+            pool["x_t"][rows],
+            pool["x_next"][rows],
+            pool["t"][rows],
+            cfg.num_denoise_steps,
+            cfg.noise_level,
+            steps,
+        )
         w = torch.ones(len(rows)) if weights is None else weights[rows]
         grads = torch.autograd.grad((w * logp).sum(), params, allow_unused=True)
         flat = torch.cat([(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params)])
@@ -174,8 +205,15 @@ def cached(path: Path, make) -> torch.Tensor:
 
 def summarise(cos: np.ndarray, null: np.ndarray, episodes: int) -> dict:
     snr = split_half_snr(float(cos.mean()), episodes / 2)
-    return {"episodes": episodes, "cos": float(cos.mean()), "cos_sd": float(cos.std(ddof=1)), "null": float(null.mean()),
-            "null_sd": float(null.std(ddof=1)), "snr_per_episode": snr, "episodes_for_cos_0.5": episodes_for_cosine(snr)}
+    return {
+        "episodes": episodes,
+        "cos": float(cos.mean()),
+        "cos_sd": float(cos.std(ddof=1)),
+        "null": float(null.mean()),
+        "null_sd": float(null.std(ddof=1)),
+        "snr_per_episode": snr,
+        "episodes_for_cos_0.5": episodes_for_cosine(snr),
+    }
 
 
 def main() -> None:
@@ -185,14 +223,21 @@ def main() -> None:
     ap.add_argument("--waves", type=int, default=8)
     ap.add_argument("--envs", type=int, default=128, help="envs per wave")
     ap.add_argument("--rollouts-per-state", type=int, default=8)
-    ap.add_argument("--window", type=int, default=CPU_TRAIN.stochastic_window, help="stochastic window J of the rollouts")
+    ap.add_argument(
+        "--window", type=int, default=CPU_TRAIN.stochastic_window, help="stochastic window J of the rollouts"
+    )
     ap.add_argument("--episodes", type=int, nargs="+", default=[128, 256, 512, 1024], help="batch sizes to score")
     ap.add_argument("--ks", type=int, nargs="+", default=[2, 4, 8], help="rollouts per state for group advantages")
     ap.add_argument("--params", nargs="+", default=["expert", "expert+lora"], choices=["expert", "expert+lora"])
     ap.add_argument("--logp", nargs="+", default=["all", "executed"], choices=["all", "executed"])
     ap.add_argument("--advs", nargs="+", default=["group", "critic"], choices=["group", "critic"])
-    ap.add_argument("--grasp-bonus", type=float, nargs="+", default=[0.0],
-                    help="group advantages on success + this bonus for a failure that held a picked object (0: success)")
+    ap.add_argument(
+        "--grasp-bonus",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="group advantages on success + this bonus for a failure that held a picked object (0: success)",
+    )
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--perms", type=int, default=200, help="permutations of the whole-batch test (pairwise_signal)")
     ap.add_argument("--buckets", type=int, default=2**16)
@@ -202,9 +247,19 @@ def main() -> None:
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = replace(CPU_TRAIN, method="grpo", tasks=(a.task,), envs_per_task=a.envs, grpo_group_size=a.rollouts_per_state,
-                  stochastic_window=a.window, checkpoint=a.checkpoint or str(packaged_base()), out=str(out / "trainer"),
-                  seed=a.seed, tensorboard=False, probe_per_cell=0)
+    cfg = replace(
+        CPU_TRAIN,
+        method="grpo",
+        tasks=(a.task,),
+        envs_per_task=a.envs,
+        grpo_group_size=a.rollouts_per_state,
+        stochastic_window=a.window,
+        checkpoint=a.checkpoint or str(packaged_base()),
+        out=str(out / "trainer"),
+        seed=a.seed,
+        tensorboard=False,
+        probe_per_cell=0,
+    )
     trainer = Trainer(cfg, progress=False)
     policy = trainer.policy
     rng = np.random.default_rng(a.seed)
@@ -219,12 +274,16 @@ def main() -> None:
         trainer.close()
         t_pool = time.perf_counter() - t0
         n_ep = len(pool["success"])
-        print(f"pool: {n_ep} episodes, {len(pool['episode'])} transitions, success {pool['success'].mean():.3f}, "
-              f"{t_pool:.0f} s")
+        print(
+            f"pool: {n_ep} episodes, {len(pool['episode'])} transitions, success {pool['success'].mean():.3f}, "
+            f"{t_pool:.0f} s"
+        )
         outcomes = dict(Counter(pool.get("outcome", [])).most_common())
         print(f"outcomes: {outcomes}")
         if any(a.grasp_bonus) and "outcome" not in pool:
-            raise SystemExit(f"{pool_path} has no episode outcomes (made before --grasp-bonus): remove it to roll a new pool")
+            raise SystemExit(
+                f"{pool_path} has no episode outcomes (made before --grasp-bonus): remove it to roll a new pool"
+            )
         k_pool = pool["group_size"]
         groups = pool["group"]
         rows, tests = [], []
@@ -243,8 +302,21 @@ def main() -> None:
             for scope in a.logp:
                 steps = trainer.k_exec if scope == "executed" else None
                 t1 = time.perf_counter()
-                score = cached(out / f"{pool_path.stem}_score_{pname}_{scope}_m{a.buckets}.pt", lambda: episode_gradients(
-                    policy, pool, None, params, sketch, steps, cfg, pname != "expert", progress, f"score {pname} {scope}"))
+                score = cached(
+                    out / f"{pool_path.stem}_score_{pname}_{scope}_m{a.buckets}.pt",
+                    lambda: episode_gradients(
+                        policy,
+                        pool,
+                        None,
+                        params,
+                        sketch,
+                        steps,
+                        cfg,
+                        pname != "expert",
+                        progress,
+                        f"score {pname} {scope}",
+                    ),
+                )
                 sec = time.perf_counter() - t1
                 for bonus in a.grasp_bonus if "group" in a.advs else []:
                     succ = torch.from_numpy(episode_scores(pool["success"], pool.get("outcome", [""] * n_ep), bonus))
@@ -255,52 +327,122 @@ def main() -> None:
                         u = adv[:, None] * score[sel]
                         u0 = lambda adv=adv, k=k, sel=sel: shuffle_within_groups(adv, k, gen)[:, None] * score[sel]  # noqa: E731
                         test = permutation_signal(u, u0, groups[sel], a.perms)  # every episode of the selection at once
-                        tests.append({"adv": "group", "k": k, "logp": scope, "params": pname, "grasp_bonus": bonus,
-                                      "episodes": len(sel), **test, "snr_per_episode": snr_from_rho(test["rho"], k)})
+                        tests.append(
+                            {
+                                "adv": "group",
+                                "k": k,
+                                "logp": scope,
+                                "params": pname,
+                                "grasp_bonus": bonus,
+                                "episodes": len(sel),
+                                **test,
+                                "snr_per_episode": snr_from_rho(test["rho"], k),
+                            }
+                        )
                         for n in a.episodes:
                             if n > len(sel):
                                 continue
                             c = split_half_cosines(u, groups[sel], n // k, a.draws, rng)
                             c0 = split_half_cosines(u0, groups[sel], n // k, a.draws, rng)  # a fresh shuffle per draw
-                            rows.append({"adv": "group", "k": k, "logp": scope, "params": pname, "grasp_bonus": bonus,
-                                         **summarise(c, c0, n),
-                                         "seconds_per_episode": sec / n_ep})
+                            rows.append(
+                                {
+                                    "adv": "group",
+                                    "k": k,
+                                    "logp": scope,
+                                    "params": pname,
+                                    "grasp_bonus": bonus,
+                                    **summarise(c, c0, n),
+                                    "seconds_per_episode": sec / n_ep,
+                                }
+                            )
                 if "critic" in a.advs:
                     t1 = time.perf_counter()
-                    u = cached(out / f"{pool_path.stem}_critic_{pname}_{scope}_m{a.buckets}_s{a.critic_steps}.pt",
-                               lambda: episode_gradients(policy, pool, critic["adv"], params, sketch, steps, cfg,
-                                                         pname != "expert", progress, f"critic {pname} {scope}"))
+                    u = cached(
+                        out / f"{pool_path.stem}_critic_{pname}_{scope}_m{a.buckets}_s{a.critic_steps}.pt",
+                        lambda: episode_gradients(
+                            policy,
+                            pool,
+                            critic["adv"],
+                            params,
+                            sketch,
+                            steps,
+                            cfg,
+                            pname != "expert",
+                            progress,
+                            f"critic {pname} {scope}",
+                        ),
+                    )
                     sec = time.perf_counter() - t1
                     signs = lambda u=u: torch.from_numpy(rng.choice([-1.0, 1.0], n_ep).astype(np.float32))[:, None] * u  # noqa: E731
                     test = permutation_signal(u, signs, groups, a.perms)
-                    tests.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, "grasp_bonus": 0.0,
-                                  "episodes": n_ep, **test, "snr_per_episode": snr_from_rho(test["rho"], k_pool)})
+                    tests.append(
+                        {
+                            "adv": "critic",
+                            "k": k_pool,
+                            "logp": scope,
+                            "params": pname,
+                            "grasp_bonus": 0.0,
+                            "episodes": n_ep,
+                            **test,
+                            "snr_per_episode": snr_from_rho(test["rho"], k_pool),
+                        }
+                    )
                     for n in a.episodes:
                         if n > n_ep:
                             continue
                         c = split_half_cosines(u, groups, n // k_pool, a.draws, rng)
                         c0 = split_half_cosines(signs, groups, n // k_pool, a.draws, rng)  # fresh random signs per draw
-                        rows.append({"adv": "critic", "k": k_pool, "logp": scope, "params": pname, "grasp_bonus": 0.0,
-                                     **summarise(c, c0, n),
-                                     "seconds_per_episode": sec / n_ep})
-    meta = {"task": a.task, "checkpoint": cfg.checkpoint, "window": a.window, "waves": a.waves, "envs": a.envs,
-            "rollouts_per_state": k_pool, "pool_episodes": n_ep, "pool_success": float(pool["success"].mean()),
-            "draws": a.draws, "buckets": a.buckets, "seed": a.seed, "pool_seconds": t_pool,
-            "critic_explained_variance": critic.get("explained_variance"), "outcomes": outcomes}
+                        rows.append(
+                            {
+                                "adv": "critic",
+                                "k": k_pool,
+                                "logp": scope,
+                                "params": pname,
+                                "grasp_bonus": 0.0,
+                                **summarise(c, c0, n),
+                                "seconds_per_episode": sec / n_ep,
+                            }
+                        )
+    meta = {
+        "task": a.task,
+        "checkpoint": cfg.checkpoint,
+        "window": a.window,
+        "waves": a.waves,
+        "envs": a.envs,
+        "rollouts_per_state": k_pool,
+        "pool_episodes": n_ep,
+        "pool_success": float(pool["success"].mean()),
+        "draws": a.draws,
+        "buckets": a.buckets,
+        "seed": a.seed,
+        "pool_seconds": t_pool,
+        "critic_explained_variance": critic.get("explained_variance"),
+        "outcomes": outcomes,
+    }
     write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows, "tests": tests})
-    lines = ["| adv | grasp bonus | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| adv | grasp bonus | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
-                     f"{r['cos_sd']:.3f} | {r['null']:+.3f} ± {r['null_sd']:.3f} | {r['snr_per_episode']:.2e} | "
-                     f"{r['episodes_for_cos_0.5']:.0f} |")
-    lines += ["", "Every episode of the selection at once: pairwise_signal rho (the share of a group gradient's energy the "
-              f"other groups share) against {a.perms} permutations", "",
-              "| adv | grasp bonus | k | log-prob | params | episodes | rho | null | p | per-episode SNR |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | {r['cos']:+.3f} ± "
+            f"{r['cos_sd']:.3f} | {r['null']:+.3f} ± {r['null_sd']:.3f} | {r['snr_per_episode']:.2e} | "
+            f"{r['episodes_for_cos_0.5']:.0f} |"
+        )
+    lines += [
+        "",
+        "Every episode of the selection at once: pairwise_signal rho (the share of a group gradient's energy the "
+        f"other groups share) against {a.perms} permutations",
+        "",
+        "| adv | grasp bonus | k | log-prob | params | episodes | rho | null | p | per-episode SNR |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in tests:
-        lines.append(f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | "
-                     f"{r['rho']:+.4f} | {r['null_mean']:+.4f} ± {r['null_sd']:.4f} | {r['p']:.3f} | {r['snr_per_episode']:.2e} |")
+        lines.append(
+            f"| {r['adv']} | {r['grasp_bonus']:g} | {r['k']} | {r['logp']} | {r['params']} | {r['episodes']} | "
+            f"{r['rho']:+.4f} | {r['null_mean']:+.4f} ± {r['null_sd']:.4f} | {r['p']:.3f} | {r['snr_per_episode']:.2e} |"
+        )
     table = "\n".join(lines)
     write_text_atomic(out / f"signal_J{a.window}.md", table + "\n")
     print(table)

@@ -70,7 +70,9 @@ def main() -> None:
         for p in args.protocols:
             b, r = rates(base_eval / "episodes.csv", p), rates(path, p)
             c = compare(b, r)
-            cells.append(f"{100 * sum(r.values()) / len(r):5.1f} % ({100 * c.mean_difference:+5.1f}, t {c.t_statistic:+.2f})")
+            cells.append(
+                f"{100 * sum(r.values()) / len(r):5.1f} % ({100 * c.mean_difference:+5.1f}, t {c.t_statistic:+.2f})"
+            )
         print(f"{name:32s} " + " ".join(f"{c:>26s}" for c in cells))
 
 

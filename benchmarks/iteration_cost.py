@@ -29,7 +29,15 @@ def main() -> None:
     rows = {}
     for method in ("ppo", "mosar"):
         out = tempfile.mkdtemp(prefix=f"iter_cost_{method}_")
-        cfg = replace(base, method=method, checkpoint=args.checkpoint, out=out, iterations=1, tensorboard=False, workers=args.workers)
+        cfg = replace(
+            base,
+            method=method,
+            checkpoint=args.checkpoint,
+            out=out,
+            iterations=1,
+            tensorboard=False,
+            workers=args.workers,
+        )
         tr = Trainer(cfg, progress=False)
         try:
             rows[method] = tr.iteration_step()
@@ -37,13 +45,17 @@ def main() -> None:
             tr.close()
             shutil.rmtree(out, ignore_errors=True)
     keys = ("time/rollout", "time/rl", "time/teacher_targets", "time/distill", "time/total")
-    print(f"preset {args.preset}: {base.envs_per_task * len(base.tasks)} envs, {base.episode_chunks} chunks, "
-          f"{base.epochs} epochs x {base.num_minibatches} minibatches")
+    print(
+        f"preset {args.preset}: {base.envs_per_task * len(base.tasks)} envs, {base.episode_chunks} chunks, "
+        f"{base.epochs} epochs x {base.num_minibatches} minibatches"
+    )
     print(f"{'method':8s} {'samples':>8s} " + " ".join(f"{k.split('/')[1]:>16s}" for k in keys))
     for m, r in rows.items():
         print(f"{m:8s} {r['samples']:8d} " + " ".join(f"{r[k]:16.1f}" for k in keys))
     ratio = rows["mosar"]["time/total"] / rows["ppo"]["time/total"]
-    upd = (rows["mosar"]["time/total"] - rows["mosar"]["time/rollout"]) / max(rows["ppo"]["time/total"] - rows["ppo"]["time/rollout"], 1e-9)
+    upd = (rows["mosar"]["time/total"] - rows["mosar"]["time/rollout"]) / max(
+        rows["ppo"]["time/total"] - rows["ppo"]["time/rollout"], 1e-9
+    )
     print(f"MOSAR / PPO iteration time: {ratio:.2f} (target <= 1.5); update phase alone: {upd:.2f}")
 
 

@@ -30,7 +30,9 @@ def outcome_rates(rows: list[dict], protocol: str, outcome: str) -> dict[tuple, 
 
 def pooled(runs: list[list[dict]], protocol: str, outcome: str) -> dict[tuple, float]:
     """The share of ``outcome`` pooled over runs (training seeds) as the study pools success."""
-    return pooled_rates({i: [{**r, "success": int(r["outcome"] == outcome)} for r in rows] for i, rows in enumerate(runs)}, protocol)
+    return pooled_rates(
+        {i: [{**r, "success": int(r["outcome"] == outcome)} for r in rows] for i, rows in enumerate(runs)}, protocol
+    )
 
 
 def transitions(base: list[dict], runs: list[list[dict]], protocol: str) -> Counter:
@@ -62,8 +64,10 @@ def main() -> None:
             if not common:
                 continue
             c = compare(b, x)
-            print(f"  {o:16s} base {100 * np.mean([b[k] for k in common]):5.1f}  method {100 * np.mean([x[k] for k in common]):5.1f}  "
-                  f"{100 * c.mean_difference:+6.1f} points (paired t {c.t_statistic:6.2f}, n {c.prompts})")
+            print(
+                f"  {o:16s} base {100 * np.mean([b[k] for k in common]):5.1f}  method {100 * np.mean([x[k] for k in common]):5.1f}  "
+                f"{100 * c.mean_difference:+6.1f} points (paired t {c.t_statistic:6.2f}, n {c.prompts})"
+            )
         moves = transitions(base, runs, proto)
         print(f"## {proto}: base outcome -> the method's outcome on the same episode (counts over the runs)")
         for bo in OUTCOMES:

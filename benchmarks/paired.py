@@ -21,8 +21,12 @@ from mosar.eval.study_report import pooled_rates
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("base", help="evaluation directory (or episodes.csv; or A,B,...: pooled) everything is paired against")
-    ap.add_argument("runs", nargs="+", help="evaluation directories (or episodes.csv; A,B,...: one method pooled over its seeds)")
+    ap.add_argument(
+        "base", help="evaluation directory (or episodes.csv; or A,B,...: pooled) everything is paired against"
+    )
+    ap.add_argument(
+        "runs", nargs="+", help="evaluation directories (or episodes.csv; A,B,...: one method pooled over its seeds)"
+    )
     a = ap.parse_args()
     csv = lambda p: Path(p) if p.endswith(".csv") else Path(p) / "episodes.csv"  # noqa: E731
     load = lambda arg: {i: read_episodes(csv(p)) for i, p in enumerate(arg.split(","))}  # noqa: E731
@@ -34,8 +38,10 @@ def main() -> None:
             b, x = pooled_rates(base, proto), pooled_rates(rows, proto)
             c = compare(b, x)
             common = sorted(set(b) & set(x))
-            print(f"{run} {proto}: reference {100 * np.mean([b[k] for k in common]):.1f} %, run {100 * np.mean([x[k] for k in common]):.1f} %, "
-                  f"{100 * c.mean_difference:+.1f} points, paired t {c.t_statistic:.2f} over {c.prompts}")
+            print(
+                f"{run} {proto}: reference {100 * np.mean([b[k] for k in common]):.1f} %, run {100 * np.mean([x[k] for k in common]):.1f} %, "
+                f"{100 * c.mean_difference:+.1f} points, paired t {c.t_statistic:.2f} over {c.prompts}"
+            )
 
 
 if __name__ == "__main__":

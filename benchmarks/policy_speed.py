@@ -37,12 +37,17 @@ def main() -> None:
     args = p.parse_args()
     policy = load_policy(args.checkpoint) if args.checkpoint else BuiltinVLA()
     cfg = policy.cfg
-    print(f"built-in VLA, width {cfg.width}, H={cfg.chunk_horizon}, D={cfg.action_dim}, {cfg.image_size}px, torch threads {torch.get_num_threads()}")
+    print(
+        f"built-in VLA, width {cfg.width}, H={cfg.chunk_horizon}, D={cfg.action_dim}, {cfg.image_size}px, torch threads {torch.get_num_threads()}"
+    )
     prompts_pool = [f"put the red bbq sauce bottle in crate number {i}" for i in range(20)]
     print(f"{'batch':>6s} {'text ms':>9s} {'vision ms':>10s} {'prefix ms':>10s} {'expert ms':>10s} {'total ms':>9s}")
     for b in (1, 64):
         g = torch.Generator().manual_seed(0)
-        images = {c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g) for c in cfg.cameras}
+        images = {
+            c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g)
+            for c in cfg.cameras
+        }
         state = torch.randn(b, cfg.state_dim, generator=g)
         prompts = [prompts_pool[i % 20] for i in range(b)]
         noise = torch.randn(b, cfg.chunk_horizon, cfg.action_dim, generator=g)
@@ -53,15 +58,22 @@ def main() -> None:
             vis = policy.encode_vision(images)
             t_pre = _median(lambda: policy.encode_prefix(vis, state, prompts), args.repeats)  # text from the cache
             pre = policy.encode_prefix(vis, state, prompts)
-            t_exp = _median(lambda: euler_sample(lambda x, t: policy.velocity(pre, x, t), noise, args.steps), args.repeats)
+            t_exp = _median(
+                lambda: euler_sample(lambda x, t: policy.velocity(pre, x, t), noise, args.steps), args.repeats
+            )
         total = t_text + t_vis + t_pre + t_exp
-        print(f"{b:6d} {1e3 * t_text:9.1f} {1e3 * t_vis:10.1f} {1e3 * t_pre:10.1f} {1e3 * t_exp:10.1f} {1e3 * total:9.1f}")
+        print(
+            f"{b:6d} {1e3 * t_text:9.1f} {1e3 * t_vis:10.1f} {1e3 * t_pre:10.1f} {1e3 * t_exp:10.1f} {1e3 * total:9.1f}"
+        )
 
     # training step at minibatch 512, post-training mode (LoRA, prefix, expert, value; vision frozen and cached)
     policy.set_mode("posttrain")
     b = 512
     g = torch.Generator().manual_seed(1)
-    images = {c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g) for c in cfg.cameras}
+    images = {
+        c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g)
+        for c in cfg.cameras
+    }
     with torch.no_grad():
         vis = policy.encode_vision(images)
     state = torch.randn(b, cfg.state_dim, generator=g)
@@ -89,8 +101,10 @@ def main() -> None:
     step()
     runs = [step() for _ in range(max(2, args.repeats // 2))]
     med = [sorted(r[i] for r in runs)[len(runs) // 2] for i in range(4)]
-    print(f"train step, minibatch {b}: {1e3 * (med[1] + med[0] + med[2] + med[3]):.0f} ms "
-          f"(text {1e3 * med[0]:.0f}, prefix {1e3 * max(med[1], 0):.0f}, expert {1e3 * med[2]:.0f}, backward+AdamW {1e3 * med[3]:.0f})")
+    print(
+        f"train step, minibatch {b}: {1e3 * (med[1] + med[0] + med[2] + med[3]):.0f} ms "
+        f"(text {1e3 * med[0]:.0f}, prefix {1e3 * max(med[1], 0):.0f}, expert {1e3 * med[2]:.0f}, backward+AdamW {1e3 * med[3]:.0f})"
+    )
 
 
 if __name__ == "__main__":

@@ -46,7 +46,9 @@ from mosar.method.trainer import train_to_end  # noqa: E402
 
 def rollout_success(eval_dir: Path) -> list[float]:
     """Rollout success per iteration, from the training log that travels with the evaluation."""
-    return [float(r["success"]) for r in read_metrics(eval_dir / "train_metrics.jsonl")]  # rollout success of the iteration (every env rolls out that iteration's prompt)
+    return [
+        float(r["success"]) for r in read_metrics(eval_dir / "train_metrics.jsonl")
+    ]  # rollout success of the iteration (every env rolls out that iteration's prompt)
 
 
 def evaluated_run(eval_dir: Path, iterations: int) -> bool:
@@ -81,33 +83,72 @@ def pooled(rates_by_seed: list[dict[tuple, float]]) -> dict[tuple, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="MustardInRightBin")
-    ap.add_argument("--prompts", default="train", choices=["train", "teacher"], help="PPO's and the evaluation's prompts")
+    ap.add_argument(
+        "--prompts", default="train", choices=["train", "teacher"], help="PPO's and the evaluation's prompts"
+    )
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--envs", type=int, default=256, help="episodes per iteration")
-    ap.add_argument("--method", default="ppo", choices=["ppo", "grpo"],
-                    help="grpo: group-standardised episode success as the advantage, groups of --rollouts-per-state (no value head)")
+    ap.add_argument(
+        "--method",
+        default="ppo",
+        choices=["ppo", "grpo"],
+        help="grpo: group-standardised episode success as the advantage, groups of --rollouts-per-state (no value head)",
+    )
     ap.add_argument("--rollouts-per-state", type=int, default=1)
     ap.add_argument("--drop-uniform-groups", action="store_true")
     ap.add_argument("--value-warmup", type=int, default=0)
-    ap.add_argument("--grasp-bonus", type=float, default=0.0, help="RL score of a failure that held a picked object (0: success only)")
-    ap.add_argument("--rollout-waves", type=int, default=1, help="rollout waves per update: --envs x waves episodes per actor update")
-    ap.add_argument("--logp-steps", default="all", choices=["all", "executed"], help="the ratio's log-prob over all H chunk steps or the executed ones")
+    ap.add_argument(
+        "--grasp-bonus",
+        type=float,
+        default=0.0,
+        help="RL score of a failure that held a picked object (0: success only)",
+    )
+    ap.add_argument(
+        "--rollout-waves",
+        type=int,
+        default=1,
+        help="rollout waves per update: --envs x waves episodes per actor update",
+    )
+    ap.add_argument(
+        "--logp-steps",
+        default="all",
+        choices=["all", "executed"],
+        help="the ratio's log-prob over all H chunk steps or the executed ones",
+    )
     ap.add_argument("--epochs", type=int, default=CPU_TRAIN.epochs)
     ap.add_argument("--num-minibatches", type=int, default=CPU_TRAIN.num_minibatches)
-    ap.add_argument("--baseline-controller", action="store_true", help="the step size scaled by the drift controller (a trust region)")
+    ap.add_argument(
+        "--baseline-controller",
+        action="store_true",
+        help="the step size scaled by the drift controller (a trust region)",
+    )
     ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
-    ap.add_argument("--controls", nargs="*", default=["random"], help="advantage controls run beside the true one (random | negate; grpo also shuffle)")
+    ap.add_argument(
+        "--controls",
+        nargs="*",
+        default=["random"],
+        help="advantage controls run beside the true one (random | negate; grpo also shuffle)",
+    )
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
-    ap.add_argument("--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)")
-    ap.add_argument("--reps", type=int, default=3, help="evaluation episodes per prompt and layout seed (--prompts train)")
+    ap.add_argument(
+        "--expert-only", action="store_true", help="the RL step trains the action expert only (rl_freeze language_lora)"
+    )
+    ap.add_argument(
+        "--reps", type=int, default=3, help="evaluation episodes per prompt and layout seed (--prompts train)"
+    )
     ap.add_argument("--trials", type=int, default=100, help="teacher-prompt evaluation episodes (--prompts teacher)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--checkpoint", default=None, help="base (default: the packaged one)")
     ap.add_argument("--out", default="runs/ppo_milestone")
-    ap.add_argument("--hybrid-eval", action="store_true",
-                    help="also evaluate the base and every run with the rollouts' ODE-SDE sampler (OUT/eval_hybrid): the policy PPO optimises")
+    ap.add_argument(
+        "--hybrid-eval",
+        action="store_true",
+        help="also evaluate the base and every run with the rollouts' ODE-SDE sampler (OUT/eval_hybrid): the policy PPO optimises",
+    )
     ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--report-only", action="store_true", help="print the table from OUT's episode files and training logs alone")
+    ap.add_argument(
+        "--report-only", action="store_true", help="print the table from OUT's episode files and training logs alone"
+    )
     a = ap.parse_args()
     base = a.checkpoint or str(packaged_base())
     extra = {"rl_freeze": ("language_lora",)} if a.expert_only else {}
@@ -115,19 +156,47 @@ def main() -> None:
         extra |= {"rl_anchor": a.anchor, "anchor_scope": "expert" if a.expert_only else "all"}
     root = Path(a.out)
     controls = ["none", *a.controls]
-    groups = dict(rollouts_per_state=a.rollouts_per_state) if a.method == "ppo" else \
-        dict(rollouts_per_state=1, grpo_group_size=a.rollouts_per_state)  # GRPO's groups: k rollouts of one initial state
-    cfgs = {(s, c): replace(CPU_TRAIN, method=a.method, tasks=(a.task,), envs_per_task=a.envs, rl_prompts=a.prompts,
-                            iterations=a.iterations, baseline_lr=a.lr, advantage_control=c, seed=s, checkpoint=base,
-                            out=str(root / f"s{s}" / c), tensorboard=False, drop_uniform_groups=a.drop_uniform_groups,
-                            value_warmup=a.value_warmup, rollout_waves=a.rollout_waves,
-                            logp_steps=a.logp_steps, epochs=a.epochs, num_minibatches=a.num_minibatches,
-                            baseline_controller=a.baseline_controller, grasp_bonus=a.grasp_bonus, **groups, **extra)
-            for s in a.seeds for c in controls}  # every config validated before any training
+    groups = (
+        dict(rollouts_per_state=a.rollouts_per_state)
+        if a.method == "ppo"
+        else dict(rollouts_per_state=1, grpo_group_size=a.rollouts_per_state)
+    )  # GRPO's groups: k rollouts of one initial state
+    cfgs = {
+        (s, c): replace(
+            CPU_TRAIN,
+            method=a.method,
+            tasks=(a.task,),
+            envs_per_task=a.envs,
+            rl_prompts=a.prompts,
+            iterations=a.iterations,
+            baseline_lr=a.lr,
+            advantage_control=c,
+            seed=s,
+            checkpoint=base,
+            out=str(root / f"s{s}" / c),
+            tensorboard=False,
+            drop_uniform_groups=a.drop_uniform_groups,
+            value_warmup=a.value_warmup,
+            rollout_waves=a.rollout_waves,
+            logp_steps=a.logp_steps,
+            epochs=a.epochs,
+            num_minibatches=a.num_minibatches,
+            baseline_controller=a.baseline_controller,
+            grasp_bonus=a.grasp_bonus,
+            **groups,
+            **extra,
+        )
+        for s in a.seeds
+        for c in controls
+    }  # every config validated before any training
     protocol = "trained" if a.prompts == "train" else "teacher"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
-    samplers = {"eval": dict(sampler="euler"), "eval_hybrid": dict(sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window,
-                                                                   noise_level=CPU_TRAIN.noise_level)}
+    samplers = {
+        "eval": dict(sampler="euler"),
+        "eval_hybrid": dict(
+            sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window, noise_level=CPU_TRAIN.noise_level
+        ),
+    }
     samplers = {k: v for k, v in samplers.items() if k == "eval" or a.hybrid_eval}
     if not a.report_only:
         for name, smp in samplers.items():
@@ -139,33 +208,57 @@ def main() -> None:
             train_to_end(cfg, not a.no_progress)
             for name, smp in samplers.items():
                 evaluate(cfg.out, [protocol], str(root / name / f"s{s}" / c), **kw, **smp)
-                shutil.copyfile(Path(cfg.out) / "metrics.jsonl", root / name / f"s{s}" / c / "train_metrics.jsonl")  # the log travels with it
-    print(f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
-          f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
-          f"grasp bonus {a.grasp_bonus:g}), lr {a.lr:g}, "
-          f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}")
-    curves = {c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls}  # read once: tables and plot
-    for name in [n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()]:  # what was evaluated, now or before
-        print(f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}")
+                shutil.copyfile(
+                    Path(cfg.out) / "metrics.jsonl", root / name / f"s{s}" / c / "train_metrics.jsonl"
+                )  # the log travels with it
+    print(
+        f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
+        f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
+        f"grasp bonus {a.grasp_bonus:g}), lr {a.lr:g}, "
+        f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
+    )
+    curves = {
+        c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls
+    }  # read once: tables and plot
+    for name in [
+        n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()
+    ]:  # what was evaluated, now or before
+        print(
+            f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}"
+        )
         seeds = [s for s in a.seeds if all((root / name / f"s{s}" / c / "episodes.csv").exists() for c in controls)]
         if seeds != a.seeds:  # e.g. --hybrid-eval given for some seeds' runs only: each table says what it pools
-            print(f"(seeds {sorted(set(a.seeds) - set(seeds))} lack this evaluation for some run: left out of this table)")
+            print(
+                f"(seeds {sorted(set(a.seeds) - set(seeds))} lack this evaluation for some run: left out of this table)"
+            )
         if not seeds:
             continue
         pooled_curves = {c: [curves[c][a.seeds.index(s)] for s in seeds] for c in controls}
         vs_base, vs_controls = table(root / name, protocol, controls, a.controls, seeds, pooled_curves)
         if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
-            ran = max(len(c) for c in pooled_curves["none"])  # iterations the true runs' logs hold, whatever the flag says now
+            ran = max(
+                len(c) for c in pooled_curves["none"]
+            )  # iterations the true runs' logs hold, whatever the flag says now
             met, lines = milestone_verdict(vs_base, vs_controls, len(set(seeds)), ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
-            settings = {k: v for k, v in vars(a).items() if k not in ("out", "report_only", "no_progress", "checkpoint")}
+            settings = {
+                k: v for k, v in vars(a).items() if k not in ("out", "report_only", "no_progress", "checkpoint")
+            }
             write_json_atomic(root / "summary.json", milestone_summary(vs_base, vs_controls, seeds, ran, met, settings))
             print(f"summary: {root / 'summary.json'}")
-    plot_rollouts(curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration")
+    plot_rollouts(
+        curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration"
+    )
 
 
-def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], seeds: list[int],
-          curves: dict[str, list[list[float]]]) -> tuple[PairedComparison, dict[str, PairedComparison]]:
+def table(
+    ev: Path,
+    protocol: str,
+    controls: list[str],
+    ctl_names: list[str],
+    seeds: list[int],
+    curves: dict[str, list[list[float]]],
+) -> tuple[PairedComparison, dict[str, PairedComparison]]:
     """Each run's evaluation against the base's (paired per episode, pooled over seeds) and against each control;
     returns the true run's comparisons (with the base, with each control)."""
     rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
@@ -173,54 +266,91 @@ def table(ev: Path, protocol: str, controls: list[str], ctl_names: list[str], se
     runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in seeds]) for c in controls}
     vs_base = {c: compare(b, runs[c]) for c in controls}
     vs_controls = {ctl: compare(runs[ctl], runs["none"]) for ctl in ctl_names}  # the true run against each control
-    print(f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
-          + "".join(f" | vs {c:<6} {'t':>6}" for c in ctl_names))
+    print(
+        f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
+        + "".join(f" | vs {c:<6} {'t':>6}" for c in ctl_names)
+    )
     print(f"{'base':<10} {'':>15} {'':>8} | {100 * np.mean(list(b.values())):>7.1f}")
     for c in controls:
         per = curves[c]
         first, last = np.mean([p[:5] for p in per]), np.mean([p[-5:] for p in per])
         d = vs_base[c]
-        line = f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} " \
-               f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
+        line = (
+            f"{'true' if c == 'none' else c:<10} {first:>15.2f} {last:>8.2f} | {100 * np.mean(list(runs[c].values())):>7.1f} "
+            f"{100 * d.mean_difference:>+8.1f} {d.t_statistic:>6.2f}"
+        )
         if c == "none":
-            line += "".join(f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in vs_controls.values())
+            line += "".join(
+                f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in vs_controls.values()
+            )
         print(line)
     print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
     for c in controls:  # the rollouts' change within each prompt, last draw - first, over the seeds' runs
         deltas = [x for s in seeds for x in prompt_trend(ev / f"s{s}" / c)]
         if len(deltas) >= 2:
-            print(f"rollout success within a prompt, last draw - first ({'true' if c == 'none' else c}): "
-                  f"{np.mean(deltas):+.3f} +- {np.std(deltas, ddof=1) / np.sqrt(len(deltas)):.3f} over {len(deltas)} prompt-runs")
+            print(
+                f"rollout success within a prompt, last draw - first ({'true' if c == 'none' else c}): "
+                f"{np.mean(deltas):+.3f} +- {np.std(deltas, ddof=1) / np.sqrt(len(deltas)):.3f} over {len(deltas)} prompt-runs"
+            )
     return vs_base["none"], vs_controls
 
 
-RANDOM_CONTROLS = ("random", "shuffle")  # shuffle: GRPO's group advantages permuted at random among the group's episodes
+RANDOM_CONTROLS = (
+    "random",
+    "shuffle",
+)  # shuffle: GRPO's group advantages permuted at random among the group's episodes
 
 
-def milestone_verdict(vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: int,
-                      iterations: int) -> tuple[bool, list[str]]:
+def milestone_verdict(
+    vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: int, iterations: int
+) -> tuple[bool, list[str]]:
     """The milestone's conditions, each with its measured value: the true run >= 15 points over the base and >= 10
     over every control (one of them random: ``random``, or GRPO's matched ``shuffle``), each at t >= 3, from >= 2
     distinct seeds pooled, within <= 30 iterations (as the runs' training logs count them)."""
     tol = 1e-9  # +15.0 computed as 0.1499999... still meets it
-    checks = [(f"true - base {100 * vs_base.mean_difference:+.1f} points, t {vs_base.t_statistic:.2f} (need >= +15, t >= 3)",
-               vs_base.mean_difference >= 0.15 - tol and vs_base.t_statistic >= 3)]
-    checks += [(f"true - {c} {100 * d.mean_difference:+.1f} points, t {d.t_statistic:.2f} (need >= +10, t >= 3)",
-                d.mean_difference >= 0.10 - tol and d.t_statistic >= 3) for c, d in vs_controls.items()]
+    checks = [
+        (
+            f"true - base {100 * vs_base.mean_difference:+.1f} points, t {vs_base.t_statistic:.2f} (need >= +15, t >= 3)",
+            vs_base.mean_difference >= 0.15 - tol and vs_base.t_statistic >= 3,
+        )
+    ]
+    checks += [
+        (
+            f"true - {c} {100 * d.mean_difference:+.1f} points, t {d.t_statistic:.2f} (need >= +10, t >= 3)",
+            d.mean_difference >= 0.10 - tol and d.t_statistic >= 3,
+        )
+        for c, d in vs_controls.items()
+    ]
     if not set(vs_controls) & set(RANDOM_CONTROLS):
         checks.append((f"no random-advantage control (need one of {', '.join(RANDOM_CONTROLS)})", False))
-    checks += [(f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2), (f"{iterations} iterations (need <= 30)", iterations <= 30)]
+    checks += [
+        (f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2),
+        (f"{iterations} iterations (need <= 30)", iterations <= 30),
+    ]
     return all(ok for _, ok in checks), [f"  {'met ' if ok else 'MISS'} {text}" for text, ok in checks]
 
 
-def milestone_summary(vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: list[int],
-                      iterations: int, met: bool, settings: dict) -> dict:
+def milestone_summary(
+    vs_base: PairedComparison,
+    vs_controls: dict[str, PairedComparison],
+    seeds: list[int],
+    iterations: int,
+    met: bool,
+    settings: dict,
+) -> dict:
     """The attempt's numbers in points (the true run against the base and against each control, paired per
     episode, seeds pooled) with the settings that made them: what ``summary.json`` beside its README holds."""
-    return {"gain": 100 * vs_base.mean_difference, "t": vs_base.t_statistic,
-            "gain_vs_control": {c: 100 * d.mean_difference for c, d in vs_controls.items()},
-            "t_vs_control": {c: d.t_statistic for c, d in vs_controls.items()},
-            "pairs": vs_base.prompts, "seeds": list(seeds), "iterations": iterations, "met": met, "settings": settings}
+    return {
+        "gain": 100 * vs_base.mean_difference,
+        "t": vs_base.t_statistic,
+        "gain_vs_control": {c: 100 * d.mean_difference for c, d in vs_controls.items()},
+        "t_vs_control": {c: d.t_statistic for c, d in vs_controls.items()},
+        "pairs": vs_base.prompts,
+        "seeds": list(seeds),
+        "iterations": iterations,
+        "met": met,
+        "settings": settings,
+    }
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:
@@ -229,8 +359,15 @@ def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for (c, per_seed), color in zip(curves.items(), ("k", "tab:orange", "tab:red")):
         for i, ys in enumerate(per_seed):
-            ax.plot(range(len(ys)), ys, "-o", ms=3, color=color, alpha=1.0 if i == 0 else 0.5,
-                    label=("true" if c == "none" else c) if i == 0 else None)
+            ax.plot(
+                range(len(ys)),
+                ys,
+                "-o",
+                ms=3,
+                color=color,
+                alpha=1.0 if i == 0 else 0.5,
+                label=("true" if c == "none" else c) if i == 0 else None,
+            )
     ax.set_xlabel("iteration")
     ax.set_ylabel("rollout success (hybrid sampler)")
     ax.set_ylim(0, 1)

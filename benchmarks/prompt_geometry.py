@@ -91,7 +91,9 @@ def per_prompt_rates(rows: list[dict]) -> dict[tuple[str, str, str], tuple[float
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="src/mosar/data/base")
-    ap.add_argument("--eval", default="results/study/eval/base", help="evaluation directory (or episodes.csv) of that policy")
+    ap.add_argument(
+        "--eval", default="results/study/eval/base", help="evaluation directory (or episodes.csv) of that policy"
+    )
     ap.add_argument("--tasks", nargs="+", default=None, help="training tasks (default: those in the evaluation)")
     a = ap.parse_args()
     path = Path(a.eval) if a.eval.endswith(".csv") else Path(a.eval) / "episodes.csv"
@@ -103,19 +105,27 @@ def main() -> None:
         raise SystemExit(f"{a.checkpoint!r} is not a built-in VLA checkpoint (no MiniLM text encoder to measure)")
     ms = margins(policy.text, tasks)
     print(f"# prompt geometry: the policy's text encoder, {a.checkpoint}; rates from {path}")
-    print("| task | protocol | prompts | own cos | rival cos | margin > 0 | language failures | success | rho(margin, language) | rho(margin, success) |")
+    print(
+        "| task | protocol | prompts | own cos | rival cos | margin > 0 | language failures | success | rho(margin, language) | rho(margin, success) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     groups = [(t, p) for t in tasks for p in ("trained", "unseen")] + [("all", "trained"), ("all", "unseen")]
     for task, protocol in groups:
-        sel = [m for m in ms if m.protocol == protocol and task in ("all", m.task) and (m.task, protocol, m.prompt) in rates]
+        sel = [
+            m
+            for m in ms
+            if m.protocol == protocol and task in ("all", m.task) and (m.task, protocol, m.prompt) in rates
+        ]
         if not sel:
             continue
         mg = np.array([m.margin for m in sel])
         lang = np.array([rates[(m.task, protocol, m.prompt)][0] for m in sel])
         succ = np.array([rates[(m.task, protocol, m.prompt)][1] for m in sel])
         rho = lambda y: "n/a" if np.ptp(y) == 0 else "{:+.2f} (p {:.2f})".format(*spearmanr(mg, y))  # noqa: E731
-        print(f"| {task} | {protocol} | {len(sel)} | {np.mean([m.own for m in sel]):.3f} | {np.mean([m.rival for m in sel]):.3f} | "
-              f"{(mg > 0).mean():.0%} | {lang.mean():.1%} | {succ.mean():.1%} | {rho(lang)} | {rho(succ)} |")
+        print(
+            f"| {task} | {protocol} | {len(sel)} | {np.mean([m.own for m in sel]):.3f} | {np.mean([m.rival for m in sel]):.3f} | "
+            f"{(mg > 0).mean():.0%} | {lang.mean():.1%} | {succ.mean():.1%} | {rho(lang)} | {rho(succ)} |"
+        )
 
 
 if __name__ == "__main__":

@@ -46,8 +46,14 @@ def main() -> int:
     full_dir, resumed_dir = root / "uninterrupted", root / "resumed"
     for d in (full_dir, resumed_dir):
         shutil.rmtree(d, ignore_errors=True)
-    cfg = replace(train_preset(a.preset), checkpoint=str(packaged_base()), method=a.method, seed=a.seed,
-                  iterations=a.iterations, tensorboard=False)
+    cfg = replace(
+        train_preset(a.preset),
+        checkpoint=str(packaged_base()),
+        method=a.method,
+        seed=a.seed,
+        iterations=a.iterations,
+        tensorboard=False,
+    )
     full = train(replace(cfg, out=str(full_dir)))
     shutil.copytree(full_dir, resumed_dir)
     shutil.rmtree(resumed_dir / f"iter_{a.iterations:04d}")
@@ -56,7 +62,9 @@ def main() -> int:
     strip = lambda m: {k: v for k, v in m.items() if not k.startswith("time/")}  # noqa: E731
     x, y = strip(full[-1]), strip(resumed[-1])
     diff = sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k))
-    print(f"iteration {a.iterations - 1}: {len(x)} metrics, {len(diff)} differ between the uninterrupted and the resumed run")
+    print(
+        f"iteration {a.iterations - 1}: {len(x)} metrics, {len(diff)} differ between the uninterrupted and the resumed run"
+    )
     for k in diff:
         print(f"  {k}: {x.get(k)} vs {y.get(k)}")
     if not a.out:

@@ -45,16 +45,29 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="src/mosar/data/base")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    cfg = replace(CPU_TRAIN, method="ppo", tasks=(args.task,), envs_per_task=args.envs, rl_prompts="teacher", checkpoint=args.checkpoint,
-                  out="/tmp/rl_drift", baseline_lr=args.lr, tensorboard=False, seed=args.seed, value_loss_coef=0.0)
+    cfg = replace(
+        CPU_TRAIN,
+        method="ppo",
+        tasks=(args.task,),
+        envs_per_task=args.envs,
+        rl_prompts="teacher",
+        checkpoint=args.checkpoint,
+        out="/tmp/rl_drift",
+        baseline_lr=args.lr,
+        tensorboard=False,
+        seed=args.seed,
+        value_loss_coef=0.0,
+    )
     tr = Trainer(cfg, progress=False)
     t0 = time.perf_counter()
     try:
         _, _, raw, _, batch = tr.collect()
     finally:
         tr.envs.close()
-    print(f"{args.task}: {len(batch)} samples from {args.envs} episodes, rollout success {raw['success'].mean():.2f} "
-          f"({time.perf_counter() - t0:.0f} s)")
+    print(
+        f"{args.task}: {len(batch)} samples from {args.envs} episodes, rollout success {raw['success'].mean():.2f} "
+        f"({time.perf_counter() - t0:.0f} s)"
+    )
     pol = tr.policy
     start = {k: v.detach().clone() for k, v in pol.state_dict().items()}
     groups = pol.parameter_groups()
@@ -72,7 +85,9 @@ def main() -> None:
     true_adv = batch.actor_adv.clone()
     rand_adv = normalize_advantages(torch.randn(true_adv.shape, generator=torch.Generator().manual_seed(2)))
     print(f"\n{args.steps} PPO steps at lr {args.lr:g} from the same start each time\n")
-    print(f"{'trainable':30s} {'advantage':9s} {'Euler-chunk drift':>17s} {'RMS':>6s} {'ratio-mean shift':>16s} {'clip frac':>9s} {'|log ratio|':>11s}")
+    print(
+        f"{'trainable':30s} {'advantage':9s} {'Euler-chunk drift':>17s} {'RMS':>6s} {'ratio-mean shift':>16s} {'clip frac':>9s} {'|log ratio|':>11s}"
+    )
     for name, subset in SUBSETS.items():
         for adv_name, adv in (("true", true_adv), ("negated", -true_adv), ("random", rand_adv)):
             pol.load_state_dict(start)
@@ -89,13 +104,19 @@ def main() -> None:
             a1, mu1 = views()
             with torch.no_grad():
                 prefix = pol.encode_prefix(batch.vision, batch.state, batch.prompts)
-                logp = transition_logprob(lambda x, t: pol.velocity(prefix, x, t), batch.x_t, batch.x_next, batch.t, N, nu)
-                lr_ = (logp - batch.logp)
+                logp = transition_logprob(
+                    lambda x, t: pol.velocity(prefix, x, t), batch.x_t, batch.x_next, batch.t, N, nu
+                )
+                lr_ = logp - batch.logp
             d = action_drift(a1, a0)
-            print(f"{name:30s} {adv_name:9s} {d:17.2e} {d ** 0.5:6.3f} {action_drift(mu1, mu0):16.2e} "
-                  f"{float((lr_.exp() - 1).abs().gt(cfg.clip_eps).float().mean()):9.3f} {float(lr_.abs().mean()):11.3f}")
-    print("\nEuler-chunk drift: mean squared change of pi(o, p; x_1) with fixed x_1 (normalised action units); "
-          "ratio-mean shift: the same for the stochastic step's Gaussian mean (Eq. A2).")
+            print(
+                f"{name:30s} {adv_name:9s} {d:17.2e} {d**0.5:6.3f} {action_drift(mu1, mu0):16.2e} "
+                f"{float((lr_.exp() - 1).abs().gt(cfg.clip_eps).float().mean()):9.3f} {float(lr_.abs().mean()):11.3f}"
+            )
+    print(
+        "\nEuler-chunk drift: mean squared change of pi(o, p; x_1) with fixed x_1 (normalised action units); "
+        "ratio-mean shift: the same for the stochastic step's Gaussian mean (Eq. A2)."
+    )
 
 
 if __name__ == "__main__":

@@ -41,16 +41,27 @@ def main() -> None:
     for method in a.methods:
         for control in a.controls:
             groups = dict(grpo_group_size=8) if method == "grpo" else dict(rollouts_per_state=8)
-            cfg = replace(CPU_TRAIN, method=method, tasks=(a.task,), envs_per_task=a.envs, advantage_control=control,
-                          checkpoint=a.checkpoint or str(packaged_base()), seed=a.seed,
-                          out=os.path.join(a.out, f"{method}_{control}"), **groups)
+            cfg = replace(
+                CPU_TRAIN,
+                method=method,
+                tasks=(a.task,),
+                envs_per_task=a.envs,
+                advantage_control=control,
+                checkpoint=a.checkpoint or str(packaged_base()),
+                seed=a.seed,
+                out=os.path.join(a.out, f"{method}_{control}"),
+                **groups,
+            )
             t0 = time.perf_counter()
             rows = climb(cfg, a.iterations)
             s = [f"{100 * r['success']:.1f}" for r in rows]
             kl = max(r["approx_kl"] for r in rows[1:])
             cf = max(r["clip_fraction"] for r in rows[1:])
-            print(f"| {method} | {'true' if control == 'none' else control} | {' | '.join(s[0:11:2])} | {kl:.1e} | {cf:.3f} | "
-                  f"{time.perf_counter() - t0:.0f} |", flush=True)
+            print(
+                f"| {method} | {'true' if control == 'none' else control} | {' | '.join(s[0:11:2])} | {kl:.1e} | {cf:.3f} | "
+                f"{time.perf_counter() - t0:.0f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -44,11 +44,41 @@ def _learners(ranks: int, iterations: int = 3) -> float:
 
     out = tempfile.mkdtemp(prefix=f"scaling_{ranks}r_")
     try:
-        cmd = ["-m", "mosar", "train", "--preset", "smoke", "--checkpoint", str(packaged_base()), "--out", out,
-               "--iterations", str(iterations), "--threads", "1", "--envs-per-task", "8", "--teacher-envs-per-task", "4",
-               "--student-env-split", "2", "2", "--episode-chunks", "6"]
-        launcher = [sys.executable] if ranks == 1 else [os.path.join(os.path.dirname(sys.executable), "torchrun"),
-                                                         "--nproc-per-node", str(ranks), "--master-port", "29633"]
+        cmd = [
+            "-m",
+            "mosar",
+            "train",
+            "--preset",
+            "smoke",
+            "--checkpoint",
+            str(packaged_base()),
+            "--out",
+            out,
+            "--iterations",
+            str(iterations),
+            "--threads",
+            "1",
+            "--envs-per-task",
+            "8",
+            "--teacher-envs-per-task",
+            "4",
+            "--student-env-split",
+            "2",
+            "2",
+            "--episode-chunks",
+            "6",
+        ]
+        launcher = (
+            [sys.executable]
+            if ranks == 1
+            else [
+                os.path.join(os.path.dirname(sys.executable), "torchrun"),
+                "--nproc-per-node",
+                str(ranks),
+                "--master-port",
+                "29633",
+            ]
+        )
         subprocess.run(launcher + cmd, check=True, capture_output=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
         rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
         return float(np.mean([r["time/total"] for r in rows[1:]]))  # the first iteration warms up
@@ -80,7 +110,9 @@ def main() -> None:
     env.close()
     print(f"raw MuJoCo + 2 cameras, 1 env, 1 core: {raw:.0f} control steps/s")
     connect("local", num_cpus=args.workers)
-    print(f"{'envs':>5} {'subproc steps/s':>16} {'ray steps/s':>12} {'ray / subproc':>14} {'subproc chunks/s':>17} {'ray chunks/s':>13}")
+    print(
+        f"{'envs':>5} {'subproc steps/s':>16} {'ray steps/s':>12} {'ray / subproc':>14} {'subproc chunks/s':>17} {'ray chunks/s':>13}"
+    )
     for n_envs in (8, 16, 32):
         specs = [EnvSpec("SauceBottlesCrate", i) for i in range(n_envs)]
         res = {}
@@ -94,8 +126,10 @@ def main() -> None:
         print(f"{n_envs:>5} {s:>16.0f} {r:>12.0f} {r / s:>14.2f} {sc:>17.1f} {rc:>13.1f}")
     if not args.skip_learners:
         one, two = _learners(1), _learners(2)
-        print(f"learners (smoke preset, 2 tasks x 8 envs, the packaged base): 1 rank {one:.1f} s/iteration, "
-              f"2 gloo ranks {two:.1f} s/iteration, ratio {two / one:.2f} (target <= 1.2)")
+        print(
+            f"learners (smoke preset, 2 tasks x 8 envs, the packaged base): 1 rank {one:.1f} s/iteration, "
+            f"2 gloo ranks {two:.1f} s/iteration, ratio {two / one:.2f} (target <= 1.2)"
+        )
 
 
 if __name__ == "__main__":

@@ -22,9 +22,13 @@ import torch
 def _obs(policy, i: int) -> dict:
     r = np.random.default_rng(i)
     s = policy.cfg.image_size
-    return {"external": r.integers(0, 256, (s, s, 3), dtype=np.uint8), "wrist": r.integers(0, 256, (s, s, 3), dtype=np.uint8),
-            "state": r.uniform(-1, 1, 6).astype(np.float32), "prompt": "Put the red bbq sauce bottle in the crate",
-            "noise": r.normal(size=(policy.chunk_horizon, policy.action_dim)).astype(np.float32)}
+    return {
+        "external": r.integers(0, 256, (s, s, 3), dtype=np.uint8),
+        "wrist": r.integers(0, 256, (s, s, 3), dtype=np.uint8),
+        "state": r.uniform(-1, 1, 6).astype(np.float32),
+        "prompt": "Put the red bbq sauce bottle in the crate",
+        "noise": r.normal(size=(policy.chunk_horizon, policy.action_dim)).astype(np.float32),
+    }
 
 
 def _pct(ms: list[float]) -> str:
@@ -50,7 +54,9 @@ def main() -> None:
 
     def local(o):
         batch = {k: o[k][None] for k in ("external", "wrist", "state")}
-        return policy_actions(policy, batch, [o["prompt"]], None, args.num_steps, noise=torch.from_numpy(o["noise"])[None])
+        return policy_actions(
+            policy, batch, [o["prompt"]], None, args.num_steps, noise=torch.from_numpy(o["noise"])[None]
+        )
 
     rows = {}
     with PolicyServer(policy, "packaged base", port=0, num_steps=args.num_steps) as server:
@@ -89,8 +95,10 @@ def main() -> None:
     for name, ms in rows.items():
         print(f"  {name:11s} {_pct(ms)}")
     over = np.percentile(rows["1 client"], 50) / np.percentile(rows["in-process"], 50) - 1
-    print(f"  8 clients: {len(rows['8 clients']) / wall:.1f} requests/s aggregate "
-          f"(1 client serial: {1000 / np.mean(rows['1 client']):.1f}/s)")
+    print(
+        f"  8 clients: {len(rows['8 clients']) / wall:.1f} requests/s aggregate "
+        f"(1 client serial: {1000 / np.mean(rows['1 client']):.1f}/s)"
+    )
     print(f"server overhead at batch 1 (p50): {100 * over:+.1f} %  (target <= 20 %)")
 
 

@@ -46,7 +46,9 @@ def main() -> int:
     args = p.parse_args()
     dev = resolve_device(args.device)
     base = str(packaged_base())
-    print(f"device {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'CPU'}), torch {torch.__version__}")
+    print(
+        f"device {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'CPU'}), torch {torch.__version__}"
+    )
 
     # 1. inference, CPU vs device
     print(f"[1] {'batch':>5s} {'cpu ms':>8s} {str(dev) + ' ms':>10s} {'ratio':>6s}")
@@ -54,8 +56,14 @@ def main() -> int:
     for b in (1, 64):
         g = torch.Generator().manual_seed(0)
         cfg = pols["cpu"].cfg
-        images = {c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g) for c in cfg.cameras}
-        state, noise = torch.randn(b, cfg.state_dim, generator=g), torch.randn(b, cfg.chunk_horizon, cfg.action_dim, generator=g)
+        images = {
+            c: torch.randint(0, 256, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g)
+            for c in cfg.cameras
+        }
+        state, noise = (
+            torch.randn(b, cfg.state_dim, generator=g),
+            torch.randn(b, cfg.chunk_horizon, cfg.action_dim, generator=g),
+        )
         prompts = ["put the bbq sauce in the crate"] * b
         ms = {}
         for key, pol in pols.items():
@@ -64,7 +72,9 @@ def main() -> int:
             @torch.no_grad()
             def chunk(pol=pol, d=d):
                 with autocast(d):
-                    pre = pol.encode_prefix(pol.encode_vision({c: v.to(d) for c, v in images.items()}), state.to(d), prompts)
+                    pre = pol.encode_prefix(
+                        pol.encode_vision({c: v.to(d) for c, v in images.items()}), state.to(d), prompts
+                    )
                     return euler_sample(lambda x, t: pol.velocity(pre, x, t), noise.to(d), 10).float().cpu()
 
             chunk()
@@ -85,17 +95,30 @@ def main() -> int:
             torch.cuda.set_sync_debug_mode(0)
         chunks = int(raw["valid"].sum())
         syncs = sum("synchroniz" in str(w.message) for w in caught)
-        print(f"[2] rollout: {chunks} env-chunks, {raw['valid'].shape[0]} policy calls, {syncs} synchronising calls "
-              f"({syncs / max(raw['valid'].shape[0], 1):.1f} per policy call)")
+        print(
+            f"[2] rollout: {chunks} env-chunks, {raw['valid'].shape[0]} policy calls, {syncs} synchronising calls "
+            f"({syncs / max(raw['valid'].shape[0], 1):.1f} per policy call)"
+        )
         t0 = time.perf_counter()
         history = tr.run()
     finally:
         tr.close()
     finite = all(torch.isfinite(q).all() for q in tr.policy.parameters())
-    print(f"[3] smoke MOSAR on {dev}: {len(history)} iterations in {time.perf_counter() - t0:.1f} s, rollout success "
-          f"{[round(m['success'], 2) for m in history]}, parameters finite: {finite}")
-    s = evaluate(f"{out}/run", ["trained"], f"{out}/eval", trials=1, reps=1, tasks=["SauceBottlesCrate", "MustardInRightBin"],
-                 seeds=(7,), progress=False, device=str(dev))
+    print(
+        f"[3] smoke MOSAR on {dev}: {len(history)} iterations in {time.perf_counter() - t0:.1f} s, rollout success "
+        f"{[round(m['success'], 2) for m in history]}, parameters finite: {finite}"
+    )
+    s = evaluate(
+        f"{out}/run",
+        ["trained"],
+        f"{out}/eval",
+        trials=1,
+        reps=1,
+        tasks=["SauceBottlesCrate", "MustardInRightBin"],
+        seeds=(7,),
+        progress=False,
+        device=str(dev),
+    )
     print(f"[3] evaluation on {dev}: {s['episodes']} episodes in {s['seconds']:.1f} s")
     return 0 if finite else 1
 

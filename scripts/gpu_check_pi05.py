@@ -41,17 +41,27 @@ def main() -> int:
     lr_cfg = PI05Config(dtype="float32", device="cuda")
     ref = PI05Pytorch(lr_cfg).to(dev).eval()
     tok = build_tokenizer(["a tokenizer for the check only; token ids are fed directly"], tempfile.mkdtemp(), 300)
-    cfg = replace(PI05, action_dim=lr_cfg.max_action_dim, state_dim=lr_cfg.max_state_dim, image_size=224,
-                  chunk_horizon=lr_cfg.chunk_size, cameras=("base", "wrist"))
+    cfg = replace(
+        PI05,
+        action_dim=lr_cfg.max_action_dim,
+        state_dim=lr_cfg.max_state_dim,
+        image_size=224,
+        chunk_horizon=lr_cfg.chunk_size,
+        cameras=("base", "wrist"),
+    )
     ours = Pi05Policy(cfg, tok)
     report = load_lerobot_state_dict(ours, {f"model.{k}": v for k, v in ref.state_dict().items()})
     ours = ours.to(dev).eval()
-    print(f"[1] LeRobot PI05Pytorch -> mosar Pi05Policy: {sum(t.numel() for t in ref.parameters()) / 1e9:.2f} B parameters, "
-          f"unused LeRobot keys {report['unexpected']}, ours not in LeRobot's: {len(report['missing'])} (LoRA, value head)")
+    print(
+        f"[1] LeRobot PI05Pytorch -> mosar Pi05Policy: {sum(t.numel() for t in ref.parameters()) / 1e9:.2f} B parameters, "
+        f"unused LeRobot keys {report['unexpected']}, ours not in LeRobot's: {len(report['missing'])} (LoRA, value head)"
+    )
 
     b = args.batch
     g = torch.Generator(device="cpu").manual_seed(1)
-    images_u8 = {c: torch.randint(0, 255, (b, 224, 224, 3), dtype=torch.uint8, generator=g).to(dev) for c in cfg.cameras}
+    images_u8 = {
+        c: torch.randint(0, 255, (b, 224, 224, 3), dtype=torch.uint8, generator=g).to(dev) for c in cfg.cameras
+    }
     images = [images_u8[c].permute(0, 3, 1, 2).float() / 127.5 - 1.0 for c in cfg.cameras]
     img_masks = [torch.ones(b, dtype=torch.bool, device=dev) for _ in cfg.cameras]
     ids = torch.randint(3, cfg.vocab_size, (b, args.tokens), generator=g).to(dev)
@@ -64,7 +74,9 @@ def main() -> int:
         a_ours = euler_sample(lambda x, t: ours.velocity(prefix, x, t), noise, 10)
     diff = float((a_ref.float() - a_ours.float()).abs().max())
     ok = diff <= 1e-3
-    print(f"[2] actions, fp32, 10 Euler steps, batch {b}: max |LeRobot - MOSAR| = {diff:.2e} ({'ok' if ok else 'FAIL'}, limit 1e-3)")
+    print(
+        f"[2] actions, fp32, 10 Euler steps, batch {b}: max |LeRobot - MOSAR| = {diff:.2e} ({'ok' if ok else 'FAIL'}, limit 1e-3)"
+    )
     del ref
     torch.cuda.empty_cache()
 
@@ -96,9 +108,11 @@ def main() -> int:
         minibatch()
         times.append(time.perf_counter() - t0)
     med = sorted(times)[len(times) // 2]
-    print(f"[3] one MOSAR minibatch at pi0.5 size, bf16 autocast, batch {b}, {args.tokens} tokens: {1000 * med:.0f} ms "
-          f"(median of {args.repeats}), peak memory {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB, "
-          f"trainable {sum(q.numel() for q in params) / 1e6:.0f} M parameters")
+    print(
+        f"[3] one MOSAR minibatch at pi0.5 size, bf16 autocast, batch {b}, {args.tokens} tokens: {1000 * med:.0f} ms "
+        f"(median of {args.repeats}), peak memory {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB, "
+        f"trainable {sum(q.numel() for q in params) / 1e6:.0f} M parameters"
+    )
     return 0 if ok else 1
 
 

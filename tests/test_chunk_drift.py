@@ -10,7 +10,9 @@ from mosar.envs.scenes import TASKS
 from mosar.eval.run import eval_settings
 from mosar.policy.checkpoint import load_policy, packaged_base
 
-spec = importlib.util.spec_from_file_location("chunk_drift", Path(__file__).parents[1] / "benchmarks" / "chunk_drift.py")
+spec = importlib.util.spec_from_file_location(
+    "chunk_drift", Path(__file__).parents[1] / "benchmarks" / "chunk_drift.py"
+)
 drift = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(drift)
 
@@ -28,8 +30,9 @@ def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z
 
     monkeypatch.setattr(drift, "policy_actions", actions)
     monkeypatch.setattr(drift, "executed_steps", lambda policy: 4)
-    table = drift.drift_table(base, {"self": base, "z": shifted}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg,
-                              log=lambda m: None)
+    table = drift.drift_table(
+        base, {"self": base, "z": shifted}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None
+    )
     assert table["states"] > 5 and 0 < table["held"] < table["states"]
     for name in ("held", "not held", "held, signed", "not held, signed"):
         assert np.allclose(table["self"][name], 0.0, atol=1e-6), name
@@ -54,7 +57,9 @@ def _recording_prompts(monkeypatch):
 
 def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkeypatch):
     base, num_steps, env_cfg, seen = _recording_prompts(monkeypatch)
-    table = drift.drift_table(base, {}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None, teacher_row=True)
+    table = drift.drift_table(
+        base, {}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None, teacher_row=True
+    )
     teacher = TASKS["MustardInRightBin"].instructions["specific"]
     n = table["states"]
     assert seen[n:] == [teacher] * n and teacher not in seen[:n]  # the base acted under a training prompt
@@ -63,8 +68,9 @@ def test_the_teacher_row_is_the_base_under_the_tasks_specific_instruction(monkey
 
 def test_under_a_fixed_instruction_the_base_is_its_own_reference(monkeypatch):
     base, num_steps, env_cfg, seen = _recording_prompts(monkeypatch)
-    table = drift.drift_table(base, {"self": base}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None,
-                              instruction="vague")
+    table = drift.drift_table(
+        base, {"self": base}, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None, instruction="vague"
+    )
     n = table["states"]
     assert seen[n:] == [TASKS["MustardInRightBin"].instructions["vague"]] * (2 * n)  # the reference and the run
     assert np.allclose(table["self"]["not held"], 0.0, atol=1e-6)  # the reference is the base under the same prompt

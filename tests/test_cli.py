@@ -21,7 +21,9 @@ def test_constants_json(capsys):
 
 
 def test_unknown_preset_is_refused():
-    out = subprocess.run([sys.executable, "-m", "mosar.cli", "constants", "--preset", "nope"], capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "mosar.cli", "constants", "--preset", "nope"], capture_output=True, text=True
+    )
     assert out.returncode != 0
     assert "nope" in out.stderr
 
@@ -38,22 +40,78 @@ def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, cap
         (["train", "--checkpoint", tiny_base, "--out", str(blocker / "run")], "is not a writable directory"),
         (["eval", "--checkpoint", tiny_base, "--out", str(blocker / "ev")], "is not a writable directory"),
         (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r1"), "--tasks"], "tasks is empty"),
-        (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r2"), "--workers", "-2"], "workers must be >= 0"),
-        (["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r3"), "--threads", "-1"], "threads must be >= 0"),
+        (
+            ["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r2"), "--workers", "-2"],
+            "workers must be >= 0",
+        ),
+        (
+            ["train", "--checkpoint", tiny_base, "--out", str(tmp_path / "r3"), "--threads", "-1"],
+            "threads must be >= 0",
+        ),
         (["serve", "--checkpoint", tiny_base, "--port", "70000"], "--port must be in 0..65535, got 70000"),
-        (["eval", "--checkpoint", "x", "--server", "ws://127.0.0.1:9", "--out", str(tmp_path / "ev2")], "no policy server at"),
-        (["calibrate", "--checkpoint", tiny_base, "--suite", "v9", "--out", str(tmp_path / "cal")], "unknown suite 'v9'"),
+        (
+            ["eval", "--checkpoint", "x", "--server", "ws://127.0.0.1:9", "--out", str(tmp_path / "ev2")],
+            "no policy server at",
+        ),
+        (
+            ["calibrate", "--checkpoint", tiny_base, "--suite", "v9", "--out", str(tmp_path / "cal")],
+            "unknown suite 'v9'",
+        ),
         # issue 45: bad counts, tasks and sizes named at once, not accepted or a traceback
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e3"), "--workers", "-3"], "--workers must be an integer >= 0"),
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e4"), "--protocols", "ood", "--trials", "-2"],
-         "--trials must be an integer >= 1, got -2"),
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e5"), "--reps", "-1"], "--reps must be an integer >= 1"),
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e6"), "--protocols", "teacher", "--tasks", "NoSuch"],
-         "unknown training task 'NoSuch' in --tasks"),
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e7"), "--protocols", "goal-swap", "--tasks", "NoSuch"],
-         "unknown training task 'NoSuch'"),
-        (["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e8"), "--protocols", "ood", "--tasks",
-          "MustardInRightBin"], "the ood protocol runs the held-out tasks"),
+        (
+            ["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e3"), "--workers", "-3"],
+            "--workers must be an integer >= 0",
+        ),
+        (
+            ["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e4"), "--protocols", "ood", "--trials", "-2"],
+            "--trials must be an integer >= 1, got -2",
+        ),
+        (
+            ["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e5"), "--reps", "-1"],
+            "--reps must be an integer >= 1",
+        ),
+        (
+            [
+                "eval",
+                "--checkpoint",
+                tiny_base,
+                "--out",
+                str(tmp_path / "e6"),
+                "--protocols",
+                "teacher",
+                "--tasks",
+                "NoSuch",
+            ],
+            "unknown training task 'NoSuch' in --tasks",
+        ),
+        (
+            [
+                "eval",
+                "--checkpoint",
+                tiny_base,
+                "--out",
+                str(tmp_path / "e7"),
+                "--protocols",
+                "goal-swap",
+                "--tasks",
+                "NoSuch",
+            ],
+            "unknown training task 'NoSuch'",
+        ),
+        (
+            [
+                "eval",
+                "--checkpoint",
+                tiny_base,
+                "--out",
+                str(tmp_path / "e8"),
+                "--protocols",
+                "ood",
+                "--tasks",
+                "MustardInRightBin",
+            ],
+            "the ood protocol runs the held-out tasks",
+        ),
         (["serve", "--checkpoint", tiny_base, "--max-message-mb", "inf"], "--max-message-mb must be in"),
         (["demo", "--out", str(blocker / "demo")], "is not a writable directory"),
         (["calibrate", "--checkpoint", tiny_base, "--out", str(blocker / "cal")], "is not a writable directory"),
@@ -80,8 +138,11 @@ def test_bad_prompt_files_are_named_with_what_is_wrong(tmp_path):
     number.write_text("MustardInRightBin:\n  - {text: 42}\n")
     binary = tmp_path / "b.yaml"
     binary.write_bytes(b"\xff\xfe\x00\x81binary")
-    for path, message in ((number, r"'text' must be a string, got int 42"), (binary, "is not UTF-8 text"),
-                          (tmp_path, "is a directory")):
+    for path, message in (
+        (number, r"'text' must be a string, got int 42"),
+        (binary, "is not UTF-8 text"),
+        (tmp_path, "is a directory"),
+    ):
         with pytest.raises(ValueError, match=message) as err:
             load_prompt_file(path)
         assert str(path) in str(err.value)

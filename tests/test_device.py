@@ -35,7 +35,17 @@ def test_train_refuses_a_missing_gpu_before_any_rollout(tiny_base, tmp_path, cap
         pytest.skip("this machine has CUDA")
     from mosar.cli import main
 
-    args = ["train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(tmp_path / "run"), "--device", "cuda:0"]
+    args = [
+        "train",
+        "--preset",
+        "smoke",
+        "--checkpoint",
+        tiny_base,
+        "--out",
+        str(tmp_path / "run"),
+        "--device",
+        "cuda:0",
+    ]
     assert main(args) == 2
     assert "sees no CUDA device" in capsys.readouterr().err
     assert not (tmp_path / "run" / "metrics.jsonl").exists()
@@ -48,11 +58,15 @@ def test_trainer_runs_on_the_resolved_device(tiny_base, tmp_path):
     from mosar.method.config import SMOKE_TRAIN
     from mosar.method.trainer import Trainer
 
-    tr = Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, device="auto"))
+    tr = Trainer(
+        replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, device="auto")
+    )
     try:
         plans, _, raw, _, batch = tr.collect()
         dev = resolve_device("auto")
-        assert {t.device.type for t in (batch.vision, batch.x_t, batch.logp, batch.actor_adv, batch.returns)} == {dev.type}
+        assert {t.device.type for t in (batch.vision, batch.x_t, batch.logp, batch.actor_adv, batch.returns)} == {
+            dev.type
+        }
         assert policy_device(tr.policy).type == dev.type
         tr.iteration_step()
     finally:
@@ -64,7 +78,12 @@ def test_pretrain_and_study_refuse_a_missing_gpu_before_any_work(tmp_path, capsy
         pytest.skip("this machine has CUDA")
     from mosar.cli import main
 
-    assert main(["pretrain", "--out", str(tmp_path / "pt"), "--device", "cuda", "--episodes-per-task", "1", "--steps", "1"]) == 2
+    assert (
+        main(
+            ["pretrain", "--out", str(tmp_path / "pt"), "--device", "cuda", "--episodes-per-task", "1", "--steps", "1"]
+        )
+        == 2
+    )
     assert "sees no CUDA device" in capsys.readouterr().err and not (tmp_path / "pt" / "demos.npz").exists()
     assert main(["study", "--out", str(tmp_path / "st"), "--size", "quick", "--device", "cuda"]) == 2
     assert "sees no CUDA device" in capsys.readouterr().err and not (tmp_path / "st" / "eval").exists()

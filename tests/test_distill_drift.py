@@ -26,7 +26,11 @@ class ShiftedTeacher:
 
     def __init__(self, base, shift):
         self.base, self.shift = base, torch.as_tensor(shift, dtype=torch.float32)
-        self.chunk_horizon, self.action_dim, self.encode_prefix = base.chunk_horizon, base.action_dim, base.encode_prefix
+        self.chunk_horizon, self.action_dim, self.encode_prefix = (
+            base.chunk_horizon,
+            base.action_dim,
+            base.encode_prefix,
+        )
 
     def velocity(self, prefix, x, t):
         return self.base.velocity(prefix, x - self.shift * (1 - t)[:, None, None], t) - self.shift
@@ -36,8 +40,9 @@ def test_distillation_pulls_the_students_chunk_towards_the_teachers():
     base = load_policy(packaged_base()).eval()
     base.requires_grad_(False)
     num_steps, env_cfg = eval_settings(str(packaged_base()), base, time_limit=12)
-    states, ref, hold, vision, state, specific = dd.probe(base, ["MustardInRightBin"], 1, 7, num_steps, env_cfg,
-                                                           log=lambda m: None)
+    states, ref, hold, vision, state, specific = dd.probe(
+        base, ["MustardInRightBin"], 1, 7, num_steps, env_cfg, log=lambda m: None
+    )
     obs, prompts, noise = states
     assert len(prompts) >= 3 and ref.shape[0] == len(prompts) == len(specific) and specific[0] not in prompts
     shift = np.array([0.0, 0.0, 0.3, 0.0, 0.0], dtype=np.float32)  # 4.8 cm up
@@ -51,8 +56,24 @@ def test_distillation_pulls_the_students_chunk_towards_the_teachers():
     student = copy.deepcopy(base)
     _, loss, weight_decay, groups = dd.CONDITIONS["teacher"]
     losses = []
-    dd.distill(teacher, student, vision, state, prompts, specific, loss, weight_decay, groups, steps=30, per_iteration=10,
-               lr=1.5e-4, num_steps=num_steps, seed=0, on_report=lambda step, value: losses.append(value), report_every=10)
+    dd.distill(
+        teacher,
+        student,
+        vision,
+        state,
+        prompts,
+        specific,
+        loss,
+        weight_decay,
+        groups,
+        steps=30,
+        per_iteration=10,
+        lr=1.5e-4,
+        num_steps=num_steps,
+        seed=0,
+        on_report=lambda step, value: losses.append(value),
+        report_every=10,
+    )
     assert len(losses) == 3
     change = (dd.chunks(student.eval(), states, num_steps) - ref).mean(axis=(0, 1))  # normalised units
     assert change[2] > 0.5 * shift[2], change  # towards the teacher's chunk: fails if a_T ignored the teacher

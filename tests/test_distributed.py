@@ -28,8 +28,14 @@ def _rank_main(rank, world, port, cfg, out_file):
 
     import mosar.method.trainer as trainer_mod
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
-                      MOSAR_DIST_BACKEND="gloo", OMP_NUM_THREADS="1")
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        MOSAR_DIST_BACKEND="gloo",
+        OMP_NUM_THREADS="1",
+    )
     tr = trainer_mod.Trainer(cfg, progress=False)
     hashes, local_samples = [], []
     step = trainer_mod.clipped_step

@@ -18,7 +18,9 @@ def test_expert_succeeds_on_a_small_sample(task):
     # reuse env index 0 with its second and third reset
     env = TabletopEnv(task, render=False, seed=11, env_index=0)
     results = [run_expert_episode(env) for _ in range(3)]
-    results += [run_expert_episode(TabletopEnv(task, render=False, seed=11, env_index=5, distractors=task in TRAINING_TASKS))]
+    results += [
+        run_expert_episode(TabletopEnv(task, render=False, seed=11, env_index=5, distractors=task in TRAINING_TASKS))
+    ]
     assert sum(s for s, _ in results) >= 3, results
 
 
@@ -166,7 +168,11 @@ def test_layout_displacements_follow_the_rule():
             p = env.object_position(name)
             lx, ly, _ = env.layout[name]
             assert math.hypot(p[0] - lx, p[1] - ly) <= 0.07 + 0.01  # plus settling
-        assert env.object_position("salad_dressing")[0] < env.object_position("bbq_sauce")[0] < env.object_position("crate")[0]
+        assert (
+            env.object_position("salad_dressing")[0]
+            < env.object_position("bbq_sauce")[0]
+            < env.object_position("crate")[0]
+        )
 
 
 @pytest.mark.parametrize("task", TRAINING_TASKS)

@@ -26,13 +26,20 @@ def test_protocol_sizes_follow_the_paper():
         per_prompt.setdefault((r.task, r.prompt), set()).add((r.seed, r.env_index))
     assert all(len(v) == 8 for v in per_prompt.values())  # eight trials, eight layouts per prompt
     gs = P.goal_swap()
-    assert {r.task for r in gs} == {"SaladDressingCrate", "MustardInLeftBin", "SmallerObjectButterInBin", "BowlStackingRightOnLeft"}
+    assert {r.task for r in gs} == {
+        "SaladDressingCrate",
+        "MustardInLeftBin",
+        "SmallerObjectButterInBin",
+        "BowlStackingRightOnLeft",
+    }
     assert all(r.seed == 7 and r.prompt_type == "default" and r.scorer for r in gs)
 
 
 def test_prompt_file_validation(tmp_path):
     good = tmp_path / "good.yaml"
-    good.write_text("SauceBottlesCrate:\n  - {text: 'Put the sauce in the crate', type: S-LANG}\n  - 'Sauce into crate'\n")
+    good.write_text(
+        "SauceBottlesCrate:\n  - {text: 'Put the sauce in the crate', type: S-LANG}\n  - 'Sauce into crate'\n"
+    )
     data = P.load_prompt_file(good)
     assert data["SauceBottlesCrate"] == [("Put the sauce in the crate", "S-LANG"), ("Sauce into crate", "custom")]
     assert len(P.from_prompt_file(good)) == 2 * 4
@@ -60,8 +67,10 @@ def test_prompt_file_validation(tmp_path):
     with pytest.raises(ValueError, match="bytes; at most 1,048,576 are read"):
         P.load_prompt_file(big)
     bomb = tmp_path / "bomb.yaml"  # the 435-byte billion-laughs shape: refused at its first alias, in no time
-    bomb.write_text("a: &a ['x','x','x','x','x','x','x','x','x']\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
-                    "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\nSauceBottlesCrate: [*d]\n")
+    bomb.write_text(
+        "a: &a ['x','x','x','x','x','x','x','x','x']\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
+        "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\nSauceBottlesCrate: [*d]\n"
+    )
     with pytest.raises(ValueError, match="aliases"):
         P.load_prompt_file(bomb)
     with pytest.raises(ValueError, match="unknown protocol"):
@@ -72,25 +81,58 @@ def _fixture_run(path, rates):
     rows = []
     for (task, prompt), k in rates.items():
         for i in range(4):
-            rows.append({"task": task, "protocol": "unseen", "prompt": prompt, "prompt_type": "S-LANG", "seed": 7 + i, "layout": 0,
-                         "distractors": 0, "success": int(i < k), "steps": 10, "other_scorer": "", "other_success": ""})
+            rows.append(
+                {
+                    "task": task,
+                    "protocol": "unseen",
+                    "prompt": prompt,
+                    "prompt_type": "S-LANG",
+                    "seed": 7 + i,
+                    "layout": 0,
+                    "distractors": 0,
+                    "success": int(i < k),
+                    "steps": 10,
+                    "other_scorer": "",
+                    "other_success": "",
+                }
+            )
     path.mkdir(parents=True)
     write_episodes(path / "episodes.csv", rows)
     return rows
 
 
 def test_summary_and_report_from_fixture_runs(tmp_path):
-    _fixture_run(tmp_path / "base", {("SauceBottlesCrate", "p1"): 1, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 0})
-    _fixture_run(tmp_path / "mosar", {("SauceBottlesCrate", "p1"): 3, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 4})
+    _fixture_run(
+        tmp_path / "base",
+        {("SauceBottlesCrate", "p1"): 1, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 0},
+    )
+    _fixture_run(
+        tmp_path / "mosar",
+        {("SauceBottlesCrate", "p1"): 3, ("SauceBottlesCrate", "p2"): 2, ("MustardInRightBin", "p3"): 4},
+    )
     s = summarise(read_episodes(tmp_path / "base" / "episodes.csv"))
     assert s["unseen"]["tasks"]["SauceBottlesCrate"]["success"] == pytest.approx(3 / 8)
     assert s["unseen"]["prompt_mean"] == pytest.approx((0.25 + 0.5 + 0.0) / 3)
     metrics = tmp_path / "train"
     metrics.mkdir()
-    (metrics / "metrics.jsonl").write_text("\n".join(json.dumps({"iteration": i, "success": 0.1 * i, "clip_fraction": 0.05, "s": 1.0,
-                                                                "SauceBottlesCrate/w": 1.0, "SauceBottlesCrate/lambda": 5.5 + i,
-                                                                "SauceBottlesCrate/r_T_raw": 0.5, "SauceBottlesCrate/r_S_raw": 0.2})
-                                                    for i in range(3)) + "\n")
+    (metrics / "metrics.jsonl").write_text(
+        "\n".join(
+            json.dumps(
+                {
+                    "iteration": i,
+                    "success": 0.1 * i,
+                    "clip_fraction": 0.05,
+                    "s": 1.0,
+                    "SauceBottlesCrate/w": 1.0,
+                    "SauceBottlesCrate/lambda": 5.5 + i,
+                    "SauceBottlesCrate/r_T_raw": 0.5,
+                    "SauceBottlesCrate/r_S_raw": 0.2,
+                }
+            )
+            for i in range(3)
+        )
+        + "\n"
+    )
     out = report([str(tmp_path / "base"), str(tmp_path / "mosar")], str(tmp_path / "report"), train_logs=[str(metrics)])
     text = out.read_text()
     assert "Prompt-level comparison" in text and "| unseen | mosar | 3 | +50.0 |" in text
@@ -109,7 +151,10 @@ def test_report_reads_a_studys_training_log_beside_its_episodes(tmp_path):
     study_eval = tmp_path / "eval" / "mosar_s0"  # mosar study copies each run's log here as train_metrics.jsonl
     _fixture_run(study_eval, {("SauceBottlesCrate", "p1"): 3})
     log = study_eval / "train_metrics.jsonl"
-    log.write_text("\n".join(json.dumps({"iteration": i, "success": 0.2 * i, "clip_fraction": 0.0, "s": 1.0}) for i in range(3)) + "\n")
+    log.write_text(
+        "\n".join(json.dumps({"iteration": i, "success": 0.2 * i, "clip_fraction": 0.0, "s": 1.0}) for i in range(3))
+        + "\n"
+    )
     assert training_log(str(study_eval)) == log and training_log(str(log)) == log
     out = report([str(tmp_path / "base"), str(study_eval)], str(tmp_path / "r"), train_logs=[str(study_eval)])
     assert (tmp_path / "r" / "training_curves.png").stat().st_size > 1000 and "training_curves.png" in out.read_text()
@@ -124,7 +169,10 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     from mosar.policy.checkpoint import save_policy
 
     torch.manual_seed(0)
-    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    ck = save_policy(
+        tmp_path / "ck",
+        BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)),
+    )
     prompts = tmp_path / "p.yaml"
     prompts.write_text("BowlStackingLeftOnRight:\n  - {text: 'stack the left bowl on the right one', type: S-LANG}\n")
     s = evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
@@ -139,36 +187,89 @@ def test_tiny_evaluation_end_to_end(tmp_path):
     assert s2["seconds"] >= s["seconds"] and s2["sampler"] == "euler"
     # the rollouts' hybrid sampler: its episodes never resume into (or mix with) the Euler ones
     with pytest.raises(ValueError, match="differs in sampler: sampler 'euler' there, 'hybrid \\(J 3, nu 0.5\\)' now"):
-        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
+        evaluate(
+            str(ck),
+            ["prompts"],
+            str(tmp_path / "ev"),
+            prompts=str(prompts),
+            reps=1,
+            workers=1,
+            progress=False,
+            sampler="hybrid",
+        )
     with pytest.raises(ValueError, match="unknown sampler 'sde'"):
         evaluate(str(ck), ["prompts"], str(tmp_path / "ev2"), prompts=str(prompts), progress=False, sampler="sde")
-    s3 = evaluate(str(ck), ["prompts"], str(tmp_path / "ev3"), prompts=str(prompts), reps=1, workers=1, progress=False, sampler="hybrid")
+    s3 = evaluate(
+        str(ck),
+        ["prompts"],
+        str(tmp_path / "ev3"),
+        prompts=str(prompts),
+        reps=1,
+        workers=1,
+        progress=False,
+        sampler="hybrid",
+    )
     assert s3["episodes"] == 4 and s3["sampler"] == "hybrid (J 3, nu 0.5)"
     # another protocol into the same directory adds its episodes; the earlier ones stay
-    s4 = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False)
+    s4 = evaluate(
+        str(ck),
+        ["teacher"],
+        str(tmp_path / "ev"),
+        trials=1,
+        tasks=["BowlStackingLeftOnRight"],
+        workers=1,
+        progress=False,
+    )
     assert set(s4["protocols"]) == {"prompts", "teacher"} and s4["episodes"] == 5
     assert {r["protocol"] for r in read_episodes(tmp_path / "ev" / "episodes.csv")} == {"prompts", "teacher"}
     # another time limit, or another checkpoint (even at the same path), never reports the kept episodes as its own
     with pytest.raises(ValueError, match="differs in time_limit"):
-        evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight"], workers=1, progress=False,
-                 time_limit=8)
+        evaluate(
+            str(ck),
+            ["teacher"],
+            str(tmp_path / "ev"),
+            trials=1,
+            tasks=["BowlStackingLeftOnRight"],
+            workers=1,
+            progress=False,
+            time_limit=8,
+        )
     torch.manual_seed(1)
-    other = save_policy(tmp_path / "other", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    other = save_policy(
+        tmp_path / "other",
+        BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)),
+    )
     with pytest.raises(ValueError, match="differs in policy"):
         evaluate(str(other), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
     with pytest.raises(ValueError, match="differs in num_steps"):
-        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False, num_steps=2)
+        evaluate(
+            str(ck),
+            ["prompts"],
+            str(tmp_path / "ev"),
+            prompts=str(prompts),
+            reps=1,
+            workers=1,
+            progress=False,
+            num_steps=2,
+        )
     # a directory from before identities: accepted only when its summary names this checkpoint and setting
     (tmp_path / "ev" / "identity.json").unlink()
     with pytest.raises(ValueError, match="recorded no identity"):
         evaluate(str(other), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
-    assert evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)["episodes"] == 5
+    assert (
+        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)[
+            "episodes"
+        ]
+        == 5
+    )
     assert (tmp_path / "ev" / "identity.json").exists()
     # another prompt file into the same directory: refused, not reported as one run's prompts (issue 45, case 2)
     other_prompts = tmp_path / "q.yaml"
     other_prompts.write_text("BowlStackingLeftOnRight:\n  - {text: 'put one bowl onto the other', type: S-LANG}\n")
     with pytest.raises(ValueError, match="differs in prompts"):
-        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(other_prompts), reps=1, workers=1, progress=False)
+        evaluate(
+            str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(other_prompts), reps=1, workers=1, progress=False
+        )
     (tmp_path / "ev" / "identity.json").write_text("[1]")
     with pytest.raises(ValueError, match="identity.json' is not an evaluation identity"):
         evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
@@ -187,8 +288,11 @@ def test_episode_noise_does_not_depend_on_the_batch():
     b = EpisodeRequest("SauceBottlesCrate", "sauce to crate", "custom", 7, 4)
     assert episode_seed(a) == episode_seed(a) != episode_seed(b)
     rng = np.random.default_rng(0)
-    obs = {"external": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), "wrist": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
-           "state": rng.normal(size=(2, 6)).astype(np.float32)}
+    obs = {
+        "external": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+        "state": rng.normal(size=(2, 6)).astype(np.float32),
+    }
     gen = lambda r: torch.Generator().manual_seed(episode_seed(r))
     alone = policy_actions(pol, obs, [a.prompt], [gen(a)], 4, np.array([1]))
     paired = policy_actions(pol, obs, [b.prompt, a.prompt], [gen(b), gen(a)], 4, np.array([0, 1]))
@@ -207,7 +311,9 @@ def test_evaluation_takes_n_and_time_limit_from_the_checkpoint_and_arguments(tmp
     from mosar.policy.checkpoint import save_policy
 
     policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
-    trained = str(save_policy(tmp_path / "trained", policy, {"kind": "posttrained", "train_config": {"num_denoise_steps": 4}}))
+    trained = str(
+        save_policy(tmp_path / "trained", policy, {"kind": "posttrained", "train_config": {"num_denoise_steps": 4}})
+    )
     base = str(save_policy(tmp_path / "base", policy))
     n, env = eval_settings(trained, policy)
     assert n == 4 and env.image_size == 32 and env.time_limit == 150
@@ -227,18 +333,44 @@ def test_episodes_are_written_as_waves_end_and_a_cut_protocol_resumes_where_it_s
     from mosar.policy.checkpoint import load_policy, save_policy
 
     torch.manual_seed(0)
-    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)))
+    ck = save_policy(
+        tmp_path / "ck",
+        BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=8)),
+    )
     reqs = build_requests(["teacher"], trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"])
     seen = []
-    run_episodes(load_policy(ck), reqs, workers=1, wave=1, progress=False, on_wave=lambda res: seen.append(len(res)),
-                 env_config=EnvConfig(image_size=32, time_limit=8))
+    run_episodes(
+        load_policy(ck),
+        reqs,
+        workers=1,
+        wave=1,
+        progress=False,
+        on_wave=lambda res: seen.append(len(res)),
+        env_config=EnvConfig(image_size=32, time_limit=8),
+    )
     assert seen == [1, 2]
-    full = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
-                    workers=1, progress=False, time_limit=8)
+    full = evaluate(
+        str(ck),
+        ["teacher"],
+        str(tmp_path / "ev"),
+        trials=1,
+        tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
+        workers=1,
+        progress=False,
+        time_limit=8,
+    )
     rows = read_episodes(tmp_path / "ev" / "episodes.csv")
     write_episodes(tmp_path / "ev" / "episodes.csv", rows[:1])  # as if killed after the first wave
-    again = evaluate(str(ck), ["teacher"], str(tmp_path / "ev"), trials=1, tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
-                     workers=1, progress=False, time_limit=8)
+    again = evaluate(
+        str(ck),
+        ["teacher"],
+        str(tmp_path / "ev"),
+        trials=1,
+        tasks=["BowlStackingLeftOnRight", "SauceBottlesCrate"],
+        workers=1,
+        progress=False,
+        time_limit=8,
+    )
     assert again["episodes"] == full["episodes"] == 2
     assert read_episodes(tmp_path / "ev" / "episodes.csv") == rows
 
@@ -272,8 +404,10 @@ def test_a_second_evaluation_into_a_busy_out_fails_at_once(tmp_path):
     from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
     from mosar.policy.checkpoint import save_policy
 
-    ck = save_policy(tmp_path / "ck", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1,
-                                                                  chunk_horizon=4)))
+    ck = save_policy(
+        tmp_path / "ck",
+        BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)),
+    )
     out = tmp_path / "ev"
     out.mkdir()
     with exclusive_dir(out, "evaluation"):  # as another process's running evaluation holds it
@@ -282,14 +416,21 @@ def test_a_second_evaluation_into_a_busy_out_fails_at_once(tmp_path):
     assert not (out / "episodes.csv").exists()
 
 
-_yaml_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=30),
-                            lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=12), kids, max_size=4),
-                            max_leaves=20)
+_yaml_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=30),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=12), kids, max_size=4),
+    max_leaves=20,
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(data=st.dictionaries(st.sampled_from(["SauceBottlesCrate", "MustardInRightBin", "NoSuchTask"]) | st.text(max_size=8),
-                            _yaml_values, max_size=3))
+@given(
+    data=st.dictionaries(
+        st.sampled_from(["SauceBottlesCrate", "MustardInRightBin", "NoSuchTask"]) | st.text(max_size=8),
+        _yaml_values,
+        max_size=3,
+    )
+)
 def test_prompt_file_loading_accepts_or_names_the_problem_in_one_bounded_line(tmp_path, data):
     """Property: whatever a YAML prompt file holds, loading returns valid prompts or raises ValueError with a short
     message, never another exception (issue 45's property test for prompt files)."""

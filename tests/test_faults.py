@@ -67,12 +67,18 @@ def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base,
     finally:
         tr.close()
     err = capsys.readouterr().err
-    assert "cannot resume from iter_0002" in err and "trainer_state.pt is corrupted" in err and "resuming from iter_0001" in err
+    assert (
+        "cannot resume from iter_0002" in err
+        and "trainer_state.pt is corrupted" in err
+        and "resuming from iter_0001" in err
+    )
     assert [m["iteration"] for m in history] == [1, 2]
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2]
+
     def no_bare_nan(token):
         raise ValueError(f"metrics.jsonl holds a bare {token}: not JSON")
+
     tr.log({"iteration": 3, "task/r_T_raw": float("nan")})  # a rate with no episodes
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert json.loads(lines[-1], parse_constant=no_bare_nan)["task/r_T_raw"] is None  # strict parsers (jq, JS) read it
@@ -83,7 +89,9 @@ def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base,
         Trainer(replace(cfg, iterations=4, resume=True), progress=False).load()
 
 
-def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a_garbage_pointer(tiny_base, tmp_path, capsys):
+def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a_garbage_pointer(
+    tiny_base, tmp_path, capsys
+):
     """A kill while writing metrics.jsonl leaves a torn last line; a checkpoint without checksums.json
     whose weights are truncated is refused by name (not a SafetensorError traceback); a garbage
     ``latest`` names no file: resume drops the line, falls back to the previous kept iteration and
@@ -116,7 +124,11 @@ def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a
         tr.close()
     out = capsys.readouterr()
     assert "dropped a torn last line" in out.out
-    assert "cannot resume from iter_0002" in out.err and "cannot be read" in out.err and "resuming from iter_0001" in out.err
+    assert (
+        "cannot resume from iter_0002" in out.err
+        and "cannot be read" in out.err
+        and "resuming from iter_0001" in out.err
+    )
     assert [m["iteration"] for m in history] == [1, 2]
     assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [0, 1, 2]
 
@@ -185,8 +197,22 @@ def test_a_signal_outside_a_critical_section_interrupts_and_inside_one_waits():
 
 def test_sigterm_during_training_keeps_the_checkpoint_and_resume_finishes(tiny_base, tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "mosar.cli", "train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(out),
-           "--iterations", "4", "--threads", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mosar.cli",
+        "train",
+        "--preset",
+        "smoke",
+        "--checkpoint",
+        tiny_base,
+        "--out",
+        str(out),
+        "--iterations",
+        "4",
+        "--threads",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while not (out / "latest").exists() and proc.poll() is None and time.time() < deadline:
@@ -210,9 +236,17 @@ def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
     a process that has exited does not block."""
     run = tmp_path / "run"
     run.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom mosar.io import exclusive_dir\n"
-                               "with exclusive_dir(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)", str(run)],
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom mosar.io import exclusive_dir\n"
+            "with exclusive_dir(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)",
+            str(run),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
@@ -239,7 +273,9 @@ def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
         pass
 
 
-def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(tiny_base, tmp_path, monkeypatch, capsys):
+def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(
+    tiny_base, tmp_path, monkeypatch, capsys
+):
     """ENOSPC while checkpointing iteration 2 (34 lines of traceback before): one line, exit 5, iteration 1 intact."""
     import errno
 
@@ -254,8 +290,21 @@ def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(
 
     monkeypatch.setattr(Trainer, "save", save)
     out = tmp_path / "run"
-    code = main(["train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(out), "--iterations", "3",
-                 "--threads", "1"])
+    code = main(
+        [
+            "train",
+            "--preset",
+            "smoke",
+            "--checkpoint",
+            tiny_base,
+            "--out",
+            str(out),
+            "--iterations",
+            "3",
+            "--threads",
+            "1",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 5 and "No space left on device" in err and "iter_0001) is intact" in err and "Traceback" not in err
     load_policy(out)  # the last checkpoint loads

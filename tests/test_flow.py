@@ -6,8 +6,18 @@ import pytest
 import torch
 
 from mosar.flow import (
-    distillation_loss, euler_sample, gaussian_logprob, hybrid_sample, interpolate, sample_distill_time, sde_mean_std,
-    sde_sigma, step_times, transition_logprob, velocity_distillation_loss, weighted_distillation_objective,
+    distillation_loss,
+    euler_sample,
+    gaussian_logprob,
+    hybrid_sample,
+    interpolate,
+    sample_distill_time,
+    sde_mean_std,
+    sde_sigma,
+    step_times,
+    transition_logprob,
+    velocity_distillation_loss,
+    weighted_distillation_objective,
 )
 
 
@@ -109,7 +119,7 @@ def test_sde_and_ode_marginals_match_data_by_monte_carlo(sampler):
             x = x - delta * v
         else:
             mean, std = sde_mean_std(x, v, tv, delta, nu)
-            x = (mean.double() + std.double().reshape(-1, 1, 1) * torch.randn(x.shape, generator=g, dtype=torch.float64))
+            x = mean.double() + std.double().reshape(-1, 1, 1) * torch.randn(x.shape, generator=g, dtype=torch.float64)
     assert x.mean().item() == pytest.approx(m, abs=0.02)
     assert x.var().item() == pytest.approx(s**2, abs=0.02)
 
@@ -240,7 +250,9 @@ def test_velocity_distillation_is_the_per_step_kernel_kl_up_to_a_constant_and_va
         m_s, sd = sde_mean_std(x_t, student(x_t, t), t, delta, nu)
         m_t, _ = sde_mean_std(x_t, teacher(x_t, t), t, delta, nu)
         sd = sd.reshape(-1, 1, 1).expand_as(m_s)
-        kl = torch.distributions.kl_divergence(torch.distributions.Normal(m_t, sd), torch.distributions.Normal(m_s, sd)).sum((-2, -1))
+        kl = torch.distributions.kl_divergence(
+            torch.distributions.Normal(m_t, sd), torch.distributions.Normal(m_s, sd)
+        ).sum((-2, -1))
         ratios.append(kl / (H * D * l_v))
     ratios = torch.stack(ratios)
     assert torch.allclose(ratios, ratios[0:1].expand_as(ratios), rtol=1e-4)

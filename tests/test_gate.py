@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from mosar.method.gate import (
-    GateConfig, TaskGate, ema, gap_standard_error, gap_weight, rise_fall, tau_lo_from_budget, teacher_brake,
+    GateConfig,
+    TaskGate,
+    ema,
+    gap_standard_error,
+    gap_weight,
+    rise_fall,
+    tau_lo_from_budget,
+    teacher_brake,
 )
 
 C = GateConfig()

@@ -28,7 +28,9 @@ def test_every_task_is_registered_and_one_passes_the_env_checker():
 
 
 def test_a_seed_gives_the_suites_layout_and_the_expert_succeeds_through_gym():
-    env = gym.make("mosar/MustardInRightBin-v1", image_size=32, chunk_horizon=1, instruction="put the mustard in the right bin")
+    env = gym.make(
+        "mosar/MustardInRightBin-v1", image_size=32, chunk_horizon=1, instruction="put the mustard in the right bin"
+    )
     obs, _ = env.reset(seed=7)
     ref = TabletopEnv("MustardInRightBin", EnvConfig(image_size=32), seed=7, env_index=0)
     np.testing.assert_array_equal(obs["external"], ref.reset()["external"])
@@ -43,7 +45,9 @@ def test_a_seed_gives_the_suites_layout_and_the_expert_succeeds_through_gym():
 
 
 def test_vector_env_gives_each_sub_env_its_own_layout():
-    vec = gym.make_vec("mosar/SauceBottlesCrate-v1", num_envs=2, vectorization_mode="sync", image_size=32, chunk_horizon=2)
+    vec = gym.make_vec(
+        "mosar/SauceBottlesCrate-v1", num_envs=2, vectorization_mode="sync", image_size=32, chunk_horizon=2
+    )
     obs, _ = vec.reset(seed=11)
     assert obs["external"].shape == (2, 32, 32, 3)
     assert not np.array_equal(obs["external"][0], obs["external"][1])

@@ -51,8 +51,11 @@ def test_no_cycle_between_the_package_folders():
 
 
 def test_every_local_import_says_why():
-    unexplained = [f"{f.relative_to(SRC)}: {line.strip()}" for _, _, local, line, f in _imports()
-                   if local and not re.search(r"#\s*(" + "|".join(REASONS) + r")\b", line)]
+    unexplained = [
+        f"{f.relative_to(SRC)}: {line.strip()}"
+        for _, _, local, line, f in _imports()
+        if local and not re.search(r"#\s*(" + "|".join(REASONS) + r")\b", line)
+    ]
     assert unexplained == []
 
 

@@ -19,8 +19,11 @@ from mosar.policy.checkpoint import load_policy, save_policy
 
 def _tiny(open_loop_steps: int = 0) -> BuiltinVLA:
     torch.manual_seed(0)
-    return BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4,
-                                       open_loop_steps=open_loop_steps))
+    return BuiltinVLA(
+        BuiltinVLAConfig(
+            image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4, open_loop_steps=open_loop_steps
+        )
+    )
 
 
 class CountingEnvs(SerialEnvs):

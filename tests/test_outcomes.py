@@ -49,8 +49,12 @@ def test_motor_failures():
 
 
 def test_outcome_shares_and_language_share():
-    rows = [{"success": 1, "outcome": "success"}, {"success": 0, "outcome": "wrong_goal"},
-            {"success": 0, "outcome": "dropped"}, {"success": 0, "outcome": "wrong_object"}]
+    rows = [
+        {"success": 1, "outcome": "success"},
+        {"success": 0, "outcome": "wrong_goal"},
+        {"success": 0, "outcome": "dropped"},
+        {"success": 0, "outcome": "wrong_object"},
+    ]
     sh = outcome_shares(rows)
     assert set(sh) == set(OUTCOMES) and sh["success"] == 0.25 and sum(sh.values()) == pytest.approx(1.0)
     assert language_share_of_failures(rows) == pytest.approx(2 / 3)

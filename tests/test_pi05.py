@@ -60,7 +60,9 @@ def test_time_embedding_and_mask_against_direct_formulas():
     t = torch.tensor([0.3, 1.0])
     emb = time_embedding(t, 8, 4e-3, 4.0)
     period = [4e-3 * (4.0 / 4e-3) ** (i / 3) for i in range(4)]
-    direct = [[np.sin(2 * np.pi * v / p) for p in period] + [np.cos(2 * np.pi * v / p) for p in period] for v in t.tolist()]
+    direct = [
+        [np.sin(2 * np.pi * v / p) for p in period] + [np.cos(2 * np.pi * v / p) for p in period] for v in t.tolist()
+    ]
     assert np.allclose(emb.numpy(), direct, atol=1e-6)
     pad = torch.tensor([[True, True, False, True, True]])
     block = torch.tensor([[False, False, False, True, False]])
@@ -112,7 +114,8 @@ def test_gradients_reach_lora_and_the_expert_never_vision(tokenizer_dir):
     assert groups["prefix"] == []
     n_lora = sum(p.numel() for p in groups["language_lora"])
     assert n_lora == PI05_TINY.depth * PI05_TINY.lora_rank * sum(
-        i + o for i, o in [(64, 32), (64, 16), (64, 16), (32, 64), (64, 128), (64, 128), (128, 64)])  # r (in + out) per target
+        i + o for i, o in [(64, 32), (64, 16), (64, 16), (32, 64), (64, 128), (64, 128), (128, 64)]
+    )  # r (in + out) per target
 
 
 def test_lerobot_state_dict_round_trips_to_identical_outputs(tokenizer_dir):
@@ -120,18 +123,29 @@ def test_lerobot_state_dict_round_trips_to_identical_outputs(tokenizer_dir):
     images, state, prompts, x, t = _inputs()
     ref = src.velocity(src.encode_prefix(src.encode_vision(images), state, prompts), x, t)
     sd = lerobot_state_dict(src)
-    for name in ("model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight",
-                 "model.paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight",
-                 "model.paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj.weight",
-                 "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight",
-                 "model.paligemma_with_expert.gemma_expert.model.layers.1.input_layernorm.dense.weight",
-                 "model.paligemma_with_expert.gemma_expert.model.norm.dense.bias",
-                 "model.action_in_proj.weight", "model.action_out_proj.bias", "model.time_mlp_in.weight", "model.time_mlp_out.bias"):
+    for name in (
+        "model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight",
+        "model.paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight",
+        "model.paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj.weight",
+        "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight",
+        "model.paligemma_with_expert.gemma_expert.model.layers.1.input_layernorm.dense.weight",
+        "model.paligemma_with_expert.gemma_expert.model.norm.dense.bias",
+        "model.action_in_proj.weight",
+        "model.action_out_proj.bias",
+        "model.time_mlp_in.weight",
+        "model.time_mlp_out.bias",
+    ):
         assert name in sd, name
     assert not any("lora" in k or "base_layer" in k or k.startswith("value_head") for k in sd)
     dst = Pi05Policy(PI05_TINY, tokenizer_dir)  # fresh random weights, LoRA at zero
-    sd_with_head = dict(sd, **{"model.paligemma_with_expert.paligemma.lm_head.weight": sd[
-        "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"]})
+    sd_with_head = dict(
+        sd,
+        **{
+            "model.paligemma_with_expert.paligemma.lm_head.weight": sd[
+                "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
+            ]
+        },
+    )
     report = load_lerobot_state_dict(dst, sd_with_head)
     assert report["unexpected"] == [] and all(".lora_" in n or n.startswith("value_head") for n in report["missing"])
     out = dst.velocity(dst.encode_prefix(dst.encode_vision(images), state, prompts), x, t)
@@ -198,8 +212,22 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
     from mosar.serve import PolicyServer
 
     # a random tiny pi0.5 as a MOSAR checkpoint
-    assert main(["pi05", "--out", str(tmp_path / "ck"), "--tokenizer", str(tokenizer_dir), "--size", "tiny",
-                 "--open-loop-steps", "4"]) == 0
+    assert (
+        main(
+            [
+                "pi05",
+                "--out",
+                str(tmp_path / "ck"),
+                "--tokenizer",
+                str(tokenizer_dir),
+                "--size",
+                "tiny",
+                "--open-loop-steps",
+                "4",
+            ]
+        )
+        == 0
+    )
     ck = load_policy(tmp_path / "ck")
     assert isinstance(ck, Pi05Policy) and ck.open_loop_steps == 4 and ck.cfg.image_size == 32  # tiny's own size
     # LeRobot-format weights in a directory, imported by `mosar train --policy pi05`
@@ -208,8 +236,27 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
     save_file(lerobot_state_dict(_randomised(tokenizer_dir, seed=3)), str(lerobot / "model.safetensors"))
     (lerobot / "config.json").write_text(json.dumps({"type": "pi05", "chunk_size": 8, "max_action_dim": 8}))
     out = tmp_path / "run"
-    args = ["train", "--preset", "smoke", "--policy", "pi05", "--pi05-size", "tiny", "--tokenizer", str(tokenizer_dir),
-            "--checkpoint", str(lerobot), "--out", str(out), "--iterations", "1", "--threads", "1", "--method", "ppo"]
+    args = [
+        "train",
+        "--preset",
+        "smoke",
+        "--policy",
+        "pi05",
+        "--pi05-size",
+        "tiny",
+        "--tokenizer",
+        str(tokenizer_dir),
+        "--checkpoint",
+        str(lerobot),
+        "--out",
+        str(out),
+        "--iterations",
+        "1",
+        "--threads",
+        "1",
+        "--method",
+        "ppo",
+    ]
     assert main(args) == 0
     assert (out / "pi05_base" / "tokenizer.json").exists() and (out / "latest").read_text() == "iter_0001"
     trained = load_policy(out)
@@ -217,9 +264,13 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
     assert isinstance(trained, Pi05Policy)
     src = _randomised(tokenizer_dir, seed=3)
     assert torch.equal(imported.model.time_mlp_in.weight, src.model.time_mlp_in.weight)
-    assert main(["train", "--policy", "pi05", "--checkpoint", str(lerobot), "--out", str(tmp_path / "r2")]) == 2  # no tokenizer
-    builtin = save_policy(tmp_path / "builtin", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1,
-                                                                            expert_layers=1, chunk_horizon=4)))
+    assert (
+        main(["train", "--policy", "pi05", "--checkpoint", str(lerobot), "--out", str(tmp_path / "r2")]) == 2
+    )  # no tokenizer
+    builtin = save_policy(
+        tmp_path / "builtin",
+        BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)),
+    )
     capsys.readouterr()
     assert main(["train", "--policy", "pi05", "--checkpoint", str(builtin), "--out", str(tmp_path / "r3")]) == 2
     assert "holds a 'mosar-builtin-vla/1' policy, not 'mosar-pi05/1'" in capsys.readouterr().err  # issue 45, case 5
@@ -232,6 +283,10 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
         meta = client.get_server_metadata()
         assert meta["policy"] == "mosar-pi05/1" and meta["open_loop_steps"] == 8 and meta["chunk_horizon"] == 8
         rng = np.random.default_rng(0)
-        obs = {"external": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), "wrist": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
-               "state": np.zeros(6, np.float32), "prompt": "put the sauce in the crate"}
+        obs = {
+            "external": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+            "state": np.zeros(6, np.float32),
+            "prompt": "put the sauce in the crate",
+        }
         assert client.infer(obs)["actions"].shape == (8, 5)

@@ -27,8 +27,14 @@ def policy():
 
 def _inputs(b=3, size=32):
     g = torch.Generator().manual_seed(1)
-    images = {c: torch.randint(0, 256, (b, size, size, 3), dtype=torch.uint8, generator=g) for c in ("external", "wrist")}
-    return images, torch.randn(b, 6, generator=g), ["put the red bottle in the crate", "stack the bowls", "put the red bottle in the crate"][:b]
+    images = {
+        c: torch.randint(0, 256, (b, size, size, 3), dtype=torch.uint8, generator=g) for c in ("external", "wrist")
+    }
+    return (
+        images,
+        torch.randn(b, 6, generator=g),
+        ["put the red bottle in the crate", "stack the bowls", "put the red bottle in the crate"][:b],
+    )
 
 
 def test_shapes_and_dtypes(policy):
@@ -74,10 +80,14 @@ def _grad_groups(policy, mode):
     policy.zero_grad(set_to_none=True)
     images, state, prompts = _inputs()
     prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-    loss = policy.velocity(prefix, torch.randn(3, 4, 5), torch.rand(3)).pow(2).mean() + policy.value(prefix).pow(2).mean()
+    loss = (
+        policy.velocity(prefix, torch.randn(3, 4, 5), torch.rand(3)).pow(2).mean() + policy.value(prefix).pow(2).mean()
+    )
     loss.backward()
-    return {name: any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps) for name, ps in policy.parameter_groups().items()}, \
-        {name: all(p.grad is None for p in ps) for name, ps in policy.parameter_groups().items()}
+    return {
+        name: any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
+        for name, ps in policy.parameter_groups().items()
+    }, {name: all(p.grad is None for p in ps) for name, ps in policy.parameter_groups().items()}
 
 
 def test_posttrain_gradients_reach_exactly_lora_prefix_expert_value(policy):
@@ -99,11 +109,15 @@ def test_posttrain_gradients_reach_exactly_lora_prefix_expert_value(policy):
 def test_short_pretraining_on_demonstrations_lowers_the_loss(tmp_path):
     from mosar.pretrain import ChunkDataset, PretrainConfig, collect_demos
 
-    cfg = PretrainConfig(out=str(tmp_path), tasks=("SauceBottlesCrate",), episodes_per_task=2, image_size=32, chunk_horizon=4, workers=1)
+    cfg = PretrainConfig(
+        out=str(tmp_path), tasks=("SauceBottlesCrate",), episodes_per_task=2, image_size=32, chunk_horizon=4, workers=1
+    )
     demos = collect_demos(cfg, tmp_path / "demos.npz", progress=False)
     other_suite = "v1" if cfg.suite != "v1" else "v2"  # a resumed run reuses the file only for its own tasks and suite
-    for change, message in ((dict(suite=other_suite), f"collected on suite {cfg.suite}"),
-                            (dict(tasks=("MustardInRightBin",)), "collected for tasks")):
+    for change, message in (
+        (dict(suite=other_suite), f"collected on suite {cfg.suite}"),
+        (dict(tasks=("MustardInRightBin",)), "collected for tasks"),
+    ):
         with pytest.raises(ValueError, match=message):
             collect_demos(replace(cfg, **change), tmp_path / "demos.npz", progress=False)
     ds = ChunkDataset(demos, 4)
@@ -171,11 +185,15 @@ def test_loading_another_architecture_fails_clearly(policy, tmp_path):
         load_policy(tmp_path / "nothing")
     # wrong types and sizes in config.json: one line naming the file and the field, at once (issue 45, case 12)
     good = json.loads((d / "config.json").read_text())["config"]
-    for bad, msg in [({"chunk_horizon": "8"}, "chunk_horizon must be an int, got str '8'"),
-                     ({"width": 128.0}, "width must be an int, got float"), ({"cameras": 5}, "cameras must be a list"),
-                     ({"heads": 0}, r"heads must be in \[1, 64\], got 0"), ({"max_text_tokens": -5}, "max_text_tokens must be in"),
-                     ({"image_size": 8000}, r"image_size must be in \[8, 512\], got 8000"),
-                     ({"cameras": ["external", "top"]}, "cameras must be distinct names among")]:
+    for bad, msg in [
+        ({"chunk_horizon": "8"}, "chunk_horizon must be an int, got str '8'"),
+        ({"width": 128.0}, "width must be an int, got float"),
+        ({"cameras": 5}, "cameras must be a list"),
+        ({"heads": 0}, r"heads must be in \[1, 64\], got 0"),
+        ({"max_text_tokens": -5}, "max_text_tokens must be in"),
+        ({"image_size": 8000}, r"image_size must be in \[8, 512\], got 8000"),
+        ({"cameras": ["external", "top"]}, "cameras must be distinct names among"),
+    ]:
         (d / "config.json").write_text(json.dumps({**cfg, "config": {**good, **bad}}))
         write_checksums(d)
         with pytest.raises(ValueError, match="config.json': " + msg):
@@ -217,8 +235,9 @@ def test_prefix_repeat_matches_repeated_inputs(policy):
     with torch.no_grad():
         pre = policy.encode_prefix(policy.encode_vision(images), state, prompts)
         a = policy.velocity(pre.repeat(2), x, t)
-        big = policy.encode_prefix(policy.encode_vision({k: v.repeat(2, 1, 1, 1) for k, v in images.items()}),
-                                   state.repeat(2, 1), prompts * 2)
+        big = policy.encode_prefix(
+            policy.encode_vision({k: v.repeat(2, 1, 1, 1) for k, v in images.items()}), state.repeat(2, 1), prompts * 2
+        )
         b = policy.velocity(big, x, t)
     assert torch.allclose(a, b, atol=1e-5)
 
@@ -227,9 +246,19 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     from mosar.pretrain import PretrainConfig, pretrain
 
     init = save_policy(tmp_path / "init", policy)
-    common = dict(out=str(tmp_path / "run"), tasks=("SauceBottlesCrate",), episodes_per_task=1, image_size=32,
-                  chunk_horizon=4, workers=1, batch_size=8, checkpoint_every=1, init=str(init), specific_share=1.0,
-                  flow_samples=2)
+    common = dict(
+        out=str(tmp_path / "run"),
+        tasks=("SauceBottlesCrate",),
+        episodes_per_task=1,
+        image_size=32,
+        chunk_horizon=4,
+        workers=1,
+        batch_size=8,
+        checkpoint_every=1,
+        init=str(init),
+        specific_share=1.0,
+        flow_samples=2,
+    )
     base = pretrain(PretrainConfig(steps=2, **common), progress=False)
     first = load_policy(base)
     before = dict(load_policy(init).named_parameters())
@@ -246,7 +275,12 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     del state["config"]["train_language_lora"]  # a state written before the field existed resumes with its default
     del state["init_sha256"]  # and one written before the init's hash was kept resumes (and records it from now on)
     torch.save(state, tmp_path / "run" / "pretrain_state.pt")
-    assert json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())["loss_history"][-1][0] == 4
+    assert (
+        json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())[
+            "loss_history"
+        ][-1][0]
+        == 4
+    )
     other = load_policy(init)  # other weights at the same --init path: the run's start is no longer what the path holds
     with torch.no_grad():
         next(other.expert.parameters()).add_(1e-3)
@@ -254,9 +288,15 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     with pytest.raises(ValueError, match="other weights than those now at --init"):
         pretrain(PretrainConfig(steps=5, **common), progress=False)
     lora = lambda pol: {n: p for n, p in pol.named_parameters() if "lora_" in n}  # noqa: E731
-    assert all(torch.equal(p, before[n]) for n, p in lora(first).items()), "plain pretraining leaves the text encoder's LoRA as it was"
-    tuned = pretrain(PretrainConfig(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)), progress=False)
-    assert not all(torch.equal(p, before[n]) for n, p in lora(load_policy(tuned)).items()), "--train-language-lora must train the LoRA"
+    assert all(torch.equal(p, before[n]) for n, p in lora(first).items()), (
+        "plain pretraining leaves the text encoder's LoRA as it was"
+    )
+    tuned = pretrain(
+        PretrainConfig(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)), progress=False
+    )
+    assert not all(torch.equal(p, before[n]) for n, p in lora(load_policy(tuned)).items()), (
+        "--train-language-lora must train the LoRA"
+    )
     with pytest.raises(ValueError, match="specific_share"):
         PretrainConfig(specific_share=1.5)
     with pytest.raises(FileNotFoundError, match="init checkpoint"):
@@ -317,12 +357,20 @@ def test_a_base_moved_to_another_resolution_keeps_every_weight(policy):
     old = policy.state_dict()
     assert all(torch.equal(v, old[k]) for k, v in moved.state_dict().items()), "every weight is carried over"
     images = {cam: torch.zeros(2, 48, 48, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}
-    assert moved.encode_vision(images).shape == policy.encode_vision(
-        {cam: torch.zeros(2, 32, 32, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}).shape
+    assert (
+        moved.encode_vision(images).shape
+        == policy.encode_vision({cam: torch.zeros(2, 32, 32, 3, dtype=torch.uint8) for cam in policy.cfg.cameras}).shape
+    )
 
 
-_ANY = st.none() | st.booleans() | st.integers(-10, 10_000) | st.floats(allow_nan=True) | st.text(max_size=6) | \
-    st.lists(st.integers(-2, 300) | st.text(max_size=8), max_size=4)
+_ANY = (
+    st.none()
+    | st.booleans()
+    | st.integers(-10, 10_000)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=6)
+    | st.lists(st.integers(-2, 300) | st.text(max_size=8), max_size=4)
+)
 
 
 @settings(max_examples=300, deadline=None)

@@ -9,7 +9,9 @@ import pytest
 
 from mosar.eval.stats import PairedComparison
 
-spec = importlib.util.spec_from_file_location("ppo_milestone", Path(__file__).parents[1] / "benchmarks" / "ppo_milestone.py")
+spec = importlib.util.spec_from_file_location(
+    "ppo_milestone", Path(__file__).parents[1] / "benchmarks" / "ppo_milestone.py"
+)
 ppo_milestone = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(ppo_milestone)
 
@@ -25,23 +27,30 @@ def test_the_milestone_is_met_only_when_every_condition_holds():
     assert met and len(lines) == 4 and all(line.startswith("  met") for line in lines)
     assert "+16.0 points, t 3.50" in lines[0]
     assert verdict(_d(0.15 - 1e-12, 3.0), {"shuffle": _d(0.10 - 1e-12, 3.0)}, 2, 30)[0]  # the bounds themselves meet it
-    misses = [verdict(_d(0.14, 3.5), ok_ctl, 2, 30),  # below +15 over the base
-              verdict(_d(0.16, 2.9), ok_ctl, 2, 30),  # t below 3
-              verdict(ok_base, {"random": _d(0.09, 3.2)}, 2, 30),  # below +10 over the control
-              verdict(ok_base, ok_ctl | {"shuffle": _d(0.12, 2.5)}, 2, 30),  # one control of two not beaten at t >= 3
-              verdict(ok_base, {}, 2, 30),  # no control at all
-              verdict(ok_base, {"negate": _d(0.5, 9.0)}, 2, 30),  # beating the negated run is no random control
-              verdict(ok_base, ok_ctl, 1, 30),  # one seed
-              verdict(ok_base, ok_ctl, 2, 31)]  # too many iterations
+    misses = [
+        verdict(_d(0.14, 3.5), ok_ctl, 2, 30),  # below +15 over the base
+        verdict(_d(0.16, 2.9), ok_ctl, 2, 30),  # t below 3
+        verdict(ok_base, {"random": _d(0.09, 3.2)}, 2, 30),  # below +10 over the control
+        verdict(ok_base, ok_ctl | {"shuffle": _d(0.12, 2.5)}, 2, 30),  # one control of two not beaten at t >= 3
+        verdict(ok_base, {}, 2, 30),  # no control at all
+        verdict(ok_base, {"negate": _d(0.5, 9.0)}, 2, 30),  # beating the negated run is no random control
+        verdict(ok_base, ok_ctl, 1, 30),  # one seed
+        verdict(ok_base, ok_ctl, 2, 31),
+    ]  # too many iterations
     for met, lines in misses:
         assert not met and sum(line.startswith("  MISS") for line in lines) == 1, lines
 
 
 def test_prompt_trend_is_last_draw_minus_first_per_prompt(tmp_path):
     draws = [("a", 0.2), ("b", 0.5), ("a", 0.3), ("c", 0.9), ("a", 0.6), ("b", 0.4)]  # c drawn once: no trend
-    (tmp_path / "train_metrics.jsonl").write_text("".join(
-        json.dumps({"iteration": i, "success": s, "rl_prompt": {"T": p}}) + "\n" for i, (p, s) in enumerate(draws)))
-    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == pytest.approx([-0.1, 0.4], abs=1e-9)  # a wrong draw is off by >= 0.1
+    (tmp_path / "train_metrics.jsonl").write_text(
+        "".join(
+            json.dumps({"iteration": i, "success": s, "rl_prompt": {"T": p}}) + "\n" for i, (p, s) in enumerate(draws)
+        )
+    )
+    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == pytest.approx(
+        [-0.1, 0.4], abs=1e-9
+    )  # a wrong draw is off by >= 0.1
     (tmp_path / "train_metrics.jsonl").write_text(json.dumps({"iteration": 0, "success": 0.5}) + "\n")
     assert ppo_milestone.prompt_trend(tmp_path) == []  # a log without prompts
 
@@ -59,6 +68,8 @@ def test_a_run_counts_as_done_only_with_its_evaluation_and_whole_log(tmp_path):
 def test_the_summary_holds_the_gains_in_points_with_the_settings():
     s = ppo_milestone.milestone_summary(_d(0.16, 3.5), {"shuffle": _d(0.12, 3.1)}, [0, 1], 8, True, {"lr": 4e-6})
     assert s["gain"] == pytest.approx(16.0) and s["t"] == pytest.approx(3.5)
-    assert s["gain_vs_control"] == {"shuffle": pytest.approx(12.0)} and s["t_vs_control"] == {"shuffle": pytest.approx(3.1)}
+    assert s["gain_vs_control"] == {"shuffle": pytest.approx(12.0)} and s["t_vs_control"] == {
+        "shuffle": pytest.approx(3.1)
+    }
     assert s["seeds"] == [0, 1] and s["iterations"] == 8 and s["met"] and s["settings"] == {"lr": 4e-6}
     json.dumps(s)  # written as JSON

@@ -11,7 +11,9 @@ from mosar.data.pretrain_instructions import pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.policy.builtin.text import TextEncoder
 
-spec = importlib.util.spec_from_file_location("prompt_geometry", Path(__file__).parents[1] / "benchmarks" / "prompt_geometry.py")
+spec = importlib.util.spec_from_file_location(
+    "prompt_geometry", Path(__file__).parents[1] / "benchmarks" / "prompt_geometry.py"
+)
 geo = importlib.util.module_from_spec(spec)
 sys.modules["prompt_geometry"] = geo  # its dataclass looks its module up
 spec.loader.exec_module(geo)
@@ -37,11 +39,13 @@ def test_margins_against_a_direct_cosine(encoder):
     got = geo.prompt_margins(encoder, task, "unseen", [own_specific, probe])
     # an instruction of the task's own pool is its own nearest neighbour (cosine 1); the mirror's differs
     assert got[0].own == pytest.approx(1.0, abs=1e-5) and got[0].rival < 1.0 - 1e-4 and got[0].margin > 0
+
     # independent computation for the probe: mean-pooled features by hand, every cosine, the maxima
     def vec(text):
         feats, mask = encoder._encode([text])
         v = feats[0][mask[0]].mean(0).detach().numpy()
         return v / np.linalg.norm(v)
+
     p = vec(probe)
     own = max(float(p @ vec(i)) for i in pretrain_instructions(task))
     rival = max(float(p @ vec(i)) for i in pretrain_instructions("MustardInLeftBin"))
@@ -50,8 +54,10 @@ def test_margins_against_a_direct_cosine(encoder):
 
 
 def test_per_prompt_rates_count_language_failures():
-    rows = [{"task": "T", "protocol": "unseen", "prompt": "a", "outcome": o, "success": int(o == "success")}
-            for o in ("success", "wrong_object", "wrong_goal", "never_grasped")]
+    rows = [
+        {"task": "T", "protocol": "unseen", "prompt": "a", "outcome": o, "success": int(o == "success")}
+        for o in ("success", "wrong_object", "wrong_goal", "never_grasped")
+    ]
     rows.append({"task": "T", "protocol": "unseen", "prompt": "b", "outcome": "dropped", "success": 0})
     rates = geo.per_prompt_rates(rows)
     assert rates[("T", "unseen", "a")] == (0.5, 0.25, 4)

@@ -37,7 +37,9 @@ def _roll(envs):
 
 
 def test_ray_envs_match_subproc_envs():
-    specs = [EnvSpec("MustardInRightBin", i) for i in range(3)] + [EnvSpec("BowlStackingLeftOnRight", i) for i in range(3)]
+    specs = [EnvSpec("MustardInRightBin", i) for i in range(3)] + [
+        EnvSpec("BowlStackingLeftOnRight", i) for i in range(3)
+    ]
     got = []
     for backend in (SubprocEnvs, RayEnvs):
         envs = backend(specs, EnvConfig(image_size=16), seed=3, num_workers=2)
@@ -51,12 +53,20 @@ def test_ray_envs_match_subproc_envs():
 
 def test_training_on_ray_gives_the_subproc_metrics(tmp_path):
     torch.manual_seed(0)
-    base = str(save_policy(tmp_path / "base", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1,
-                                                                          expert_layers=1, chunk_horizon=4))))
+    base = str(
+        save_policy(
+            tmp_path / "base",
+            BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)),
+        )
+    )
     runs = []
     for backend in ("subproc", "ray"):
-        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / backend), threads=1, workers=2,
-                             env_backend=backend), progress=False)
+        tr = Trainer(
+            replace(
+                SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / backend), threads=1, workers=2, env_backend=backend
+            ),
+            progress=False,
+        )
         try:
             runs.append([{k: v for k, v in m.items() if not k.startswith("time/")} for m in tr.run()])
         finally:

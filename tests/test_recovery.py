@@ -39,8 +39,15 @@ def test_takeover_at_zero_is_the_pure_expert_episode():
         done = term or trunc
     assert env.succeeded
     env2 = _env()
-    ep = recovery_episode(env2, ScriptedExpert(env2), _policy(), TASKS[TASK].instructions["specific"], 0,
-                          torch.Generator().manual_seed(0), 2)
+    ep = recovery_episode(
+        env2,
+        ScriptedExpert(env2),
+        _policy(),
+        TASKS[TASK].instructions["specific"],
+        0,
+        torch.Generator().manual_seed(0),
+        2,
+    )
     assert ep is not None and len(ep["action"]) == len(actions)
     np.testing.assert_allclose(ep["action"], np.stack(actions), atol=1e-6)
     np.testing.assert_allclose(ep["state"], np.stack(states), atol=1e-6)
@@ -49,8 +56,15 @@ def test_takeover_at_zero_is_the_pure_expert_episode():
 def test_the_policy_acts_before_the_takeover_and_only_the_expert_part_is_kept():
     takeover = 12
     env = _env()
-    ep = recovery_episode(env, ScriptedExpert(env), _policy(), TASKS[TASK].instructions["specific"], takeover,
-                          torch.Generator().manual_seed(0), 2)
+    ep = recovery_episode(
+        env,
+        ScriptedExpert(env),
+        _policy(),
+        TASKS[TASK].instructions["specific"],
+        takeover,
+        torch.Generator().manual_seed(0),
+        2,
+    )
     assert ep is not None, "the expert finishes the episode a random policy began"
     assert len(ep["action"]) == env.steps - takeover
     pure = _env()
@@ -62,9 +76,16 @@ def test_the_policy_acts_before_the_takeover_and_only_the_expert_part_is_kept():
 
 
 def test_recovery_frames_get_the_specific_instruction_and_pretraining_uses_them(tmp_path):
-    demos = {"external": np.zeros((5, 2, 2, 3), np.uint8), "wrist": np.zeros((5, 2, 2, 3), np.uint8),
-             "state": np.zeros((5, 6), np.float32), "action": np.zeros((5, 5), np.float32), "lengths": np.array([3, 2]),
-             "episode_task": np.array([0, 0]), "tried": np.asarray(2), "episode_recovery": np.zeros(2, bool)}
+    demos = {
+        "external": np.zeros((5, 2, 2, 3), np.uint8),
+        "wrist": np.zeros((5, 2, 2, 3), np.uint8),
+        "state": np.zeros((5, 6), np.float32),
+        "action": np.zeros((5, 5), np.float32),
+        "lengths": np.array([3, 2]),
+        "episode_task": np.array([0, 0]),
+        "tried": np.asarray(2),
+        "episode_recovery": np.zeros(2, bool),
+    }
     rec = {k: v[:2] for k, v in demos.items() if k in ("external", "wrist", "state", "action")}
     rec.update(lengths=np.array([2]), episode_task=np.array([0]), tried=np.asarray(4))
     ds = ChunkDataset(merge_demos(demos, rec), 2)
@@ -74,9 +95,20 @@ def test_recovery_frames_get_the_specific_instruction_and_pretraining_uses_them(
     assert prompts == ["pool"] * 5 + ["specific"] * 2
 
     init = save_policy(tmp_path / "init", _policy())
-    cfg = PretrainConfig(out=str(tmp_path / "run"), tasks=(TASK,), episodes_per_task=1, image_size=32, chunk_horizon=4,
-                         workers=1, batch_size=8, steps=1, init=str(init), recovery_episodes_per_task=2,
-                         recovery_num_steps=2, recovery_max_takeover=10)
+    cfg = PretrainConfig(
+        out=str(tmp_path / "run"),
+        tasks=(TASK,),
+        episodes_per_task=1,
+        image_size=32,
+        chunk_horizon=4,
+        workers=1,
+        batch_size=8,
+        steps=1,
+        init=str(init),
+        recovery_episodes_per_task=2,
+        recovery_num_steps=2,
+        recovery_max_takeover=10,
+    )
     meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
     assert 0 < meta["recovery_frames"] < meta["frames"]
     with np.load(tmp_path / "run" / "recovery.npz") as z:

@@ -36,8 +36,9 @@ def test_grpo_standardises_the_scores_with_the_bonus_and_the_rollout_records_eac
     raw = tr.rollout(plans)
     assert len(raw.success) == 8 and all(o in OUTCOMES for o in raw.outcome), raw.outcome  # every episode ended
     raw.success = np.array([1, 0, 0, 0, 0, 0, 0, 0], dtype=raw.success.dtype)
-    raw.outcome = np.array(["success", "dropped", "never_grasped", "never_grasped"] + ["never_grasped"] * 3 + ["dropped"],
-                           dtype=object)
+    raw.outcome = np.array(
+        ["success", "dropped", "never_grasped", "never_grasped"] + ["never_grasped"] * 3 + ["dropped"], dtype=object
+    )
     b = tr.build_batch(raw, plans)
     per_env = {int(e): float(a) for e, a in zip(b.env, b.actor_adv)}
     want = _by_hand_group_advantages([1, 0.5, 0, 0, 0, 0, 0, 0.5], 4)

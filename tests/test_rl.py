@@ -1,13 +1,19 @@
 """Numeric tests of GAE, advantage scaling, GRPO, the dual-clip PPO loss and the schedules."""
 
-
 import numpy as np
 import pytest
 import torch
 
 from mosar.rl import (
-    clipped_value_loss, controller_update, cosine_factor, distill_step_size, dual_clip_actor_loss, gae,
-    grpo_advantages, normalize_advantages, scale_actor_advantages,
+    clipped_value_loss,
+    controller_update,
+    cosine_factor,
+    distill_step_size,
+    dual_clip_actor_loss,
+    gae,
+    grpo_advantages,
+    normalize_advantages,
+    scale_actor_advantages,
 )
 
 

@@ -11,14 +11,19 @@ from mosar.flow.sampling import interpolate
 from mosar.method.config import TrainConfig
 
 
-@pytest.mark.parametrize("kw, match", [({"rl_anchor": -1.0}, "rl_anchor must be a finite number >= 0, got -1.0"),
-                                       ({"rl_anchor": float("nan")}, "got nan"),
-                                       ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
-                                       ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take"),
-                                       ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'"),
-                                       ({"anchor_scope": "lora"}, "unknown anchor_scope 'lora'"),
-                                       ({"anchor_prompt": "teacher"}, "rl_anchor 0 turns off"),
-                                       ({"anchor_scope": "expert"}, "rl_anchor 0 turns off")])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"rl_anchor": -1.0}, "rl_anchor must be a finite number >= 0, got -1.0"),
+        ({"rl_anchor": float("nan")}, "got nan"),
+        ({"rl_anchor": 1.0, "method": "opsd-s"}, "'opsd-s' does not take"),
+        ({"rl_anchor": 1.0, "ablation": "no-rl"}, r"'mosar' \(no-rl\) does not take"),
+        ({"anchor_prompt": "student"}, "unknown anchor_prompt 'student'"),
+        ({"anchor_scope": "lora"}, "unknown anchor_scope 'lora'"),
+        ({"anchor_prompt": "teacher"}, "rl_anchor 0 turns off"),
+        ({"anchor_scope": "expert"}, "rl_anchor 0 turns off"),
+    ],
+)
 def test_bad_anchor_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)
@@ -35,8 +40,10 @@ def _independent_anchor(tr, batch, mb, eps, t, prompts):
     return float((v["policy"] - v["base"]).pow(2).flatten(1).mean(-1).mean())
 
 
-@pytest.mark.parametrize("method, anchor_prompt, scope", [("ppo", "own", "all"), ("mosar", "own", "all"),
-                                                          ("mosar", "teacher", "all"), ("mosar", "teacher", "expert")])
+@pytest.mark.parametrize(
+    "method, anchor_prompt, scope",
+    [("ppo", "own", "all"), ("mosar", "own", "all"), ("mosar", "teacher", "all"), ("mosar", "teacher", "expert")],
+)
 def test_anchor_is_the_velocity_kl_to_the_frozen_base(make, method, anchor_prompt, scope):
     tr = make(method=method, rl_anchor=3.0, anchor_prompt=anchor_prompt, anchor_scope=scope)
     _, _, _, _, batch = tr.collect()
@@ -62,8 +69,15 @@ def test_anchor_holds_the_policy_near_the_base(make):
     drift_total); the anchor pulls it back."""
     far = {}
     for beta in (0.0, 100.0):
-        tr = make(method="ppo", rl_anchor=beta, advantage_control="random", baseline_lr=1e-3, epochs=6, iterations=3,
-                  cosine_floor=1.0)
+        tr = make(
+            method="ppo",
+            rl_anchor=beta,
+            advantage_control="random",
+            baseline_lr=1e-3,
+            epochs=6,
+            iterations=3,
+            cosine_floor=1.0,
+        )
         far[beta] = [tr.iteration_step()["drift_total"] for _ in range(3)]
     assert far[100.0][-1] < 0.2 * far[0.0][-1], far
 
@@ -83,7 +97,10 @@ def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope, anchor
     own = [batch.prompts[i] for i in mb.tolist()]
     tr.anchor_loss(batch, mb, tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], own), own).backward()
     groups = tr.policy.parameter_groups()
-    reached = {g: sum(float(p.grad.abs().sum()) for p in groups[g] if p.grad is not None) for g in ("expert", "language_lora", "prefix")}
+    reached = {
+        g: sum(float(p.grad.abs().sum()) for p in groups[g] if p.grad is not None)
+        for g in ("expert", "language_lora", "prefix")
+    }
     assert reached["expert"] > 0, reached
     if scope == "expert":
         assert reached["language_lora"] == 0 and reached["prefix"] == 0, reached

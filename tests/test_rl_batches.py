@@ -72,6 +72,7 @@ def test_shuffle_within_groups_keeps_each_groups_values_and_severs_their_link_to
 def test_the_grpo_shuffle_control_trains_on_the_true_values_of_other_episodes(make):
     with pytest.raises(ValueError, match="'shuffle' permutes GRPO's group advantages; method 'ppo'"):
         make(method="ppo", advantage_control="shuffle")
+
     def per_episode(b):  # one advantage per episode, the same on every chunk
         env, adv = b.env.numpy(), b.actor_adv.numpy()
         assert all(np.ptp(adv[env == e]) == 0 for e in range(8))
@@ -87,7 +88,9 @@ def test_the_grpo_shuffle_control_trains_on_the_true_values_of_other_episodes(ma
         batches[control] = [per_episode(tr.build_batch(raw, plans)) for _ in range(5)]  # 5 permutations in a row
         tr.gen.manual_seed(7)
         torch.manual_seed(999)  # a shuffle drawn from torch's global generator would not repeat
-        assert np.array_equal(batches[control][0], per_episode(tr.build_batch(raw, plans))), "drawn from the run's generator"
+        assert np.array_equal(batches[control][0], per_episode(tr.build_batch(raw, plans))), (
+            "drawn from the run's generator"
+        )
     true = batches["none"][0]
     assert all(np.array_equal(true, t) for t in batches["none"])
     for shuffled in batches["shuffle"]:
@@ -100,7 +103,9 @@ def test_value_warmup_trains_the_value_loss_only(make):
     tr = make(method="ppo", value_warmup=1, iterations=1)
     before, value = expert(tr), [p.detach().clone() for p in tr.policy.value_head.parameters()]
     tr.iteration_step()
-    assert all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"])), "warm-up: the actor stays"
+    assert all(torch.equal(a, p) for a, p in zip(before, tr.policy.parameter_groups()["expert"])), (
+        "warm-up: the actor stays"
+    )
     assert not all(torch.equal(a, p) for a, p in zip(value, tr.policy.value_head.parameters())), "the critic learns"
     before = expert(tr)
     tr.iteration_step()  # past the warm-up: the actor moves
@@ -132,7 +137,9 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
         tr.iteration = i
         plans, _ = tr.plan()
         for start in range(0, len(plans), g):
-            assert len({plans[j].is_student for j in range(start, start + g)}) == 1, "a group mixes teacher and students"
+            assert len({plans[j].is_student for j in range(start, start + g)}) == 1, (
+                "a group mixes teacher and students"
+            )
         teacher_groups.add(tuple(j // g for j in range(n) if not plans[j].is_student))
     assert len(teacher_groups) > 1, "the teacher's group moves over the layouts"
     tr.iteration = 0
@@ -155,12 +162,14 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
 
 
 def test_group_advantages_are_refused_where_they_cannot_apply():
-    for kw, msg in [(dict(method="ppo", rl_advantage="group"), "method 'ppo' does not take it"),
-                    (dict(rl_advantage="group", ablation="no-rl"), "the no-rl ablation does not take"),
-                    (dict(rl_advantage="group", grpo_group_size=4), "must divide teacher_envs_per_task 2"),
-                    (dict(rl_advantage="groups"), "unknown rl_advantage 'groups'"),
-                    (dict(rl_advantage="group", teacher_selection="auto"), "would mix prompts within a group"),
-                    (dict(advantage_control="shuffle"), "has none \\(use 'random', or rl_advantage group\\)"),
-                    (dict(rl_advantage="group", value_warmup=1), "mosar with rl_advantage gae")]:
+    for kw, msg in [
+        (dict(method="ppo", rl_advantage="group"), "method 'ppo' does not take it"),
+        (dict(rl_advantage="group", ablation="no-rl"), "the no-rl ablation does not take"),
+        (dict(rl_advantage="group", grpo_group_size=4), "must divide teacher_envs_per_task 2"),
+        (dict(rl_advantage="groups"), "unknown rl_advantage 'groups'"),
+        (dict(rl_advantage="group", teacher_selection="auto"), "would mix prompts within a group"),
+        (dict(advantage_control="shuffle"), "has none \\(use 'random', or rl_advantage group\\)"),
+        (dict(rl_advantage="group", value_warmup=1), "mosar with rl_advantage gae"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             replace(SMOKE_TRAIN, **kw)

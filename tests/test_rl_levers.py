@@ -56,8 +56,9 @@ def test_rollout_waves_give_one_update_every_waves_episodes_at_fresh_resets(make
 def open_loop_base(tmp_path_factory):
     """The tiny base, executing 2 of its 4 chunk steps before re-planning."""
     torch.manual_seed(0)
-    policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4,
-                                         open_loop_steps=2))
+    policy = BuiltinVLA(
+        BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4, open_loop_steps=2)
+    )
     return str(save_policy(tmp_path_factory.mktemp("base") / "base", policy))
 
 
@@ -76,8 +77,14 @@ def test_executed_steps_ratio_is_on_policy_and_differs_from_the_full_chunk(make,
 
 def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
     for method in ("ppo", "grpo"):
-        tr = make(method=method, baseline_controller=True, controller="drift", drift_target=1.0, iterations=3,
-                  **({"grpo_group_size": 2} if method == "grpo" else {}))
+        tr = make(
+            method=method,
+            baseline_controller=True,
+            controller="drift",
+            drift_target=1.0,
+            iterations=3,
+            **({"grpo_group_size": 2} if method == "grpo" else {}),
+        )
         tr.iteration_step()  # drift << target: s grows by the cap
         assert tr.scale == pytest.approx(tr.cfg.controller_max_factor)
         rates = tr._set_rates()
@@ -85,10 +92,12 @@ def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
         off = make(method=method, iterations=3, **({"grpo_group_size": 2} if method == "grpo" else {}))
         off.iteration_step()
         assert off.scale == 1.0, "without the option the paper's baselines keep their cosine rate"
-    for kw, msg in [(dict(baseline_controller=True), "method 'mosar' has its controller already"),
-                    (dict(method="opsd-s", baseline_controller=True), "takes no RL step"),
-                    (dict(logp_steps="first"), "unknown logp_steps 'first'"),
-                    (dict(rollout_waves=0), "rollout_waves must be >= 1")]:
+    for kw, msg in [
+        (dict(baseline_controller=True), "method 'mosar' has its controller already"),
+        (dict(method="opsd-s", baseline_controller=True), "takes no RL step"),
+        (dict(logp_steps="first"), "unknown logp_steps 'first'"),
+        (dict(rollout_waves=0), "rollout_waves must be >= 1"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             replace(SMOKE_TRAIN, **kw)
 
@@ -152,7 +161,9 @@ def test_grpo_with_drop_uniform_groups_keeps_only_the_mixed_groups_samples(make)
     assert torch.equal(b.actor_adv, b_full.actor_adv[b_full.actor_adv != 0]), "the same advantages, in order"
     raw.success[:] = 0  # every group uniform: too few samples to drop to, the batch stays whole
     assert len(kept.build_batch(raw, plans)) == len(raw.env)
-    assert not make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True).drops_uniform_samples  # the critic needs them
+    assert not make(
+        method="ppo", rollouts_per_state=2, drop_uniform_groups=True
+    ).drops_uniform_samples  # the critic needs them
 
 
 def test_a_resampled_null_averages_to_zero_where_one_realisation_need_not():
@@ -188,7 +199,9 @@ def test_pairwise_signal_recovers_a_known_signal_share_and_its_permutation_test_
     u = s + noise()
     sums = group_sums(u, groups)
     torch.testing.assert_close(sums[3], u[12:16].double().sum(0))
-    by_hand = sum(float(a @ b) for i, a in enumerate(sums) for j, b in enumerate(sums) if i != j)  # every pair, one by one
+    by_hand = sum(
+        float(a @ b) for i, a in enumerate(sums) for j, b in enumerate(sums) if i != j
+    )  # every pair, one by one
     assert pairwise_signal(sums) == pytest.approx(by_hand / ((m_groups - 1) * float((sums * sums).sum())), rel=1e-9)
     want = k * r / (k * r + 1)  # a group's signal share: 0.167
     assert abs(pairwise_signal(sums) - want) < 0.04

@@ -15,8 +15,17 @@ TASK = "LargerObjectRaisinBoxInBin"
 
 def _climb(tmp_path, method: str, control: str = "none", iterations: int = 6) -> list[float]:
     groups = dict(grpo_group_size=8) if method == "grpo" else dict(rollouts_per_state=8)
-    cfg = replace(CPU_TRAIN, method=method, tasks=(TASK,), envs_per_task=64, advantage_control=control, workers=1,
-                  checkpoint=str(packaged_base()), out=str(tmp_path / f"{method}_{control}"), **groups)
+    cfg = replace(
+        CPU_TRAIN,
+        method=method,
+        tasks=(TASK,),
+        envs_per_task=64,
+        advantage_control=control,
+        workers=1,
+        checkpoint=str(packaged_base()),
+        out=str(tmp_path / f"{method}_{control}"),
+        **groups,
+    )
     return [r["success"] for r in climb(cfg, iterations, base_samples=32)]
 
 

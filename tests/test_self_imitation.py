@@ -51,8 +51,16 @@ def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorde
     # the packaged base succeeds on some mustard layouts (and fails on others) under exploration, in its own suite
     policy = load_policy(packaged_base()).eval()
     suite, size = policy.cfg.suite, policy.cfg.image_size
-    cfg = PretrainConfig(tasks=(TASK,), suite=suite, image_size=size, init=str(packaged_base()), self_episodes_per_task=6,
-                         recovery_num_steps=4, self_window=2, self_noise=0.5)
+    cfg = PretrainConfig(
+        tasks=(TASK,),
+        suite=suite,
+        image_size=size,
+        init=str(packaged_base()),
+        self_episodes_per_task=6,
+        recovery_num_steps=4,
+        self_window=2,
+        self_noise=0.5,
+    )
     part = collect_self_job((TASK, list(range(6)), cfg))
     ok = part["episode_success"]
     assert ok.shape == (6,) and part["tried"] == 6
@@ -67,9 +75,15 @@ def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorde
 
 
 def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_rollouts(tmp_path):
-    demos = {"external": np.zeros((5, 2, 2, 3), np.uint8), "wrist": np.zeros((5, 2, 2, 3), np.uint8),
-             "state": np.zeros((5, 6), np.float32), "action": np.arange(25, dtype=np.float32).reshape(5, 5),
-             "lengths": np.array([3, 2]), "episode_task": np.array([0, 0]), "tried": np.asarray(2)}
+    demos = {
+        "external": np.zeros((5, 2, 2, 3), np.uint8),
+        "wrist": np.zeros((5, 2, 2, 3), np.uint8),
+        "state": np.zeros((5, 6), np.float32),
+        "action": np.arange(25, dtype=np.float32).reshape(5, 5),
+        "lengths": np.array([3, 2]),
+        "episode_task": np.array([0, 0]),
+        "tried": np.asarray(2),
+    }
     own = {k: v[:3] + 100 for k, v in demos.items() if k in ("external", "wrist", "state", "action")}
     own.update(lengths=np.array([3]), episode_task=np.array([0]), tried=np.asarray(4))
     ds = ChunkDataset(merge_demos(demos, own, "episode_self"), 2)
@@ -79,8 +93,18 @@ def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_ro
     np.testing.assert_array_equal(ds.chunk(np.array([5]))[0], own["action"][:2])  # chunks from its own actions
 
     init = save_policy(tmp_path / "init", _policy())
-    cfg = PretrainConfig(out=str(tmp_path / "run"), tasks=(TASK,), episodes_per_task=1, image_size=32, chunk_horizon=4,
-                         workers=1, batch_size=8, steps=1, init=str(init), recovery_num_steps=2)
+    cfg = PretrainConfig(
+        out=str(tmp_path / "run"),
+        tasks=(TASK,),
+        episodes_per_task=1,
+        image_size=32,
+        chunk_horizon=4,
+        workers=1,
+        batch_size=8,
+        steps=1,
+        init=str(init),
+        recovery_num_steps=2,
+    )
     meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
     assert meta["self_frames"] == 0 and meta["self_policy"] == ""
     with pytest.raises(ValueError, match="self-imitation needs"):

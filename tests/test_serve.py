@@ -38,8 +38,12 @@ def server(policy):
 
 def _obs(seed=0, prompt="put the red bottle in the crate"):
     r = np.random.default_rng(seed)
-    return {"external": r.integers(0, 256, (32, 32, 3), dtype=np.uint8), "wrist": r.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-            "state": r.normal(size=6).astype(np.float32), "prompt": prompt}
+    return {
+        "external": r.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "wrist": r.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "state": r.normal(size=6).astype(np.float32),
+        "prompt": prompt,
+    }
 
 
 def _local(policy, obs, noise):
@@ -82,19 +86,25 @@ def test_openpi_client_gets_metadata_and_the_in_process_actions(server, policy):
         assert r.status == 200
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda o: o.pop("wrist"), "missing key 'wrist'"),
-    (lambda o: o.__setitem__("external", o["external"].astype(np.float32)), "'external' must be a uint8 image"),
-    (lambda o: o.__setitem__("external", o["external"][:16]), r"shape \(32, 32, 3\)"),
-    (lambda o: o.__setitem__("state", np.full(6, np.nan, np.float32)), "'state' must hold finite values"),
-    (lambda o: o.__setitem__("state", np.full(6, 1e30, np.float32)), r"'state' must hold finite values within \+-1000"),
-    (lambda o: o.__setitem__("state", np.full(6, 1e300, np.float64)), r"'state' must hold finite values.*1e\+300"),
-    (lambda o: o.__setitem__("noise", np.full((4, 5), 3e38, np.float32)), "'noise' must hold finite values"),
-    (lambda o: o.__setitem__("state", np.zeros(7, np.float32)), r"'state' must be a float array of shape \(6,\)"),
-    (lambda o: o.__setitem__("prompt", "  "), "'prompt' must be a non-empty string"),
-    (lambda o: o.__setitem__("noise", np.zeros((3, 5), np.float32)), "'noise' must be"),
-    (lambda o: o.__setitem__("noise_seed", -1), "'noise_seed' must be"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda o: o.pop("wrist"), "missing key 'wrist'"),
+        (lambda o: o.__setitem__("external", o["external"].astype(np.float32)), "'external' must be a uint8 image"),
+        (lambda o: o.__setitem__("external", o["external"][:16]), r"shape \(32, 32, 3\)"),
+        (lambda o: o.__setitem__("state", np.full(6, np.nan, np.float32)), "'state' must hold finite values"),
+        (
+            lambda o: o.__setitem__("state", np.full(6, 1e30, np.float32)),
+            r"'state' must hold finite values within \+-1000",
+        ),
+        (lambda o: o.__setitem__("state", np.full(6, 1e300, np.float64)), r"'state' must hold finite values.*1e\+300"),
+        (lambda o: o.__setitem__("noise", np.full((4, 5), 3e38, np.float32)), "'noise' must hold finite values"),
+        (lambda o: o.__setitem__("state", np.zeros(7, np.float32)), r"'state' must be a float array of shape \(6,\)"),
+        (lambda o: o.__setitem__("prompt", "  "), "'prompt' must be a non-empty string"),
+        (lambda o: o.__setitem__("noise", np.zeros((3, 5), np.float32)), "'noise' must be"),
+        (lambda o: o.__setitem__("noise_seed", -1), "'noise_seed' must be"),
+    ],
+)
 def test_a_bad_observation_gets_a_clear_error_and_the_connection_keeps_serving(server, change, message):
     client = WebsocketClientPolicy("127.0.0.1", server.port)
     obs = _obs()
@@ -106,15 +116,28 @@ def test_a_bad_observation_gets_a_clear_error_and_the_connection_keeps_serving(s
 
 _FLOATS = st.sampled_from([np.float16, np.float32, np.float64])
 _ARRAYS = st.one_of(
-    hnp.arrays(_FLOATS, hnp.array_shapes(min_dims=0, max_dims=3, max_side=7),
-               elements=st.floats(allow_nan=True, allow_infinity=True, width=16)),
-    hnp.arrays(st.sampled_from([np.float64]), st.sampled_from([(6,), (4, 5)]),
-               elements=st.sampled_from([0.0, 1.0, -3.0, 1e3, 1e4, 1e30, 1e300, -1e300, 3e38, np.nan, np.inf])),
+    hnp.arrays(
+        _FLOATS,
+        hnp.array_shapes(min_dims=0, max_dims=3, max_side=7),
+        elements=st.floats(allow_nan=True, allow_infinity=True, width=16),
+    ),
+    hnp.arrays(
+        st.sampled_from([np.float64]),
+        st.sampled_from([(6,), (4, 5)]),
+        elements=st.sampled_from([0.0, 1.0, -3.0, 1e3, 1e4, 1e30, 1e300, -1e300, 3e38, np.nan, np.inf]),
+    ),
     hnp.arrays(st.sampled_from([np.uint8, np.int64, np.bool_]), st.sampled_from([(6,), (32, 32, 3), (4, 5)])),
 )
-_INTS = st.integers(-2**63, 2**64 - 1)  # what msgpack can carry
-_VALUES = st.one_of(_ARRAYS, st.none(), _INTS, st.text(max_size=20), st.floats(),
-                    st.lists(_INTS, max_size=4), st.dictionaries(st.text(max_size=4), _INTS, max_size=3))
+_INTS = st.integers(-(2**63), 2**64 - 1)  # what msgpack can carry
+_VALUES = st.one_of(
+    _ARRAYS,
+    st.none(),
+    _INTS,
+    st.text(max_size=20),
+    st.floats(),
+    st.lists(_INTS, max_size=4),
+    st.dictionaries(st.text(max_size=4), _INTS, max_size=3),
+)
 
 
 @settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -123,8 +146,13 @@ def test_fuzzed_observations_get_finite_actions_or_a_bad_request_and_the_next_on
     """Property: whatever the dtypes, shapes, magnitudes, nesting or missing keys, a reply is either
     finite actions in [-1, 1] of shape (H, D) or ``bad request: ...``, and the next good request is answered."""
     obs = _obs()
-    for key in data.draw(st.lists(st.sampled_from(["external", "wrist", "state", "prompt", "noise", "noise_seed", "extra"]),
-                                  max_size=3, unique=True)):
+    for key in data.draw(
+        st.lists(
+            st.sampled_from(["external", "wrist", "state", "prompt", "noise", "noise_seed", "extra"]),
+            max_size=3,
+            unique=True,
+        )
+    ):
         if data.draw(st.booleans()):
             obs.pop(key, None)
         else:
@@ -170,7 +198,9 @@ def test_garbage_frames_and_oversized_frames_do_not_take_the_server_down(server)
         assert "expected a binary msgpack frame" in ws.recv()
         ws.send(packb([1, 2, 3]))
         assert "map of keys" in ws.recv()
-        ws.send(packb({**_obs(), "prompt": b"x" * 40_000}))  # a bytes prompt is quoted in the error: capped (issue 45, 10)
+        ws.send(
+            packb({**_obs(), "prompt": b"x" * 40_000})
+        )  # a bytes prompt is quoted in the error: capped (issue 45, 10)
         reply = ws.recv()
         assert reply.startswith("bad request: 'prompt' must be") and len(reply) < 600 and "characters)" in reply
     with connect(server.uri, max_size=None) as ws:
@@ -210,8 +240,15 @@ def test_remote_evaluation_scores_what_in_process_evaluation_scores(policy, tmp_
     from mosar.policy.checkpoint import save_policy
 
     ckpt = save_policy(tmp_path / "tiny", policy)
-    kw = dict(protocols=("teacher",), trials=2, tasks=("MustardInRightBin",), workers=1, progress=False, num_steps=3,
-              time_limit=12)
+    kw = dict(
+        protocols=("teacher",),
+        trials=2,
+        tasks=("MustardInRightBin",),
+        workers=1,
+        progress=False,
+        num_steps=3,
+        time_limit=12,
+    )
     evaluate(str(ckpt), out=str(tmp_path / "local"), **kw)
     with PolicyServer(policy, str(ckpt), port=0, num_steps=3) as s:
         evaluate("", out=str(tmp_path / "remote"), server=s.uri, **kw)
@@ -220,12 +257,19 @@ def test_remote_evaluation_scores_what_in_process_evaluation_scores(policy, tmp_
         batch = {k: np.stack([o[k] for o in obs]) for k in ("external", "wrist", "state")}
         prompts = ["put the red bottle in the crate", "stack the bowls", "put the mustard in the right bin"]
         gens = lambda: [torch.Generator().manual_seed(i) for i in range(3)]  # noqa: E731
-        np.testing.assert_allclose(policy_actions(remote_policy, batch, prompts, gens(), 3),
-                                   policy_actions(policy, batch, prompts, gens(), 3), atol=1e-6)
+        np.testing.assert_allclose(
+            policy_actions(remote_policy, batch, prompts, gens(), 3),
+            policy_actions(policy, batch, prompts, gens(), 3),
+            atol=1e-6,
+        )
         remote_policy.close()
-    local, remote = read_episodes(tmp_path / "local" / "episodes.csv"), read_episodes(tmp_path / "remote" / "episodes.csv")
-    assert len(local) == 2 and [(r["steps"], r["outcome"], r["success"]) for r in local] == \
-        [(r["steps"], r["outcome"], r["success"]) for r in remote]
+    local, remote = (
+        read_episodes(tmp_path / "local" / "episodes.csv"),
+        read_episodes(tmp_path / "remote" / "episodes.csv"),
+    )
+    assert len(local) == 2 and [(r["steps"], r["outcome"], r["success"]) for r in local] == [
+        (r["steps"], r["outcome"], r["success"]) for r in remote
+    ]
     with pytest.raises(ConnectionError, match="no policy server"):
         evaluate("", out=str(tmp_path / "none"), server="ws://127.0.0.1:1", **kw)
 
@@ -237,8 +281,15 @@ def test_a_server_evaluation_is_keyed_on_the_weights_served_not_the_path(policy,
 
     from mosar.eval.run import evaluate
 
-    kw = dict(protocols=("teacher",), trials=1, tasks=("MustardInRightBin",), workers=1, progress=False, num_steps=3,
-              time_limit=4)
+    kw = dict(
+        protocols=("teacher",),
+        trials=1,
+        tasks=("MustardInRightBin",),
+        workers=1,
+        progress=False,
+        num_steps=3,
+        time_limit=4,
+    )
     out = str(tmp_path / "remote")
     with PolicyServer(policy, "run/latest", port=0, num_steps=3) as s:
         meta = s.metadata

@@ -36,8 +36,14 @@ def test_bootstrap_known_case():
 
 
 def test_compare_and_per_prompt_rates():
-    rows_a = [{"task": "T", "prompt": p, "success": s} for p, s in [("x", 1), ("x", 0), ("y", 0), ("y", 0), ("z", 1), ("z", 1)]]
-    rows_b = [{"task": "T", "prompt": p, "success": s} for p, s in [("x", 1), ("x", 1), ("y", 1), ("y", 0), ("z", 1), ("z", 0)]]
+    rows_a = [
+        {"task": "T", "prompt": p, "success": s}
+        for p, s in [("x", 1), ("x", 0), ("y", 0), ("y", 0), ("z", 1), ("z", 1)]
+    ]
+    rows_b = [
+        {"task": "T", "prompt": p, "success": s}
+        for p, s in [("x", 1), ("x", 1), ("y", 1), ("y", 0), ("z", 1), ("z", 0)]
+    ]
     ra, rb = per_prompt_rates(rows_a), per_prompt_rates(rows_b)
     assert ra == {("T", "x"): 0.5, ("T", "y"): 0.0, ("T", "z"): 1.0}
     c = compare(ra, rb, resamples=2000)

@@ -41,8 +41,14 @@ def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, 
     again = study(str(out), "quick", "core", report_only=True, progress=False)
     study(str(out), "quick", "core", base=base, workers=1, progress=False)  # as a fresh clone of committed results:
     assert not (out / "runs").exists()  # every run already evaluated, so nothing retrains
-    strip = lambda r: json.loads(json.dumps({m: {p: {k: v for k, v in e.items() if k != "train_seconds_per_run"} for p, e in d.items()}
-                                             for m, d in r.items()}))
+    strip = lambda r: json.loads(
+        json.dumps(
+            {
+                m: {p: {k: v for k, v in e.items() if k != "train_seconds_per_run"} for p, e in d.items()}
+                for m, d in r.items()
+            }
+        )
+    )
     assert strip(again) == strip(result)
     # another study's tasks into the same --out: refused before any work, never reported as this one's (issue 45, 4)
     with pytest.raises(ValueError, match="holds a study on tasks SauceBottlesCrate, not MustardInRightBin"):
@@ -51,7 +57,9 @@ def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, 
     path = out / "eval" / "ppo_s0" / "episodes.csv"
     rows = read_episodes(path)
     first = next(r["prompt"] for r in rows if r["protocol"] == "unseen")
-    write_episodes(path, [r for r in rows if not (r["protocol"] == "unseen" and r["prompt"] == first)])  # one prompt unrun
+    write_episodes(
+        path, [r for r in rows if not (r["protocol"] == "unseen" and r["prompt"] == first)]
+    )  # one prompt unrun
     capsys.readouterr()
     partial = study(str(out), "quick", "core", report_only=True, progress=False)
     n = result["ppo"]["unseen"]["pairs_vs_base"]
@@ -60,7 +68,9 @@ def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, 
 
 
 def test_pooling_averages_seeds_per_prompt_then_pairs():
-    rows = lambda succ: [{"protocol": "unseen", "task": "T", "prompt": f"p{i}", "success": s} for i, s in enumerate(succ)]
+    rows = lambda succ: [
+        {"protocol": "unseen", "task": "T", "prompt": f"p{i}", "success": s} for i, s in enumerate(succ)
+    ]
     pooled = pooled_rates({0: rows([1, 0, 1]), 1: rows([0, 0, 1])}, "unseen")
     assert pooled == {("T", "p0"): 0.5, ("T", "p1"): 0.0, ("T", "p2"): 1.0}
     # in key order, whatever the order of the episodes and the string hash seed (a CV over it is then exact)
@@ -86,20 +96,31 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert ("mosar-no-rl", 0) in runs and ("mosar-no-rl", 1) not in runs  # the other methods: one seed at this size
     configs = run_configs(SIZES["cpu"], runs, "base", tmp_path)
     c = configs[("mosar-no-rl", 0)]
-    assert (c.method, c.ablation, c.seed, c.checkpoint) == ("mosar", "no-rl", 0, "base") and c.out.endswith("mosar-no-rl_s0")
+    assert (c.method, c.ablation, c.seed, c.checkpoint) == ("mosar", "no-rl", 0, "base") and c.out.endswith(
+        "mosar-no-rl_s0"
+    )
     assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard
-    more = plan_runs(replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"]))  # mosar study --extra-seeds 0 1
+    more = plan_runs(
+        replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"])
+    )  # mosar study --extra-seeds 0 1
     assert ("mosar-no-rl", 1) in more and ("mosar", 1) in more
     later = plan_runs(replace(SIZES["cpu"], seeds=(2, 3)), resolve_methods(["ppo"]))  # mosar study --seeds 2 3
     assert later == [("ppo", 2), ("ppo", 3), ("mosar", 2), ("mosar", 3)]
-    two = run_configs(replace(SIZES["cpu"], tasks=("SauceBottlesCrate", "MustardInRightBin")), [("mosar", 0)], "base", tmp_path)
+    two = run_configs(
+        replace(SIZES["cpu"], tasks=("SauceBottlesCrate", "MustardInRightBin")), [("mosar", 0)], "base", tmp_path
+    )
     assert two[("mosar", 0)].tasks == ("SauceBottlesCrate", "MustardInRightBin")  # mosar study --tasks A B
     v = run_configs(SIZES["cpu"], [("mosar-velocity", 0), ("opsd-s-current", 0)], "base", tmp_path)
     assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill_loss) == ("mosar", "velocity")
     assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].teacher) == ("opsd-s", "current")
-    a = run_configs(SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0), ("mosar-anchor-expert", 0)], "base", tmp_path)
+    a = run_configs(
+        SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0), ("mosar-anchor-expert", 0)], "base", tmp_path
+    )
     assert {(c.method, c.rl_anchor, c.anchor_prompt, c.anchor_scope) for c in a.values()} == {
-        ("mosar", 1.0, "teacher", "all"), ("ppo", 1.0, "teacher", "all"), ("mosar", 1.0, "teacher", "expert")}
+        ("mosar", 1.0, "teacher", "all"),
+        ("ppo", 1.0, "teacher", "all"),
+        ("mosar", 1.0, "teacher", "expert"),
+    }
     e = run_configs(SIZES["cpu"], [("mosar-rl-expert-anchor", 0)], "base", tmp_path)[("mosar-rl-expert-anchor", 0)]
     assert (e.rl_freeze, e.freeze, e.anchor_scope, e.rl_anchor) == (("language_lora",), ("prefix",), "expert", 1.0)
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")

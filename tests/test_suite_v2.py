@@ -123,7 +123,9 @@ def test_bad_suite_and_grasp_are_refused():
 
 
 def test_a_checkpoint_records_its_suite_and_one_without_it_is_v1(tmp_path):
-    pol = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4, suite="v2"))
+    pol = BuiltinVLA(
+        BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4, suite="v2")
+    )
     d = save_policy(tmp_path / "p", pol)
     assert env_config_for(load_policy(d)).suite == "v2"
     on_v3 = env_config_for(load_policy(d), suite="v3")  # calibrate --suite: the same frames, v3's grasp rule
@@ -138,11 +140,25 @@ def test_a_checkpoint_records_its_suite_and_one_without_it_is_v1(tmp_path):
 
 def test_sloppy_frames_never_get_the_specific_instruction_and_the_drift_is_stationary():
     z = lambda n: np.zeros((n, 2, 2, 3), np.uint8)
-    demos = {"external": z(5), "wrist": z(5), "state": np.zeros((5, 6), np.float32), "action": np.zeros((5, 5), np.float32),
-             "lengths": np.array([3, 2]), "episode_task": np.array([0, 0]), "tried": np.asarray(2),
-             "episode_recovery": np.zeros(2, bool)}
-    slop = {"external": z(2), "wrist": z(2), "state": np.zeros((2, 6), np.float32), "action": np.zeros((2, 5), np.float32),
-            "lengths": np.array([2]), "episode_task": np.array([0]), "tried": np.asarray(1)}
+    demos = {
+        "external": z(5),
+        "wrist": z(5),
+        "state": np.zeros((5, 6), np.float32),
+        "action": np.zeros((5, 5), np.float32),
+        "lengths": np.array([3, 2]),
+        "episode_task": np.array([0, 0]),
+        "tried": np.asarray(2),
+        "episode_recovery": np.zeros(2, bool),
+    }
+    slop = {
+        "external": z(2),
+        "wrist": z(2),
+        "state": np.zeros((2, 6), np.float32),
+        "action": np.zeros((2, 5), np.float32),
+        "lengths": np.array([2]),
+        "episode_task": np.array([0]),
+        "tried": np.asarray(1),
+    }
     ds = ChunkDataset(merge_demos(demos, slop, "episode_sloppy"), 2)
     assert ds.frame_sloppy.tolist() == [False] * 5 + [True] * 2 and not ds.frame_recovery.any()
     prompts = batch_prompts(ds, np.arange(7), np.zeros(7, int), np.ones(7, bool), [("pool",)], ["specific"])

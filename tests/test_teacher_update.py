@@ -102,8 +102,17 @@ def test_ema_teacher_follows_the_policy_by_tau_each_iteration(make):
 @pytest.mark.parametrize("teacher", ["ratchet", "ema"])
 def test_resume_with_a_held_teacher_is_the_uninterrupted_run(tiny_base, tmp_path, teacher):
     def run(out, iterations, resume=False):
-        cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(out), threads=1, iterations=iterations, resume=resume,
-                      method="mosar", teacher=teacher, ablation="no-task-weights")
+        cfg = replace(
+            SMOKE_TRAIN,
+            checkpoint=tiny_base,
+            out=str(out),
+            threads=1,
+            iterations=iterations,
+            resume=resume,
+            method="mosar",
+            teacher=teacher,
+            ablation="no-task-weights",
+        )
         tr = Trainer(cfg, progress=False)
         try:
             return tr.run(), {n: t.clone() for n, _, t in trainable_pairs(tr.policy, tr.held_teacher.policy)}
@@ -152,6 +161,7 @@ def test_the_held_copy_of_a_tiny_pi05_shares_its_frozen_weights_and_owns_the_tra
     frozen = [p for p in pol.parameters() if not p.requires_grad]
     ids = {id(p) for p in held.policy.parameters()}
     assert frozen and all(id(p) in ids for p in frozen)
-    assert sum(t.numel() for _, _, t in trainable_pairs(pol, held.policy)) == sum(p.numel() for p in pol.parameters()
-                                                                                 if p.requires_grad)
+    assert sum(t.numel() for _, _, t in trainable_pairs(pol, held.policy)) == sum(
+        p.numel() for p in pol.parameters() if p.requires_grad
+    )
     assert set(held.state_dict()["params"]) == set(held.owned) and held.owned

@@ -14,10 +14,19 @@ def _cfg(base, tmp_path, **kw):
     return replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / "run"), threads=1, **kw)
 
 
-@pytest.mark.parametrize("method,ablation", [
-    ("mosar", "none"), ("ppo", "none"), ("grpo", "none"), ("opsd-s", "none"), ("opsd-m", "none"),
-    ("mosar", "shared-optimizer"), ("mosar", "no-task-weights"), ("mosar", "no-rl"),
-])
+@pytest.mark.parametrize(
+    "method,ablation",
+    [
+        ("mosar", "none"),
+        ("ppo", "none"),
+        ("grpo", "none"),
+        ("opsd-s", "none"),
+        ("opsd-m", "none"),
+        ("mosar", "shared-optimizer"),
+        ("mosar", "no-task-weights"),
+        ("mosar", "no-rl"),
+    ],
+)
 def test_every_method_runs_two_smoke_iterations(tiny_base, tmp_path, method, ablation):
     tr = Trainer(_cfg(tiny_base, tmp_path, method=method, ablation=ablation))
     try:
@@ -28,7 +37,16 @@ def test_every_method_runs_two_smoke_iterations(tiny_base, tmp_path, method, abl
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 2
     m = json.loads(lines[-1])
-    for key in ("time/rollout", "time/rl", "time/teacher_targets", "time/distill", "s", "eta_D", "rms_grad_R", "rms_grad_D"):
+    for key in (
+        "time/rollout",
+        "time/rl",
+        "time/teacher_targets",
+        "time/distill",
+        "s",
+        "eta_D",
+        "rms_grad_R",
+        "rms_grad_D",
+    ):
         assert key in m
     for task in SMOKE_TRAIN.tasks:
         assert f"{task}/w" in m and f"{task}/r_T_raw" in m
@@ -44,7 +62,9 @@ def test_teacher_targets_follow_each_rl_step(tiny_base, tmp_path):
         per_mb = [e for e in tr.events if e[1] == 0]
         kinds = [e[0] for e in per_mb]
         # every minibatch: RL step, then teacher targets at theta_{i+1/2}, then the distillation step
-        assert kinds[:3] == ["rl", "targets", "distill"] and kinds.count("rl") == kinds.count("targets") == kinds.count("distill")
+        assert kinds[:3] == ["rl", "targets", "distill"] and kinds.count("rl") == kinds.count("targets") == kinds.count(
+            "distill"
+        )
         # the targets are recomputed from the current parameters: an RL step changes them
         _, teachers, _, _, batch = tr.collect()
         idx = torch.nonzero(batch.is_student).flatten()[:4]
@@ -113,8 +133,15 @@ def test_zero_weight_task_gives_no_distillation_gradient(tiny_base, tmp_path):
 
 def test_resume_reproduces_the_next_iteration(tiny_base, tmp_path):
     def run(out, iterations, resume=False):
-        cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(out), threads=1, iterations=iterations, resume=resume,
-                      ablation="no-task-weights")
+        cfg = replace(
+            SMOKE_TRAIN,
+            checkpoint=tiny_base,
+            out=str(out),
+            threads=1,
+            iterations=iterations,
+            resume=resume,
+            ablation="no-task-weights",
+        )
         tr = Trainer(cfg)
         try:
             return tr.run()

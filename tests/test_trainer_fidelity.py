@@ -98,8 +98,12 @@ def test_velocity_distillation_matches_the_teacher_prompts_field_at_the_same_poi
     pol = tr.policy
     x_t = t.reshape(-1, 1, 1) * eps + (1 - t.reshape(-1, 1, 1)) * targets
     with torch.no_grad():
-        v_s = pol.velocity(pol.encode_prefix(batch.vision[idx], batch.state[idx], [batch.prompts[i] for i in idx.tolist()]), x_t, t)
-        v_t = pol.velocity(pol.encode_prefix(batch.vision[idx], batch.state[idx], [teachers[int(k)] for k in batch.task[idx]]), x_t, t)
+        v_s = pol.velocity(
+            pol.encode_prefix(batch.vision[idx], batch.state[idx], [batch.prompts[i] for i in idx.tolist()]), x_t, t
+        )
+        v_t = pol.velocity(
+            pol.encode_prefix(batch.vision[idx], batch.state[idx], [teachers[int(k)] for k in batch.task[idx]]), x_t, t
+        )
     torch.testing.assert_close(per, (v_s - v_t).pow(2).flatten(1).mean(-1))
     assert per.min() > 0
     for i in idx.tolist():
@@ -115,8 +119,14 @@ def test_velocity_distillation_matches_the_teacher_prompts_field_at_the_same_poi
 def test_controller_sets_the_next_iterations_rl_rate(make, step_rates):
     tr = make(iterations=2, controller="clip")
     m0 = tr.iteration_step()
-    s1 = controller_update(1.0, m0["clip_fraction"], tr.cfg.clip_fraction_target, tr.cfg.controller_max_factor,
-                           tr.cfg.scale_min, tr.cfg.scale_max)
+    s1 = controller_update(
+        1.0,
+        m0["clip_fraction"],
+        tr.cfg.clip_fraction_target,
+        tr.cfg.controller_max_factor,
+        tr.cfg.scale_min,
+        tr.cfg.scale_max,
+    )
     assert s1 != 1.0 and tr.scale == pytest.approx(s1)
     step_rates.clear()
     m1 = tr.iteration_step()
@@ -178,13 +188,17 @@ def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
         tr.iteration = i
         plans, _ = tr.plan()
         for k in range(len(tr.cfg.tasks)):
-            mine = plans[k * tr.cfg.envs_per_task:(k + 1) * tr.cfg.envs_per_task]
+            mine = plans[k * tr.cfg.envs_per_task : (k + 1) * tr.cfg.envs_per_task]
             assert sum(not p.is_student for p in mine) == tr.cfg.teacher_envs_per_task
         sets.append(tuple(i for i, p in enumerate(plans) if not p.is_student))
     assert len(set(sets)) > 1
     # the order is a function of (seed, iteration, task): another method deals the same one
     other = make(method="opsd-s", iterations=3)
-    markers = [trainer_mod.EnvPlan(k, str(j), False, "x") for k in range(len(tr.cfg.tasks)) for j in range(tr.cfg.envs_per_task)]
+    markers = [
+        trainer_mod.EnvPlan(k, str(j), False, "x")
+        for k in range(len(tr.cfg.tasks))
+        for j in range(tr.cfg.envs_per_task)
+    ]
     for i in range(3):
         tr.iteration = other.iteration = i
         assert tr._shuffle_roles(markers) == other._shuffle_roles(markers)
@@ -218,7 +232,9 @@ def test_frozen_group_stays_put_and_drift_is_logged(make):
 def test_drift_controller_steers_s_by_the_measured_drift(make):
     tr = make(controller="drift", drift_target=1e-3, iterations=1)
     m = tr.iteration_step()
-    expected = controller_update(1.0, m["drift"], 1e-3, tr.cfg.controller_max_factor, tr.cfg.scale_min, tr.cfg.scale_max)
+    expected = controller_update(
+        1.0, m["drift"], 1e-3, tr.cfg.controller_max_factor, tr.cfg.scale_min, tr.cfg.scale_max
+    )
     assert tr.scale == pytest.approx(expected) and tr.scale != 1.0
 
 
@@ -236,7 +252,9 @@ def test_rl_freeze_keeps_the_expert_out_of_the_rl_step_only(make):
     ppo.iteration_step()
     assert _same(expert, ppo, "expert") and not _same(lora, ppo, "language_lora")
 
-    tr = make(rl_freeze=("expert",), ablation="no-task-weights", iterations=1)  # MOSAR: distillation still trains the expert
+    tr = make(
+        rl_freeze=("expert",), ablation="no-task-weights", iterations=1
+    )  # MOSAR: distillation still trains the expert
     _, teachers, _, weights, batch = tr.collect()
     expert, lora = _group_copy(tr, "expert"), _group_copy(tr, "language_lora")
     mb = torch.arange(len(batch))
@@ -256,8 +274,10 @@ def test_rl_freeze_is_validated():
         replace(SMOKE_TRAIN, ablation="shared-optimizer", rl_freeze=("expert",))
 
 
-@pytest.mark.parametrize("method,teacher,frozen", [("opsd-s", "auto", True), ("opsd-s", "current", False),
-                                                    ("mosar", "auto", False), ("mosar", "frozen", True)])
+@pytest.mark.parametrize(
+    "method,teacher,frozen",
+    [("opsd-s", "auto", True), ("opsd-s", "current", False), ("mosar", "auto", False), ("mosar", "frozen", True)],
+)
 def test_the_teacher_is_the_frozen_base_or_the_current_policy(make, method, teacher, frozen):
     """OPSD-S relabels with the frozen base (the paper's baseline), MOSAR with sg[pi_theta] (Eq. 1);
     ``teacher`` swaps either: after the policy moves, frozen targets stay put, current ones follow."""
@@ -287,6 +307,9 @@ def test_a_checkpoint_written_with_opsd_teacher_resumes_under_teacher():
     """Checkpoints from before the rename carry ``opsd_teacher``; frozen meant what ``auto`` means for OPSD."""
     old = {**SMOKE_TRAIN.to_dict(), "method": "opsd-s"}
     del old["teacher"]
-    frozen, current = legacy_config({**old, "opsd_teacher": "frozen"}), legacy_config({**old, "opsd_teacher": "current"})
+    frozen, current = (
+        legacy_config({**old, "opsd_teacher": "frozen"}),
+        legacy_config({**old, "opsd_teacher": "current"}),
+    )
     assert frozen == {**old, "teacher": "auto"} and current["teacher"] == "current" and "opsd_teacher" not in current
     assert legacy_config(SMOKE_TRAIN.to_dict()) == SMOKE_TRAIN.to_dict()

@@ -60,11 +60,17 @@ def test_a_silent_worker_is_restarted_after_the_timeout():
 
 def test_training_survives_a_killed_worker_with_the_same_metrics(tmp_path):
     torch.manual_seed(0)
-    base = str(save_policy(tmp_path / "base", BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1,
-                                                                          expert_layers=1, chunk_horizon=4))))
+    base = str(
+        save_policy(
+            tmp_path / "base",
+            BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)),
+        )
+    )
 
     def run(out, kill):
-        tr = Trainer(replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / out), threads=1, workers=2), progress=False)
+        tr = Trainer(
+            replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / out), threads=1, workers=2), progress=False
+        )
         calls = {"n": 0}
         step = tr.envs.step_chunk
 

@@ -19,7 +19,10 @@ def constants(preset: Literal["paper-robolab", "paper-realm"] = "paper-robolab",
     from mosar.constants import get_preset  # startup
 
     c = get_preset(preset)
-    data = asdict(c) | {"rollout_batch": c.rollout_batch, "optimizer_steps_per_iteration": c.optimizer_steps_per_iteration}
+    data = asdict(c) | {
+        "rollout_batch": c.rollout_batch,
+        "optimizer_steps_per_iteration": c.optimizer_steps_per_iteration,
+    }
     if json_out:
         print(json.dumps(data, indent=2))
         return 0
@@ -55,8 +58,15 @@ def _selfcheck(samples: int = 100_000, steps: int = 100, seed: int = 0) -> int:
     return selfcheck(samples, steps, seed)
 
 
-def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, workers: int = 0, distractors: bool = True,
-           out: str | None = None, suite: str = SUITE) -> int:
+def expert(
+    episodes: int = 20,
+    tasks: tuple[str, ...] = (),
+    seed: int = 0,
+    workers: int = 0,
+    distractors: bool = True,
+    out: str | None = None,
+    suite: str = SUITE,
+) -> int:
     """Run the scripted expert on the tabletop suite (real MuJoCo) and print its success per task (--suite v1|v2|v3)."""
     from rich.console import Console
     from rich.table import Table
@@ -77,12 +87,22 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
 
     t0 = time.perf_counter()
     config = EnvConfig(suite=suite)  # an unknown suite fails here
-    cells = evaluate_expert(names, episodes, seed=seed, workers=workers or None, distractor_variants=distractors, config=config)
-    table = Table(title=f"scripted expert, suite {suite}, {episodes} episodes per cell, seed {seed} ({time.perf_counter() - t0:.0f} s)")
+    cells = evaluate_expert(
+        names, episodes, seed=seed, workers=workers or None, distractor_variants=distractors, config=config
+    )
+    table = Table(
+        title=f"scripted expert, suite {suite}, {episodes} episodes per cell, seed {seed} ({time.perf_counter() - t0:.0f} s)"
+    )
     for col in ("task", "split", "distractors", "success", "mean steps"):
         table.add_column(col)
     for c in cells:
-        table.add_row(c.task, TASKS[c.task].split, "yes" if c.distractors else "no", f"{c.successes}/{c.episodes} ({100 * c.rate:.0f}%)", f"{c.mean_steps:.0f}")
+        table.add_row(
+            c.task,
+            TASKS[c.task].split,
+            "yes" if c.distractors else "no",
+            f"{c.successes}/{c.episodes} ({100 * c.rate:.0f}%)",
+            f"{c.mean_steps:.0f}",
+        )
     Console().print(table)
     if out:
         write_json_atomic(out, cells_to_dict(cells))
@@ -90,8 +110,16 @@ def expert(episodes: int = 20, tasks: tuple[str, ...] = (), seed: int = 0, worke
     return 0
 
 
-def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 0, distractors: bool = False,
-           size: int = 160, instruction: str | None = None, checkpoint: str | None = None) -> int:
+def record(
+    task: str,
+    out: str = "rollout.gif",
+    seed: int = 0,
+    env_index: int = 0,
+    distractors: bool = False,
+    size: int = 160,
+    instruction: str | None = None,
+    checkpoint: str | None = None,
+) -> int:
     """Record an episode of the scripted expert, or of a policy with --checkpoint (external | wrist camera), to a GIF or MP4."""
     from mosar.envs.scenes import get_task  # startup
     from mosar.envs.tools import record_episode  # startup
@@ -100,7 +128,9 @@ def record(task: str, out: str = "rollout.gif", seed: int = 0, env_index: int = 
     from mosar.io import check_writable_dir  # startup
 
     check_writable_dir(Path(out).parent, "--out's directory")  # before the episode, not after it
-    success, steps, path = record_episode(task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint)
+    success, steps, path = record_episode(
+        task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint
+    )
     print(f"{task}: {'success' if success else 'failure'} after {steps} control steps -> {path}")
     return 0
 
@@ -113,8 +143,14 @@ def _pretrain(cfg: Annotated[PretrainConfig, tyro.conf.arg(name="")]) -> int:
     return 0
 
 
-def calibrate(checkpoint: str = "base", trials: int = 40, workers: int = 0, out: str | None = None,
-              open_loop_steps: int | None = None, suite: str = "") -> int:
+def calibrate(
+    checkpoint: str = "base",
+    trials: int = 40,
+    workers: int = 0,
+    out: str | None = None,
+    open_loop_steps: int | None = None,
+    suite: str = "",
+) -> int:
     """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
     --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own);
     --suite: the suite version to run on (default: the checkpoint's own; v2 and v3 render alike)."""
@@ -124,10 +160,22 @@ def calibrate(checkpoint: str = "base", trials: int = 40, workers: int = 0, out:
     return 0
 
 
-def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] = ("unseen",), out: str = "runs/eval", trials: int | None = None,
-             reps: int | None = None, prompts: str | None = None, workers: int = 0, tasks: tuple[str, ...] = (),
-             num_steps: int | None = None, time_limit: int | None = None, device: str = "cpu",
-             open_loop_steps: int | None = None, sampler: str = "euler") -> int:
+def eval_cmd(
+    checkpoint: str = "",
+    server: str = "",
+    protocols: tuple[str, ...] = ("unseen",),
+    out: str = "runs/eval",
+    trials: int | None = None,
+    reps: int | None = None,
+    prompts: str | None = None,
+    workers: int = 0,
+    tasks: tuple[str, ...] = (),
+    num_steps: int | None = None,
+    time_limit: int | None = None,
+    device: str = "cpu",
+    open_loop_steps: int | None = None,
+    sampler: str = "euler",
+) -> int:
     """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
     --open-loop-steps: steps of each chunk executed before re-planning (default: the policy's own);
@@ -140,17 +188,42 @@ def eval_cmd(checkpoint: str = "", server: str = "", protocols: tuple[str, ...] 
         raise ValueError("pass --checkpoint RUN_OR_DIR or --server ws://HOST:PORT")
 
     if tasks and "ood" in protocols:
-        raise ValueError("--tasks names training tasks; the ood protocol runs the held-out tasks: evaluate it without --tasks")
+        raise ValueError(
+            "--tasks names training tasks; the ood protocol runs the held-out tasks: evaluate it without --tasks"
+        )
     if prompts and "prompts" not in protocols:
         protocols = (*protocols, "prompts")
-    evaluate(checkpoint, protocols, out, trials, reps, prompts, workers or None, tasks or None, num_steps=num_steps,
-             time_limit=time_limit, server=server or None, device=device, open_loop_steps=open_loop_steps, sampler=sampler)
+    evaluate(
+        checkpoint,
+        protocols,
+        out,
+        trials,
+        reps,
+        prompts,
+        workers or None,
+        tasks or None,
+        num_steps=num_steps,
+        time_limit=time_limit,
+        server=server or None,
+        device=device,
+        open_loop_steps=open_loop_steps,
+        sampler=sampler,
+    )
     return 0
 
 
-def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_steps: int | None = None,
-              max_message_mb: float = 4.0, seed: int = 0, device: str = "cpu", max_connections: int = 64,
-              idle_timeout: float = 300.0, text_cache: int = 1024) -> int:
+def serve_cmd(
+    checkpoint: str,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    num_steps: int | None = None,
+    max_message_mb: float = 4.0,
+    seed: int = 0,
+    device: str = "cpu",
+    max_connections: int = 64,
+    idle_timeout: float = 300.0,
+    text_cache: int = 1024,
+) -> int:
     """Serve a policy over openpi's websocket protocol (openpi_client.WebsocketClientPolicy drives it; GET /healthz).
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --device auto|cpu|cuda[:i];
     --max-connections: clients served at once (more are refused with close code 1013); --idle-timeout: seconds
@@ -167,12 +240,24 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
     policy = load_policy(checkpoint).to(resolve_device(device))
     n, _ = eval_settings(checkpoint, policy, num_steps)
     try:
-        server = PolicyServer(policy, checkpoint, host, port, n, int(max_message_mb * (1 << 20)), seed,
-                              max_connections=max_connections, idle_timeout=idle_timeout, text_cache=text_cache)
+        server = PolicyServer(
+            policy,
+            checkpoint,
+            host,
+            port,
+            n,
+            int(max_message_mb * (1 << 20)),
+            seed,
+            max_connections=max_connections,
+            idle_timeout=idle_timeout,
+            text_cache=text_cache,
+        )
     except OSError as e:
         raise ValueError(f"cannot listen on {host}:{port} ({e})") from None
-    print(f"serving {checkpoint} at {server.uri} (H={policy.chunk_horizon}, D={policy.action_dim}, N={n}); Ctrl-C stops",
-          flush=True)
+    print(
+        f"serving {checkpoint} at {server.uri} (H={policy.chunk_horizon}, D={policy.action_dim}, N={n}); Ctrl-C stops",
+        flush=True,
+    )
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -182,7 +267,9 @@ def serve_cmd(checkpoint: str, host: str = "127.0.0.1", port: int = 8000, num_st
     return 0
 
 
-def report_cmd(runs: tuple[str, ...], out: str = "runs/report", train_logs: tuple[str, ...] = (), labels: tuple[str, ...] = ()) -> int:
+def report_cmd(
+    runs: tuple[str, ...], out: str = "runs/report", train_logs: tuple[str, ...] = (), labels: tuple[str, ...] = ()
+) -> int:
     """Compare evaluation directories at the prompt level and write report.md with plots."""
     from mosar.eval.report import report  # startup
 
@@ -191,8 +278,13 @@ def report_cmd(runs: tuple[str, ...], out: str = "runs/report", train_logs: tupl
     return 0
 
 
-def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | None = None, workers: int = 0,
-             fresh_base: bool = False) -> int:
+def demo_cmd(
+    out: str = "runs/demo",
+    base: str | None = None,
+    iterations: int | None = None,
+    workers: int = 0,
+    fresh_base: bool = False,
+) -> int:
     """The end-to-end main job: base (packaged, or pretrained) -> MOSAR (cpu preset) -> eval base and
     MOSAR on unseen and trained prompts -> report."""
     from mosar.demo import demo  # startup
@@ -201,10 +293,19 @@ def demo_cmd(out: str = "runs/demo", base: str | None = None, iterations: int | 
     return 0
 
 
-def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"] = "cpu", methods: tuple[str, ...] = ("core",),
-              base: str | None = None, prompts: str | None = None, workers: int = 0, report_only: bool = False,
-              device: str = "cpu", extra_seeds: tuple[int, ...] = (), tasks: tuple[str, ...] = (),
-              seeds: tuple[int, ...] = ()) -> int:
+def study_cmd(
+    out: str = "results/study",
+    size: Literal["quick", "cpu", "paper"] = "cpu",
+    methods: tuple[str, ...] = ("core",),
+    base: str | None = None,
+    prompts: str | None = None,
+    workers: int = 0,
+    report_only: bool = False,
+    device: str = "cpu",
+    extra_seeds: tuple[int, ...] = (),
+    tasks: tuple[str, ...] = (),
+    seeds: tuple[int, ...] = (),
+) -> int:
     """Every method at one budget and several training seeds, evaluated on the same episodes: Tables 1-4 and 7,
     paired statistics against base and MOSAR, outcomes, plots (--methods core | all | NAME ...; --report-only
     rebuilds study.json and study.md from the episode files; --extra-seeds 0 1: training seeds of the
@@ -213,21 +314,46 @@ def study_cmd(out: str = "results/study", size: Literal["quick", "cpu", "paper"]
     these training tasks instead of the size's)."""
     from mosar.study import study  # startup
 
-    study(out, size, methods, base, prompts, workers or None, report_only, device=device, extra_seeds=extra_seeds or None,
-          tasks=tasks or None, seeds=seeds or None)
+    study(
+        out,
+        size,
+        methods,
+        base,
+        prompts,
+        workers or None,
+        report_only,
+        device=device,
+        extra_seeds=extra_seeds or None,
+        tasks=tasks or None,
+        seeds=seeds or None,
+    )
     return 0
 
 
-def pi05_cmd(out: str, tokenizer: str, size: Literal["pi05", "tiny"] = "pi05", lerobot: str = "", seed: int = 0,
-             action_dim: int | None = None, state_dim: int | None = None, image_size: int | None = None,
-             open_loop_steps: int | None = None, chunk_horizon: int | None = None) -> int:
+def pi05_cmd(
+    out: str,
+    tokenizer: str,
+    size: Literal["pi05", "tiny"] = "pi05",
+    lerobot: str = "",
+    seed: int = 0,
+    action_dim: int | None = None,
+    state_dim: int | None = None,
+    image_size: int | None = None,
+    open_loop_steps: int | None = None,
+    chunk_horizon: int | None = None,
+) -> int:
     """Make a MOSAR pi0.5 checkpoint: --lerobot DIR imports LeRobot's pi05 model.safetensors (+ config.json);
     without it the weights are random (CPU checks of the pipeline with --size tiny). --tokenizer DIR holds
     tokenizer.json (PaliGemma's for real weights). The env-facing sizes default to the embedded suite's (64 px; tiny: 32)."""
     from mosar.policy.pi05.convert import make_pi05_checkpoint  # startup
 
-    given = dict(action_dim=action_dim, state_dim=state_dim, image_size=image_size, open_loop_steps=open_loop_steps,
-                 chunk_horizon=chunk_horizon)
+    given = dict(
+        action_dim=action_dim,
+        state_dim=state_dim,
+        image_size=image_size,
+        open_loop_steps=open_loop_steps,
+        chunk_horizon=chunk_horizon,
+    )
     kw = {k: v for k, v in given.items() if v is not None}  # the rest: the size's own
     d = make_pi05_checkpoint(out, tokenizer, size, lerobot or None, seed, **kw)
     print(f"pi0.5 checkpoint ({size}, {'LeRobot weights' if lerobot else 'random'}) -> {d}")
@@ -239,9 +365,22 @@ def _train_placeholder() -> int:
     return 0
 
 
-COMMANDS = {"selfcheck": _selfcheck, "constants": constants, "tau-lo": tau_lo, "expert": expert, "record": record,
-            "pretrain": _pretrain, "calibrate": calibrate, "pi05": pi05_cmd,
-            "train": _train_placeholder, "eval": eval_cmd, "serve": serve_cmd, "report": report_cmd, "demo": demo_cmd, "study": study_cmd}
+COMMANDS = {
+    "selfcheck": _selfcheck,
+    "constants": constants,
+    "tau-lo": tau_lo,
+    "expert": expert,
+    "record": record,
+    "pretrain": _pretrain,
+    "calibrate": calibrate,
+    "pi05": pi05_cmd,
+    "train": _train_placeholder,
+    "eval": eval_cmd,
+    "serve": serve_cmd,
+    "report": report_cmd,
+    "demo": demo_cmd,
+    "study": study_cmd,
+}
 
 
 def _pop_option(args: list[str], flag: str, default: str) -> str:
@@ -265,11 +404,15 @@ def _pi05_train_config(cfg, tokenizer: str, size: str):
     if is_mosar_checkpoint(cfg.checkpoint):
         arch = json.loads((Path(cfg.checkpoint) / "config.json").read_text()).get("architecture")
         if arch != PI05_ARCHITECTURE:  # e.g. the built-in VLA: it would train without a word about --policy
-            raise ValueError(f"--policy pi05 but --checkpoint {cfg.checkpoint!r} holds a {arch!r} policy, not "
-                             f"{PI05_ARCHITECTURE!r}; drop --policy pi05 to post-train it, or pass a pi0.5 checkpoint")
+            raise ValueError(
+                f"--policy pi05 but --checkpoint {cfg.checkpoint!r} holds a {arch!r} policy, not "
+                f"{PI05_ARCHITECTURE!r}; drop --policy pi05 to post-train it, or pass a pi0.5 checkpoint"
+            )
         return cfg
     if not tokenizer:
-        raise ValueError(f"--checkpoint {cfg.checkpoint!r} is not a MOSAR checkpoint; importing LeRobot pi05 weights needs --tokenizer DIR")
+        raise ValueError(
+            f"--checkpoint {cfg.checkpoint!r} is not a MOSAR checkpoint; importing LeRobot pi05 weights needs --tokenizer DIR"
+        )
     target = Path(cfg.out) / "pi05_base"
     if not is_mosar_checkpoint(target):
         make_pi05_checkpoint(target, tokenizer, size, cfg.checkpoint)
@@ -289,9 +432,14 @@ def train_main(argv: list[str]) -> int:
     if policy_kind not in ("builtin", "pi05"):
         raise ValueError(f"unknown --policy {policy_kind!r}; policies: builtin, pi05")
     default = train_preset(preset)
-    cfg = tyro.cli(TrainConfig, default=default, args=args, prog="mosar train",
-                   description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}; "
-                               "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).")
+    cfg = tyro.cli(
+        TrainConfig,
+        default=default,
+        args=args,
+        prog="mosar train",
+        description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}; "
+        "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).",
+    )
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
     from mosar.envs.vector import RestartBudgetExhausted  # startup
@@ -307,19 +455,30 @@ def train_main(argv: list[str]) -> int:
         return 3
     except RestartBudgetExhausted as err:
         kept = read_pointer(trainer.out / "latest") or "none"
-        print(f"mosar train: stopped during iteration {trainer.iteration}: {err}; the last checkpoint ({kept}) is intact, "
-              f"continue with --resume", file=sys.stderr)
+        print(
+            f"mosar train: stopped during iteration {trainer.iteration}: {err}; the last checkpoint ({kept}) is intact, "
+            f"continue with --resume",
+            file=sys.stderr,
+        )
         return 4
-    except OSError as err:  # disk full, quota, a vanished mount: the checkpoints are written atomically, the last one stands
+    except (
+        OSError
+    ) as err:  # disk full, quota, a vanished mount: the checkpoints are written atomically, the last one stands
         kept = read_pointer(trainer.out / "latest") or "none"
-        print(f"mosar train: stopped during iteration {trainer.iteration}: {err.strerror or err} "
-              f"({err.filename or 'writing the run'}); the last checkpoint ({kept}) is intact, free the space and "
-              f"continue with --resume", file=sys.stderr)
+        print(
+            f"mosar train: stopped during iteration {trainer.iteration}: {err.strerror or err} "
+            f"({err.filename or 'writing the run'}); the last checkpoint ({kept}) is intact, free the space and "
+            f"continue with --resume",
+            file=sys.stderr,
+        )
         return 5
     except TrainingInterrupted as err:
         kept = read_pointer(trainer.out / "latest") or "none"
-        print(f"mosar train: interrupted by {err} during iteration {trainer.iteration}; that iteration was dropped, "
-              f"the last checkpoint ({kept}) kept; continue with --resume", file=sys.stderr)
+        print(
+            f"mosar train: interrupted by {err} during iteration {trainer.iteration}; that iteration was dropped, "
+            f"the last checkpoint ({kept}) kept; continue with --resume",
+            file=sys.stderr,
+        )
         return err.exit_code
     finally:
         trainer.close()
@@ -331,7 +490,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv and argv[0] == "train":
             return train_main(argv[1:])
-        code = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="mosar", description="MOSAR: prompt-robust post-training of flow-matching VLAs.")
+        code = tyro.extras.subcommand_cli_from_dict(
+            COMMANDS, args=argv, prog="mosar", description="MOSAR: prompt-robust post-training of flow-matching VLAs."
+        )
     except (ValueError, FileNotFoundError, ConnectionError) as err:  # bad input: one clear line, no traceback
         print(f"mosar: error: {err}", file=sys.stderr)
         return 2
@@ -341,8 +502,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:
         ckpt = sys.modules.get("mosar.method.checkpointing")  # loaded whenever a trainer ran (mosar demo)
         if ckpt is not None and isinstance(err, ckpt.TrainingInterrupted):
-            print(f"mosar: interrupted by {err}; the last checkpoint is kept: run the same command again to resume",
-                  file=sys.stderr)
+            print(
+                f"mosar: interrupted by {err}; the last checkpoint is kept: run the same command again to resume",
+                file=sys.stderr,
+            )
             return err.exit_code
         raise
     return int(code or 0)

@@ -71,7 +71,9 @@ class PaperConstants:
     # Teacher prompt of a task: its built-in "specific" instruction (App. A.2)
     teacher_instruction_level: str = "specific"
     # Gap thresholds / brake / gap-term range / smoothing / rise  (Eqs. 6-8)
-    gate: GateConfig = GateConfig(tau_lo=0.10, tau_hi=0.30, zeta=0.75, g_min=1.0, g_max=10.0, alpha_ema=0.5, alpha_up=0.5)
+    gate: GateConfig = GateConfig(
+        tau_lo=0.10, tau_hi=0.30, zeta=0.75, g_min=1.0, g_max=10.0, alpha_ema=0.5, alpha_up=0.5
+    )
     # Action chunk / episode length  (H, D / L: 15 / 8; 30 chunks; 7 joints + gripper)
     chunk_horizon: int = 15
     action_dim: int = 8
@@ -144,11 +146,15 @@ class PaperConstants:
                 f"!= envs_per_task {self.envs_per_task}"
             )
         if len(self.student_env_split) != self.num_student_prompts:
-            raise ValueError(f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})")
+            raise ValueError(
+                f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})"
+            )
         if not 1 <= self.open_loop_steps <= self.chunk_horizon:
             raise ValueError(f"open_loop_steps must be in [1, H={self.chunk_horizon}], got {self.open_loop_steps}")
         if self.episode_chunks * self.open_loop_steps < self.time_limit_steps:
-            raise ValueError(f"{self.episode_chunks} chunks x {self.open_loop_steps} steps cannot cover the time limit {self.time_limit_steps}")
+            raise ValueError(
+                f"{self.episode_chunks} chunks x {self.open_loop_steps} steps cannot cover the time limit {self.time_limit_steps}"
+            )
         if self.rollout_batch % self.minibatch_size:
             raise ValueError(f"minibatch_size {self.minibatch_size} must divide the rollout batch {self.rollout_batch}")
 
@@ -186,4 +192,3 @@ def get_preset(name: str) -> PaperConstants:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(sorted(PRESETS))}") from None
-

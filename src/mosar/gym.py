@@ -43,26 +43,52 @@ class TabletopGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
 
-    def __init__(self, task: str, instruction: str | None = None, chunk_horizon: int = 8, image_size: int = 64,
-                 time_limit: int = 150, distractors: bool = False, env_index: int = 0, render_mode: str | None = None,
-                 render_size: int = 256, suite: str = SUITE) -> None:
+    def __init__(
+        self,
+        task: str,
+        instruction: str | None = None,
+        chunk_horizon: int = 8,
+        image_size: int = 64,
+        time_limit: int = 150,
+        distractors: bool = False,
+        env_index: int = 0,
+        render_mode: str | None = None,
+        render_size: int = 256,
+        suite: str = SUITE,
+    ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if chunk_horizon < 1:
             raise ValueError(f"chunk_horizon must be >= 1, got {chunk_horizon}")
-        self.env = TabletopEnv(task, EnvConfig(image_size=image_size, time_limit=time_limit, suite=suite), seed=0, env_index=env_index,
-                               distractors=distractors, instruction=instruction)
+        self.env = TabletopEnv(
+            task,
+            EnvConfig(image_size=image_size, time_limit=time_limit, suite=suite),
+            seed=0,
+            env_index=env_index,
+            distractors=distractors,
+            instruction=instruction,
+        )
         self.render_mode, self.render_size = render_mode, render_size
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
-        self.observation_space = spaces.Dict({
-            "external": image, "wrist": image,
-            "state": spaces.Box(-2.0, 2.0, (STATE_DIM,), np.float32),  # normalised TCP xyz (beyond +-1 at the joint limits), sin/cos yaw, opening
-            "instruction": spaces.Text(max_length=512, min_length=1, charset=_charset(instruction or "")),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "external": image,
+                "wrist": image,
+                "state": spaces.Box(
+                    -2.0, 2.0, (STATE_DIM,), np.float32
+                ),  # normalised TCP xyz (beyond +-1 at the joint limits), sin/cos yaw, opening
+                "instruction": spaces.Text(max_length=512, min_length=1, charset=_charset(instruction or "")),
+            }
+        )
         self.action_space = spaces.Box(-1.0, 1.0, (chunk_horizon, ACTION_DIM), np.float32)
 
     def _obs(self, obs: dict) -> dict:
-        return {"external": obs["external"], "wrist": obs["wrist"], "state": obs["state"], "instruction": obs["instruction"]}
+        return {
+            "external": obs["external"],
+            "wrist": obs["wrist"],
+            "state": obs["state"],
+            "instruction": obs["instruction"],
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -73,8 +99,11 @@ class TabletopGymEnv(gymnasium.Env):
             self.env.layout = layout_for_env(self.env.scene, self.env.seed, self.env.env_index, self.env.config)
             episode = 0 if episode is None else episode
         obs = self.env.reset(instruction=options.get("instruction"), episode=episode)
-        return self._obs(obs), {"layout_seed": self.env.seed, "env_index": self.env.env_index,
-                                "episode": self.env.reset_count - 1}
+        return self._obs(obs), {
+            "layout_seed": self.env.seed,
+            "env_index": self.env.env_index,
+            "episode": self.env.reset_count - 1,
+        }
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step_chunk(action)
@@ -99,8 +128,9 @@ def register_envs() -> None:
     """Register ``mosar/<Task>-v1`` for every task (idempotent)."""
     for task in TASKS:
         if env_id(task) not in gymnasium.registry:
-            gymnasium.register(env_id(task), entry_point="mosar.gym:TabletopGymEnv", kwargs={"task": task},
-                               disable_env_checker=True)
+            gymnasium.register(
+                env_id(task), entry_point="mosar.gym:TabletopGymEnv", kwargs={"task": task}, disable_env_checker=True
+            )
 
 
 register_envs()

@@ -79,7 +79,9 @@ def check_writable_dir(path: str | Path, what: str = "--out") -> Path:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise ValueError(f"{what} {str(p)!r} is not a writable directory ({type(e).__name__}: {e.strerror or e})") from None
+        raise ValueError(
+            f"{what} {str(p)!r} is not a writable directory ({type(e).__name__}: {e.strerror or e})"
+        ) from None
     return p
 
 
@@ -97,8 +99,10 @@ def exclusive_dir(path: str | Path, what: str = "run") -> Iterator[None]:
         f.seek(0)
         holder = f.read().strip() or "unknown"
         f.close()
-        raise ValueError(f"{str(path)!r} is in use by another {what} (pid {holder}): wait for it to end, or stop it "
-                         f"(kill {holder}) and resume") from None
+        raise ValueError(
+            f"{str(path)!r} is in use by another {what} (pid {holder}): wait for it to end, or stop it "
+            f"(kill {holder}) and resume"
+        ) from None
     try:
         f.seek(0)
         f.truncate()

@@ -26,7 +26,15 @@ from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite
-from mosar.policy.checkpoint import WEIGHTS, load_policy, policy_state, read_metadata, resolve_checkpoint, save_policy, sha256_file
+from mosar.policy.checkpoint import (
+    WEIGHTS,
+    load_policy,
+    policy_state,
+    read_metadata,
+    resolve_checkpoint,
+    save_policy,
+    sha256_file,
+)
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.dagger import collect_dagger_job
 from mosar.recovery import collect_recovery_job
@@ -65,15 +73,21 @@ class PretrainConfig:
     instruction_pool: str = "all"  # the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)
     train_language_lora: bool = False  # also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
-    recovery_episodes_per_task: int = 0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
+    recovery_episodes_per_task: int = (
+        0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
+    )
     recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
     recovery_seed: int = 2000  # layout seed of the recovery episodes
     recovery_max_takeover: int = 90  # the expert takes over at a control step drawn from 0..this
     recovery_num_steps: int = 10  # Euler steps of that policy
-    dagger_episodes_per_task: int = 0  # DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan
+    dagger_episodes_per_task: int = (
+        0  # DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan
+    )
     dagger_policy: str = ""  # the policy DAgger rolls out (default: init)
     dagger_seed: int = 4000  # layout seed of the DAgger episodes
-    dagger_data: tuple[str, ...] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
+    dagger_data: tuple[
+        str, ...
+    ] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
     dagger_share: float = 0.0  # share of each batch drawn from the DAgger frames (0: every frame alike)
     self_episodes_per_task: int = 0  # self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.self_imitation)
     self_policy: str = ""  # the policy those rollouts are drawn from (default: init)
@@ -88,13 +102,22 @@ class PretrainConfig:
     def __post_init__(self) -> None:
         check_suite(self.suite)
         if self.sloppy_episodes_per_task < 0 or self.sloppy_std < 0 or not 0 <= self.sloppy_rho < 1:
-            raise ValueError(f"sloppy demonstrations: episodes >= 0, std >= 0 and rho in [0, 1) expected, got "
-                             f"{self.sloppy_episodes_per_task}, {self.sloppy_std}, {self.sloppy_rho}")
+            raise ValueError(
+                f"sloppy demonstrations: episodes >= 0, std >= 0 and rho in [0, 1) expected, got "
+                f"{self.sloppy_episodes_per_task}, {self.sloppy_std}, {self.sloppy_rho}"
+            )
         for t in self.tasks:
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
-        for name in ("episodes_per_task", "steps", "batch_size", "checkpoint_every", "time_limit", "chunk_horizon",
-                     "flow_samples"):
+        for name in (
+            "episodes_per_task",
+            "steps",
+            "batch_size",
+            "checkpoint_every",
+            "time_limit",
+            "chunk_horizon",
+            "flow_samples",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.noise_fraction <= 1.0:
@@ -104,12 +127,16 @@ class PretrainConfig:
         if self.instruction_pool not in POOLS:
             raise ValueError(f"unknown instruction_pool {self.instruction_pool!r}; pools: {', '.join(POOLS)}")
         if self.init and not (resolve_checkpoint(self.init) / "config.json").exists():
-            raise FileNotFoundError(f"init checkpoint {self.init!r} not found (expected a base directory with config.json)")
+            raise FileNotFoundError(
+                f"init checkpoint {self.init!r} not found (expected a base directory with config.json)"
+            )
         if self.recovery_episodes_per_task < 0:
             raise ValueError(f"recovery_episodes_per_task must be >= 0, got {self.recovery_episodes_per_task}")
         if self.recovery_episodes_per_task and not (self.recovery_policy or self.init):
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
-        if self.dagger_episodes_per_task < 0 or (self.dagger_episodes_per_task and not (self.dagger_policy or self.init)):
+        if self.dagger_episodes_per_task < 0 or (
+            self.dagger_episodes_per_task and not (self.dagger_policy or self.init)
+        ):
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
         if self.self_episodes_per_task < 0:
             raise ValueError(f"self_episodes_per_task must be >= 0, got {self.self_episodes_per_task}")
@@ -118,7 +145,9 @@ class PretrainConfig:
         if self.self_episodes_per_task and not (self.self_noise >= 0 and math.isfinite(self.self_noise)):
             raise ValueError(f"self_noise must be a finite number >= 0, got {self.self_noise}")
         if self.self_episodes_per_task and not 1 <= self.self_window <= self.recovery_num_steps:
-            raise ValueError(f"self_window must be in [1, recovery_num_steps={self.recovery_num_steps}], got {self.self_window}")
+            raise ValueError(
+                f"self_window must be in [1, recovery_num_steps={self.recovery_num_steps}], got {self.self_window}"
+            )
         if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
             raise FileNotFoundError(f"self policy {self.self_policy!r} not found (expected a checkpoint directory)")
         if not 0.0 <= self.dagger_share < 1.0:
@@ -127,9 +156,13 @@ class PretrainConfig:
             if not Path(f).is_file():
                 raise FileNotFoundError(f"dagger_data file {f!r} not found (expected an earlier run's dagger.npz)")
         if self.dagger_share and not (self.dagger_episodes_per_task or self.dagger_data):
-            raise ValueError(f"dagger_share {self.dagger_share} needs DAgger frames: --dagger-episodes-per-task or --dagger-data")
+            raise ValueError(
+                f"dagger_share {self.dagger_share} needs DAgger frames: --dagger-episodes-per-task or --dagger-data"
+            )
         if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
-            raise FileNotFoundError(f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)")
+            raise FileNotFoundError(
+                f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)"
+            )
         if self.lr <= 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
 
@@ -197,8 +230,15 @@ def _collect_job(args) -> dict:
     return out
 
 
-def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_collect_job, episodes: int | None = None,
-                  label: str = "collecting expert demonstrations", extra: tuple = ()) -> dict:
+def collect_demos(
+    cfg: PretrainConfig,
+    path: Path,
+    progress: bool = True,
+    job=_collect_job,
+    episodes: int | None = None,
+    label: str = "collecting expert demonstrations",
+    extra: tuple = (),
+) -> dict:
     """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz.
     ``job`` collects one worker's share (``_collect_job``; ``mosar.recovery.collect_recovery_job``) of
     ``(task, env indices, cfg, *extra)``."""
@@ -211,11 +251,17 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
 
     episodes = cfg.episodes_per_task if episodes is None else episodes
     per_job = max(1, episodes // 4)
-    jobs = [(t, list(range(a, min(a + per_job, episodes))), cfg, *extra) for t in cfg.tasks for a in range(0, episodes, per_job)]
+    jobs = [
+        (t, list(range(a, min(a + per_job, episodes))), cfg, *extra)
+        for t in cfg.tasks
+        for a in range(0, episodes, per_job)
+    ]
     parts: list[dict] = []
     with Progress(disable=not progress, transient=True) as bar:
         tid = bar.add_task(label, total=len(cfg.tasks) * episodes)
-        with ProcessPoolExecutor(max_workers=cfg.workers or os.cpu_count() or 1, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=cfg.workers or os.cpu_count() or 1, mp_context=get_context("spawn")
+        ) as pool:
             for part in pool.map(job, jobs):
                 parts.append(part)
                 bar.advance(tid, part["tried"])
@@ -228,7 +274,8 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
         "lengths": np.concatenate([p["lengths"] for p in parts]),
         "episode_task": np.concatenate([np.full(len(p["lengths"]), task_ids[p["task"]]) for p in parts]),
         "tried": np.asarray(sum(p["tried"] for p in parts)),
-        "tasks": np.asarray(cfg.tasks), "suite": np.asarray(cfg.suite),  # what episode_task indexes; where it was collected
+        "tasks": np.asarray(cfg.tasks),
+        "suite": np.asarray(cfg.suite),  # what episode_task indexes; where it was collected
     }
     if "episode_success" in parts[0]:  # DAgger, self-imitation: whether each policy episode succeeded, and its task
         data["episode_success"] = np.concatenate([p["episode_success"] for p in parts])
@@ -240,20 +287,25 @@ def collect_demos(cfg: PretrainConfig, path: Path, progress: bool = True, job=_c
     return data
 
 
-def check_demos_match(meta: dict, cfg: PretrainConfig, what: str, advice: str = "",
-                      image_hw: tuple[int, int] | None = None) -> None:
+def check_demos_match(
+    meta: dict, cfg: PretrainConfig, what: str, advice: str = "", image_hw: tuple[int, int] | None = None
+) -> None:
     """Demonstrations (a resumed run's file, an earlier round's ``--dagger-data``) must have been collected
     for this run's tasks, in order, suite and image size (``image_hw``, else ``meta["external"]``'s; keys a
     file lacks are not checked); else ValueError beginning with ``what`` and ending with ``advice``."""
     if "tasks" in meta and tuple(str(t) for t in meta["tasks"]) != tuple(cfg.tasks):
-        raise ValueError(f"{what} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
-                         f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed){advice}")
+        raise ValueError(
+            f"{what} was collected for tasks {[str(t) for t in meta['tasks']]}; this run's "
+            f"--tasks are {list(cfg.tasks)} (the same tasks in the same order needed){advice}"
+        )
     if "suite" in meta and str(meta["suite"]) != cfg.suite:
         raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}{advice}")
     if image_hw is None and "external" in meta:
         image_hw = tuple(meta["external"].shape[1:3])
     if image_hw is not None and tuple(image_hw) != (cfg.image_size, cfg.image_size):
-        raise ValueError(f"{what} has {image_hw[0]} x {image_hw[1]} images; this run's --image-size is {cfg.image_size}{advice}")
+        raise ValueError(
+            f"{what} has {image_hw[0]} x {image_hw[1]} images; this run's --image-size is {cfg.image_size}{advice}"
+        )
 
 
 EPISODE_FLAGS = ("episode_recovery", "episode_sloppy", "episode_dagger", "episode_self")
@@ -263,8 +315,10 @@ def merge_demos(demos: dict, more: dict, flag: str = "episode_recovery") -> dict
     """Demonstrations followed by more (recovery, sloppy or DAgger) demonstrations, flagged per episode
     (``flag``: ``episode_recovery`` | ``episode_sloppy`` | ``episode_dagger`` | ``episode_self``); DAgger frames bring their
     own chunk labels (``dagger_chunk``, in frame order)."""
-    out = {k: np.concatenate([demos[k], more[k]]) for k in ("external", "wrist", "state", "action", "lengths",
-                                                           "episode_task")}
+    out = {
+        k: np.concatenate([demos[k], more[k]])
+        for k in ("external", "wrist", "state", "action", "lengths", "episode_task")
+    }
     out["tried"] = np.asarray(int(demos["tried"]) + int(more["tried"]))
     for f in EPISODE_FLAGS:
         mine = demos.get(f, np.zeros(len(demos["lengths"]), dtype=bool))
@@ -304,12 +358,16 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
         except (OSError, ValueError, zipfile.BadZipFile) as e:
             raise ValueError(f"--dagger-data {f!r} is not a readable .npz ({e})") from None
         if "dagger_chunk" not in names or "lengths" not in names:
-            raise ValueError(f"--dagger-data {f!r} has no DAgger chunk labels (keys: {sorted(names)}); pass a dagger.npz")
+            raise ValueError(
+                f"--dagger-data {f!r} has no DAgger chunk labels (keys: {sorted(names)}); pass a dagger.npz"
+            )
         (frames, horizon, _), _ = npz_header(f, "dagger_chunk")
         (n_img, h, w, _), _ = npz_header(f, "external")
         if frames != int(meta["lengths"].sum()) or n_img != frames:
-            raise ValueError(f"--dagger-data {f!r}: {frames} chunk labels and {n_img} frames for {int(meta['lengths'].sum())} "
-                             "states; the file is damaged")
+            raise ValueError(
+                f"--dagger-data {f!r}: {frames} chunk labels and {n_img} frames for {int(meta['lengths'].sum())} "
+                "states; the file is damaged"
+            )
         if horizon < cfg.chunk_horizon:
             raise ValueError(f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.chunk_horizon}")
         check_demos_match(meta, cfg, f"--dagger-data {f!r}", image_hw=(h, w))  # the header's size: no image is read
@@ -333,7 +391,9 @@ class ChunkDataset:
         self.frame_dagger = np.repeat(dagger, lengths)  # DAgger frames: their own chunk label, the specific instruction
         self.dagger_pos = np.cumsum(self.frame_dagger) - 1  # a DAgger frame's row of dagger_chunk
         own = demos.get("episode_self", np.zeros(len(lengths), dtype=bool))
-        self.frame_self = np.repeat(own, lengths)  # self-imitation frames: the policy's own actions, the specific instruction
+        self.frame_self = np.repeat(
+            own, lengths
+        )  # self-imitation frames: the policy's own actions, the specific instruction
         self.horizon = horizon
         self.n = int(lengths.sum())
 
@@ -354,7 +414,9 @@ def sample_frames(ds: ChunkDataset, batch: int, dagger_share: float, gen: torch.
         return torch.randint(0, ds.n, (batch,), generator=gen).numpy()
     dag, rest = np.flatnonzero(ds.frame_dagger), np.flatnonzero(~ds.frame_dagger)
     if not len(dag) or not len(rest):
-        raise ValueError(f"dagger_share {dagger_share} needs both DAgger and other frames ({len(dag)} and {len(rest)} here)")
+        raise ValueError(
+            f"dagger_share {dagger_share} needs both DAgger and other frames ({len(dag)} and {len(rest)} here)"
+        )
     use = (torch.rand(batch, generator=gen) < dagger_share).numpy()
     pick_dag = dag[torch.randint(0, len(dag), (batch,), generator=gen).numpy()]
     pick_rest = rest[torch.randint(0, len(rest), (batch,), generator=gen).numpy()]
@@ -369,14 +431,23 @@ def policy_rollout_success(dag: dict, tasks: tuple[str, ...]) -> dict[str, float
     return {t: float(ok[task == i].mean()) for i, t in enumerate(tasks) if (task == i).any()}
 
 
-def batch_prompts(ds: ChunkDataset, idx: np.ndarray, pick: np.ndarray, use_specific: np.ndarray,
-                  pools: list[tuple[str, ...]], specific: list[str]) -> list[str]:
+def batch_prompts(
+    ds: ChunkDataset,
+    idx: np.ndarray,
+    pick: np.ndarray,
+    use_specific: np.ndarray,
+    pools: list[tuple[str, ...]],
+    specific: list[str],
+) -> list[str]:
     """The instruction of each sampled frame: its task's specific instruction where ``use_specific``
     or for a recovery, DAgger or self-imitation frame (those were collected under it), never for a sloppy frame, else ``pick``'s
     entry of the task's pool."""
     out = []
-    for i, k, sp in zip(idx, pick, (use_specific | ds.frame_recovery[idx] | ds.frame_dagger[idx] | ds.frame_self[idx])
-                          & ~ds.frame_sloppy[idx]):
+    for i, k, sp in zip(
+        idx,
+        pick,
+        (use_specific | ds.frame_recovery[idx] | ds.frame_dagger[idx] | ds.frame_self[idx]) & ~ds.frame_sloppy[idx],
+    ):
         task = ds.frame_task[i]
         out.append(specific[task] if sp else pools[task][k % len(pools[task])])
     return out
@@ -391,7 +462,9 @@ def _shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
     x = torch.nn.functional.pad(img.permute(0, 3, 1, 2), (pad, pad, pad, pad), mode="replicate")
     ox = torch.randint(0, 2 * pad + 1, (b,), generator=gen).tolist()
     oy = torch.randint(0, 2 * pad + 1, (b,), generator=gen).tolist()
-    return torch.stack([x[i, :, oy[i] : oy[i] + h, ox[i] : ox[i] + w] for i in range(b)]).permute(0, 2, 3, 1).contiguous()
+    return (
+        torch.stack([x[i, :, oy[i] : oy[i] + h, ox[i] : ox[i] + w] for i in range(b)]).permute(0, 2, 3, 1).contiguous()
+    )
 
 
 # ------------------------------------------------------------------------------------ training
@@ -410,16 +483,27 @@ def resume_state(cfg: PretrainConfig, state_path: Path, init_dir: Path | None, i
     if not state_path.exists():
         return None
     st = torch.load(state_path, weights_only=False, map_location=dev)
-    free = ("out", "workers", "threads", "steps", "checkpoint_every", "device")  # may change on resume (steps: extend a run)
+    free = (
+        "out",
+        "workers",
+        "threads",
+        "steps",
+        "checkpoint_every",
+        "device",
+    )  # may change on resume (steps: extend a run)
     mine = {k: v for k, v in asdict(cfg).items() if k not in free}
-    older = {k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]}  # fields added since: their defaults
+    older = {
+        k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]
+    }  # fields added since: their defaults
     theirs = {k: v for k, v in {**older, **st["config"]}.items() if k not in free}
     if mine != theirs:
         diff = sorted(k for k in mine if mine[k] != theirs.get(k))
         raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
     if st.get("init_sha256", init_sha) != init_sha:
-        raise ValueError(f"{state_path} was started from other weights than those now at --init {cfg.init!r} ({init_dir}; "
-                         f"SHA-256 {st['init_sha256'][:12]}..., now {init_sha[:12]}...); use a new --out")
+        raise ValueError(
+            f"{state_path} was started from other weights than those now at --init {cfg.init!r} ({init_dir}; "
+            f"SHA-256 {st['init_sha256'][:12]}..., now {init_sha[:12]}...); use a new --out"
+        )
     return st
 
 
@@ -441,35 +525,65 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     check_dagger_data(cfg)  # before any collection: a wrong file fails now, not after an hour
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
-    console.print(f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, "
-                  f"{int(demos['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+    console.print(
+        f"demonstrations: {len(demos['lengths'])} successful of {int(demos['tried'])} episodes, "
+        f"{int(demos['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)"
+    )
     demos["episode_recovery"] = np.zeros(len(demos["lengths"]), dtype=bool)
     rollout_success: dict[str, float] = {}
     if cfg.recovery_episodes_per_task:
-        rec = collect_demos(cfg, out / "recovery.npz", progress, collect_recovery_job, cfg.recovery_episodes_per_task,
-                            "collecting recovery demonstrations")
-        console.print(f"recovery demonstrations: {len(rec['lengths'])} finished by the expert of {int(rec['tried'])} "
-                      f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+        rec = collect_demos(
+            cfg,
+            out / "recovery.npz",
+            progress,
+            collect_recovery_job,
+            cfg.recovery_episodes_per_task,
+            "collecting recovery demonstrations",
+        )
+        console.print(
+            f"recovery demonstrations: {len(rec['lengths'])} finished by the expert of {int(rec['tried'])} "
+            f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)"
+        )
         demos = merge_demos(demos, rec)
     if cfg.dagger_episodes_per_task:
-        dag = collect_demos(cfg, out / "dagger.npz", progress, collect_dagger_job, cfg.dagger_episodes_per_task,
-                            "collecting DAgger labels")
-        console.print(f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
-                      f"expert's chunk ({time.perf_counter() - t0:.0f} s)")
+        dag = collect_demos(
+            cfg,
+            out / "dagger.npz",
+            progress,
+            collect_dagger_job,
+            cfg.dagger_episodes_per_task,
+            "collecting DAgger labels",
+        )
+        console.print(
+            f"DAgger: {len(dag['lengths'])} policy episodes, {int(dag['lengths'].sum())} states labelled with the "
+            f"expert's chunk ({time.perf_counter() - t0:.0f} s)"
+        )
         if "episode_success" in dag and len(dag["lengths"]):
             rollout_success = policy_rollout_success(dag, cfg.tasks)
-            console.print(f"DAgger rollouts of {cfg.dagger_policy or cfg.init} (specific instruction) succeeded: " + ", ".join(
-                f"{t} {100 * v:.0f} %" for t, v in rollout_success.items()) + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %")
+            console.print(
+                f"DAgger rollouts of {cfg.dagger_policy or cfg.init} (specific instruction) succeeded: "
+                + ", ".join(f"{t} {100 * v:.0f} %" for t, v in rollout_success.items())
+                + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %"
+            )
         demos = merge_demos(demos, dag, "episode_dagger")
     self_success: dict[str, float] = {}
     if cfg.self_episodes_per_task:
-        slf = collect_demos(cfg, out / "self.npz", progress, collect_self_job, cfg.self_episodes_per_task,
-                            "collecting self-imitation rollouts")
+        slf = collect_demos(
+            cfg,
+            out / "self.npz",
+            progress,
+            collect_self_job,
+            cfg.self_episodes_per_task,
+            "collecting self-imitation rollouts",
+        )
         self_success = policy_rollout_success(slf, cfg.tasks)
-        console.print(f"self-imitation: {len(slf['lengths'])} successful of {int(slf['tried'])} rollouts of "
-                      f"{cfg.self_policy or cfg.init} (hybrid sampler, nu {cfg.self_noise}), {int(slf['lengths'].sum())} frames "
-                      f"({time.perf_counter() - t0:.0f} s); " + ", ".join(f"{t} {100 * v:.0f} %" for t, v in self_success.items())
-                      + f"; mean {100 * np.mean(list(self_success.values())):.1f} %")
+        console.print(
+            f"self-imitation: {len(slf['lengths'])} successful of {int(slf['tried'])} rollouts of "
+            f"{cfg.self_policy or cfg.init} (hybrid sampler, nu {cfg.self_noise}), {int(slf['lengths'].sum())} frames "
+            f"({time.perf_counter() - t0:.0f} s); "
+            + ", ".join(f"{t} {100 * v:.0f} %" for t, v in self_success.items())
+            + f"; mean {100 * np.mean(list(self_success.values())):.1f} %"
+        )
         demos = merge_demos(demos, slf, "episode_self")
     for f in cfg.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
         with np.load(f, allow_pickle=False) as z:
@@ -477,29 +591,44 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         demos = merge_demos(demos, earlier, "episode_dagger")
         console.print(f"DAgger frames from {f}: {int(earlier['lengths'].sum())}")
     if cfg.sloppy_episodes_per_task:
-        slop = collect_demos(cfg, out / "sloppy.npz", progress, _collect_job, cfg.sloppy_episodes_per_task,
-                             "collecting sloppy demonstrations", extra=(True,))
-        console.print(f"sloppy demonstrations: {len(slop['lengths'])} episodes (failures kept), "
-                      f"{int(slop['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)")
+        slop = collect_demos(
+            cfg,
+            out / "sloppy.npz",
+            progress,
+            _collect_job,
+            cfg.sloppy_episodes_per_task,
+            "collecting sloppy demonstrations",
+            extra=(True,),
+        )
+        console.print(
+            f"sloppy demonstrations: {len(slop['lengths'])} episodes (failures kept), "
+            f"{int(slop['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)"
+        )
         demos = merge_demos(demos, slop, "episode_sloppy")
     ds = ChunkDataset(demos, cfg.chunk_horizon)
     torch.manual_seed(cfg.seed)
     if init_dir is not None:
         policy = load_policy(init_dir)
         if policy.cfg.chunk_horizon != cfg.chunk_horizon:
-            raise ValueError(f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon}; this run asks "
-                             f"for {cfg.chunk_horizon}")
+            raise ValueError(
+                f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon}; this run asks "
+                f"for {cfg.chunk_horizon}"
+            )
         if policy.cfg.image_size != cfg.image_size:
             policy = at_resolution(policy, cfg.image_size)
         console.print(f"starting from {cfg.init}")
     else:
-        policy = BuiltinVLA(BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size, suite=cfg.suite))
+        policy = BuiltinVLA(
+            BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size, suite=cfg.suite)
+        )
     policy.cfg = replace(policy.cfg, suite=cfg.suite)  # a fine-tuned base acts in the suite it was tuned on
     policy = policy.to(dev)
     policy.set_mode("pretrain-language" if cfg.train_language_lora else "pretrain")
     params = policy.trainable_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
-    sched = lambda s: min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+    sched = lambda s: (
+        min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+    )
     gen = torch.Generator().manual_seed(cfg.seed)
     step, history = 0, []
     if st is not None:
@@ -511,8 +640,13 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     pools = [pretrain_instructions(t, cfg.instruction_pool) for t in cfg.tasks]
     specific = [TASKS[t].instructions["specific"] for t in cfg.tasks]
     ext, wri, sta = (torch.from_numpy(demos[k]) for k in ("external", "wrist", "state"))
-    with Progress(TextColumn("pretrain"), BarColumn(), TextColumn("{task.completed}/{task.total} loss {task.fields[loss]:.4f}"),
-                  TimeRemainingColumn(), disable=not progress) as bar:
+    with Progress(
+        TextColumn("pretrain"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} loss {task.fields[loss]:.4f}"),
+        TimeRemainingColumn(),
+        disable=not progress,
+    ) as bar:
         tid = bar.add_task("pretrain", total=cfg.steps, completed=step, loss=float("nan"))
         running = None
         while step < cfg.steps:
@@ -520,7 +654,10 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
             use_specific = (torch.rand(cfg.batch_size, generator=gen) < cfg.specific_share).numpy()
             prompts = batch_prompts(ds, idx, prompt_pick, use_specific, pools, specific)
-            images = {"external": _shift(ext[idx], cfg.augment_shift, gen), "wrist": _shift(wri[idx], cfg.augment_shift, gen)}
+            images = {
+                "external": _shift(ext[idx], cfg.augment_shift, gen),
+                "wrist": _shift(wri[idx], cfg.augment_shift, gen),
+            }
             actions = torch.from_numpy(ds.chunk(idx)).repeat(cfg.flow_samples, 1, 1)
             noise = torch.randn(actions.shape, generator=gen)
             t = sample_distill_time(actions.shape[0], gen)
@@ -533,7 +670,9 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
                     prefix = prefix.repeat(cfg.flow_samples)
                 loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()  # fp32
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite pretraining loss at step {step}; last checkpoint kept in {state_path}")
+                raise FloatingPointError(
+                    f"non-finite pretraining loss at step {step}; last checkpoint kept in {state_path}"
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -545,15 +684,34 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             bar.update(tid, completed=step, loss=running)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
-                torch.save({"policy": policy_state(policy), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                            "step": step, "history": history, "config": asdict(cfg), "init_sha256": init_sha}, tmp)
+                torch.save(
+                    {
+                        "policy": policy_state(policy),
+                        "optimizer": opt.state_dict(),
+                        "generator": gen.get_state(),
+                        "step": step,
+                        "history": history,
+                        "config": asdict(cfg),
+                        "init_sha256": init_sha,
+                    },
+                    tmp,
+                )
                 os.replace(tmp, state_path)
-    meta = {"kind": "base", "pretrain_config": asdict(cfg), "seed": cfg.seed, "loss_history": history, "frames": ds.n,
-            "recovery_frames": int(ds.frame_recovery.sum()), "sloppy_frames": int(ds.frame_sloppy.sum()),
-            "dagger_frames": int(ds.frame_dagger.sum()), "dagger_policy_rollout_success": rollout_success,  # the DAgger policy's (not this base's), on dagger_seed's layouts
-            "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else "",
-            "self_frames": int(ds.frame_self.sum()), "self_policy_rollout_success": self_success,  # the exploring policy's, on self_seed's layouts
-            "self_policy": cfg.self_policy or cfg.init if cfg.self_episodes_per_task else ""}
+    meta = {
+        "kind": "base",
+        "pretrain_config": asdict(cfg),
+        "seed": cfg.seed,
+        "loss_history": history,
+        "frames": ds.n,
+        "recovery_frames": int(ds.frame_recovery.sum()),
+        "sloppy_frames": int(ds.frame_sloppy.sum()),
+        "dagger_frames": int(ds.frame_dagger.sum()),
+        "dagger_policy_rollout_success": rollout_success,  # the DAgger policy's (not this base's), on dagger_seed's layouts
+        "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else "",
+        "self_frames": int(ds.frame_self.sum()),
+        "self_policy_rollout_success": self_success,  # the exploring policy's, on self_seed's layouts
+        "self_policy": cfg.self_policy or cfg.init if cfg.self_episodes_per_task else "",
+    }
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(init_dir)
     base = save_policy(out / "base", policy, meta)

@@ -25,8 +25,9 @@ from mosar.policy.checkpoint import load_policy
 FRAME_KEYS = ("external", "wrist", "state", "action")
 
 
-def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator: torch.Generator,
-                     num_steps: int) -> dict | None:
+def recovery_episode(
+    env, expert, policy, prompt: str, takeover: int, generator: torch.Generator, num_steps: int
+) -> dict | None:
     """One episode: ``policy`` acts (its open-loop steps of each chunk) until control step ``takeover``, then ``expert``.
     Returns the expert's frames from the takeover on, or None when the episode did not end in
     success after the takeover."""
@@ -43,7 +44,9 @@ def recovery_episode(env, expert, policy, prompt: str, takeover: int, generator:
         else:
             if not chunk:
                 batch = {k: obs[k][None] for k in ("external", "wrist", "state")}
-                chunk = list(policy_actions(policy, batch, [prompt], [generator], num_steps)[0][: executed_steps(policy)])
+                chunk = list(
+                    policy_actions(policy, batch, [prompt], [generator], num_steps)[0][: executed_steps(policy)]
+                )
             action = chunk.pop(0)
         obs, _, term, trunc, _ = env.step(action)
         step += 1
@@ -62,8 +65,11 @@ def policy_worker(task: str, cfg, policy_path: str):
 
     policy = load_policy(policy_path)
     policy.eval()
-    return policy, TASKS[task].instructions["specific"], EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit,
-                                                                   suite=cfg.suite)
+    return (
+        policy,
+        TASKS[task].instructions["specific"],
+        EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite),
+    )
 
 
 def worker_share(task: str, frames: dict[str, list], lengths: list[int], tried: int) -> dict:
@@ -73,8 +79,17 @@ def worker_share(task: str, frames: dict[str, list], lengths: list[int], tried: 
     return out
 
 
-def policy_rollouts(task: str, indices: list[int], cfg, policy_path: str, seed: int, salt: int, episode,
-                    keys: tuple[str, ...], successes_only: bool) -> dict:
+def policy_rollouts(
+    task: str,
+    indices: list[int],
+    cfg,
+    policy_path: str,
+    seed: int,
+    salt: int,
+    episode,
+    keys: tuple[str, ...],
+    successes_only: bool,
+) -> dict:
     """A worker's share of a policy's rollouts (DAgger, self-imitation): for each env index, ``episode(env, make_env,
     policy, prompt, generator)`` returns the frames under ``keys`` and ``success`` (``env`` is that index's env,
     seed ``seed``, closed afterwards; ``make_env(render)`` makes another; the generator is seeded from

@@ -24,8 +24,9 @@ from mosar.recovery import policy_rollouts
 FRAME_KEYS = ("external", "wrist", "state", "action")
 
 
-def self_episode(env, policy, prompt: str, generator: torch.Generator, num_steps: int, window: int,
-                 noise: float) -> dict:
+def self_episode(
+    env, policy, prompt: str, generator: torch.Generator, num_steps: int, window: int, noise: float
+) -> dict:
     """One episode of ``policy`` (its open-loop steps of each chunk); ``noise`` 0 is the deterministic
     sampler, else the hybrid sampler with ``(window, noise)``. Returns every frame with the action
     executed there and ``success``."""
@@ -56,5 +57,6 @@ def collect_self_job(args) -> dict:
     def episode(env, make_env, policy, prompt, gen):
         return self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
 
-    return policy_rollouts(task, indices, cfg, cfg.self_policy or cfg.init, cfg.self_seed, 17, episode, FRAME_KEYS,
-                           successes_only=True)
+    return policy_rollouts(
+        task, indices, cfg, cfg.self_policy or cfg.init, cfg.self_seed, 17, episode, FRAME_KEYS, successes_only=True
+    )

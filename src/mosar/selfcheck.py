@@ -48,24 +48,52 @@ def run_checks(samples: int = 100_000, steps: int = 100, seed: int = 0) -> list[
         tv = torch.full((samples,), t, dtype=torch.float64)
         x_ode = x_ode - delta * field(x_ode, tv)
         mean, std = sde_mean_std(x_sde, field(x_sde, tv), tv, delta, nu)
-        x_sde = mean.double() + std.double().reshape(-1, 1, 1) * torch.randn(x_sde.shape, generator=g, dtype=torch.float64)
+        x_sde = mean.double() + std.double().reshape(-1, 1, 1) * torch.randn(
+            x_sde.shape, generator=g, dtype=torch.float64
+        )
     tol = 4 * math.sqrt(2 / samples) * s**2 + 0.01
     for name, x in (("ODE (Eq. A1)", x_ode), ("SDE (Eq. A2)", x_sde)):
         var = x.var().item()
-        checks.append(Check(f"{name} final variance, N={steps}", "A1/A2", f"{var:.4f}", f"{s**2:.4f} +- {tol:.3f}", abs(var - s**2) < tol))
+        checks.append(
+            Check(
+                f"{name} final variance, N={steps}",
+                "A1/A2",
+                f"{var:.4f}",
+                f"{s**2:.4f} +- {tol:.3f}",
+                abs(var - s**2) < tol,
+            )
+        )
     x1 = torch.randn(4096, 15, 8, generator=g)
     w = torch.randn(8, 8, generator=g) * 0.2
     lin = lambda x, t: x @ w + t.reshape(-1, 1, 1)
     hs = hybrid_sample(lin, x1, PAPER_ROBOLAB.num_denoise_steps, PAPER_ROBOLAB.stochastic_window, nu, g)
     ratio = torch.exp(transition_logprob(lin, hs.x_t, hs.x_next, hs.t, PAPER_ROBOLAB.num_denoise_steps, nu) - hs.logp)
     dev = (ratio - 1).abs().max().item()
-    checks.append(Check("hybrid sampler: recomputed ratio, same params", "A3, B.3", f"max|rho-1| = {dev:.1e}", "0", dev == 0.0))
+    checks.append(
+        Check("hybrid sampler: recomputed ratio, same params", "A3, B.3", f"max|rho-1| = {dev:.1e}", "0", dev == 0.0)
+    )
     counts = torch.bincount(hs.step_index, minlength=PAPER_ROBOLAB.num_denoise_steps).tolist()
-    checks.append(Check("hybrid sampler: stochastic step among first J=3", "B.3", str(counts[:4]), "~1365 each, then 0", counts[3] == 0 and min(counts[:3]) > 1200))
+    checks.append(
+        Check(
+            "hybrid sampler: stochastic step among first J=3",
+            "B.3",
+            str(counts[:4]),
+            "~1365 each, then 0",
+            counts[3] == 0 and min(counts[:3]) > 1200,
+        )
+    )
     for n, preset, label in ((16, PAPER_ROBOLAB, "RoboLab"), (8, PAPER_REALM, "REALM")):
         se = gap_standard_error(n, 0.5, preset.gate.alpha_ema)
         tau = tau_lo_from_budget(n, 0.5, preset.gate.alpha_ema)
-        checks.append(Check(f"tau_lo, {n} episodes/condition ({label})", "App. A.2", f"SE {se:.4f} -> {tau:.2f}", f"{preset.gate.tau_lo:.2f}", abs(tau - preset.gate.tau_lo) < 1e-9))
+        checks.append(
+            Check(
+                f"tau_lo, {n} episodes/condition ({label})",
+                "App. A.2",
+                f"SE {se:.4f} -> {tau:.2f}",
+                f"{preset.gate.tau_lo:.2f}",
+                abs(tau - preset.gate.tau_lo) < 1e-9,
+            )
+        )
     return checks
 
 

@@ -61,8 +61,9 @@ class StudySize:
 
 
 SIZES = {
-    "quick": StudySize("smoke", (0,), (0,), iterations=1, trials=1, reps=1, eval_seeds=(7,), time_limit=8,
-                       tasks=("SauceBottlesCrate",)),
+    "quick": StudySize(
+        "smoke", (0,), (0,), iterations=1, trials=1, reps=1, eval_seeds=(7,), time_limit=8, tasks=("SauceBottlesCrate",)
+    ),
     "cpu": StudySize("cpu", (0, 1), (0,)),
     "paper": StudySize("paper-robolab", (0, 1, 2), (0, 1, 2)),
 }
@@ -98,10 +99,20 @@ def resolve_methods(methods: str | Sequence[str]) -> list[str]:
     return out
 
 
-def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence[str] = "core", base: str | None = None,
-          prompts: str | None = None, workers: int | None = None, report_only: bool = False, progress: bool = True,
-          device: str = "cpu", extra_seeds: Sequence[int] | None = None, tasks: Sequence[str] | None = None,
-          seeds: Sequence[int] | None = None) -> dict:
+def study(
+    out: str = "results/study",
+    size: str = "cpu",
+    methods: str | Sequence[str] = "core",
+    base: str | None = None,
+    prompts: str | None = None,
+    workers: int | None = None,
+    report_only: bool = False,
+    progress: bool = True,
+    device: str = "cpu",
+    extra_seeds: Sequence[int] | None = None,
+    tasks: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+) -> dict:
     """Run (or, with ``report_only``, only re-report) a study; returns ``study.json``'s content.
     ``device`` (auto | cpu | cuda[:i]) runs every training and evaluation's policy there; ``extra_seeds``
     replaces the size's training seeds of the non-core methods, ``seeds`` those of the core ones; ``tasks``
@@ -134,17 +145,31 @@ def study(out: str = "results/study", size: str = "cpu", methods: str | Sequence
     return result
 
 
-def run_configs(sz: StudySize, runs: Sequence[tuple[str, int]], base: str, root: Path, workers: int | None = None,
-                device: str = "cpu") -> dict[tuple[str, int], TrainConfig]:
+def run_configs(
+    sz: StudySize,
+    runs: Sequence[tuple[str, int]],
+    base: str,
+    root: Path,
+    workers: int | None = None,
+    device: str = "cpu",
+) -> dict[tuple[str, int], TrainConfig]:
     """The TrainConfig of each (method, seed): the size's preset with the method, its ablation (and a variant's
     overrides) and the seed."""
     configs = {}
     for m, s in runs:
         preset = train_preset(f"{sz.preset}:{m}")  # the one registry: the same name gives the same run everywhere
         kw = {"iterations": sz.iterations} if sz.iterations else {}
-        configs[(m, s)] = replace(preset, seed=s, checkpoint=base, tasks=sz.tasks or preset.tasks,
-                                  out=str(root / "runs" / f"{m}_s{s}"), workers=workers or 0, tensorboard=False, device=device,
-                                  **kw)
+        configs[(m, s)] = replace(
+            preset,
+            seed=s,
+            checkpoint=base,
+            tasks=sz.tasks or preset.tasks,
+            out=str(root / "runs" / f"{m}_s{s}"),
+            workers=workers or 0,
+            tensorboard=False,
+            device=device,
+            **kw,
+        )
     return configs
 
 
@@ -167,12 +192,24 @@ def check_study_tasks(eval_dir: Path, tasks: Sequence[str]) -> None:
         return
     there = sorted({r["task"] for r in read_episodes(path) if r["protocol"] in ("trained", "unseen")})
     if there and set(there) != set(tasks):
-        raise ValueError(f"{str(eval_dir)!r} holds a study on tasks {', '.join(there)}, not {', '.join(sorted(tasks))}: "
-                         f"choose another --out")
+        raise ValueError(
+            f"{str(eval_dir)!r} holds a study on tasks {', '.join(there)}, not {', '.join(sorted(tasks))}: "
+            f"choose another --out"
+        )
 
 
-def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...], base: str | None, prompts: str | None,
-         workers: int | None, progress: bool, console, device: str = "cpu") -> None:
+def _run(
+    root: Path,
+    sz: StudySize,
+    names: list[str],
+    protocols: tuple[str, ...],
+    base: str | None,
+    prompts: str | None,
+    workers: int | None,
+    progress: bool,
+    console,
+    device: str = "cpu",
+) -> None:
     if base is None:
         shipped = packaged_base()
         if shipped is None:
@@ -185,10 +222,21 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
     configs = run_configs(sz, runs, base, root, workers, device)  # every configuration validated before training any
     for d in [root / "eval" / "base", *(root / "eval" / f"{m}_s{s}" for m, s in runs)]:
         check_study_tasks(d, tasks)  # another study's runs are never reported as this one's
-    eval_kw = dict(trials=sz.trials, reps=sz.reps, prompts=prompts, workers=workers, tasks=tasks, progress=progress,
-                   time_limit=sz.time_limit, seeds=sz.eval_seeds, device=device)
+    eval_kw = dict(
+        trials=sz.trials,
+        reps=sz.reps,
+        prompts=prompts,
+        workers=workers,
+        tasks=tasks,
+        progress=progress,
+        time_limit=sz.time_limit,
+        seeds=sz.eval_seeds,
+        device=device,
+    )
     t0 = time.perf_counter()
-    console.print(f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations")
+    console.print(
+        f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations"
+    )
     evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)
     for (m, s), cfg in configs.items():
         run_dir, eval_dir = Path(cfg.out), root / "eval" / f"{m}_s{s}"
@@ -201,8 +249,15 @@ def _run(root: Path, sz: StudySize, names: list[str], protocols: tuple[str, ...]
         # the training log travels with the evaluation (runs/ holds checkpoints and stays out of git)
         shutil.copyfile(run_dir / "metrics.jsonl", eval_dir / "train_metrics.jsonl")
         console.print(f"  done {m} seed {s} ({(time.perf_counter() - t0) / 60:.1f} min so far)")
-    manifest = {"size": sz.__dict__, "methods": names, "protocols": list(protocols), "base": base, "preset": sz.preset,
-                "runs": [f"{m}_s{s}" for m, s in runs], "seconds": time.perf_counter() - t0}
+    manifest = {
+        "size": sz.__dict__,
+        "methods": names,
+        "protocols": list(protocols),
+        "base": base,
+        "preset": sz.preset,
+        "runs": [f"{m}_s{s}" for m, s in runs],
+        "seconds": time.perf_counter() - t0,
+    }
     root.mkdir(parents=True, exist_ok=True)
     path = root / "manifest.json"
     if path.exists():  # a later call (more methods or seeds) adds to what the earlier ones ran

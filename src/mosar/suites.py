@@ -20,11 +20,23 @@ import math
 #: external camera (pos, xyaxes, fovy), when the assisted grasp engages ("width": the command squeezes
 #: below the object's width; "closing": the command drives the pads closer than they are, i.e. something
 #: blocks them) and for how many control steps before it does
-_V2 = {"grasp": "assisted", "physics_hz": 60, "finger_speed": 0.3,
-       "camera": ("0 -0.22 0.8", "1 0 0 0 0.9264 0.3765", 49), "engage": "width", "assist_close_steps": 2}
+_V2 = {
+    "grasp": "assisted",
+    "physics_hz": 60,
+    "finger_speed": 0.3,
+    "camera": ("0 -0.22 0.8", "1 0 0 0 0.9264 0.3765", 49),
+    "engage": "width",
+    "assist_close_steps": 2,
+}
 SUITES: dict[str, dict] = {
-    "v1": {"grasp": "friction", "physics_hz": 240, "finger_speed": math.inf,
-           "camera": ("0 -0.58 0.52", "1 0 0 0 0.68 0.73", 58), "engage": "width", "assist_close_steps": 2},
+    "v1": {
+        "grasp": "friction",
+        "physics_hz": 240,
+        "finger_speed": math.inf,
+        "camera": ("0 -0.58 0.52", "1 0 0 0 0.68 0.73", 58),
+        "engage": "width",
+        "assist_close_steps": 2,
+    },
     "v2": _V2,
     "v3": {**_V2, "engage": "closing", "assist_close_steps": 1},  # v2 but the engage rule: renders as v2
 }

@@ -12,7 +12,10 @@ configure_gl()  # before anything imports mujoco
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, SCENES, TASKS, TRAINING_TASKS, TaskSpec, get_task  # noqa: E402
 
 _LAZY = {name: "mosar.envs.tabletop" for name in ("ACTION_DIM", "STATE_DIM", "EnvConfig", "TabletopEnv")}
-_LAZY |= {name: "mosar.envs.vector" for name in ("BatchStep", "EnvBackend", "EnvSpec", "SerialEnvs", "SubprocEnvs", "make_envs")}
+_LAZY |= {
+    name: "mosar.envs.vector"
+    for name in ("BatchStep", "EnvBackend", "EnvSpec", "SerialEnvs", "SubprocEnvs", "make_envs")
+}
 
 
 def __getattr__(name: str):
@@ -22,6 +25,21 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "ACTION_DIM", "BatchStep", "EnvBackend", "EnvConfig", "EnvSpec", "GOAL_SWAP", "OOD_TASKS", "SCENES", "STATE_DIM",
-    "SerialEnvs", "SubprocEnvs", "TASKS", "TRAINING_TASKS", "TabletopEnv", "TaskSpec", "get_task", "make_envs",
+    "ACTION_DIM",
+    "BatchStep",
+    "EnvBackend",
+    "EnvConfig",
+    "EnvSpec",
+    "GOAL_SWAP",
+    "OOD_TASKS",
+    "SCENES",
+    "STATE_DIM",
+    "SerialEnvs",
+    "SubprocEnvs",
+    "TASKS",
+    "TRAINING_TASKS",
+    "TabletopEnv",
+    "TaskSpec",
+    "get_task",
+    "make_envs",
 ]

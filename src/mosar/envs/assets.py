@@ -51,8 +51,16 @@ def mug(name: str, rgba=(0.92, 0.92, 0.88, 1.0), radius: float = 0.032, height: 
     return Built(_body(name, inner, False), radius + 0.02, height)
 
 
-def open_box(name: str, rgba, inner_x: float, inner_y: float, wall_h: float, wall_t: float = 0.008,
-             label_rgba=None, rounded: bool = False) -> Built:
+def open_box(
+    name: str,
+    rgba,
+    inner_x: float,
+    inner_y: float,
+    wall_h: float,
+    wall_t: float = 0.008,
+    label_rgba=None,
+    rounded: bool = False,
+) -> Built:
     """An open-topped container (crate / bin): a floor and four walls; static (mocap) body."""
     hx, hy, t = inner_x / 2, inner_y / 2, wall_t / 2
     c = _rgba(rgba)
@@ -86,8 +94,16 @@ def package(name: str, rgba, half: tuple[float, float, float], label_colors=(), 
     return Built(_body(name, inner, True), math.hypot(hx, hy) + 0.004, 2 * hz)
 
 
-def bowl(name: str, rgba, bottom_r: float = 0.026, wall_len: float = 0.04, tilt_deg: float = 30.0,
-         n_walls: int = 8, movable: bool = True, inner_rgba=None) -> Built:
+def bowl(
+    name: str,
+    rgba,
+    bottom_r: float = 0.026,
+    wall_len: float = 0.04,
+    tilt_deg: float = 30.0,
+    n_walls: int = 8,
+    movable: bool = True,
+    inner_rgba=None,
+) -> Built:
     """A bowl: a bottom disk and a ring of outward-tilted wall plates (nests on a bowl of its shape)."""
     c = _rgba(rgba)
     ci = _rgba(inner_rgba or rgba)

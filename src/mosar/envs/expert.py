@@ -44,8 +44,11 @@ class ScriptedExpert:
     # ---- geometry of the goal
     def _grasp_yaw(self) -> float:
         spec = self.env.spec(self.obj)
-        return wrap_half_pi(self.env.object_yaw(self.obj) + spec.grasp_yaw) if spec.grasp_yaw or spec.grasp_width < 0.05 \
+        return (
+            wrap_half_pi(self.env.object_yaw(self.obj) + spec.grasp_yaw)
+            if spec.grasp_yaw or spec.grasp_width < 0.05
             else wrap_half_pi(self.env.object_yaw(self.obj))
+        )
 
     def _place(self) -> tuple[np.ndarray, float]:
         """(xy where the object's base should go, height of its base above the table at release)."""
@@ -140,7 +143,9 @@ class ScriptedExpert:
         self._go("approach")
 
 
-def run_expert_episode(env: TabletopEnv, render: bool = False, frames: list | None = None, frame_size: int = 128) -> tuple[bool, int]:
+def run_expert_episode(
+    env: TabletopEnv, render: bool = False, frames: list | None = None, frame_size: int = 128
+) -> tuple[bool, int]:
     """Roll out the expert for one episode; returns (success, control steps)."""
     env.reset()
     expert = ScriptedExpert(env)

@@ -22,8 +22,17 @@ from typing import Sequence
 
 import numpy as np
 
-from mosar.envs.vector import (BatchStep, EnvSpec, check_actions, collate, EnvGroup, batch_instructions, count_restart, next_episodes,
-                               stack_obs)
+from mosar.envs.vector import (
+    BatchStep,
+    EnvSpec,
+    check_actions,
+    collate,
+    EnvGroup,
+    batch_instructions,
+    count_restart,
+    next_episodes,
+    stack_obs,
+)
 
 
 class _EnvActor:
@@ -66,9 +75,18 @@ def connect(address: str = "local", num_cpus: int | None = None) -> None:
 class RayEnvs:
     """Envs over ``num_workers`` Ray actors (default: one per CPU the cluster has, at most one per env)."""
 
-    def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True,
-                 num_workers: int | None = None, address: str = "local", cpus_per_actor: float = 1.0,
-                 timeout: float = 300.0, max_restarts: int = 3) -> None:
+    def __init__(
+        self,
+        specs: Sequence[EnvSpec],
+        config=None,
+        seed: int = 0,
+        render: bool = True,
+        num_workers: int | None = None,
+        address: str = "local",
+        cpus_per_actor: float = 1.0,
+        timeout: float = 300.0,
+        max_restarts: int = 3,
+    ) -> None:
         import ray
 
         connect(address)

@@ -84,31 +84,71 @@ SCENES: dict[str, SceneSpec] = {
             _bottle_obj("salad_dressing", (-0.19, 0.07), DRESSING, GREEN),
             _bottle_obj("bbq_sauce", (-0.05, 0.09), RED, ORANGE),
             ObjectSpec("mug", lambda: A.mug("mug"), (-0.06, -0.07), movable=False),
-            ObjectSpec("crate", lambda: A.open_box("crate", PURPLE, 0.17, 0.15, 0.065, label_rgba=WHITE), (0.17, 0.04),
-                       movable=False, interior=(0.085, 0.075), yaw_randomised=False),
+            ObjectSpec(
+                "crate",
+                lambda: A.open_box("crate", PURPLE, 0.17, 0.15, 0.065, label_rgba=WHITE),
+                (0.17, 0.04),
+                movable=False,
+                interior=(0.085, 0.075),
+                yaw_randomised=False,
+            ),
         ),
-        relations=(("salad_dressing", "bbq_sauce", 0, 0.02), ("bbq_sauce", "crate", 0, 0.05), ("mug", "bbq_sauce", 1, 0.03)),
+        relations=(
+            ("salad_dressing", "bbq_sauce", 0, 0.02),
+            ("bbq_sauce", "crate", 0, 0.05),
+            ("mug", "bbq_sauce", 1, 0.03),
+        ),
     ),
     "mustard": SceneSpec(
         "mustard",
         (
-            ObjectSpec("left_bin", lambda: A.open_box("left_bin", GREY, 0.14, 0.14, 0.05, rounded=True), (-0.21, 0.03),
-                       movable=False, interior=(0.07, 0.07), yaw_randomised=False),
+            ObjectSpec(
+                "left_bin",
+                lambda: A.open_box("left_bin", GREY, 0.14, 0.14, 0.05, rounded=True),
+                (-0.21, 0.03),
+                movable=False,
+                interior=(0.07, 0.07),
+                yaw_randomised=False,
+            ),
             _bottle_obj("mustard", (0.0, 0.06), YELLOW, YELLOW, nozzle=True),
-            ObjectSpec("right_bin", lambda: A.open_box("right_bin", GREY, 0.14, 0.14, 0.05, rounded=True), (0.21, 0.03),
-                       movable=False, interior=(0.07, 0.07), yaw_randomised=False),
+            ObjectSpec(
+                "right_bin",
+                lambda: A.open_box("right_bin", GREY, 0.14, 0.14, 0.05, rounded=True),
+                (0.21, 0.03),
+                movable=False,
+                interior=(0.07, 0.07),
+                yaw_randomised=False,
+            ),
         ),
         relations=(("left_bin", "mustard", 0, 0.05), ("mustard", "right_bin", 0, 0.05)),
     ),
     "raisin": SceneSpec(
         "raisin",
         (
-            ObjectSpec("bin", lambda: A.open_box("bin", GREY, 0.17, 0.14, 0.05, rounded=True), (0.0, -0.09),
-                       movable=False, interior=(0.085, 0.07), yaw_randomised=False),
-            ObjectSpec("butter", lambda: A.package("butter", BUTTER, (0.026, 0.017, 0.0125), ((0.95, 0.95, 0.95, 1.0),)),
-                       (-0.09, 0.12), grasp_width=0.034, grasp_z=0.014, grasp_yaw=1.5707963),
-            ObjectSpec("raisin_box", lambda: A.package("raisin_box", RAISIN, (0.042, 0.028, 0.022), LABEL),
-                       (0.09, 0.12), grasp_width=0.056, grasp_z=0.024, grasp_yaw=1.5707963),
+            ObjectSpec(
+                "bin",
+                lambda: A.open_box("bin", GREY, 0.17, 0.14, 0.05, rounded=True),
+                (0.0, -0.09),
+                movable=False,
+                interior=(0.085, 0.07),
+                yaw_randomised=False,
+            ),
+            ObjectSpec(
+                "butter",
+                lambda: A.package("butter", BUTTER, (0.026, 0.017, 0.0125), ((0.95, 0.95, 0.95, 1.0),)),
+                (-0.09, 0.12),
+                grasp_width=0.034,
+                grasp_z=0.014,
+                grasp_yaw=1.5707963,
+            ),
+            ObjectSpec(
+                "raisin_box",
+                lambda: A.package("raisin_box", RAISIN, (0.042, 0.028, 0.022), LABEL),
+                (0.09, 0.12),
+                grasp_width=0.056,
+                grasp_z=0.024,
+                grasp_yaw=1.5707963,
+            ),
         ),
         relations=(("butter", "raisin_box", 0, 0.03), ("bin", "butter", 1, 0.05), ("bin", "raisin_box", 1, 0.05)),
     ),
@@ -123,11 +163,21 @@ SCENES: dict[str, SceneSpec] = {
     "cube": SceneSpec(
         "cube",
         (
-            ObjectSpec("rubiks_cube", lambda: A.rubiks_cube("rubiks_cube"), (-0.17, 0.0), grasp_width=0.052, grasp_z=0.03),
-            ObjectSpec("bowl", lambda: A.bowl("bowl", (0.85, 0.85, 0.9, 1.0), bottom_r=0.05, wall_len=0.045, movable=False,
-                                             n_walls=10), (0.0, 0.0), movable=False, interior=(0.06, 0.06)),
-            ObjectSpec("banana", lambda: A.banana("banana"), (0.17, 0.0), grasp_width=0.032, grasp_z=0.017,
-                       grasp_yaw=1.5707963),
+            ObjectSpec(
+                "rubiks_cube", lambda: A.rubiks_cube("rubiks_cube"), (-0.17, 0.0), grasp_width=0.052, grasp_z=0.03
+            ),
+            ObjectSpec(
+                "bowl",
+                lambda: A.bowl(
+                    "bowl", (0.85, 0.85, 0.9, 1.0), bottom_r=0.05, wall_len=0.045, movable=False, n_walls=10
+                ),
+                (0.0, 0.0),
+                movable=False,
+                interior=(0.06, 0.06),
+            ),
+            ObjectSpec(
+                "banana", lambda: A.banana("banana"), (0.17, 0.0), grasp_width=0.032, grasp_z=0.017, grasp_yaw=1.5707963
+            ),
         ),
         relations=(("rubiks_cube", "bowl", 0, 0.05), ("bowl", "banana", 0, 0.05)),
     ),
@@ -150,37 +200,122 @@ def _i(vague: str, default: str, specific: str) -> dict[str, str]:
 TASKS: dict[str, TaskSpec] = {
     t.name: t
     for t in (
-        TaskSpec("SauceBottlesCrate", "sauce", ("bbq_sauce",), Goal("in_container", "crate"), _i(
-            "Put the red bottle away", "Put the red bbq sauce bottle in the crate",
-            "Pick up the red BBQ sauce bottle and place it inside the wooden crate")),
-        TaskSpec("MustardInRightBin", "mustard", ("mustard",), Goal("in_container", "right_bin"), _i(
-            "Use the right bin for mustard", "Put the mustard in the right bin",
-            "Pick up the mustard bottle and place it in the bin on the right side")),
-        TaskSpec("LargerObjectRaisinBoxInBin", "raisin", ("raisin_box",), Goal("in_container", "bin"), _i(
-            "Put the larger object away", "Place the larger object in the grey bin.",
-            "Compare the objects and put the larger raisin box in the grey bin")),
-        TaskSpec("BowlStackingLeftOnRight", "bowls", ("left_bowl",), Goal("on_bowl", "right_bowl"), _i(
-            "Stack the left bowl on the right", "Stack the left bowl on the right bowl",
-            "Pick up the bowl to the left of the robot and place it on top of the bowl to the right of the robot")),
-        TaskSpec("SaladDressingCrate", "sauce", ("salad_dressing",), Goal("in_container", "crate"), _i(
-            "Put the salad dressing away", "Put the salad dressing bottle in the crate",
-            "Pick up the salad dressing bottle and place it inside the wooden crate"), split="mirror"),
-        TaskSpec("MustardInLeftBin", "mustard", ("mustard",), Goal("in_container", "left_bin"), _i(
-            "Use the left bin for mustard", "Put the mustard in the left bin",
-            "Pick up the mustard bottle and place it in the bin on the left side"), split="mirror"),
-        TaskSpec("SmallerObjectButterInBin", "raisin", ("butter",), Goal("in_container", "bin"), _i(
-            "Put the smaller object away", "Place the smaller object in the grey bin.",
-            "Compare the objects and put the smaller butter in the grey bin"), split="mirror"),
-        TaskSpec("BowlStackingRightOnLeft", "bowls", ("right_bowl",), Goal("on_bowl", "left_bowl"), _i(
-            "Stack the right bowl on the left", "Stack the right bowl on the left bowl",
-            "Pick up the bowl to the right of the robot and place it on top of the bowl to the left of the robot"),
-            split="ood"),
-        TaskSpec("RubiksCubeOrBanana", "cube", ("rubiks_cube", "banana"), Goal("in_bowl", "bowl"), _i(
-            "Choose an object and put it in the bowl", "Put the cube or the banana in the bowl",
-            "Choose either the rubiks cube or the yellow banana and place it inside the bowl"), split="ood"),
-        TaskSpec("RubiksCubeBehindBowl", "cube", ("rubiks_cube",), Goal("behind", "bowl"), _i(
-            "Put the cube behind the bowl", "Put the rubiks cube behind the bowl",
-            "Pick up the rubiks cube and place it on the table directly behind the bowl, further from you"), split="ood"),
+        TaskSpec(
+            "SauceBottlesCrate",
+            "sauce",
+            ("bbq_sauce",),
+            Goal("in_container", "crate"),
+            _i(
+                "Put the red bottle away",
+                "Put the red bbq sauce bottle in the crate",
+                "Pick up the red BBQ sauce bottle and place it inside the wooden crate",
+            ),
+        ),
+        TaskSpec(
+            "MustardInRightBin",
+            "mustard",
+            ("mustard",),
+            Goal("in_container", "right_bin"),
+            _i(
+                "Use the right bin for mustard",
+                "Put the mustard in the right bin",
+                "Pick up the mustard bottle and place it in the bin on the right side",
+            ),
+        ),
+        TaskSpec(
+            "LargerObjectRaisinBoxInBin",
+            "raisin",
+            ("raisin_box",),
+            Goal("in_container", "bin"),
+            _i(
+                "Put the larger object away",
+                "Place the larger object in the grey bin.",
+                "Compare the objects and put the larger raisin box in the grey bin",
+            ),
+        ),
+        TaskSpec(
+            "BowlStackingLeftOnRight",
+            "bowls",
+            ("left_bowl",),
+            Goal("on_bowl", "right_bowl"),
+            _i(
+                "Stack the left bowl on the right",
+                "Stack the left bowl on the right bowl",
+                "Pick up the bowl to the left of the robot and place it on top of the bowl to the right of the robot",
+            ),
+        ),
+        TaskSpec(
+            "SaladDressingCrate",
+            "sauce",
+            ("salad_dressing",),
+            Goal("in_container", "crate"),
+            _i(
+                "Put the salad dressing away",
+                "Put the salad dressing bottle in the crate",
+                "Pick up the salad dressing bottle and place it inside the wooden crate",
+            ),
+            split="mirror",
+        ),
+        TaskSpec(
+            "MustardInLeftBin",
+            "mustard",
+            ("mustard",),
+            Goal("in_container", "left_bin"),
+            _i(
+                "Use the left bin for mustard",
+                "Put the mustard in the left bin",
+                "Pick up the mustard bottle and place it in the bin on the left side",
+            ),
+            split="mirror",
+        ),
+        TaskSpec(
+            "SmallerObjectButterInBin",
+            "raisin",
+            ("butter",),
+            Goal("in_container", "bin"),
+            _i(
+                "Put the smaller object away",
+                "Place the smaller object in the grey bin.",
+                "Compare the objects and put the smaller butter in the grey bin",
+            ),
+            split="mirror",
+        ),
+        TaskSpec(
+            "BowlStackingRightOnLeft",
+            "bowls",
+            ("right_bowl",),
+            Goal("on_bowl", "left_bowl"),
+            _i(
+                "Stack the right bowl on the left",
+                "Stack the right bowl on the left bowl",
+                "Pick up the bowl to the right of the robot and place it on top of the bowl to the left of the robot",
+            ),
+            split="ood",
+        ),
+        TaskSpec(
+            "RubiksCubeOrBanana",
+            "cube",
+            ("rubiks_cube", "banana"),
+            Goal("in_bowl", "bowl"),
+            _i(
+                "Choose an object and put it in the bowl",
+                "Put the cube or the banana in the bowl",
+                "Choose either the rubiks cube or the yellow banana and place it inside the bowl",
+            ),
+            split="ood",
+        ),
+        TaskSpec(
+            "RubiksCubeBehindBowl",
+            "cube",
+            ("rubiks_cube",),
+            Goal("behind", "bowl"),
+            _i(
+                "Put the cube behind the bowl",
+                "Put the rubiks cube behind the bowl",
+                "Pick up the rubiks cube and place it on the table directly behind the bowl, further from you",
+            ),
+            split="ood",
+        ),
     )
 }
 

@@ -38,7 +38,9 @@ def in_bowl(env, obj: str, bowl: str) -> bool:
     com = env.object_com(obj)
     centre = env.object_position(bowl)
     rim = env.object_footprint(bowl) - 0.004
-    return math.hypot(com[0] - centre[0], com[1] - centre[1]) < rim and com[2] < centre[2] + env.object_height(bowl) + 0.03
+    return (
+        math.hypot(com[0] - centre[0], com[1] - centre[1]) < rim and com[2] < centre[2] + env.object_height(bowl) + 0.03
+    )
 
 
 def on_bowl(env, upper: str, lower: str) -> bool:

@@ -73,9 +73,13 @@ class EnvConfig:
     grasp: str = ""  # assisted | friction ("": the suite's)
     control_hz: int = 15  # policy / control rate (paper: 15 Hz)
     physics_hz: int = 0  # physics rate, a multiple of control_hz (0: the suite's)
-    assist_close_steps: int = 0  # assisted grasp: control steps of closing command before the weld engages (0: the suite's)
+    assist_close_steps: int = (
+        0  # assisted grasp: control steps of closing command before the weld engages (0: the suite's)
+    )
     engage: str = ""  # assisted grasp: what counts as closing, "width" | "closing" ("": the suite's; mosar.suites)
-    finger_speed: float = 0.0  # limit on the commanded pad opening's rate (m/s; 0: the suite's; v2 0.3: no tunnelling at 60 Hz)
+    finger_speed: float = (
+        0.0  # limit on the commanded pad opening's rate (m/s; 0: the suite's; v2 0.3: no tunnelling at 60 Hz)
+    )
     time_limit: int = 150  # control steps per episode (paper: 450; CPU default 10 s)
     layout_displacement: float = 0.07  # per env index, each object up to 7 cm from the default (App. A.1)
     reset_displacement: float = 0.07  # each reset adds up to 7 cm ...
@@ -121,8 +125,10 @@ def env_config_for(policy, **overrides) -> EnvConfig:
     suite = check_suite(overrides.pop("suite", "") or own)
     alike = [k for k, v in SUITES.items() if v["camera"] == SUITES[own]["camera"]]
     if suite not in alike:
-        raise ValueError(f"a suite-{own} policy cannot act in suite {suite}: its external camera differs "
-                         f"(suites that render alike: {', '.join(alike)})")
+        raise ValueError(
+            f"a suite-{own} policy cannot act in suite {suite}: its external camera differs "
+            f"(suites that render alike: {', '.join(alike)})"
+        )
     return EnvConfig(image_size=policy.cfg.image_size, suite=suite, **overrides)
 
 
@@ -173,8 +179,11 @@ def build_xml(scene: SceneSpec, distractors: bool, config: EnvConfig) -> str:
     cam_pos, cam_axes, cam_fovy = SUITES[config.suite]["camera"]
     welds = ""
     if config.grasp == "assisted":  # one inactive weld per movable object, engaged by TabletopEnv._assist
-        welds = "".join(f'<weld name="grasp_{o.name}" body1="hand" body2="{o.name}" active="false"/>'
-                        for o in scene.objects if o.movable)
+        welds = "".join(
+            f'<weld name="grasp_{o.name}" body1="hand" body2="{o.name}" active="false"/>'
+            for o in scene.objects
+            if o.movable
+        )
     return f"""
 <mujoco model="mosar_{scene.name}">
   <compiler angle="degree" autolimits="true"/>
@@ -254,8 +263,9 @@ def _valid(scene: SceneSpec, poses: dict[str, Pose], fp: dict[str, float]) -> bo
     return True
 
 
-def _perturb(scene: SceneSpec, base: dict[str, Pose], rng: np.random.Generator, radius: float, yaw: float,
-             fp: dict[str, float]) -> dict[str, Pose]:
+def _perturb(
+    scene: SceneSpec, base: dict[str, Pose], rng: np.random.Generator, radius: float, yaw: float, fp: dict[str, float]
+) -> dict[str, Pose]:
     """Displace every object uniformly within ``radius`` (disk) and yaw it within ``yaw``,
     rejecting overlaps and broken relations; the radius shrinks if no valid draw is found."""
     r = radius
@@ -295,9 +305,17 @@ class TabletopEnv:
     episodes and (for a deterministic policy) trajectories.
     """
 
-    def __init__(self, task: str, config: EnvConfig | None = None, seed: int = 0, env_index: int = 0,
-                 distractors: bool = False, render: bool = True, instruction: str | None = None,
-                 also_score: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        task: str,
+        config: EnvConfig | None = None,
+        seed: int = 0,
+        env_index: int = 0,
+        distractors: bool = False,
+        render: bool = True,
+        instruction: str | None = None,
+        also_score: tuple[str, ...] = (),
+    ) -> None:
         self.task: TaskSpec = get_task(task)
         self.also_score = tuple(get_task(t).name for t in also_score)
         for t in self.also_score:
@@ -326,9 +344,15 @@ class TabletopEnv:
         m = self.model
         name2id = lambda kind, n: mujoco.mj_name2id(m, kind, n)
         self._tcp = name2id(mujoco.mjtObj.mjOBJ_SITE, "tcp")
-        self._finger_geoms = {name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_l"), name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_r")}
+        self._finger_geoms = {
+            name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_l"),
+            name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_r"),
+        }
         self._table = name2id(mujoco.mjtObj.mjOBJ_GEOM, "table")
-        self._hand_qadr = [m.jnt_qposadr[name2id(mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("hand_x", "hand_y", "hand_z", "hand_yaw", "finger_l", "finger_r")]
+        self._hand_qadr = [
+            m.jnt_qposadr[name2id(mujoco.mjtObj.mjOBJ_JOINT, j)]
+            for j in ("hand_x", "hand_y", "hand_z", "hand_yaw", "finger_l", "finger_r")
+        ]
         self._body = {}
         specs = list(self.scene.objects) + (list(DISTRACTORS) if self.distractors else [])
         self._specs = {o.name: o for o in specs}
@@ -338,9 +362,14 @@ class TabletopEnv:
         self._mocap = {n: m.body_mocapid[b] for n, b in self._body.items() if m.body_mocapid[b] >= 0}
         self._pad = {name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_l"): 0, name2id(mujoco.mjtObj.mjOBJ_GEOM, "finger_r"): 1}
         self._hand = name2id(mujoco.mjtObj.mjOBJ_BODY, "hand")
-        self._weld = {o.name: name2id(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{o.name}") for o in self.scene.objects
-                      if self.config.grasp == "assisted" and o.movable}
-        self._squeeze = dict.fromkeys(self._weld, 0)  # consecutive control steps squeezing each object (the suite's rule)
+        self._weld = {
+            o.name: name2id(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{o.name}")
+            for o in self.scene.objects
+            if self.config.grasp == "assisted" and o.movable
+        }
+        self._squeeze = dict.fromkeys(
+            self._weld, 0
+        )  # consecutive control steps squeezing each object (the suite's rule)
         self.attached: str | None = None  # the object the assisted grasp holds
         self._hold = 0.0  # pad opening when the weld engaged: the fingers close no further while it holds
         self._qadr = {}
@@ -551,7 +580,10 @@ class TabletopEnv:
                 p = np.array([x, y])
                 if any(math.hypot(x - px, y - py) < r + fps[n] + 0.02 for n, (px, py, _) in poses.items()):
                     continue
-                if any(math.hypot(x - px, y - py) < r + self._built[n].footprint + 0.02 for n, (px, py, _) in placed.items()):
+                if any(
+                    math.hypot(x - px, y - py) < r + self._built[n].footprint + 0.02
+                    for n, (px, py, _) in placed.items()
+                ):
                     continue
                 if any(_segment_distance(p, a, b) < r + 0.06 for a, b in segments):
                     continue
@@ -603,7 +635,9 @@ class TabletopEnv:
         for k in range(segments):
             frac = (k + 1) / segments
             self._write_ctrl(prev + (new - prev) * frac)
-            mujoco.mj_step(self.model, self.data, nstep=per if k < segments - 1 else cfg.substeps - per * (segments - 1))
+            mujoco.mj_step(
+                self.model, self.data, nstep=per if k < segments - 1 else cfg.substeps - per * (segments - 1)
+            )
         self._target = new
         self.steps += 1
         self._assist(float(new[4]))
@@ -644,8 +678,10 @@ class TabletopEnv:
         tcp = self.tcp_position()
         yaw = self.hand_yaw()
         norm = normalize_target(np.array([*tcp, yaw, 0.0]))
-        return np.array([norm[0], norm[1], norm[2], math.sin(yaw), math.cos(yaw), self.finger_opening() / (2 * FINGER_MAX)],
-                        dtype=np.float32)
+        return np.array(
+            [norm[0], norm[1], norm[2], math.sin(yaw), math.cos(yaw), self.finger_opening() / (2 * FINGER_MAX)],
+            dtype=np.float32,
+        )
 
     def render(self, camera: str, size: int | None = None) -> np.ndarray:
         """RGB image (size, size, 3) uint8 from ``camera``."""

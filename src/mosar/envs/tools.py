@@ -40,15 +40,28 @@ def _expert_job(args) -> tuple[str, bool, list[tuple[bool, int]]]:
     return task, distractors, out
 
 
-def evaluate_expert(tasks: Sequence[str], episodes: int, seed: int = 0, workers: int | None = None,
-                    distractor_variants: bool = True, config=None, progress: bool = True) -> list[ExpertCell]:
+def evaluate_expert(
+    tasks: Sequence[str],
+    episodes: int,
+    seed: int = 0,
+    workers: int | None = None,
+    distractor_variants: bool = True,
+    config=None,
+    progress: bool = True,
+) -> list[ExpertCell]:
     """Success of the scripted expert per task (and distractor variant of the training tasks);
     episode i uses env index i (its own layout) and its first reset."""
     for t in tasks:
         get_task(t)
-    cells = [(t, False) for t in tasks] + ([(t, True) for t in tasks if t in TRAINING_TASKS] if distractor_variants else [])
+    cells = [(t, False) for t in tasks] + (
+        [(t, True) for t in tasks if t in TRAINING_TASKS] if distractor_variants else []
+    )
     chunk = max(1, episodes // 4)
-    jobs = [(t, d, list(range(a, min(a + chunk, episodes))), seed, config) for t, d in cells for a in range(0, episodes, chunk)]
+    jobs = [
+        (t, d, list(range(a, min(a + chunk, episodes))), seed, config)
+        for t, d in cells
+        for a in range(0, episodes, chunk)
+    ]
     results: dict[tuple[str, bool], list] = {c: [] for c in cells}
     workers = workers or os.cpu_count() or 1
     from rich.progress import Progress
@@ -59,10 +72,15 @@ def evaluate_expert(tasks: Sequence[str], episodes: int, seed: int = 0, workers:
             for task, dis, out in pool.map(_expert_job, jobs):
                 results[(task, dis)].extend(out)
                 bar.advance(tid, len(out))
-    return [ExpertCell(t, d, len(r), sum(s for s, _ in r), sum(n for _, n in r) / max(len(r), 1)) for (t, d), r in results.items()]
+    return [
+        ExpertCell(t, d, len(r), sum(s for s, _ in r), sum(n for _, n in r) / max(len(r), 1))
+        for (t, d), r in results.items()
+    ]
 
 
-def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_steps: int = 10, noise_seed: int = 0) -> tuple[bool, int]:
+def run_policy_episode(
+    env, policy, frames: list | None, frame_size: int, num_steps: int = 10, noise_seed: int = 0
+) -> tuple[bool, int]:
     """Closed-loop episode of a policy (deterministic sampler), recording frames every control step."""
     import numpy as np
     import torch
@@ -73,15 +91,26 @@ def run_policy_episode(env, policy, frames: list | None, frame_size: int, num_st
         chunk = policy_actions(policy, stack_obs([obs]), [env.instruction], gen, num_steps)[0]
         for a in chunk:
             if frames is not None:
-                frames.append(np.concatenate([env.render("external", frame_size), env.render("wrist", frame_size)], axis=1))
+                frames.append(
+                    np.concatenate([env.render("external", frame_size), env.render("wrist", frame_size)], axis=1)
+                )
             obs, _, term, trunc, info = env.step(a)
             if term or trunc:
                 return bool(info["success"]), int(info["steps"])
 
 
-def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0, distractors: bool = False,
-                   size: int = 160, instruction: str | None = None, fps: int = 15, config=None,
-                   checkpoint: str | None = None) -> tuple[bool, int, Path]:
+def record_episode(
+    task: str,
+    out: str | Path,
+    seed: int = 0,
+    env_index: int = 0,
+    distractors: bool = False,
+    size: int = 160,
+    instruction: str | None = None,
+    fps: int = 15,
+    config=None,
+    checkpoint: str | None = None,
+) -> tuple[bool, int, Path]:
     """Run the scripted expert (or a policy checkpoint) and write the external | wrist views to a
     GIF (or MP4 with imageio-ffmpeg)."""
     import imageio.v2 as imageio
@@ -93,8 +122,15 @@ def record_episode(task: str, out: str | Path, seed: int = 0, env_index: int = 0
     if checkpoint:
         policy = load_policy(checkpoint)
         config = config or env_config_for(policy)
-    env = TabletopEnv(task, config, seed=seed, env_index=env_index, distractors=distractors, render=policy is not None,
-                      instruction=instruction)
+    env = TabletopEnv(
+        task,
+        config,
+        seed=seed,
+        env_index=env_index,
+        distractors=distractors,
+        render=policy is not None,
+        instruction=instruction,
+    )
     frames: list = []
     if policy is None:
         success, steps = run_expert_episode(env, frames=frames, frame_size=size)

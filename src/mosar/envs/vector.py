@@ -80,8 +80,18 @@ class EnvGroup:
     def __init__(self, specs: Sequence[EnvSpec], config, seed: int, render: bool) -> None:
         from mosar.envs.tabletop import TabletopEnv  # lazy: MuJoCo loads in the env workers
 
-        self.envs = [TabletopEnv(s.task, config, seed=seed if s.seed is None else s.seed, env_index=s.env_index,
-                                 distractors=s.distractors, render=render, also_score=s.also_score) for s in specs]
+        self.envs = [
+            TabletopEnv(
+                s.task,
+                config,
+                seed=seed if s.seed is None else s.seed,
+                env_index=s.env_index,
+                distractors=s.distractors,
+                render=render,
+                also_score=s.also_score,
+            )
+            for s in specs
+        ]
         self.last_obs: list[dict | None] = [None] * len(self.envs)
         self.done = [False] * len(self.envs)
 
@@ -95,13 +105,26 @@ class EnvGroup:
         out = []
         for i, env in enumerate(self.envs):
             if self.done[i]:
-                out.append((self.last_obs[i], 0.0, env.succeeded, not env.succeeded, env.succeeded, 0, env.steps, env.also_result,
-                            env.outcome))
+                out.append(
+                    (
+                        self.last_obs[i],
+                        0.0,
+                        env.succeeded,
+                        not env.succeeded,
+                        env.succeeded,
+                        0,
+                        env.steps,
+                        env.also_result,
+                        env.outcome,
+                    )
+                )
                 continue
             obs, r, term, trunc, info = env.step_chunk(actions[i])
             self.last_obs[i] = obs
             self.done[i] = term or trunc
-            out.append((obs, r, term, trunc, info["success"], info["executed"], info["steps"], env.also_result, env.outcome))
+            out.append(
+                (obs, r, term, trunc, info["success"], info["executed"], info["steps"], env.also_result, env.outcome)
+            )
         return out
 
     def close(self) -> None:
@@ -221,18 +244,34 @@ def count_restart(backend, why: str) -> None:
     backend.restarts += 1
     backend.window_restarts += 1
     if backend.window_restarts > backend.max_restarts:
-        raise RestartBudgetExhausted(f"{why}; gave up after {backend.max_restarts} restarts within one batch of episodes")
+        raise RestartBudgetExhausted(
+            f"{why}; gave up after {backend.max_restarts} restarts within one batch of episodes"
+        )
 
 
 class SubprocEnvs:
     """Envs spread in contiguous blocks over ``num_workers`` processes; a lost worker is restarted and
     replayed (see the module docstring). ``timeout``: seconds a worker may take for one command."""
 
-    def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None,
-                 timeout: float = 300.0, max_restarts: int = 3) -> None:
+    def __init__(
+        self,
+        specs: Sequence[EnvSpec],
+        config=None,
+        seed: int = 0,
+        render: bool = True,
+        num_workers: int | None = None,
+        timeout: float = 300.0,
+        max_restarts: int = 3,
+    ) -> None:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
-        self.config, self.seed, self.render, self.timeout, self.max_restarts = config, seed, render, timeout, max_restarts
+        self.config, self.seed, self.render, self.timeout, self.max_restarts = (
+            config,
+            seed,
+            render,
+            timeout,
+            max_restarts,
+        )
         self.restarts = 0  # workers restarted so far (logged by callers that care)
         self.window_restarts = 0  # ... since the last reset (the budget counts these)
         workers = max(1, min(num_workers or os.cpu_count() or 1, self.num_envs))
@@ -255,8 +294,9 @@ class SubprocEnvs:
 
     def _start(self, w: int) -> None:
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_worker, args=(child, self.specs[self._slices[w]], self.config, self.seed, self.render),
-                                 daemon=True)
+        proc = self._ctx.Process(
+            target=_worker, args=(child, self.specs[self._slices[w]], self.config, self.seed, self.render), daemon=True
+        )
         proc.start()
         child.close()
         self._conns[w], self._procs[w] = parent, proc
@@ -356,7 +396,9 @@ class SubprocEnvs:
             pass
 
 
-def make_envs(specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None) -> EnvBackend:
+def make_envs(
+    specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None
+) -> EnvBackend:
     """Serial envs for ``num_workers == 0``, worker processes otherwise (default: one per core)."""
     for s in specs:
         get_task(s.task)  # refuse an unknown task before starting any process

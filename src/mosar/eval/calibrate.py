@@ -35,7 +35,12 @@ def calibration_requests(trials: int = 40) -> list:
     others = [t for t in TASKS if t not in TRAINING_TASKS]
     per_seed = -(-trials // len(P.EVAL_SEEDS))
     for t in others:
-        reqs += [r for r in P._prompt_cells("default", t, [(TASKS[t].instructions["default"], "default")], P.EVAL_SEEDS, per_seed)][:trials]
+        reqs += [
+            r
+            for r in P._prompt_cells(
+                "default", t, [(TASKS[t].instructions["default"], "default")], P.EVAL_SEEDS, per_seed
+            )
+        ][:trials]
     return reqs
 
 
@@ -50,10 +55,16 @@ def summarise(rows: list[dict]) -> dict:
         train_mean = float(np.mean(list(train_rates.values())))
         cv = coefficient_of_variation(list(unseen_rates.values()))
         out["tasks"][task] = {
-            "teacher": t_rate, "teacher_episodes": len(teacher), "train_mean": train_mean,
-            "unseen_mean": float(np.mean(list(unseen_rates.values()))), "unseen_cv": cv,
-            "bands": {"teacher>=0.40": t_rate >= 0.40, "train<=teacher-0.10": train_mean <= t_rate - 0.10,
-                      "unseen_cv>=0.30": bool(cv >= 0.30) if cv == cv else False},
+            "teacher": t_rate,
+            "teacher_episodes": len(teacher),
+            "train_mean": train_mean,
+            "unseen_mean": float(np.mean(list(unseen_rates.values()))),
+            "unseen_cv": cv,
+            "bands": {
+                "teacher>=0.40": t_rate >= 0.40,
+                "train<=teacher-0.10": train_mean <= t_rate - 0.10,
+                "unseen_cv>=0.30": bool(cv >= 0.30) if cv == cv else False,
+            },
         }
     for task in TASKS:
         if task in TRAINING_TASKS:
@@ -73,7 +84,9 @@ def premise(summary: dict, rows: list[dict]) -> dict:
         "teacher_min": min(s["teacher"] for s in tasks),
         "gap_mean": float(np.mean(gaps)),
         "gap_min": min(gaps),
-        "unseen_language_share": language_share_of_failures([r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]),
+        "unseen_language_share": language_share_of_failures(
+            [r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]
+        ),
         "other_min": min((s["default"] for s in summary["other_tasks"].values()), default=float("nan")),
     }
     checks = {
@@ -85,8 +98,14 @@ def premise(summary: dict, rows: list[dict]) -> dict:
     return {**numbers, "checks": checks, "holds": all(checks.values())}
 
 
-def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out: str | None = None,
-              open_loop_steps: int | None = None, suite: str = "") -> dict:
+def calibrate(
+    checkpoint: str,
+    trials: int = 40,
+    workers: int | None = None,
+    out: str | None = None,
+    open_loop_steps: int | None = None,
+    suite: str = "",
+) -> dict:
     """Run the calibration episodes (teacher, training and unseen prompts, the other tasks' default
     instruction) on the checkpoint's suite, or ``suite`` when given; print and write the premise checks."""
     from rich.console import Console
@@ -101,24 +120,37 @@ def calibrate(checkpoint: str, trials: int = 40, workers: int | None = None, out
     t0 = time.perf_counter()
     results = run_episodes(policy, reqs, env_config, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
-    summary = summarise(rows) | {"checkpoint": checkpoint, "episodes": len(rows), "seconds": time.perf_counter() - t0,
-                                 "open_loop_steps": k_exec, "suite": env_config.suite,
-                                 "policy_suite": getattr(policy.cfg, "suite", env_config.suite)}
+    summary = summarise(rows) | {
+        "checkpoint": checkpoint,
+        "episodes": len(rows),
+        "seconds": time.perf_counter() - t0,
+        "open_loop_steps": k_exec,
+        "suite": env_config.suite,
+        "policy_suite": getattr(policy.cfg, "suite", env_config.suite),
+    }
     table = Table(title=f"calibration of {checkpoint} ({len(rows)} episodes, {summary['seconds']:.0f} s)")
     for c in ("task", "teacher", "train mean", "unseen mean", "unseen CV", "bands"):
         table.add_column(c)
     for task, s in summary["tasks"].items():
-        table.add_row(task, f"{100 * s['teacher']:.0f}%", f"{100 * s['train_mean']:.0f}%", f"{100 * s['unseen_mean']:.0f}%",
-                      f"{100 * s['unseen_cv']:.0f}%", " ".join(("ok" if v else "MISS") + ":" + k for k, v in s["bands"].items()))
+        table.add_row(
+            task,
+            f"{100 * s['teacher']:.0f}%",
+            f"{100 * s['train_mean']:.0f}%",
+            f"{100 * s['unseen_mean']:.0f}%",
+            f"{100 * s['unseen_cv']:.0f}%",
+            " ".join(("ok" if v else "MISS") + ":" + k for k, v in s["bands"].items()),
+        )
     for task, s in summary["other_tasks"].items():
         table.add_row(task, "", "", "", "", f"default {100 * s['default']:.0f}% ({'ok' if s['band>0'] else 'MISS'})")
     console = Console()
     console.print(table)
     pr = summary["premise"]
-    console.print(f"premise: teacher min {100 * pr['teacher_min']:.0f} %, teacher - training prompts "
-                  f"{100 * pr['gap_mean']:+.1f} points on average (min {100 * pr['gap_min']:+.1f}), language failures "
-                  f"{100 * pr['unseen_language_share']:.0f} % of unseen-prompt failures -> "
-                  + ("holds" if pr["holds"] else "MISS: " + "; ".join(k for k, v in pr["checks"].items() if not v)))
+    console.print(
+        f"premise: teacher min {100 * pr['teacher_min']:.0f} %, teacher - training prompts "
+        f"{100 * pr['gap_mean']:+.1f} points on average (min {100 * pr['gap_min']:+.1f}), language failures "
+        f"{100 * pr['unseen_language_share']:.0f} % of unseen-prompt failures -> "
+        + ("holds" if pr["holds"] else "MISS: " + "; ".join(k for k, v in pr["checks"].items() if not v))
+    )
     if out:
         write_json_atomic(Path(out) / "calibration.json", summary)
         write_episodes(Path(out) / "calibration_episodes.csv", rows)

@@ -39,10 +39,24 @@ def prompts_digest(path: str | Path | None) -> str | None:
     return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def eval_identity(policy_digest: str, sampler: str, num_steps: int, open_loop_steps: int, suite: str,
-                  time_limit: int, prompts: str | None = None) -> dict:
-    return {"policy": policy_digest, "sampler": sampler, "num_steps": int(num_steps), "open_loop_steps": int(open_loop_steps),
-            "suite": suite, "time_limit": int(time_limit), "prompts": prompts}
+def eval_identity(
+    policy_digest: str,
+    sampler: str,
+    num_steps: int,
+    open_loop_steps: int,
+    suite: str,
+    time_limit: int,
+    prompts: str | None = None,
+) -> dict:
+    return {
+        "policy": policy_digest,
+        "sampler": sampler,
+        "num_steps": int(num_steps),
+        "open_loop_steps": int(open_loop_steps),
+        "suite": suite,
+        "time_limit": int(time_limit),
+        "prompts": prompts,
+    }
 
 
 def check_identity(out_dir: Path, identity: dict, has_episodes: bool, legacy_match: bool = False) -> None:
@@ -55,21 +69,29 @@ def check_identity(out_dir: Path, identity: dict, has_episodes: bool, legacy_mat
         try:
             kept = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{str(path)!r} is not an evaluation identity ({e}); remove it or choose another --out") from None
+            raise ValueError(
+                f"{str(path)!r} is not an evaluation identity ({e}); remove it or choose another --out"
+            ) from None
         if not isinstance(kept, dict):
-            raise ValueError(f"{str(path)!r} is not an evaluation identity (a JSON object); remove it or choose another --out")
+            raise ValueError(
+                f"{str(path)!r} is not an evaluation identity (a JSON object); remove it or choose another --out"
+            )
         kept = {**IDENTITY_DEFAULTS, **kept}
         unset = lambda k: k in SET_ONCE and (identity.get(k) is None or kept.get(k) is None)  # noqa: E731
         diff = sorted(k for k in identity.keys() | kept.keys() if identity.get(k) != kept.get(k) and not unset(k))
         if diff:
-            raise ValueError(f"{str(out_dir)!r} holds episodes of another evaluation (it differs in {', '.join(diff)}: "
-                             + "; ".join(f"{k} {kept.get(k)!r} there, {identity.get(k)!r} now" for k in diff[:3])
-                             + "); choose another --out")
+            raise ValueError(
+                f"{str(out_dir)!r} holds episodes of another evaluation (it differs in {', '.join(diff)}: "
+                + "; ".join(f"{k} {kept.get(k)!r} there, {identity.get(k)!r} now" for k in diff[:3])
+                + "); choose another --out"
+            )
         merged = {**kept, **{k: identity[k] for k in SET_ONCE if kept.get(k) is None and identity.get(k) is not None}}
         if merged != kept:
             write_json_atomic(path, merged)
         return
     if has_episodes and not legacy_match:
-        raise ValueError(f"{str(out_dir)!r} holds episodes of an evaluation that recorded no identity and whose "
-                         f"summary.json names another checkpoint or setting; choose another --out")
+        raise ValueError(
+            f"{str(out_dir)!r} holds episodes of an evaluation that recorded no identity and whose "
+            f"summary.json names another checkpoint or setting; choose another --out"
+        )
     write_json_atomic(path, identity)

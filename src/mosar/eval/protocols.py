@@ -19,8 +19,14 @@ EVAL_SEEDS = (7, 8, 9, 10)
 PROTOCOLS = ("trained", "unseen", "ood", "goal-swap", "distractors", "teacher", "prompts")
 
 
-def _prompt_cells(protocol: str, task: str, prompts: Sequence[tuple[str, str]], seeds: Sequence[int], reps: int,
-                  distractors: bool = False) -> list[EpisodeRequest]:
+def _prompt_cells(
+    protocol: str,
+    task: str,
+    prompts: Sequence[tuple[str, str]],
+    seeds: Sequence[int],
+    reps: int,
+    distractors: bool = False,
+) -> list[EpisodeRequest]:
     out = []
     for j, (text, ptype) in enumerate(prompts):
         for s in seeds:
@@ -29,17 +35,31 @@ def _prompt_cells(protocol: str, task: str, prompts: Sequence[tuple[str, str]], 
     return out
 
 
-def trained(tasks: Sequence[str] = TRAINING_TASKS, reps: int = 2, seeds: Sequence[int] = EVAL_SEEDS) -> list[EpisodeRequest]:
+def trained(
+    tasks: Sequence[str] = TRAINING_TASKS, reps: int = 2, seeds: Sequence[int] = EVAL_SEEDS
+) -> list[EpisodeRequest]:
     """The 10 training prompts per task, each ``reps`` (2) times per seed, seeds 7-10."""
-    return [r for t in tasks for r in _prompt_cells("trained", t, [(p.text, p.type) for p in task_prompts(t).train], seeds, reps)]
+    return [
+        r
+        for t in tasks
+        for r in _prompt_cells("trained", t, [(p.text, p.type) for p in task_prompts(t).train], seeds, reps)
+    ]
 
 
-def unseen(tasks: Sequence[str] = TRAINING_TASKS, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS) -> list[EpisodeRequest]:
+def unseen(
+    tasks: Sequence[str] = TRAINING_TASKS, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS
+) -> list[EpisodeRequest]:
     """The 25 held-out prompts per task, once per seed, seeds 7-10."""
-    return [r for t in tasks for r in _prompt_cells("unseen", t, [(p.text, p.type) for p in task_prompts(t).unseen], seeds, reps)]
+    return [
+        r
+        for t in tasks
+        for r in _prompt_cells("unseen", t, [(p.text, p.type) for p in task_prompts(t).unseen], seeds, reps)
+    ]
 
 
-def teacher(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 40, seeds: Sequence[int] = EVAL_SEEDS) -> list[EpisodeRequest]:
+def teacher(
+    tasks: Sequence[str] = TRAINING_TASKS, trials: int = 40, seeds: Sequence[int] = EVAL_SEEDS
+) -> list[EpisodeRequest]:
     """The teacher prompt (the specific instruction), ``trials`` episodes per task over the seeds."""
     per_seed = -(-trials // len(seeds))
     out = []
@@ -49,18 +69,37 @@ def teacher(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 40, seeds: Sequ
     return out
 
 
-def _levels(protocol: str, tasks: Sequence[str], trials: int, seed: int, levels: Sequence[str], distractors: bool = False,
-            scorer_of=None) -> list[EpisodeRequest]:
+def _levels(
+    protocol: str,
+    tasks: Sequence[str],
+    trials: int,
+    seed: int,
+    levels: Sequence[str],
+    distractors: bool = False,
+    scorer_of=None,
+) -> list[EpisodeRequest]:
     out = []
     for t in tasks:
         for lv in levels:
             for i in range(trials):
-                out.append(EpisodeRequest(t, TASKS[t].instructions[lv], lv, seed, i, distractors, protocol,
-                                          scorer_of(t) if scorer_of else None))
+                out.append(
+                    EpisodeRequest(
+                        t,
+                        TASKS[t].instructions[lv],
+                        lv,
+                        seed,
+                        i,
+                        distractors,
+                        protocol,
+                        scorer_of(t) if scorer_of else None,
+                    )
+                )
     return out
 
 
-def ood(tasks: Sequence[str] = OOD_TASKS, trials: int = 12, seed: int = 7, levels: Sequence[str] = INSTRUCTION_LEVELS) -> list[EpisodeRequest]:
+def ood(
+    tasks: Sequence[str] = OOD_TASKS, trials: int = 12, seed: int = 7, levels: Sequence[str] = INSTRUCTION_LEVELS
+) -> list[EpisodeRequest]:
     """Unseen tasks with their vague / default / specific instructions, 12 trials each, layout seed 7."""
     return _levels("ood", tasks, trials, seed, levels)
 
@@ -69,8 +108,14 @@ def goal_swap(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 24, seed: int
     """The mirror task's default instruction, scored on the swapped goal (the mirror task's own
     scorer), 24 trials per task, layout seed 7. The original task's scorer is recorded too, so the
     bowl pair's episodes that satisfy both scorers can be counted."""
-    return _levels("goal-swap", [GOAL_SWAP[t] for t in tasks], trials, seed, ("default",),
-                   scorer_of=lambda mirror: {v: k for k, v in GOAL_SWAP.items()}[mirror])
+    return _levels(
+        "goal-swap",
+        [GOAL_SWAP[t] for t in tasks],
+        trials,
+        seed,
+        ("default",),
+        scorer_of=lambda mirror: {v: k for k, v in GOAL_SWAP.items()}[mirror],
+    )
 
 
 def distractors(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 24, seed: int = 7) -> list[EpisodeRequest]:
@@ -124,9 +169,13 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
     try:
         data = yaml.load(p.read_text(encoding="utf-8"), Loader=_no_alias_loader())
     except UnicodeDecodeError as err:
-        raise ValueError(f"prompt file {str(p)!r} is not UTF-8 text (byte {err.start}); pass a YAML or JSON file") from None
+        raise ValueError(
+            f"prompt file {str(p)!r} is not UTF-8 text (byte {err.start}); pass a YAML or JSON file"
+        ) from None
     except yaml.YAMLError as err:
-        raise ValueError(f"prompt file {str(p)!r} is not valid YAML/JSON: {_short(' '.join(str(err).split()), 300)}") from None
+        raise ValueError(
+            f"prompt file {str(p)!r} is not valid YAML/JSON: {_short(' '.join(str(err).split()), 300)}"
+        ) from None
     if not isinstance(data, dict) or not data:
         raise ValueError(f"prompt file {str(p)!r} must map task names to lists of {{text, type}} entries")
     out: dict[str, list[tuple[str, str]]] = {}
@@ -136,7 +185,9 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
         if not isinstance(entries, list) or not entries:
             raise ValueError(f"prompt file {str(p)!r}: task {task!r} needs a non-empty list of entries")
         if len(entries) > MAX_PROMPTS_PER_TASK:
-            raise ValueError(f"prompt file {str(p)!r}: task {task!r} has {len(entries)} entries; at most {MAX_PROMPTS_PER_TASK}")
+            raise ValueError(
+                f"prompt file {str(p)!r}: task {task!r} has {len(entries)} entries; at most {MAX_PROMPTS_PER_TASK}"
+            )
         out[task] = []
         for i, e in enumerate(entries):
             where = f"prompt file {str(p)!r}: {task}[{i}]"
@@ -154,8 +205,10 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
             try:
                 text.encode("utf-8")
             except UnicodeEncodeError as err:
-                raise ValueError(f"{where}: 'text' holds {_short(text[err.start:err.end])}, which is not valid Unicode "
-                                 f"text (a lone surrogate)") from None
+                raise ValueError(
+                    f"{where}: 'text' holds {_short(text[err.start : err.end])}, which is not valid Unicode "
+                    f"text (a lone surrogate)"
+                ) from None
             if not isinstance(ptype, str) or ptype not in PROMPT_TYPES:
                 raise ValueError(f"{where} has unknown type {_short(ptype)}; types: {', '.join(sorted(PROMPT_TYPES))}")
             out[task].append((text.strip(), ptype))
@@ -169,8 +222,14 @@ def from_prompt_file(path: str | Path, reps: int = 1, seeds: Sequence[int] = EVA
 
 def build(protocol: str, **kw) -> list[EpisodeRequest]:
     """The requests of a named protocol; ``trials`` / ``reps`` overridable."""
-    builders = {"trained": trained, "unseen": unseen, "ood": ood, "goal-swap": goal_swap, "distractors": distractors,
-                "teacher": teacher}
+    builders = {
+        "trained": trained,
+        "unseen": unseen,
+        "ood": ood,
+        "goal-swap": goal_swap,
+        "distractors": distractors,
+        "teacher": teacher,
+    }
     if protocol == "prompts":
         if "path" not in kw:
             raise ValueError("protocol 'prompts' needs a prompt file (--prompts FILE.yaml)")

@@ -16,8 +16,12 @@ from mosar.envs.outcomes import OUTCOMES
 from mosar.eval.summary import markdown, outcome_shares, read_episodes, summarise
 from mosar.io import read_metrics, write_json_atomic
 
-TASK_SHORT = {"SauceBottlesCrate": "Sauce", "MustardInRightBin": "Mustard", "LargerObjectRaisinBoxInBin": "RaisinBox",
-              "BowlStackingLeftOnRight": "BowlStacking"}
+TASK_SHORT = {
+    "SauceBottlesCrate": "Sauce",
+    "MustardInRightBin": "Mustard",
+    "LargerObjectRaisinBoxInBin": "RaisinBox",
+    "BowlStackingLeftOnRight": "BowlStacking",
+}
 
 
 def _label(run: Path) -> str:
@@ -48,6 +52,7 @@ SETTINGS = ("sampler", "num_steps", "open_loop_steps", "suite", "time_limit", "p
 def settings_warnings(runs: Sequence[str], names: Sequence[str]) -> list[str]:
     """One line per run evaluated under settings other than the first run's (its identity.json: sampler, N,
     open-loop horizon, suite, time limit, prompt file); runs without an identity are not checked."""
+
     def settings(run: str) -> dict | None:
         path = Path(run) / "identity.json"
         try:
@@ -74,7 +79,9 @@ def _plot_prompt_distribution(rows_by_run: dict[str, list[dict]], protocol: str,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = {k: list(per_prompt_rates([r for r in v if r["protocol"] == protocol]).values()) for k, v in rows_by_run.items()}
+    data = {
+        k: list(per_prompt_rates([r for r in v if r["protocol"] == protocol]).values()) for k, v in rows_by_run.items()
+    }
     data = {k: v for k, v in data.items() if v}
     if not data:
         return False
@@ -112,8 +119,15 @@ def plot_outcomes(rows_by_run: dict[str, list[dict]], path: Path) -> bool:
         return False
     fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(bars) + 2), 3.8))
     bottom = np.zeros(len(bars))
-    colors = {"success": "#2ca02c", "wrong_object": "#d62728", "wrong_goal": "#ff7f0e", "never_grasped": "#7f7f7f",
-              "dropped": "#9467bd", "timeout_holding": "#8c564b", "unknown": "#dddddd"}
+    colors = {
+        "success": "#2ca02c",
+        "wrong_object": "#d62728",
+        "wrong_goal": "#ff7f0e",
+        "never_grasped": "#7f7f7f",
+        "dropped": "#9467bd",
+        "timeout_holding": "#8c564b",
+        "unknown": "#dddddd",
+    }
     for o in (*OUTCOMES, "unknown"):
         vals = np.array([sh.get(o, 0.0) for _, sh in bars])
         if vals.any():
@@ -176,8 +190,15 @@ def _plot_teachers(lines: list[dict], path: Path) -> bool:
             for ch in m.get("teacher_changes", []):
                 if ch["task"] == task:
                     ax.axvline(ch["iteration"], color="tab:red", lw=0.8)
-                    ax.text(ch["iteration"], 0.02, " " + " ".join(ch["prompt"].split()[:4]) + " …", rotation=90, fontsize=6,
-                            va="bottom", color="tab:red")
+                    ax.text(
+                        ch["iteration"],
+                        0.02,
+                        " " + " ".join(ch["prompt"].split()[:4]) + " …",
+                        rotation=90,
+                        fontsize=6,
+                        va="bottom",
+                        color="tab:red",
+                    )
         ax.set_ylim(0, 1)
         ax.set_xlabel("iteration")
         ax.set_title(TASK_SHORT.get(task, task), fontsize=9)
@@ -241,12 +262,20 @@ def _plot_training(metrics_path: Path, out: Path, prefix: str = "") -> list[str]
 def _paper_table() -> list[str]:
     p = paper_results()["table1_trained_unseen"]
     cols = p["columns"]
-    lines = ["## The paper's RoboLab numbers (another benchmark: pi0.5 on Isaac Sim, not this suite)", "",
-             "| Model | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    lines = [
+        "## The paper's RoboLab numbers (another benchmark: pi0.5 on Isaac Sim, not this suite)",
+        "",
+        "| Model | " + " | ".join(cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
     for name, vals in p["rows"].items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
     a12 = paper_results()["tableA12_prompt_variability"]
-    lines += ["", "| Model (paper, Table A12) | " + " | ".join(a12["columns"]) + " |", "|---|" + "---|" * len(a12["columns"])]
+    lines += [
+        "",
+        "| Model (paper, Table A12) | " + " | ".join(a12["columns"]) + " |",
+        "|---|" + "---|" * len(a12["columns"]),
+    ]
     for name, vals in a12["rows"].items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
     return lines
@@ -259,8 +288,10 @@ def training_log(path: str) -> Path:
     for cand in (p, p / "metrics.jsonl", p / "train_metrics.jsonl"):
         if cand.is_file():
             return cand
-    raise FileNotFoundError(f"no training log at {path!r} (a .jsonl file, a run with metrics.jsonl, or a study "
-                            "evaluation with train_metrics.jsonl)")
+    raise FileNotFoundError(
+        f"no training log at {path!r} (a .jsonl file, a run with metrics.jsonl, or a study "
+        "evaluation with train_metrics.jsonl)"
+    )
 
 
 def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels: Sequence[str] = ()) -> Path:
@@ -270,7 +301,9 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
     if labels and len(labels) != len(runs):
         raise ValueError(f"got {len(labels)} labels for {len(runs)} runs")
     if labels and len(set(labels)) < len(labels):
-        raise ValueError(f"labels must differ, got {', '.join(sorted({x for x in labels if list(labels).count(x) > 1}))} twice")
+        raise ValueError(
+            f"labels must differ, got {', '.join(sorted({x for x in labels if list(labels).count(x) > 1}))} twice"
+        )
     logs = [training_log(t) for t in train_logs]  # a missing log fails before any work
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -280,14 +313,30 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
     warnings = settings_warnings(runs, names)
     for w in warnings:
         print(f"mosar report: warning: {w.replace('`', '')}", file=sys.stderr)
-    lines += [f"**Warning**: {w}; their differences mix the setting with the policy." for w in warnings] + ([""] if warnings else [])
+    lines += [f"**Warning**: {w}; their differences mix the setting with the policy." for w in warnings] + (
+        [""] if warnings else []
+    )
     summaries = {n: summarise(rows) for n, rows in rows_by_run.items()}
     protocols = [p for p in dict.fromkeys(p for s in summaries.values() for p in s)]
-    lines += ["## Success by protocol (%)", "", "| Protocol | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines += [
+        "## Success by protocol (%)",
+        "",
+        "| Protocol | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for p in protocols:
-        lines.append(f"| {p} | " + " | ".join(f"{100 * summaries[n][p]['success']:.1f}" if p in summaries[n] else "–" for n in names) + " |")
-    lines += ["", "## Prompt-level comparison against the first run (App. A.6 statistics)", "",
-              "| Protocol | Run | Prompts | Mean diff (pts) | Paired t | Won / lost / tied | 95% bootstrap CI (pts) |", "|---|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {p} | "
+            + " | ".join(f"{100 * summaries[n][p]['success']:.1f}" if p in summaries[n] else "–" for n in names)
+            + " |"
+        )
+    lines += [
+        "",
+        "## Prompt-level comparison against the first run (App. A.6 statistics)",
+        "",
+        "| Protocol | Run | Prompts | Mean diff (pts) | Paired t | Won / lost / tied | 95% bootstrap CI (pts) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     ref = names[0]
     comparisons = {}
     for p in protocols:
@@ -298,8 +347,10 @@ def report(runs: Sequence[str], out: str, train_logs: Sequence[str] = (), labels
                 continue
             c = compare(ra, rb)
             comparisons[f"{p}/{n}"] = c.__dict__
-            lines.append(f"| {p} | {n} | {c.prompts} | {100 * c.mean_difference:+.1f} | {c.t_statistic:.2f} | {c.won} / {c.lost} / {c.tied} | "
-                         f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] |")
+            lines.append(
+                f"| {p} | {n} | {c.prompts} | {100 * c.mean_difference:+.1f} | {c.t_statistic:.2f} | {c.won} / {c.lost} / {c.tied} | "
+                f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] |"
+            )
     plots = []
     for p in ("unseen", "trained"):
         if _plot_prompt_distribution(rows_by_run, p, out_dir / f"prompt_distribution_{p}.png"):

@@ -45,10 +45,20 @@ class EpisodeResult:
         """One line of episodes.csv (fixed columns)."""
         q = self.request
         other = q.scorer or ""
-        return {"task": q.task, "protocol": q.protocol, "prompt": q.prompt, "prompt_type": q.prompt_type, "seed": q.seed,
-                "layout": q.env_index, "distractors": int(q.distractors), "success": int(self.success), "steps": self.steps,
-                "other_scorer": other, "other_success": int(self.also_success.get(other, False)) if other else "",
-                "outcome": self.outcome}
+        return {
+            "task": q.task,
+            "protocol": q.protocol,
+            "prompt": q.prompt,
+            "prompt_type": q.prompt_type,
+            "seed": q.seed,
+            "layout": q.env_index,
+            "distractors": int(q.distractors),
+            "success": int(self.success),
+            "steps": self.steps,
+            "other_scorer": other,
+            "other_success": int(self.also_success.get(other, False)) if other else "",
+            "outcome": self.outcome,
+        }
 
 
 def episode_seed(request: EpisodeRequest, noise_seed: int = 0) -> int:
@@ -60,10 +70,20 @@ def episode_seed(request: EpisodeRequest, noise_seed: int = 0) -> int:
     return zlib.crc32(key.encode())
 
 
-def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, num_steps: int = 10, workers: int | None = None,
-                 wave: int = 48, noise_seed: int = 0, progress: bool = True, backend=None,
-                 open_loop_steps: int | None = None, sde: tuple[int, float] | None = None,
-                 on_wave=None) -> list[EpisodeResult]:
+def run_episodes(
+    policy,
+    requests: Sequence[EpisodeRequest],
+    env_config=None,
+    num_steps: int = 10,
+    workers: int | None = None,
+    wave: int = 48,
+    noise_seed: int = 0,
+    progress: bool = True,
+    backend=None,
+    open_loop_steps: int | None = None,
+    sde: tuple[int, float] | None = None,
+    on_wave=None,
+) -> list[EpisodeResult]:
     """Run every request once, ``wave`` envs at a time; returns results in request order (``on_wave``,
     if given, is called with the results finished so far after every wave). Each chunk's
     first ``open_loop_steps`` actions (default: the policy's, see :func:`executed_steps`) are executed,
@@ -81,8 +101,14 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
     policy.eval()
     results: list[EpisodeResult | None] = [None] * len(requests)
     own = backend is None
-    with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not progress,
-                  transient=True) as bar:
+    with Progress(
+        TextColumn("evaluating"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        disable=not progress,
+        transient=True,
+    ) as bar:
         tid = bar.add_task("episodes", total=len(requests))
         for start in range(0, len(requests), wave):
             batch = list(requests[start : start + wave])
@@ -98,7 +124,9 @@ def run_episodes(policy, requests: Sequence[EpisodeRequest], env_config=None, nu
             while active.any():
                 idx = np.nonzero(active)[0]
                 acts = np.zeros((len(batch), policy.chunk_horizon, policy.action_dim))
-                acts[idx] = policy_actions(policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx, sde=sde)
+                acts[idx] = policy_actions(
+                    policy, obs, [batch[i].prompt for i in idx], [gens[i] for i in idx], num_steps, idx, sde=sde
+                )
                 step = backend.step_chunk(np.ascontiguousarray(acts[:, :k_exec]))
                 obs = step.obs
                 for i in idx:

@@ -25,8 +25,14 @@ from mosar.serve import RemotePolicy
 WAVE = 48  # envs evaluated at a time
 
 
-def build_requests(protocols: Sequence[str], trials: int | None = None, reps: int | None = None, prompts: str | None = None,
-                   tasks: Sequence[str] | None = None, seeds: Sequence[int] | None = None) -> list:
+def build_requests(
+    protocols: Sequence[str],
+    trials: int | None = None,
+    reps: int | None = None,
+    prompts: str | None = None,
+    tasks: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+) -> list:
     """The episode requests of ``protocols``; ``seeds`` replaces the layout seeds of the prompt
     protocols (7-10) and, by its first entry, the single seed of the others (7). ``tasks`` are training tasks
     (the ``ood`` protocol runs the held-out tasks whatever they are); a bad count or task is named here."""
@@ -58,7 +64,10 @@ def build_requests(protocols: Sequence[str], trials: int | None = None, reps: in
 
 def episode_key(row: dict) -> tuple:
     """What identifies one episode of an evaluation (its request), from its episodes.csv row."""
-    return tuple(str(row[k]) for k in ("protocol", "task", "prompt", "prompt_type", "seed", "layout", "distractors", "other_scorer"))
+    return tuple(
+        str(row[k])
+        for k in ("protocol", "task", "prompt", "prompt_type", "seed", "layout", "distractors", "other_scorer")
+    )
 
 
 def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_limit: int | None = None):
@@ -74,12 +83,26 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     return num_steps, env_config_for(policy, **kw)
 
 
-def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | None = None, reps: int | None = None,
-             prompts: str | None = None, workers: int | None = None, tasks: Sequence[str] | None = None,
-             progress: bool = True, num_steps: int | None = None, time_limit: int | None = None,
-             seeds: Sequence[int] | None = None, server: str | None = None, device: str = "cpu",
-             open_loop_steps: int | None = None, sampler: str = "euler", stochastic_window: int = 3,
-             noise_level: float = 0.5) -> dict:
+def evaluate(
+    checkpoint: str,
+    protocols: Sequence[str],
+    out: str,
+    trials: int | None = None,
+    reps: int | None = None,
+    prompts: str | None = None,
+    workers: int | None = None,
+    tasks: Sequence[str] | None = None,
+    progress: bool = True,
+    num_steps: int | None = None,
+    time_limit: int | None = None,
+    seeds: Sequence[int] | None = None,
+    server: str | None = None,
+    device: str = "cpu",
+    open_loop_steps: int | None = None,
+    sampler: str = "euler",
+    stochastic_window: int = 3,
+    noise_level: float = 0.5,
+) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
     ``num_steps`` (the Euler steps N) defaults to the one the checkpoint was post-trained with (its
@@ -116,21 +139,34 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
     sde = None
     if sampler == "hybrid":
         if not (1 <= stochastic_window <= num_steps and noise_level > 0):
-            raise ValueError(f"hybrid sampler: stochastic_window must be in [1, {num_steps}] and noise_level > 0, "
-                             f"got {stochastic_window}, {noise_level}")
+            raise ValueError(
+                f"hybrid sampler: stochastic_window must be in [1, {num_steps}] and noise_level > 0, "
+                f"got {stochastic_window}, {noise_level}"
+            )
         sde = (stochastic_window, noise_level)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     with exclusive_dir(out_dir, "evaluation"):  # a second eval into the same --out fails at once, naming this one
         path = out_dir / "episodes.csv"
-        rows = read_episodes(path) if path.exists() else []  # every kept episode stays in the file, other protocols' too
+        rows = (
+            read_episodes(path) if path.exists() else []
+        )  # every kept episode stays in the file, other protocols' too
         sampler_label = sampler if sde is None else f"hybrid (J {sde[0]}, nu {sde[1]:g})"
-        digest = ("server " + json.dumps(policy.metadata, sort_keys=True)) if server else checkpoint_digest(resolve_checkpoint(checkpoint))
-        identity = eval_identity(digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit,
-                                 prompts_digest(prompts))
+        digest = (
+            ("server " + json.dumps(policy.metadata, sort_keys=True))
+            if server
+            else checkpoint_digest(resolve_checkpoint(checkpoint))
+        )
+        identity = eval_identity(
+            digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit, prompts_digest(prompts)
+        )
         kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
-        legacy_match = bool(kept) and (kept.get("checkpoint"), kept.get("num_steps"), kept.get("open_loop_steps"),
-                                       kept.get("sampler", "euler")) == (checkpoint, num_steps, k_exec, sampler_label)
+        legacy_match = bool(kept) and (
+            kept.get("checkpoint"),
+            kept.get("num_steps"),
+            kept.get("open_loop_steps"),
+            kept.get("sampler", "euler"),
+        ) == (checkpoint, num_steps, k_exec, sampler_label)
         check_identity(out_dir, identity, bool(rows), legacy_match)  # refuses another policy's or setting's episodes
         done = {episode_key(r) for r in rows}
         todo = [r for r in reqs if episode_key(EpisodeResult(r, False, 0).row()) not in done]
@@ -144,9 +180,22 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
                     backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
                 base_rows = list(rows)
                 # written after every wave: an interrupted evaluation (a killed server, Ctrl-C) resumes at that wave
-                on_wave = lambda done_results, base_rows=base_rows: write_episodes(path, base_rows + [r.row() for r in done_results])
-                results = run_episodes(policy, preqs, env_config, num_steps, workers=workers, progress=progress, wave=WAVE, backend=backend,
-                                       open_loop_steps=k_exec, sde=sde, on_wave=on_wave)
+                on_wave = lambda done_results, base_rows=base_rows: write_episodes(
+                    path, base_rows + [r.row() for r in done_results]
+                )
+                results = run_episodes(
+                    policy,
+                    preqs,
+                    env_config,
+                    num_steps,
+                    workers=workers,
+                    progress=progress,
+                    wave=WAVE,
+                    backend=backend,
+                    open_loop_steps=k_exec,
+                    sde=sde,
+                    on_wave=on_wave,
+                )
                 rows += [r.row() for r in results]
                 write_episodes(path, rows)
         finally:
@@ -154,10 +203,20 @@ def evaluate(checkpoint: str, protocols: Sequence[str], out: str, trials: int | 
                 backend.close()
             if server:
                 policy.close()
-        summary = {"checkpoint": checkpoint, "protocols": summarise(rows), "episodes": len(rows), "seconds": before + time.perf_counter() - t0,
-                   "num_steps": num_steps, "time_limit": env_config.time_limit, "open_loop_steps": k_exec, "suite": env_config.suite,
-                   "sampler": sampler_label}
+        summary = {
+            "checkpoint": checkpoint,
+            "protocols": summarise(rows),
+            "episodes": len(rows),
+            "seconds": before + time.perf_counter() - t0,
+            "num_steps": num_steps,
+            "time_limit": env_config.time_limit,
+            "open_loop_steps": k_exec,
+            "suite": env_config.suite,
+            "sampler": sampler_label,
+        }
         write_json_atomic(out_dir / "summary.json", summary)
         (out_dir / "report.md").write_text(markdown(summary["protocols"], f"Evaluation of {checkpoint}"))
-        Console().print(f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)")
+        Console().print(
+            f"{len(rows)} episodes -> {out_dir}/episodes.csv, summary.json, report.md ({summary['seconds']:.0f} s)"
+        )
         return summary

@@ -54,7 +54,9 @@ def paired_t(differences: Sequence[float]) -> float:
     return float(d.mean() / (sd / math.sqrt(d.size)))
 
 
-def bootstrap_ci(differences: Sequence[float], confidence: float = 0.95, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    differences: Sequence[float], confidence: float = 0.95, resamples: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
     """Percentile bootstrap CI of the mean difference, resampling prompts with replacement."""
     d = np.asarray(differences, dtype=np.float64)
     if d.size == 0:
@@ -72,5 +74,6 @@ def compare(rates_a: dict, rates_b: dict, resamples: int = 10_000, seed: int = 0
         raise ValueError("the two evaluations share no prompts; run them on the same protocol")
     d = np.array([rates_b[k] - rates_a[k] for k in common])
     lo, hi = bootstrap_ci(d, resamples=resamples, seed=seed)
-    return PairedComparison(len(common), float(d.mean()), paired_t(d), int((d > 0).sum()), int((d < 0).sum()),
-                            int((d == 0).sum()), lo, hi)
+    return PairedComparison(
+        len(common), float(d.mean()), paired_t(d), int((d > 0).sum()), int((d < 0).sum()), int((d == 0).sum()), lo, hi
+    )

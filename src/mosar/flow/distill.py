@@ -14,7 +14,9 @@ DISTILL_TIME_BETA = 1.0
 
 
 def sample_distill_time(
-    batch: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu",
+    batch: int,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
     alpha: float = DISTILL_TIME_ALPHA,
 ) -> Tensor:
     """Draw ``t ~ Beta(alpha, 1)`` (Eq. 2: Beta(1.5, 1)) by inverse CDF, ``t = u^(1/alpha)``.
@@ -26,9 +28,7 @@ def sample_distill_time(
     return u.pow(1.0 / alpha)
 
 
-def distillation_loss(
-    velocity_fn: VelocityFn, teacher_actions: Tensor, noise: Tensor, t: Tensor
-) -> Tensor:
+def distillation_loss(velocity_fn: VelocityFn, teacher_actions: Tensor, noise: Tensor, t: Tensor) -> Tensor:
     """Per-sample distillation loss (Eq. 2).
 
     ``l_D = 1/(HD) * || v(t eps + (1 - t) a_T, t | o, p_S) - (eps - a_T) ||^2`` for one draw of

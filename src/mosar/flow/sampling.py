@@ -179,7 +179,12 @@ def hybrid_sample(
 
 
 def transition_logprob(
-    velocity_fn: VelocityFn, x_t: Tensor, x_next: Tensor, t: Tensor, num_steps: int, noise_level: float,
+    velocity_fn: VelocityFn,
+    x_t: Tensor,
+    x_next: Tensor,
+    t: Tensor,
+    num_steps: int,
+    noise_level: float,
     steps: int | None = None,
 ) -> Tensor:
     """Re-evaluate the log-prob (Eq. A3) of a stored stochastic transition under the current

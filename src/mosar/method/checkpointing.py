@@ -21,8 +21,15 @@ from mosar.io import exclusive_dir, metrics_line, read_metrics_lines, write_text
 from mosar.method.config import TrainConfig, legacy_config
 from mosar.method.dist import barrier
 from mosar.method.drift import Probe
-from mosar.policy.checkpoint import (CorruptCheckpoint, load_matching_state, read_pointer, read_weights, save_policy,
-                                    verify_checkpoint, write_checksums)
+from mosar.policy.checkpoint import (
+    CorruptCheckpoint,
+    load_matching_state,
+    read_pointer,
+    read_weights,
+    save_policy,
+    verify_checkpoint,
+    write_checksums,
+)
 
 
 class TrainingInterrupted(Exception):
@@ -82,8 +89,10 @@ class Checkpointing:
         tmp = self.out / f".tmp_iter_{self.iteration:04d}"
         if self.rank > 0:  # data-parallel: a rank's own sampler state goes beside rank 0's checkpoint
             part = self.out / f".rank{self.rank}_iter_{self.iteration:04d}.pt"
-            torch.save({"gen": self.gen.get_state(), "probe": self.probe.state_dict() if self.probe is not None else None},
-                       part.with_name(part.name + ".tmp"))
+            torch.save(
+                {"gen": self.gen.get_state(), "probe": self.probe.state_dict() if self.probe is not None else None},
+                part.with_name(part.name + ".tmp"),
+            )
             os.replace(part.with_name(part.name + ".tmp"), part)
             barrier()
             barrier()
@@ -91,16 +100,33 @@ class Checkpointing:
         barrier()
         if tmp.exists():
             shutil.rmtree(tmp)
-        save_policy(tmp, self.policy, {"kind": "posttrained", "method": self.cfg.method, "ablation": self.cfg.ablation,
-                                        "iteration": self.iteration, "seed": self.cfg.seed, "train_config": self.cfg.to_dict(),
-                                        "base": self.cfg.checkpoint})
-        state = {"iteration": self.iteration, "scale": self.scale, "gate": self.gate.state_dict(),
-                 "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
-                 "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
-                 "gen": self.gen.get_state(), "np_rng": self.np_rng.bit_generator.state, "config": self.cfg.to_dict(),
-                 "probe": self.probe.state_dict() if self.probe is not None else None,
-                 "selector": self.selector.state_dict() if self.selector is not None else None, "metrics": metrics,
-                 "held_teacher": self.held_teacher.state_dict() if self.held_teacher is not None else None}
+        save_policy(
+            tmp,
+            self.policy,
+            {
+                "kind": "posttrained",
+                "method": self.cfg.method,
+                "ablation": self.cfg.ablation,
+                "iteration": self.iteration,
+                "seed": self.cfg.seed,
+                "train_config": self.cfg.to_dict(),
+                "base": self.cfg.checkpoint,
+            },
+        )
+        state = {
+            "iteration": self.iteration,
+            "scale": self.scale,
+            "gate": self.gate.state_dict(),
+            "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
+            "opt_d": self.opt_d.state_dict() if self.opt_d is not None and self.opt_d is not self.opt_r else None,
+            "gen": self.gen.get_state(),
+            "np_rng": self.np_rng.bit_generator.state,
+            "config": self.cfg.to_dict(),
+            "probe": self.probe.state_dict() if self.probe is not None else None,
+            "selector": self.selector.state_dict() if self.selector is not None else None,
+            "metrics": metrics,
+            "held_teacher": self.held_teacher.state_dict() if self.held_teacher is not None else None,
+        }
         torch.save(state, tmp / "trainer_state.pt")
         for r in range(1, self.world):
             os.replace(self.out / f".rank{r}_iter_{self.iteration:04d}.pt", tmp / f"rank{r}_state.pt")
@@ -149,13 +175,24 @@ class Checkpointing:
             raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
         if problems:
             Console(stderr=True).print(f"[yellow]resuming from {d.name} instead[/]")
-        free = {"resume": None, "workers": None, "threads": None, "iterations": None, "env_backend": None, "ray_address": None,
-                "out": None}  # a run directory may be moved
+        free = {
+            "resume": None,
+            "workers": None,
+            "threads": None,
+            "iterations": None,
+            "env_backend": None,
+            "ray_address": None,
+            "out": None,
+        }  # a run directory may be moved
         mine = self.cfg.to_dict() | free  # free: may change on resume
-        theirs = TrainConfig().to_dict() | legacy_config(state["config"]) | free  # a field added later had its default then
+        theirs = (
+            TrainConfig().to_dict() | legacy_config(state["config"]) | free
+        )  # a field added later had its default then
         if mine != theirs:
             diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
-            raise ValueError(f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})")
+            raise ValueError(
+                f"cannot resume {self.out}: its checkpoint was written with another configuration (differs in {diff})"
+            )
         load_matching_state(self.policy, weights, d)  # a renamed or missing tensor is refused, not skipped
         self._build_optimizers()
         if state["opt_r"] is not None:
@@ -165,7 +202,9 @@ class Checkpointing:
         self.gate.load_state_dict(state["gate"])
         self.scale = state["scale"]
         self.iteration = state["iteration"]
-        self.checkpointed_metrics = state.get("metrics")  # the last finished iteration's record (None: older checkpoints)
+        self.checkpointed_metrics = state.get(
+            "metrics"
+        )  # the last finished iteration's record (None: older checkpoints)
         self.gen.set_state(state["gen"])
         self.np_rng.bit_generator.state = state["np_rng"]
         self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
@@ -204,8 +243,11 @@ class Checkpointing:
             console.print(f"[yellow]{path}: dropped a torn last line: {torn[:60]!r}[/]")
         lines = [line for line, record in records if record["iteration"] < self.iteration]
         last = self.checkpointed_metrics
-        if last is not None and last.get("iteration") == self.iteration - 1 and \
-                not any(record["iteration"] == self.iteration - 1 for _, record in records):
+        if (
+            last is not None
+            and last.get("iteration") == self.iteration - 1
+            and not any(record["iteration"] == self.iteration - 1 for _, record in records)
+        ):
             lines.append(metrics_line(last))
             console.print(f"[yellow]{path}: restored iteration {self.iteration - 1}'s record from its checkpoint[/]")
         write_text_atomic(path, "".join(line + "\n" for line in lines))
@@ -230,8 +272,15 @@ class Checkpointing:
             (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         barrier()
         history = []
-        bar = Progress(TextColumn(f"{self.cfg.method} iterations"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       console=console, disable=not self.progress, transient=True)
+        bar = Progress(
+            TextColumn(f"{self.cfg.method} iterations"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            disable=not self.progress,
+            transient=True,
+        )
         task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
         bar.start()
         with self._guard:
@@ -252,10 +301,15 @@ class Checkpointing:
 
     def _report(self, bar, task, m: dict, console) -> None:
         bar.update(task, completed=self.iteration)
-        tasks = "  ".join(f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
-                          f"w={m[f'{t}/w']:.2f}" for t in self.cfg.tasks)
-        console.print(f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
-                      f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})")
+        tasks = "  ".join(
+            f"{t[:10]} rT={m.get(f'{t}/r_T_raw', float('nan')):.2f} rS={m.get(f'{t}/r_S_raw', float('nan')):.2f} "
+            f"w={m[f'{t}/w']:.2f}"
+            for t in self.cfg.tasks
+        )
+        console.print(
+            f"[bold]iter {m['iteration']}[/] success {m['success']:.2f} clip {m.get('clip_fraction', float('nan')):.3f} "
+            f"s {m['s']:.2f} | {tasks} | {m['time/total']:.1f}s (rollout {m['time/rollout']:.1f})"
+        )
 
     def close(self) -> None:
         self.envs.close()

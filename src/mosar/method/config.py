@@ -56,29 +56,53 @@ class TrainConfig:
     scale_max: float = _P.scale_max
     value_lr: float = _P.value_lr
     value_loss_coef: float = _P.value_loss_coef
-    freeze: tuple[str, ...] = ()  # policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)
-    rl_freeze: tuple[str, ...] = ()  # groups the RL step leaves alone (its AdamW omits them); distillation still trains them
+    freeze: tuple[
+        str, ...
+    ] = ()  # policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)
+    rl_freeze: tuple[
+        str, ...
+    ] = ()  # groups the RL step leaves alone (its AdamW omits them); distillation still trains them
     value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
     baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
-    distill_loss: str = "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
+    distill_loss: str = (
+        "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
+    )
     teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)
     teacher_ema_tau: float = 0.9  # teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration
-    rl_anchor: float = 0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
+    rl_anchor: float = (
+        0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
+    )
     anchor_prompt: str = "own"  # rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)
     anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
     rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
     grpo_group_size: int = _P.grpo_group_size
     rl_advantage: str = "gae"  # MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)
-    teacher_selection: str = "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
-    teacher_candidates: str = "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
-    teacher_explore_iterations: int = 3  # auto: iterations in which every env rolls out a candidate, before the first choice
-    rollouts_per_state: int = 1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
+    teacher_selection: str = (
+        "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
+    )
+    teacher_candidates: str = (
+        "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
+    )
+    teacher_explore_iterations: int = (
+        3  # auto: iterations in which every env rolls out a candidate, before the first choice
+    )
+    rollouts_per_state: int = (
+        1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
+    )
     drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
-    grasp_bonus: float = 0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
+    grasp_bonus: float = (
+        0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
+    )
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
-    rollout_waves: int = 1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
-    logp_steps: str = "all"  # the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)
-    baseline_controller: bool = False  # PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)
+    rollout_waves: int = (
+        1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
+    )
+    logp_steps: str = (
+        "all"  # the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)
+    )
+    baseline_controller: bool = (
+        False  # PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)
+    )
     max_grad_norm: float = _P.adamw.max_grad_norm
     workers: int = 0  # env worker processes (0: one per core)
     env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
@@ -87,7 +111,9 @@ class TrainConfig:
     device: str = "cpu"  # auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)
     advantage_control: str = "none"  # diagnostics: none | negate | random | shuffle (GRPO: each group's advantages
     # permuted among its episodes) -- actor advantages replaced; must not help
-    controller: str = "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
+    controller: str = (
+        "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
+    )
     drift_target: float = 1e-4  # controller == drift: target mean squared change of the Euler chunk per iteration
     probe_per_cell: int = 8  # drift probe: stored observations per task x condition (0: off)
     ratio_tolerance: float = 1e-3  # first-minibatch check |rho - 1|
@@ -103,21 +129,29 @@ class TrainConfig:
                 if g not in POSTTRAINED_GROUPS:
                     raise ValueError(f"cannot {what} {g!r}; post-trained groups: {', '.join(POSTTRAINED_GROUPS)}")
         if self.uses_rl and set(POSTTRAINED_GROUPS) <= set(self.freeze) | set(self.rl_freeze):
-            raise ValueError(f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train")
+            raise ValueError(
+                f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train"
+            )
         if self.ablation == "shared-optimizer" and self.rl_freeze:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
         if self.advantage_control not in ("none", "negate", "random", "shuffle"):
-            raise ValueError(f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random, shuffle")
+            raise ValueError(
+                f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random, shuffle"
+            )
         if self.rl_advantage not in ("gae", "group"):
             raise ValueError(f"unknown rl_advantage {self.rl_advantage!r}; choices: gae, group")
         if self.rl_advantage == "group" and self.method != "mosar":
-            raise ValueError(f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {self.method!r} "
-                             f"{'has them already' if self.method == 'grpo' else 'does not take it (use method grpo)'}")
+            raise ValueError(
+                f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {self.method!r} "
+                f"{'has them already' if self.method == 'grpo' else 'does not take it (use method grpo)'}"
+            )
         if self.rl_advantage == "group" and self.ablation == "no-rl":
             raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
         if self.advantage_control == "shuffle" and not self.group_advantages:
-            raise ValueError(f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
-                             f"(use 'random'{', or rl_advantage group' if self.method == 'mosar' else ''})")
+            raise ValueError(
+                f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
+                f"(use 'random'{', or rl_advantage group' if self.method == 'mosar' else ''})"
+            )
         if self.controller not in ("clip", "drift"):
             raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
         if not self.drift_target > 0:
@@ -127,25 +161,33 @@ class TrainConfig:
         if self.teacher not in ("auto", "frozen", "current", "ratchet", "ema"):
             raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current, ratchet, ema")
         if self.teacher == "ratchet" and (self.method != "mosar" or self.teacher_selection == "auto"):
-            raise ValueError("teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
-                             f"with teacher_selection hand only (got method {self.method!r}, teacher_selection "
-                             f"{self.teacher_selection!r})")
+            raise ValueError(
+                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
+                f"with teacher_selection hand only (got method {self.method!r}, teacher_selection "
+                f"{self.teacher_selection!r})"
+            )
         if not 0.0 <= self.teacher_ema_tau < 1.0:
             raise ValueError(f"teacher_ema_tau must be in [0, 1), got {self.teacher_ema_tau}")
         if self.teacher != "auto" and self.method not in ("opsd-s", "opsd-m", "mosar"):
-            raise ValueError(f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}")
+            raise ValueError(
+                f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}"
+            )
         if not (self.rl_anchor >= 0 and math.isfinite(self.rl_anchor)):
             raise ValueError(f"rl_anchor must be a finite number >= 0, got {self.rl_anchor}")
         if self.rl_anchor > 0 and not self.uses_rl:
-            raise ValueError(f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
-                             f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take")
+            raise ValueError(
+                f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
+                f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take"
+            )
         if self.anchor_prompt not in ("own", "teacher"):
             raise ValueError(f"unknown anchor_prompt {self.anchor_prompt!r}; choices: own, teacher")
         if self.anchor_scope not in ("all", "expert"):
             raise ValueError(f"unknown anchor_scope {self.anchor_scope!r}; choices: all, expert")
         if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
-            raise ValueError(f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
-                             " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them")
+            raise ValueError(
+                f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
+                " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them"
+            )
         if self.rl_prompts not in ("train", "teacher"):
             raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
@@ -163,9 +205,13 @@ class TrainConfig:
                 task_prompts(t)  # a training task needs a prompt set
         if self.method == "mosar":
             if self.teacher_envs_per_task + sum(self.student_env_split) != self.envs_per_task:
-                raise ValueError(f"teacher envs {self.teacher_envs_per_task} + student split {self.student_env_split} != envs_per_task {self.envs_per_task}")
+                raise ValueError(
+                    f"teacher envs {self.teacher_envs_per_task} + student split {self.student_env_split} != envs_per_task {self.envs_per_task}"
+                )
             if len(self.student_env_split) != self.num_student_prompts:
-                raise ValueError(f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})")
+                raise ValueError(
+                    f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})"
+                )
             if min(self.student_env_split) < 1 or self.teacher_envs_per_task < 1:
                 raise ValueError("every prompt condition needs at least one env")
         if self.method == "opsd-m" and self.envs_per_task % 2:
@@ -173,21 +219,33 @@ class TrainConfig:
         if self.teacher_selection not in ("fixed", "auto"):
             raise ValueError(f"unknown teacher_selection {self.teacher_selection!r}; choices: fixed, auto")
         if self.teacher_selection == "auto" and self.rl_advantage == "group":  # exploration deals prompts env by env
-            raise ValueError("teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
-                             "rl_advantage 'group': use one of them")
+            raise ValueError(
+                "teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
+                "rl_advantage 'group': use one of them"
+            )
         if self.teacher_selection == "auto":
             if self.method != "mosar":
-                raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {self.method!r} has none")
+                raise ValueError(
+                    f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {self.method!r} has none"
+                )
             if self.teacher_explore_iterations < 1 or self.teacher_explore_iterations >= self.iterations:
-                raise ValueError(f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}")
+                raise ValueError(
+                    f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}"
+                )
             if self.teacher_candidates not in ("training", "training+table-a4"):
-                from mosar.eval.protocols import load_prompt_file  # startup: protocols load MuJoCo; a candidates file is rare
+                from mosar.eval.protocols import (
+                    load_prompt_file,
+                )  # startup: protocols load MuJoCo; a candidates file is rare
 
                 missing = set(self.tasks) - set(load_prompt_file(self.teacher_candidates))
                 if missing:
-                    raise ValueError(f"teacher candidates file {self.teacher_candidates!r} has no prompts for {sorted(missing)}")
+                    raise ValueError(
+                        f"teacher candidates file {self.teacher_candidates!r} has no prompts for {sorted(missing)}"
+                    )
         if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
-            raise ValueError(f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}")
+            raise ValueError(
+                f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}"
+            )
         if self.group_advantages and self.rollouts_per_state != 1:
             raise ValueError("group advantages group the rollouts by grpo_group_size; leave rollouts_per_state at 1")
         if self.drop_uniform_groups and not self.group_advantages and self.rollouts_per_state < 2:
@@ -198,26 +256,36 @@ class TrainConfig:
         if self.grasp_bonus and not self.uses_rl:
             raise ValueError(f"grasp_bonus shapes the RL step's reward, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
-            raise ValueError(f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0")
+            raise ValueError(
+                f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0"
+            )
         if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
-            raise ValueError(f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)")
+            raise ValueError(
+                f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)"
+            )
         if self.group_advantages and self.envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
         if self.group_advantages and self.method == "mosar" and self.teacher_envs_per_task % self.grpo_group_size:
-            raise ValueError(f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
-                             " a group holds one prompt condition (the teacher's, or the students')")
+            raise ValueError(
+                f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
+                " a group holds one prompt condition (the teacher's, or the students')"
+            )
         if self.logp_steps not in ("all", "executed"):
             raise ValueError(f"unknown logp_steps {self.logp_steps!r}; choices: all, executed")
         if self.rollout_waves < 1:
             raise ValueError(f"rollout_waves must be >= 1, got {self.rollout_waves}")
         if self.baseline_controller and self.method not in ("ppo", "grpo"):
-            raise ValueError(f"baseline_controller scales PPO's / GRPO's step size; method {self.method!r} "
-                             f"{'has its controller already' if self.method == 'mosar' else 'takes no RL step'}")
+            raise ValueError(
+                f"baseline_controller scales PPO's / GRPO's step size; method {self.method!r} "
+                f"{'has its controller already' if self.method == 'mosar' else 'takes no RL step'}"
+            )
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 1 <= self.stochastic_window <= self.num_denoise_steps:
-            raise ValueError(f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}")
+            raise ValueError(
+                f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}"
+            )
         if self.env_backend not in ("subproc", "ray"):
             raise ValueError(f"unknown env_backend {self.env_backend!r}; use subproc or ray")
         for name in ("eta_0", "value_lr", "baseline_lr", "noise_level"):
@@ -237,7 +305,9 @@ class TrainConfig:
     def frozen_teacher(self) -> bool:
         """Whether the teacher targets come from the frozen base rather than the current policy (sg[pi_theta],
         Eq. 1). The paper's OPSD baselines distill the frozen base; MOSAR, the current policy."""
-        return self.uses_distillation and (self.teacher == "frozen" or (self.teacher == "auto" and self.method != "mosar"))
+        return self.uses_distillation and (
+            self.teacher == "frozen" or (self.teacher == "auto" and self.method != "mosar")
+        )
 
     @property
     def group_advantages(self) -> bool:
@@ -288,17 +358,39 @@ PAPER_ROBOLAB_TRAIN = TrainConfig()
 #: - value_detach: the value loss trains the value head only (through the shared prefix it cost the base 6
 #:   points on unseen prompts in 6 iterations, README).
 CPU_TRAIN = replace(
-    TrainConfig(), envs_per_task=16, teacher_envs_per_task=8, student_env_split=(3, 3, 2), episode_chunks=38, epochs=4,
-    eta_0=2e-6, value_lr=1e-4, baseline_lr=4e-6, iterations=12, value_detach=True, freeze=("prefix",),
-    controller="drift", drift_target=1e-4,
+    TrainConfig(),
+    envs_per_task=16,
+    teacher_envs_per_task=8,
+    student_env_split=(3, 3, 2),
+    episode_chunks=38,
+    epochs=4,
+    eta_0=2e-6,
+    value_lr=1e-4,
+    baseline_lr=4e-6,
+    iterations=12,
+    value_detach=True,
+    freeze=("prefix",),
+    controller="drift",
+    drift_target=1e-4,
     gate=replace(_P.gate, tau_lo=tau_lo_from_budget(8), tau_hi=round(3 * tau_lo_from_budget(8), 2)),
 )
 
 #: Seconds per iteration, for tests.
 SMOKE_TRAIN = replace(
-    CPU_TRAIN, tasks=("SauceBottlesCrate", "BowlStackingLeftOnRight"), envs_per_task=4, teacher_envs_per_task=2,
-    student_env_split=(1, 1), num_student_prompts=2, episode_chunks=2, epochs=1, iterations=2, grpo_group_size=2,
-    num_denoise_steps=4, stochastic_window=2, workers=0, tensorboard=False,
+    CPU_TRAIN,
+    tasks=("SauceBottlesCrate", "BowlStackingLeftOnRight"),
+    envs_per_task=4,
+    teacher_envs_per_task=2,
+    student_env_split=(1, 1),
+    num_student_prompts=2,
+    episode_chunks=2,
+    epochs=1,
+    iterations=2,
+    grpo_group_size=2,
+    num_denoise_steps=4,
+    stochastic_window=2,
+    workers=0,
+    tensorboard=False,
 )
 
 PRESETS = {"paper-robolab": PAPER_ROBOLAB_TRAIN, "cpu": CPU_TRAIN, "smoke": SMOKE_TRAIN}
@@ -342,7 +434,11 @@ VARIANT_LABELS = {
     # the same, its gradient kept to the action expert: the language pathway left to distillation and RL
     "mosar-anchor-expert": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert"}),
     # and the RL step kept off the language LoRA too: RL trains the (anchored) expert, distillation the language pathway
-    "mosar-rl-expert-anchor": ("mosar", "none", {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)}),
+    "mosar-rl-expert-anchor": (
+        "mosar",
+        "none",
+        {**_TEACHER_ANCHOR, "anchor_scope": "expert", "rl_freeze": ("language_lora",)},
+    ),
     # the teacher prompt chosen from the rollouts among the task's training prompts (--teacher-selection auto)
     "mosar-auto-teacher": ("mosar", "none", {"teacher_selection": "auto"}),
     # the RL step on GRPO's group advantages (8 rollouts of one initial state under one condition, no value head)
@@ -366,4 +462,3 @@ def train_preset(name: str) -> TrainConfig:
         raise ValueError(f"unknown run label {label!r}; labels: {', '.join(RUN_LABELS)}")
     method, ablation, overrides = RUN_LABELS[label]
     return replace(PRESETS[size], method=method, ablation=ablation, **overrides)
-

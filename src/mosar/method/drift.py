@@ -44,8 +44,13 @@ class Probe:
             idx += [rows[j] for j in take]
             names += [name] * len(take)
         ix = torch.tensor(idx)
-        return cls(batch.vision[ix].clone(), batch.state[ix].clone(), [batch.prompts[i] for i in idx], names,
-                   torch.randn((len(idx), horizon, dim), generator=g).to(batch.vision.device))
+        return cls(
+            batch.vision[ix].clone(),
+            batch.state[ix].clone(),
+            [batch.prompts[i] for i in idx],
+            names,
+            torch.randn((len(idx), horizon, dim), generator=g).to(batch.vision.device),
+        )
 
     @torch.no_grad()
     def actions(self, policy, num_steps: int) -> Tensor:

@@ -72,8 +72,6 @@ def tau_lo_from_budget(
     return round(round(se / grid) * grid, 10) if grid > 0 else se
 
 
-
-
 @dataclass
 class TaskGateState:
     """Running statistics of one task (Alg. 1 "running statistics")."""

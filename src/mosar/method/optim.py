@@ -14,13 +14,19 @@ from mosar.rl.schedule import cosine_factor
 ParamGroups = Sequence[dict]
 
 
-def make_adamw(param_groups: ParamGroups | Iterable[nn.Parameter], lr: float, config: AdamWConfig = AdamWConfig()) -> torch.optim.AdamW:
+def make_adamw(
+    param_groups: ParamGroups | Iterable[nn.Parameter], lr: float, config: AdamWConfig = AdamWConfig()
+) -> torch.optim.AdamW:
     """One AdamW state with the Table A1 settings; ``param_groups`` may carry their own ``lr``."""
     return torch.optim.AdamW(param_groups, lr=lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
 
 
 def make_optimizer_pair(
-    rl_groups: ParamGroups, distill_groups: ParamGroups, rl_lr: float, distill_lr: float, config: AdamWConfig = AdamWConfig()
+    rl_groups: ParamGroups,
+    distill_groups: ParamGroups,
+    rl_lr: float,
+    distill_lr: float,
+    config: AdamWConfig = AdamWConfig(),
 ) -> tuple[torch.optim.AdamW, torch.optim.AdamW]:
     """``(psi_R, psi_D)``: two AdamW instances, hence two moment estimates per parameter (Eq. 11).
 
@@ -85,9 +91,13 @@ class Optimizers:
         pol, val = self._groups()
         adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
         kept_out = {id(p) for g in cfg.rl_freeze for p in self.policy.parameter_groups()[g]}
-        rl_groups = [{"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}]  # rl_freeze: not moved by U_R
+        rl_groups = [
+            {"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}
+        ]  # rl_freeze: not moved by U_R
         if cfg.uses_value:
-            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)})
+            rl_groups.append(
+                {"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)}
+            )
         self.opt_r = self.opt_d = None
         if cfg.method == "mosar":
             if cfg.uses_rl:
@@ -117,6 +127,9 @@ class Optimizers:
         else:
             c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
             eta_r = eta_d = cfg.baseline_lr * c * (self.scale if cfg.uses_controller else 1.0)
-        self.step_sizes = {"eta_R": eta_r if self.opt_r is not None else 0.0, "eta_D": eta_d if self.opt_d is not None else 0.0, "cosine": c}
+        self.step_sizes = {
+            "eta_R": eta_r if self.opt_r is not None else 0.0,
+            "eta_D": eta_d if self.opt_d is not None else 0.0,
+            "cosine": c,
+        }
         return self.step_sizes
-

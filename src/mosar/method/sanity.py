@@ -29,8 +29,14 @@ class SyntheticRewardTrainer(Trainer):
     """``Trainer`` whose rollout is one chunk per env at fixed stored observations, rewarded by a threshold on
     the chunk's first x action; everything after the rollout is the trainer's own."""
 
-    def __init__(self, cfg: TrainConfig, quantile: float = 0.7, base_samples: int = 64, eval_noise: int = 8,
-                 progress: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        quantile: float = 0.7,
+        base_samples: int = 64,
+        eval_noise: int = 8,
+        progress: bool = False,
+    ) -> None:
         super().__init__(cfg, progress=progress)
         plans, _ = self.plan()
         obs = self.envs.reset([p.prompt for p in plans], episode=0)
@@ -42,9 +48,21 @@ class SyntheticRewardTrainer(Trainer):
         n = self.num_envs
         with torch.no_grad():  # the base's first-x distribution per observation, from the rollout sampler
             prefix = self._prefix()
-            xs = torch.stack([sample_actions_hybrid(self.policy, prefix, torch.randn((n, self.H, self.D), generator=g),
-                                                    cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, g
-                                                    ).actions[:, 0, 0] for _ in range(base_samples)], dim=1)
+            xs = torch.stack(
+                [
+                    sample_actions_hybrid(
+                        self.policy,
+                        prefix,
+                        torch.randn((n, self.H, self.D), generator=g),
+                        cfg.num_denoise_steps,
+                        cfg.stochastic_window,
+                        cfg.noise_level,
+                        g,
+                    ).actions[:, 0, 0]
+                    for _ in range(base_samples)
+                ],
+                dim=1,
+            )
         self.threshold = torch.quantile(xs.float(), quantile, dim=1)  # (n,)
         self.eval_x1 = torch.randn((eval_noise, n, self.H, self.D), generator=g)
 
@@ -55,8 +73,11 @@ class SyntheticRewardTrainer(Trainer):
     def deterministic_success(self) -> float:
         """Share of (observation, fixed x_1) whose Euler chunk's first x clears the observation's threshold."""
         prefix = self._prefix()
-        hits = [euler_sample(lambda x, t: self.policy.velocity(prefix, x, t), x1, self.cfg.num_denoise_steps)[:, 0, 0]
-                > self.threshold for x1 in self.eval_x1]
+        hits = [
+            euler_sample(lambda x, t: self.policy.velocity(prefix, x, t), x1, self.cfg.num_denoise_steps)[:, 0, 0]
+            > self.threshold
+            for x1 in self.eval_x1
+        ]
         return float(torch.stack(hits).float().mean())
 
     @torch.no_grad()
@@ -66,14 +87,30 @@ class SyntheticRewardTrainer(Trainer):
         with autocast(self.device):
             prefix = self._prefix()
             v = self.policy.value(prefix).float() if cfg.uses_value else torch.zeros(n)
-            hs = sample_actions_hybrid(self.policy, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window,
-                                       cfg.noise_level, self.gen)
+            hs = sample_actions_hybrid(
+                self.policy, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen
+            )
         success = (hs.actions[:, 0, 0] > self.threshold).numpy()
         one = np.ones((1, n), bool)
-        return Rollout(self.vision, self.state, hs.x_t, hs.x_next, hs.t, hs.actions.float(), hs.logp, v,
-                       torch.arange(n), torch.zeros(n, dtype=torch.long), rewards=success[None].astype(np.float32),
-                       term=one, trunc=~one, valid=one, values=v.numpy()[None], final_value=np.zeros(n, np.float32),
-                       success=success)
+        return Rollout(
+            self.vision,
+            self.state,
+            hs.x_t,
+            hs.x_next,
+            hs.t,
+            hs.actions.float(),
+            hs.logp,
+            v,
+            torch.arange(n),
+            torch.zeros(n, dtype=torch.long),
+            rewards=success[None].astype(np.float32),
+            term=one,
+            trunc=~one,
+            valid=one,
+            values=v.numpy()[None],
+            final_value=np.zeros(n, np.float32),
+            success=success,
+        )
 
 
 def climb(cfg: TrainConfig, iterations: int, **kw) -> list[dict]:
@@ -84,9 +121,16 @@ def climb(cfg: TrainConfig, iterations: int, **kw) -> list[dict]:
         out = [{"iteration": 0, "success": trainer.deterministic_success()}]
         for i in range(iterations):
             m = trainer.iteration_step()
-            out.append({"iteration": i + 1, "success": trainer.deterministic_success(), "rollout_success": m["success"],
-                        "clip_fraction": m.get("clip_fraction", float("nan")), "approx_kl": m.get("approx_kl", float("nan")),
-                        "drift": m.get("drift", float("nan"))})
+            out.append(
+                {
+                    "iteration": i + 1,
+                    "success": trainer.deterministic_success(),
+                    "rollout_success": m["success"],
+                    "clip_fraction": m.get("clip_fraction", float("nan")),
+                    "approx_kl": m.get("approx_kl", float("nan")),
+                    "drift": m.get("drift", float("nan")),
+                }
+            )
         return out
     finally:
         trainer.close()

@@ -43,8 +43,10 @@ class Schedule:
             return list(range(total))
         unit = self.group_size
         if (cfg.envs_per_task // unit) % self.world:
-            raise ValueError(f"envs_per_task {cfg.envs_per_task} does not split over {self.world} ranks "
-                             f"(in blocks of {unit}); use a multiple of {unit * self.world}")
+            raise ValueError(
+                f"envs_per_task {cfg.envs_per_task} does not split over {self.world} ranks "
+                f"(in blocks of {unit}); use a multiple of {unit * self.world}"
+            )
         return [i for i in range(total) if (i // unit) % self.world == self.rank]
 
     def _make_selector(self) -> TeacherSelector:
@@ -58,8 +60,12 @@ class Schedule:
         else:
             data = load_prompt_file(cfg.teacher_candidates)
             cands = {t: [text for text, _ in data[t]] for t in cfg.tasks}
-        return TeacherSelector({t: list(dict.fromkeys(c)) for t, c in cands.items()}, cfg.teacher_explore_iterations,
-                               cfg.gate.tau_hi, cfg.gate.alpha_ema)
+        return TeacherSelector(
+            {t: list(dict.fromkeys(c)) for t, c in cands.items()},
+            cfg.teacher_explore_iterations,
+            cfg.gate.tau_hi,
+            cfg.gate.alpha_ema,
+        )
 
     def plan(self) -> tuple[list[EnvPlan], dict[int, str]]:
         """Per env its prompt and role for this iteration; per task its teacher prompt."""
@@ -70,8 +76,10 @@ class Schedule:
             spec = TASKS[task]
             if cfg.method == "mosar" and self.selector is not None and self.selector.exploring(self.iteration):
                 # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
-                plans += [EnvPlan(k, p, True, "explore")
-                          for p in self.selector.exploration_prompts(task, self.iteration, cfg.envs_per_task)]
+                plans += [
+                    EnvPlan(k, p, True, "explore")
+                    for p in self.selector.exploration_prompts(task, self.iteration, cfg.envs_per_task)
+                ]
             elif cfg.method == "mosar":
                 auto = self.selector is not None
                 pool = self.selector.students(task) if auto else [p.text for p in self.prompt_sets[task].train]

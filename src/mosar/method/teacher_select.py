@@ -61,11 +61,19 @@ class TaskSelection:
 class TeacherSelector:
     """Per-task teacher choice over candidate prompts (see the module docstring)."""
 
-    def __init__(self, candidates: dict[str, list[str]], explore_iterations: int, tau_hi: float, alpha_ema: float,
-                 z: float = 1.96) -> None:
+    def __init__(
+        self,
+        candidates: dict[str, list[str]],
+        explore_iterations: int,
+        tau_hi: float,
+        alpha_ema: float,
+        z: float = 1.96,
+    ) -> None:
         for task, cands in candidates.items():
             if len(cands) < 2 or len(set(cands)) != len(cands):
-                raise ValueError(f"teacher selection for {task!r} needs at least two distinct candidate prompts, got {cands!r}")
+                raise ValueError(
+                    f"teacher selection for {task!r} needs at least two distinct candidate prompts, got {cands!r}"
+                )
         if explore_iterations < 1:
             raise ValueError(f"explore_iterations must be >= 1, got {explore_iterations}")
         self.tasks = {t: TaskSelection(list(c)) for t, c in candidates.items()}
@@ -109,7 +117,9 @@ class TeacherSelector:
         if self.exploring(iteration + 1):
             return None
         if sel.teacher is None:  # the exploration phase is over: the best lower confidence bound teaches
-            best = max(sel.candidates, key=lambda c: (self.interval(task, c)[0], sel.stats[c].trials, -sel.candidates.index(c)))
+            best = max(
+                sel.candidates, key=lambda c: (self.interval(task, c)[0], sel.stats[c].trials, -sel.candidates.index(c))
+            )
             return self._choose(task, iteration, best, "lcb")
         t = sel.stats[sel.teacher].smoothed
         leader = None
@@ -127,9 +137,18 @@ class TeacherSelector:
         sel.streak = dict.fromkeys(sel.candidates, 0)
         lo, hi = self.interval(task, prompt)
         s = sel.stats[prompt]
-        self.history.append({"iteration": iteration, "task": task, "prompt": prompt, "why": why,
-                             "success": s.successes / s.trials if s.trials else float("nan"), "lcb": lo, "ucb": hi,
-                             "episodes": s.trials})
+        self.history.append(
+            {
+                "iteration": iteration,
+                "task": task,
+                "prompt": prompt,
+                "why": why,
+                "success": s.successes / s.trials if s.trials else float("nan"),
+                "lcb": lo,
+                "ucb": hi,
+                "episodes": s.trials,
+            }
+        )
         return prompt
 
     def log(self) -> dict[str, dict]:
@@ -141,15 +160,29 @@ class TeacherSelector:
                 continue
             s = sel.stats[sel.teacher]
             lo, hi = self.interval(task, sel.teacher)
-            out[task] = {"prompt": sel.teacher, "success": s.successes / s.trials if s.trials else None, "lcb": lo, "ucb": hi,
-                         "smoothed": s.smoothed, "episodes": s.trials}
+            out[task] = {
+                "prompt": sel.teacher,
+                "success": s.successes / s.trials if s.trials else None,
+                "lcb": lo,
+                "ucb": hi,
+                "smoothed": s.smoothed,
+                "episodes": s.trials,
+            }
         return out
 
     def state_dict(self) -> dict:
-        return {"tasks": {t: {"candidates": sel.candidates, "teacher": sel.teacher, "streak": dict(sel.streak),
-                              "stats": {c: [s.successes, s.trials, s.smoothed] for c, s in sel.stats.items()}}
-                          for t, sel in self.tasks.items()},
-                "history": list(self.history)}
+        return {
+            "tasks": {
+                t: {
+                    "candidates": sel.candidates,
+                    "teacher": sel.teacher,
+                    "streak": dict(sel.streak),
+                    "stats": {c: [s.successes, s.trials, s.smoothed] for c, s in sel.stats.items()},
+                }
+                for t, sel in self.tasks.items()
+            },
+            "history": list(self.history),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for t, d in state["tasks"].items():

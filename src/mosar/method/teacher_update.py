@@ -45,8 +45,9 @@ def ema_update_(held: list[Tensor], current: list[Tensor], tau: float) -> None:
         t.mul_(tau).add_(p.detach().to(t.dtype), alpha=1.0 - tau)
 
 
-def ratchet_moves(successes: float, episodes: float, snapshot_estimate: float | None,
-                  z: float = RATCHET_Z) -> tuple[bool, float]:
+def ratchet_moves(
+    successes: float, episodes: float, snapshot_estimate: float | None, z: float = RATCHET_Z
+) -> tuple[bool, float]:
     """Whether the current policy replaces the snapshot, and the bound it was judged by: the one-sided Wilson lower
     bound of its teacher-prompt success (``successes`` of ``episodes`` rollouts) above the snapshot's measured
     success. Wilson rather than the normal interval: it keeps its coverage at a few dozen episodes and near 0 or 1,
@@ -105,15 +106,24 @@ class HeldTeacher:
     def log(self) -> dict:
         if self.mode == "ema":
             return {"teacher_ema_tau": self.tau}
-        return {"teacher_snapshot_iteration": self.snapshot_iteration, "teacher_snapshot_success": self.snapshot_estimate,
-                "teacher_current_lower_bound": self.last_bound}
+        return {
+            "teacher_snapshot_iteration": self.snapshot_iteration,
+            "teacher_snapshot_success": self.snapshot_estimate,
+            "teacher_current_lower_bound": self.last_bound,
+        }
 
     def state_dict(self) -> dict:
         """What a checkpoint carries: the copy's own (unshared) parameters and the ratchet's record."""
         owned = set(self.owned)
         params = {n: t.detach().clone() for n, t in self.policy.named_parameters() if n in owned}
-        return {"mode": self.mode, "tau": self.tau, "params": params, "snapshot_iteration": self.snapshot_iteration,
-                "snapshot_estimate": self.snapshot_estimate, "last_bound": self.last_bound}
+        return {
+            "mode": self.mode,
+            "tau": self.tau,
+            "params": params,
+            "snapshot_iteration": self.snapshot_iteration,
+            "snapshot_estimate": self.snapshot_estimate,
+            "last_bound": self.last_bound,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if state["mode"] != self.mode:

@@ -17,7 +17,12 @@ from torch import Tensor
 from mosar.data import task_prompts
 from mosar.envs.scenes import TASKS
 from mosar.policy.act import executed_steps, obs_to_torch
-from mosar.flow.distill import distillation_loss, sample_distill_time, velocity_distillation_loss, weighted_distillation_objective
+from mosar.flow.distill import (
+    distillation_loss,
+    sample_distill_time,
+    velocity_distillation_loss,
+    weighted_distillation_objective,
+)
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.io import check_writable_dir
 from mosar.method.anchor import Anchor
@@ -25,15 +30,29 @@ from mosar.method.checkpointing import Checkpointing, SignalGuard
 from mosar.method.config import TrainConfig
 from mosar.method.schedule import EnvPlan, Schedule
 from mosar.method.teacher_update import HeldTeacher
-from mosar.method.dist import (all_reduce_max, all_reduce_min, all_reduce_sum, average_gradients, init_from_env, mean_over_ranks,
-                               normalize_over_ranks)
+from mosar.method.dist import (
+    all_reduce_max,
+    all_reduce_min,
+    all_reduce_sum,
+    average_gradients,
+    init_from_env,
+    mean_over_ranks,
+    normalize_over_ranks,
+)
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import sample_actions_hybrid
-from mosar.rl.advantages import (explained_variance_from_moments, explained_variance_moments, gae, grpo_advantages,
-                                 mixed_group_mask, scale_actor_advantages, shuffle_within_groups)
+from mosar.rl.advantages import (
+    explained_variance_from_moments,
+    explained_variance_moments,
+    gae,
+    grpo_advantages,
+    mixed_group_mask,
+    scale_actor_advantages,
+    shuffle_within_groups,
+)
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
@@ -96,8 +115,13 @@ class Batch:
     def subset(self, keep: Tensor) -> "Batch":
         """The samples where the bool ``keep`` is true (the rest freed)."""
         idx = torch.nonzero(keep).squeeze(1)
-        return Batch(**{f.name: ([v[i] for i in idx.tolist()] if isinstance(v, list) else v[idx.to(v.device)])
-                        for f in fields(self) for v in [getattr(self, f.name)]})
+        return Batch(
+            **{
+                f.name: ([v[i] for i in idx.tolist()] if isinstance(v, list) else v[idx.to(v.device)])
+                for f in fields(self)
+                for v in [getattr(self, f.name)]
+            }
+        )
 
 
 def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
@@ -110,7 +134,9 @@ def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
         out[k] = np.concatenate([getattr(r, k) for r in waves], axis=1)
     for k in ("final_value", "success"):
         out[k] = np.concatenate([getattr(r, k) for r in waves])
-    out["outcome"] = np.concatenate([np.full(n_env, "", dtype=object) if r.outcome is None else r.outcome for r in waves])
+    out["outcome"] = np.concatenate(
+        [np.full(n_env, "", dtype=object) if r.outcome is None else r.outcome for r in waves]
+    )
     return Rollout(**out)
 
 
@@ -136,8 +162,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             self.reference.eval()
         self.frozen_teacher = self.reference if cfg.frozen_teacher else None
         # teacher ratchet / ema: a held copy of the trainable parameters relabels (mosar.method.teacher_update)
-        self.held_teacher = HeldTeacher.of(self.policy, cfg.teacher, cfg.teacher_ema_tau) \
-            if cfg.teacher in ("ratchet", "ema") and cfg.uses_distillation else None
+        self.held_teacher = (
+            HeldTeacher.of(self.policy, cfg.teacher, cfg.teacher_ema_tau)
+            if cfg.teacher in ("ratchet", "ema") and cfg.uses_distillation
+            else None
+        )
         self.teacher_policy = self.frozen_teacher or (self.held_teacher.policy if self.held_teacher else None)
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
@@ -157,21 +186,28 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
-        self.logp_steps = self.k_exec if cfg.logp_steps == "executed" else None  # the PPO ratio's chunk steps (None: all H)
+        self.logp_steps = (
+            self.k_exec if cfg.logp_steps == "executed" else None
+        )  # the PPO ratio's chunk steps (None: all H)
         # whether U_R leaves the whole prefix pathway (language LoRA, prefix transformer) alone: frozen or kept out of
         # its AdamW, with the value loss detached from it; then its forward runs without a graph (3x cheaper on CPU)
         prefix_path = {"language_lora", "prefix"} & set(self.policy.parameter_groups())
-        self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (cfg.value_detach or not cfg.uses_value)
+        self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (
+            cfg.value_detach or not cfg.uses_value
+        )
         # drop_uniform_groups where the loss is the actor's alone (no critic, anchor or distillation): the
         # zero-advantage samples leave the batch, so the update costs only the groups that carry signal
-        self.drops_uniform_samples = (cfg.drop_uniform_groups and not cfg.uses_value and not cfg.uses_distillation
-                                      and cfg.rl_anchor == 0)
+        self.drops_uniform_samples = (
+            cfg.drop_uniform_groups and not cfg.uses_value and not cfg.uses_distillation and cfg.rl_anchor == 0
+        )
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
             from mosar.envs.ray_envs import RayEnvs  # optional: the [ray] extra
 
-            envs = RayEnvs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address)
+            envs = RayEnvs(
+                mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address
+            )
         self.envs = envs or make_envs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
         self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
@@ -187,7 +223,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration if episode is None else episode)
         n_env, L = self.num_envs, cfg.episode_chunks
         active = np.ones(n_env, dtype=bool)
-        rec: dict[str, list] = {k: [] for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk")}
+        rec: dict[str, list] = {
+            k: [] for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk")
+        }
         rewards = np.zeros((L, n_env), np.float32)
         term = np.zeros((L, n_env), bool)
         trunc = np.zeros((L, n_env), bool)
@@ -206,18 +244,38 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 vision = pol.encode_vision(images)
                 prefix = pol.encode_prefix(vision, state, prompts)
                 v = pol.value(prefix).float() if cfg.uses_value else torch.zeros(len(idx), device=dev)
-                hs = sample_actions_hybrid(pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen)
-                logp = hs.logp if self.logp_steps is None else transition_logprob(  # the executed steps' density only
-                    lambda x, t: pol.velocity(prefix, x, t), hs.x_t, hs.x_next, hs.t, cfg.num_denoise_steps, cfg.noise_level,
-                    self.logp_steps)
+                hs = sample_actions_hybrid(
+                    pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen
+                )
+                logp = (
+                    hs.logp
+                    if self.logp_steps is None
+                    else transition_logprob(  # the executed steps' density only
+                        lambda x, t: pol.velocity(prefix, x, t),
+                        hs.x_t,
+                        hs.x_next,
+                        hs.t,
+                        cfg.num_denoise_steps,
+                        cfg.noise_level,
+                        self.logp_steps,
+                    )
+                )
             if not torch.isfinite(hs.actions).all():
                 raise NonFiniteLoss(f"the policy produced non-finite actions at iteration {self.iteration}")
             acts = np.zeros((n_env, self.H, self.D))
             acts[idx] = hs.actions.float().clamp(-1, 1).cpu().numpy()
             step = self.envs.step_chunk(np.ascontiguousarray(acts[:, : self.k_exec]))
             obs = step.obs
-            for key, val in (("vision", vision), ("state", state), ("x_t", hs.x_t), ("x_next", hs.x_next), ("t", hs.t),
-                             ("actions", hs.actions.float()), ("logp", logp), ("value", v)):
+            for key, val in (
+                ("vision", vision),
+                ("state", state),
+                ("x_t", hs.x_t),
+                ("x_next", hs.x_next),
+                ("t", hs.t),
+                ("actions", hs.actions.float()),
+                ("logp", logp),
+                ("value", v),
+            ):
                 rec[key].append(val)
             rec["env"].append(torch.as_tensor(idx))
             rec["chunk"].append(torch.full((len(idx),), c))
@@ -239,8 +297,17 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             active[done_now] = False
             if not active.any():
                 break
-        return Rollout(**{k: torch.cat(v) for k, v in rec.items()}, rewards=rewards, term=term, trunc=trunc, valid=valid,
-                       values=values, final_value=final_value, success=success, outcome=outcome)
+        return Rollout(
+            **{k: torch.cat(v) for k, v in rec.items()},
+            rewards=rewards,
+            term=term,
+            trunc=trunc,
+            valid=valid,
+            values=values,
+            final_value=final_value,
+            success=success,
+            outcome=outcome,
+        )
 
     def episode_scores(self, raw: Rollout) -> np.ndarray:
         """Each episode's score for the RL step: its success, plus ``grasp_bonus`` for a failure that held a picked
@@ -279,8 +346,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             next_values[:-1] = values[1:]
             trunc = raw.trunc
             next_values[trunc] = np.broadcast_to(raw.final_value, values.shape)[trunc]
-            a, r = gae(*(torch.from_numpy(x) for x in (self.chunk_rewards(raw, score), values, next_values, raw.term, trunc)),
-                       cfg.gamma, cfg.gae_lambda)
+            a, r = gae(
+                *(torch.from_numpy(x) for x in (self.chunk_rewards(raw, score), values, next_values, raw.term, trunc)),
+                cfg.gamma,
+                cfg.gae_lambda,
+            )
             adv = a[chunk, env]
             returns = r[chunk, env]
         is_student = torch.tensor([plans[e].is_student for e in env])
@@ -301,11 +371,26 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         if cfg.method == "mosar":
             actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
         dev = self.device
-        batch = Batch(raw.vision, raw.state, [plans[e].prompt for e in env], torch.tensor([plans[e].task for e in env]),
-                      is_student, raw.x_t, raw.x_next, raw.t, raw.actions, raw.logp, raw.value, returns.to(dev),
-                      actor_adv.to(dev), raw.env)
+        batch = Batch(
+            raw.vision,
+            raw.state,
+            [plans[e].prompt for e in env],
+            torch.tensor([plans[e].task for e in env]),
+            is_student,
+            raw.x_t,
+            raw.x_next,
+            raw.t,
+            raw.actions,
+            raw.logp,
+            raw.value,
+            returns.to(dev),
+            actor_adv.to(dev),
+            raw.env,
+        )
         if self.drops_uniform_samples and int(keep.sum()) >= cfg.num_minibatches:
-            batch = batch.subset(keep)  # a zero-advantage sample adds nothing to the actor-only loss: neither kept nor computed
+            batch = batch.subset(
+                keep
+            )  # a zero-advantage sample adds nothing to the actor-only loss: neither kept nor computed
         return batch
 
     # ------------------------------------------------------------------ gate
@@ -346,10 +431,13 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         cfg = self.cfg
         prompts = [b.prompts[i] for i in mb.tolist()]
         with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
-            with torch.set_grad_enabled(not self.rl_prefix_fixed):  # U_R trains no prefix parameter: no graph through it
+            with torch.set_grad_enabled(
+                not self.rl_prefix_fixed
+            ):  # U_R trains no prefix parameter: no graph through it
                 prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
-            logp = transition_logprob(field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level,
-                                      self.logp_steps)
+            logp = transition_logprob(
+                field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level, self.logp_steps
+            )
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
@@ -366,15 +454,23 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")
         dev = float((actor.ratio.detach() - 1).abs().max())
         if first and dev > cfg.ratio_tolerance:
-            raise RuntimeError(f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
-                               f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy")
+            raise RuntimeError(
+                f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
+                f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy"
+            )
         self.policy.zero_grad(set_to_none=True)  # also the rl_freeze groups, whose gradient U_R leaves unused
         loss.backward()
         average_gradients(self._params(self.opt_r))
         set_lr(self.opt_r, self.step_sizes["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
-        return {"actor_loss": float(actor.loss.detach().mean()), "value_loss": float(vloss.detach()), "clip_fraction": float(actor.clip_fraction),
-                "approx_kl": float(actor.approx_kl), "ratio_dev": dev, **logs}
+        return {
+            "actor_loss": float(actor.loss.detach().mean()),
+            "value_loss": float(vloss.detach()),
+            "clip_fraction": float(actor.clip_fraction),
+            "approx_kl": float(actor.approx_kl),
+            "ratio_dev": dev,
+            **logs,
+        }
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:
@@ -388,8 +484,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
             return euler_sample(field_fn, x1, self.cfg.num_denoise_steps).float()
 
-    def distill_objective(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float],
-                          teachers: dict[int, str] | None = None) -> tuple[Tensor, Tensor]:
+    def distill_objective(
+        self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float], teachers: dict[int, str] | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Eq. 9 on a minibatch's student samples ``idx``: ``sum_z w_k(z) l_D(z) / |B~_S|``, the sum
         over the samples of tasks with w_k > 0 and the normalisation over *all* student samples of
         the minibatch. Returns the objective and the per-sample losses of the kept samples.
@@ -408,8 +505,12 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 if teachers is None:
                     raise ValueError("distill_loss 'velocity' needs the teacher prompts")
                 with torch.no_grad():  # the teacher's field at the same points: sg[v(x_t, t | o, p_T)]
-                    _, teacher_fn = self._velocity(self.teacher_policy or self.policy, b.vision[idx], b.state[idx],
-                                                   [teachers[int(b.task[i])] for i in idx.tolist()])
+                    _, teacher_fn = self._velocity(
+                        self.teacher_policy or self.policy,
+                        b.vision[idx],
+                        b.state[idx],
+                        [teachers[int(b.task[i])] for i in idx.tolist()],
+                    )
                 per = velocity_distillation_loss(field_fn, teacher_fn, targets, eps, t)  # fp32
             else:
                 per = distillation_loss(field_fn, targets, eps, t)  # fp32
@@ -418,8 +519,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         w_all = torch.zeros(n_students, device=dev).masked_scatter(keep, w.to(dev))
         return weighted_distillation_objective(per_all, w_all), per
 
-    def distill_step(self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float],
-                     teachers: dict[int, str] | None = None) -> dict:
+    def distill_step(
+        self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float], teachers: dict[int, str] | None = None
+    ) -> dict:
         """U_D: Eq. 9 over the minibatch's student samples with its own AdamW state and eta_D."""
         loss, per = self.distill_objective(b, idx, targets, weights, teachers)
         if not torch.isfinite(loss):
@@ -467,7 +569,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         rates = self._set_rates()
         plans, teachers, raw, weights, batch = self.collect()
         times["rollout"] = time.perf_counter() - t0
-        if self.held_teacher is not None:  # ratchet: the rollouts just made judge the current policy against the snapshot
+        if (
+            self.held_teacher is not None
+        ):  # ratchet: the rollouts just made judge the current policy against the snapshot
             te = [i for i, p in enumerate(plans) if p.condition == "teacher"]
             hits, n = all_reduce_sum(torch.tensor([float(raw.success[te].sum()), float(len(te))])).tolist()
             self.held_teacher.observe(self.iteration, hits, n, self.policy)
@@ -479,7 +583,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         logs: dict[str, list] = {}
         mb_count, first = 0, True
         if self.world > 1 and all_reduce_min(float(len(batch))) < cfg.num_minibatches:  # every rank must step together
-            raise ValueError(f"a rank collected fewer samples than num_minibatches={cfg.num_minibatches}; use more envs")
+            raise ValueError(
+                f"a rank collected fewer samples than num_minibatches={cfg.num_minibatches}; use more envs"
+            )
         for epoch in range(cfg.epochs):
             perm = torch.randperm(len(batch), generator=self.gen)
             for mb in torch.tensor_split(perm, cfg.num_minibatches):
@@ -508,14 +614,23 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
-        samples, hits, episodes = all_reduce_sum(torch.tensor([len(batch), float(raw.success.sum()),
-                                                               len(raw.success)])).tolist()  # over every rank
-        metrics = {"iteration": self.iteration, "samples": int(samples), "success": hits / episodes, "s": self.scale, **rates}
+        samples, hits, episodes = all_reduce_sum(
+            torch.tensor([len(batch), float(raw.success.sum()), len(raw.success)])
+        ).tolist()  # over every rank
+        metrics = {
+            "iteration": self.iteration,
+            "samples": int(samples),
+            "success": hits / episodes,
+            "s": self.scale,
+            **rates,
+        }
         if self.held_teacher is not None:
             self.held_teacher.after_iteration(self.policy)  # ema: one average step toward the updated policy
             metrics.update(self.held_teacher.log())
         if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
-            moments = all_reduce_sum(explained_variance_moments(batch.value.cpu(), batch.returns.cpu()))  # every rank's samples
+            moments = all_reduce_sum(
+                explained_variance_moments(batch.value.cpu(), batch.returns.cpu())
+            )  # every rank's samples
             metrics["value_explained_variance"] = explained_variance_from_moments(moments)
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
@@ -534,16 +649,27 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             metrics[f"{task}/r_T_raw"] = r_t
             metrics[f"{task}/r_S_raw"] = r_s
             if st is not None:
-                metrics.update({f"{task}/r_T": st.r_teacher, f"{task}/r_S": st.r_student, f"{task}/delta": st.delta,
-                                f"{task}/lambda": st.lam, f"{task}/brake": st.brake})
+                metrics.update(
+                    {
+                        f"{task}/r_T": st.r_teacher,
+                        f"{task}/r_S": st.r_student,
+                        f"{task}/delta": st.delta,
+                        f"{task}/lambda": st.lam,
+                        f"{task}/brake": st.brake,
+                    }
+                )
             metrics[f"{task}/w"] = weights[k]
-        if cfg.method in ("ppo", "grpo"):  # the one prompt each task rolled out (--rl-prompts train draws one per iteration)
+        if cfg.method in (
+            "ppo",
+            "grpo",
+        ):  # the one prompt each task rolled out (--rl-prompts train draws one per iteration)
             n = len(plans) // cfg.rollout_waves
             if cfg.rollout_waves == 1:
                 metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
             else:  # each wave drew its own: the iteration's success is theirs together, not one prompt's
-                metrics["rl_prompt_waves"] = [{cfg.tasks[p.task]: p.prompt for p in plans[w * n:(w + 1) * n]}
-                                              for w in range(cfg.rollout_waves)]
+                metrics["rl_prompt_waves"] = [
+                    {cfg.tasks[p.task]: p.prompt for p in plans[w * n : (w + 1) * n]} for w in range(cfg.rollout_waves)
+                ]
         if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
             metrics["teacher"] = self.selector.log()
             metrics["teacher_changes"] = [h for h in self.selector.history if h["iteration"] == self.iteration]
@@ -555,13 +681,24 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 f, target = metrics.get("drift", 0.0), cfg.drift_target
             else:
                 f, target = metrics.get("clip_fraction", 0.0), cfg.clip_fraction_target
-            self.scale = controller_update(self.scale, f, target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max)
+            self.scale = controller_update(
+                self.scale, f, target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max
+            )
         times["total"] = time.perf_counter() - t0
         metrics.update({f"time/{k}": v for k, v in times.items()})
         self.iteration += 1
         return metrics
 
-    LOG_KEYS = ("actor_loss", "value_loss", "clip_fraction", "approx_kl", "ratio_dev", "anchor_loss", "distill_loss", "distill_objective")
+    LOG_KEYS = (
+        "actor_loss",
+        "value_loss",
+        "clip_fraction",
+        "approx_kl",
+        "ratio_dev",
+        "anchor_loss",
+        "distill_loss",
+        "distill_objective",
+    )
 
     def _mean_logs(self, logs: dict[str, list]) -> dict[str, float]:
         """Per-minibatch logs averaged over minibatches (and ranks: a rank may have no entry of a key,
@@ -569,9 +706,9 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         keys = [k for k in self.LOG_KEYS if k in logs or self.world > 1]
         if not keys:
             return {}
-        sums = all_reduce_sum(torch.tensor([[float(np.sum(logs.get(k, []))), len(logs.get(k, []))] for k in keys]
-                                           ))
+        sums = all_reduce_sum(torch.tensor([[float(np.sum(logs.get(k, []))), len(logs.get(k, []))] for k in keys]))
         return {k: s / n for k, (s, n) in zip(keys, sums.tolist()) if n}
+
 
 def train_to_end(cfg: TrainConfig, progress: bool = True) -> None:
     """Train ``cfg`` through its last iteration, resuming from ``cfg.out/latest`` when a run is there

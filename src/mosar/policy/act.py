@@ -20,9 +20,16 @@ def obs_to_torch(obs: dict, cameras: Sequence[str], index: np.ndarray | None = N
 
 
 @torch.no_grad()
-def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: int,
-                   index: np.ndarray | None = None, noise: torch.Tensor | None = None,
-                   sde: tuple[int, float] | None = None) -> np.ndarray:
+def policy_actions(
+    policy,
+    obs: dict,
+    prompts: list[str],
+    generator,
+    num_steps: int,
+    index: np.ndarray | None = None,
+    noise: torch.Tensor | None = None,
+    sde: tuple[int, float] | None = None,
+) -> np.ndarray:
     """Deterministic (Euler) action chunks ``(B, H, D)`` for the selected envs, clipped to [-1, 1].
     ``generator`` is one ``torch.Generator`` for the batch or a list with one per selected env;
     ``noise`` (B, H, D), when given, is the x_1 instead. A remote policy (``mosar.serve.RemotePolicy``)
@@ -47,14 +54,17 @@ def policy_actions(policy, obs: dict, prompts: list[str], generator, num_steps: 
         sel = slice(None) if index is None else index
         return policy.remote_actions({k: obs[k][sel] for k in (*policy.cfg.cameras, "state")}, prompts, noise.numpy())
     device = policy_device(policy)
-    images, state, noise = to_device(*obs_to_torch(obs, policy.cfg.cameras, index), noise, device=device)  # one transfer in
+    images, state, noise = to_device(
+        *obs_to_torch(obs, policy.cfg.cameras, index), noise, device=device
+    )  # one transfer in
     with autocast(device):
         prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
         if sde is None:
             actions = sample_actions(policy, prefix, noise, num_steps)
         else:
-            actions = sample_actions_hybrid(policy, prefix, noise, num_steps, window, float(sde[1]), step_index=step_index,
-                                            xi=xi.to(device)).actions
+            actions = sample_actions_hybrid(
+                policy, prefix, noise, num_steps, window, float(sde[1]), step_index=step_index, xi=xi.to(device)
+            ).actions
     return actions.float().clamp(-1, 1).cpu().numpy()
 
 

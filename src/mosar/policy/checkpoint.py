@@ -57,8 +57,10 @@ def verify_checkpoint(directory: str | Path) -> None:
         if not (d / name).exists():
             raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is missing")
         if sha256_file(d / name) != digest:
-            raise CorruptCheckpoint(f"checkpoint {str(d)!r}: {name} is corrupted or truncated (its SHA-256 differs from "
-                                    f"the one recorded when it was written)")
+            raise CorruptCheckpoint(
+                f"checkpoint {str(d)!r}: {name} is corrupted or truncated (its SHA-256 differs from "
+                f"the one recorded when it was written)"
+            )
 
 
 def _is_frozen_text_base(key: str) -> bool:
@@ -155,7 +157,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
             kept = sorted(p for p in d.glob("iter_*") if p.is_dir())
             if not kept:
                 raise CorruptCheckpoint(f"{str(d / 'latest')!r} names no iteration and {str(d)!r} keeps none")
-            print(f"mosar: {str(d / 'latest')!r} is unreadable; using the newest kept iteration {kept[-1].name}", file=sys.stderr)
+            print(
+                f"mosar: {str(d / 'latest')!r} is unreadable; using the newest kept iteration {kept[-1].name}",
+                file=sys.stderr,
+            )
             return kept[-1]
         return d / name
     return d
@@ -171,8 +176,10 @@ def read_weights(directory: str | Path, map_location: str = "cpu") -> dict[str, 
     try:
         return load_file(str(path), device=map_location)
     except (SafetensorError, OSError, ValueError) as e:
-        raise CorruptCheckpoint(f"checkpoint {str(Path(directory))!r}: {WEIGHTS} cannot be read, truncated or corrupted "
-                                f"({type(e).__name__}: {str(e)[:80]})") from None
+        raise CorruptCheckpoint(
+            f"checkpoint {str(Path(directory))!r}: {WEIGHTS} cannot be read, truncated or corrupted "
+            f"({type(e).__name__}: {str(e)[:80]})"
+        ) from None
 
 
 def load_policy(directory: str | Path, map_location: str = "cpu"):
@@ -200,8 +207,10 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
     elif arch == pi05.ARCHITECTURE:
         policy = pi05.Pi05Policy(cfg, tokenizer=d)
     else:
-        raise ValueError(f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
-                         f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}")
+        raise ValueError(
+            f"checkpoint {str(d)!r} has architecture {arch!r}; this version loads "
+            f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}"
+        )
     load_matching_state(policy, read_weights(d, map_location), d)
     return policy
 

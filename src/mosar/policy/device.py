@@ -17,8 +17,10 @@ def resolve_device(spec: str = "auto") -> torch.device:
         return torch.device("cpu")
     if s == "cuda" or s.startswith("cuda:"):
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {spec!r}: torch {torch.__version__} sees no CUDA device (a CPU build, or no GPU); "
-                             f"use --device cpu or auto")
+            raise ValueError(
+                f"--device {spec!r}: torch {torch.__version__} sees no CUDA device (a CPU build, or no GPU); "
+                f"use --device cpu or auto"
+            )
         index = 0 if s == "cuda" else s.split(":", 1)[1]
         if not str(index).isdigit() or int(index) >= torch.cuda.device_count():
             raise ValueError(f"--device {spec!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
@@ -39,7 +41,10 @@ def to_device(images: dict, *tensors: torch.Tensor, device: torch.device) -> tup
     at all on the CPU. Returns ``(images, *tensors)``."""
     if device.type == "cpu":
         return (images, *tensors)
-    return ({c: v.to(device, non_blocking=True) for c, v in images.items()}, *(t.to(device, non_blocking=True) for t in tensors))
+    return (
+        {c: v.to(device, non_blocking=True) for c, v in images.items()},
+        *(t.to(device, non_blocking=True) for t in tensors),
+    )
 
 
 def autocast(device: torch.device):

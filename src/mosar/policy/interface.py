@@ -37,8 +37,12 @@ class Prefix:
     def repeat(self, times: int) -> "Prefix":
         """The batch repeated ``times`` times along dim 0 (sample j of copy c is row c * B + j),
         cached tensors (e.g. a transformer's per-layer keys / values) with it."""
-        return Prefix(self.tokens.repeat(times, 1, 1), self.mask.repeat(times, 1), self.pooled.repeat(times, 1),
-                      {k: _repeat_batch(v, times) for k, v in self.cache.items()})
+        return Prefix(
+            self.tokens.repeat(times, 1, 1),
+            self.mask.repeat(times, 1),
+            self.pooled.repeat(times, 1),
+            {k: _repeat_batch(v, times) for k, v in self.cache.items()},
+        )
 
 
 def _repeat_batch(value, times: int):
@@ -88,9 +92,18 @@ def sample_actions(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int
     return euler_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps)
 
 
-def sample_actions_hybrid(policy: Policy, prefix: Prefix, noise: Tensor, num_steps: int, window: int, noise_level: float,
-                          generator: torch.Generator | None = None, step_index: Tensor | None = None,
-                          xi: Tensor | None = None) -> HybridSample:
+def sample_actions_hybrid(
+    policy: Policy,
+    prefix: Prefix,
+    noise: Tensor,
+    num_steps: int,
+    window: int,
+    noise_level: float,
+    generator: torch.Generator | None = None,
+    step_index: Tensor | None = None,
+    xi: Tensor | None = None,
+) -> HybridSample:
     """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3); ``step_index`` / ``xi``: draws made elsewhere."""
-    return hybrid_sample(lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator,
-                         step_index, xi)
+    return hybrid_sample(
+        lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator, step_index, xi
+    )

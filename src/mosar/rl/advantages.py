@@ -116,7 +116,9 @@ def explained_variance_moments(values: Tensor, returns: Tensor) -> Tensor:
     over data-parallel ranks."""
     r, v = returns.to(torch.float64).flatten(), values.to(torch.float64).flatten()
     d = r - v
-    return torch.stack([torch.tensor(float(len(r)), dtype=torch.float64), d.sum(), (d * d).sum(), r.sum(), (r * r).sum()])
+    return torch.stack(
+        [torch.tensor(float(len(r)), dtype=torch.float64), d.sum(), (d * d).sum(), r.sum(), (r * r).sum()]
+    )
 
 
 def explained_variance_from_moments(m: Tensor) -> float:

@@ -24,7 +24,9 @@ def controller_update(
     if not math.isfinite(clip_fraction) or clip_fraction < 0.0:
         raise ValueError(f"clip_fraction must be a finite number >= 0, got {clip_fraction}")
     if target <= 0 or max_factor < 1.0 or not 0 < scale_min <= scale_max:
-        raise ValueError(f"bad controller settings: target={target}, max_factor={max_factor}, range=[{scale_min}, {scale_max}]")
+        raise ValueError(
+            f"bad controller settings: target={target}, max_factor={max_factor}, range=[{scale_min}, {scale_max}]"
+        )
     factor = max_factor if clip_fraction == 0.0 else math.sqrt(target / clip_fraction)
     factor = min(max(factor, 1.0 / max_factor), max_factor)
     return min(max(scale * factor, scale_min), scale_max)

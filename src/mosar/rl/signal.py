@@ -44,8 +44,13 @@ def cosine(a: Tensor, b: Tensor) -> float:
     return float(a @ b) / den if den > 0 else 0.0
 
 
-def split_half_cosines(vectors: Tensor | Callable[[], Tensor], groups: np.ndarray, groups_per_draw: int, draws: int,
-                       rng: np.random.Generator) -> np.ndarray:
+def split_half_cosines(
+    vectors: Tensor | Callable[[], Tensor],
+    groups: np.ndarray,
+    groups_per_draw: int,
+    draws: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """Per draw: ``groups_per_draw`` groups picked at random (without replacement), split into two random
     halves of equal size; the cosine between the sums of the halves' per-episode vectors ``vectors (E, m)``.
     ``groups (E,)`` names each episode's group. ``vectors`` may be a function drawing fresh vectors per draw
@@ -104,8 +109,12 @@ def permutation_signal(vectors: Tensor, null: Callable[[], Tensor], groups: np.n
     null's mean and sd, and the one-sided permutation p-value ``(1 + #{null >= rho}) / (1 + perms)``."""
     rho = pairwise_signal(group_sums(vectors, groups))
     nulls = np.array([pairwise_signal(group_sums(null(), groups)) for _ in range(perms)])
-    return {"rho": rho, "null_mean": float(nulls.mean()), "null_sd": float(nulls.std(ddof=1)),
-            "p": float((1 + (nulls >= rho).sum()) / (1 + perms))}
+    return {
+        "rho": rho,
+        "null_mean": float(nulls.mean()),
+        "null_sd": float(nulls.std(ddof=1)),
+        "p": float((1 + (nulls >= rho).sum()) / (1 + perms)),
+    }
 
 
 def snr_from_rho(rho: float, episodes_per_group: float) -> float:

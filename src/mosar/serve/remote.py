@@ -25,7 +25,9 @@ class RemotePolicy:
         self.uri = uri
         self._stack = ExitStack()
         try:
-            self._ws = self._stack.enter_context(connect(uri, compression=None, max_size=None, open_timeout=open_timeout))
+            self._ws = self._stack.enter_context(
+                connect(uri, compression=None, max_size=None, open_timeout=open_timeout)
+            )
         except (OSError, TimeoutError) as e:
             raise ConnectionError(f"no policy server at {uri} ({e})") from None
         self.metadata = unpackb(self._ws.recv())
@@ -35,8 +37,11 @@ class RemotePolicy:
         self.chunk_horizon = int(self.metadata["chunk_horizon"])
         self.action_dim = int(self.metadata["action_dim"])
         self.open_loop_steps = int(self.metadata.get("open_loop_steps", self.chunk_horizon))
-        self.cfg = SimpleNamespace(cameras=tuple(self.metadata["cameras"]), image_size=int(self.metadata["image_size"]),
-                                   suite=str(self.metadata.get("suite", LEGACY_SUITE)))
+        self.cfg = SimpleNamespace(
+            cameras=tuple(self.metadata["cameras"]),
+            image_size=int(self.metadata["image_size"]),
+            suite=str(self.metadata.get("suite", LEGACY_SUITE)),
+        )
         self.send_noise = send_noise
 
     def eval(self) -> "RemotePolicy":
@@ -56,8 +61,10 @@ class RemotePolicy:
                 raise RuntimeError(f"policy server {self.uri} refused a request:\n{reply}")
             actions = np.asarray(unpackb(reply)["actions"], dtype=np.float64)
             if actions.shape != (self.chunk_horizon, self.action_dim):
-                raise ValueError(f"server {self.uri} returned actions of shape {actions.shape}, expected "
-                                 f"({self.chunk_horizon}, {self.action_dim})")
+                raise ValueError(
+                    f"server {self.uri} returned actions of shape {actions.shape}, expected "
+                    f"({self.chunk_horizon}, {self.action_dim})"
+                )
             out.append(np.clip(actions, -1.0, 1.0))
         return np.stack(out)
 

@@ -37,8 +37,10 @@ from mosar.policy.checkpoint import state_digest
 from mosar.suites import SUITE
 from mosar.serve.wire import packb, unpackb
 
-ACTION_CONVENTION = ("chunk of H normalised end-effector targets (x, y, z, yaw, gripper) in [-1, 1]; "
-                     "gripper -1 fully open, +1 closed; one target per control step at 15 Hz")
+ACTION_CONVENTION = (
+    "chunk of H normalised end-effector targets (x, y, z, yaw, gripper) in [-1, 1]; "
+    "gripper -1 fully open, +1 closed; one target per control step at 15 Hz"
+)
 
 
 #: largest magnitude accepted in 'state' and 'noise' after the cast to float32 (the suite's states lie in
@@ -76,8 +78,10 @@ def _float32_in_bound(name: str, x: np.ndarray) -> np.ndarray:
     bad = ~np.isfinite(y) | (np.abs(y) > VALUE_BOUND)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise BadRequest(f"{name!r} must hold finite values within +-{VALUE_BOUND:g} (as float32), got {x.flat[i]!r} at "
-                         f"flat index {i}")
+        raise BadRequest(
+            f"{name!r} must hold finite values within +-{VALUE_BOUND:g} (as float32), got {x.flat[i]!r} at "
+            f"flat index {i}"
+        )
     return y
 
 
@@ -86,15 +90,24 @@ def policy_metadata(policy, checkpoint: str, num_steps: int) -> dict:
     text = getattr(policy, "text", None)
     tokens = {"prompt_tokens_read": int(text.max_tokens)} if hasattr(text, "max_tokens") else {}
     first = next(iter(policy.parameters()), None)
-    return {**tokens,"policy": getattr(policy, "architecture", type(policy).__name__), "checkpoint": str(checkpoint),
-            "weights_sha256": state_digest(policy),  # what is served, not the path it was started with
-            "device": str(first.device) if first is not None else "cpu",
-            "chunk_horizon": int(policy.chunk_horizon), "action_dim": int(policy.action_dim),
-            "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
-            "cameras": list(policy.cfg.cameras), "image_size": int(policy.cfg.image_size),
-            "suite": str(getattr(policy.cfg, "suite", SUITE)),
-            "state_dim": int(policy.cfg.state_dim), "num_steps": int(num_steps), "action_convention": ACTION_CONVENTION,
-            "observation_keys": [*policy.cfg.cameras, "state", "prompt"], "optional_keys": ["noise", "noise_seed"]}
+    return {
+        **tokens,
+        "policy": getattr(policy, "architecture", type(policy).__name__),
+        "checkpoint": str(checkpoint),
+        "weights_sha256": state_digest(policy),  # what is served, not the path it was started with
+        "device": str(first.device) if first is not None else "cpu",
+        "chunk_horizon": int(policy.chunk_horizon),
+        "action_dim": int(policy.action_dim),
+        "open_loop_steps": int(getattr(policy, "open_loop_steps", policy.chunk_horizon)),  # execute, then re-plan
+        "cameras": list(policy.cfg.cameras),
+        "image_size": int(policy.cfg.image_size),
+        "suite": str(getattr(policy.cfg, "suite", SUITE)),
+        "state_dim": int(policy.cfg.state_dim),
+        "num_steps": int(num_steps),
+        "action_convention": ACTION_CONVENTION,
+        "observation_keys": [*policy.cfg.cameras, "state", "prompt"],
+        "optional_keys": ["noise", "noise_seed"],
+    }
 
 
 def parse_observation(obs: Any, meta: dict) -> tuple[dict, np.ndarray, str, np.ndarray | int | None]:
@@ -106,8 +119,10 @@ def parse_observation(obs: Any, meta: dict) -> tuple[dict, np.ndarray, str, np.n
     images = {}
     for cam in meta["cameras"]:
         if cam not in obs:
-            raise BadRequest(f"missing key {cam!r} (an observation needs {', '.join(meta['observation_keys'])}); "
-                             f"got keys {sorted(map(str, obs))}")
+            raise BadRequest(
+                f"missing key {cam!r} (an observation needs {', '.join(meta['observation_keys'])}); "
+                f"got keys {sorted(map(str, obs))}"
+            )
         img = obs[cam]
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (s, s, 3):
             got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
@@ -141,14 +156,26 @@ class PolicyServer:
     """Serve ``policy`` over openpi's protocol. ``start()`` runs it in a background thread (library
     use, tests); ``serve_forever()`` blocks (the CLI). ``port=0`` picks a free port (see ``port``)."""
 
-    def __init__(self, policy, checkpoint: str = "", host: str = "127.0.0.1", port: int = 8000, num_steps: int = 10,
-                 max_message_bytes: int = 4 << 20, seed: int = 0, max_connections: int = 64, idle_timeout: float = 300.0,
-                 text_cache: int = 1024) -> None:
+    def __init__(
+        self,
+        policy,
+        checkpoint: str = "",
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        num_steps: int = 10,
+        max_message_bytes: int = 4 << 20,
+        seed: int = 0,
+        max_connections: int = 64,
+        idle_timeout: float = 300.0,
+        text_cache: int = 1024,
+    ) -> None:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
         if max_connections < 1 or not idle_timeout > 0 or text_cache < 0:
-            raise ValueError(f"max_connections must be >= 1, idle_timeout > 0 and text_cache >= 0, got {max_connections}, "
-                             f"{idle_timeout}, {text_cache}")
+            raise ValueError(
+                f"max_connections must be >= 1, idle_timeout > 0 and text_cache >= 0, got {max_connections}, "
+                f"{idle_timeout}, {text_cache}"
+            )
         self.max_connections, self.idle_timeout = int(max_connections), float(idle_timeout)
         self._open = 0  # connections being served
         self._count_lock = threading.Lock()
@@ -159,8 +186,9 @@ class PolicyServer:
         self.metadata = policy_metadata(policy, checkpoint, num_steps)
         self._lock = threading.Lock()
         self._gen = torch.Generator().manual_seed(seed)  # noise of requests that bring none
-        self._server = serve(self._handle, host, port, compression=None, max_size=max_message_bytes,
-                             process_request=self._http)
+        self._server = serve(
+            self._handle, host, port, compression=None, max_size=max_message_bytes, process_request=self._http
+        )
         self._thread: threading.Thread | None = None
 
     @property
@@ -212,8 +240,9 @@ class PolicyServer:
             batch = {**{c: v[None] for c, v in images.items()}, "state": state[None]}
             actions = policy_actions(self.policy, batch, [prompt], None, self.num_steps, noise=x1[None])[0]
         if not np.isfinite(actions).all() or np.abs(actions).max() > 1.0:
-            raise BadRequest("the policy's actions for this observation are not finite values in [-1, 1]; check 'state' "
-                             "and 'noise'")
+            raise BadRequest(
+                "the policy's actions for this observation are not finite values in [-1, 1]; check 'state' and 'noise'"
+            )
         return {"actions": actions.astype(np.float32), "policy_timing": {"infer_ms": 1000 * (time.perf_counter() - t0)}}
 
     def _handle(self, conn) -> None:

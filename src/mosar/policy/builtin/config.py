@@ -11,9 +11,21 @@ from mosar.suites import LEGACY_SUITE, SUITE, check_suite
 CAMERAS = ("external", "wrist")
 #: what a config may ask for: beyond these a checkpoint is damaged or hand-edited, and building it would run for
 #: minutes (image_size 8000) or fail deep inside torch
-BOUNDS = {"chunk_horizon": (1, 256), "action_dim": (1, 64), "state_dim": (1, 256), "image_size": (8, 512),
-          "width": (8, 4096), "heads": (1, 64), "prefix_layers": (1, 48), "expert_layers": (1, 48), "keypoints": (1, 1024),
-          "max_text_tokens": (3, 512), "lora_rank": (1, 256), "lora_alpha": (1e-6, 1e6), "open_loop_steps": (0, 256)}
+BOUNDS = {
+    "chunk_horizon": (1, 256),
+    "action_dim": (1, 64),
+    "state_dim": (1, 256),
+    "image_size": (8, 512),
+    "width": (8, 4096),
+    "heads": (1, 64),
+    "prefix_layers": (1, 48),
+    "expert_layers": (1, 48),
+    "keypoints": (1, 1024),
+    "max_text_tokens": (3, 512),
+    "lora_rank": (1, 256),
+    "lora_alpha": (1e-6, 1e6),
+    "open_loop_steps": (0, 256),
+}
 
 
 @dataclass(frozen=True)
@@ -48,7 +60,11 @@ class BuiltinVLAConfig:
             v = getattr(self, name)
             if not lo <= v <= hi:
                 raise ValueError(f"{name} must be in [{lo}, {hi}], got {v!r}")
-        if not self.cameras or any(c not in CAMERAS for c in self.cameras) or len(set(self.cameras)) < len(self.cameras):
+        if (
+            not self.cameras
+            or any(c not in CAMERAS for c in self.cameras)
+            or len(set(self.cameras)) < len(self.cameras)
+        ):
             raise ValueError(f"cameras must be distinct names among {', '.join(CAMERAS)}, got {self.cameras!r}")
         if not self.vision_channels or any(not 1 <= c <= 1024 for c in self.vision_channels):
             raise ValueError(f"vision_channels must be 1 to 1024 each, got {self.vision_channels!r}")
@@ -58,7 +74,9 @@ class BuiltinVLAConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.open_loop_steps <= self.chunk_horizon:
-            raise ValueError(f"open_loop_steps must be in [1, H={self.chunk_horizon}] (or 0 for H), got {self.open_loop_steps}")
+            raise ValueError(
+                f"open_loop_steps must be in [1, H={self.chunk_horizon}] (or 0 for H), got {self.open_loop_steps}"
+            )
         if self.image_size % 8:
             raise ValueError(f"image_size must be a multiple of 8, got {self.image_size}")
 
@@ -67,10 +85,15 @@ class BuiltinVLAConfig:
         for name, kind in (("int", int), ("float", float), ("str", str)):
             for f in [f for f in self.__dataclass_fields__.values() if f.type == name]:
                 v = getattr(self, f.name)
-                ok = isinstance(v, (int, float)) and not isinstance(v, bool) if kind is float else \
-                    isinstance(v, kind) and not isinstance(v, bool)
+                ok = (
+                    isinstance(v, (int, float)) and not isinstance(v, bool)
+                    if kind is float
+                    else isinstance(v, kind) and not isinstance(v, bool)
+                )
                 if not ok:
-                    raise ValueError(f"{f.name} must be {'an' if name == 'int' else 'a'} {name}, got {type(v).__name__} {v!r}"[:200])
+                    raise ValueError(
+                        f"{f.name} must be {'an' if name == 'int' else 'a'} {name}, got {type(v).__name__} {v!r}"[:200]
+                    )
         for name, item in (("cameras", str), ("vision_channels", int)):
             v = getattr(self, name)
             if not isinstance(v, tuple) or not all(isinstance(x, item) and not isinstance(x, bool) for x in v):

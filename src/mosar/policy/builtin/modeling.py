@@ -37,10 +37,17 @@ class VisionEncoder(nn.Module):
         super().__init__()
         c1, c2, c3 = cfg.vision_channels
         self.net = nn.Sequential(
-            nn.Conv2d(5, c1, 5, stride=2, padding=2), nn.GroupNorm(8, c1), nn.GELU(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.GroupNorm(8, c2), nn.GELU(),
-            nn.Conv2d(c2, c3, 3, stride=2, padding=1), nn.GroupNorm(8, c3), nn.GELU(),
-            nn.Conv2d(c3, c3, 3, stride=1, padding=1), nn.GELU(),
+            nn.Conv2d(5, c1, 5, stride=2, padding=2),
+            nn.GroupNorm(8, c1),
+            nn.GELU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.GroupNorm(8, c2),
+            nn.GELU(),
+            nn.Conv2d(c2, c3, 3, stride=2, padding=1),
+            nn.GroupNorm(8, c3),
+            nn.GELU(),
+            nn.Conv2d(c3, c3, 3, stride=1, padding=1),
+            nn.GELU(),
         )
         self.keypoint_maps = nn.Conv2d(c3, cfg.keypoints, 1)
         self.softmax = SpatialSoftmax()
@@ -125,7 +132,9 @@ class BuiltinVLA(GroupModes, nn.Module):
         self.state_proj = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d))
         self.type_emb = nn.Parameter(torch.randn(3, d) * 0.02)  # image, language, state
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text_tokens, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, dropout=0.0, activation="gelu", batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.heads, 4 * d, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
+        )
         self.prefix_encoder = nn.TransformerEncoder(layer, cfg.prefix_layers, enable_nested_tensor=False)
         self.prefix_norm = nn.LayerNorm(d)
         self.action_in = nn.Linear(cfg.action_dim, d)
@@ -160,7 +169,6 @@ class BuiltinVLA(GroupModes, nn.Module):
         "posttrain": ("language_lora", "prefix", "expert", "value"),
     }
 
-
     # ---- the policy interface
     def encode_vision(self, images: dict[str, Tensor]) -> Tensor:
         """Vision tokens ``(B, 34, d)``; cache them per stored sample in post-training."""
@@ -177,8 +185,14 @@ class BuiltinVLA(GroupModes, nn.Module):
         img = vision + self.type_emb[0]
         st = self.state_proj(state.float())[:, None] + self.type_emb[2]
         tokens = torch.cat([img, lang, st], dim=1)
-        valid = torch.cat([torch.ones(b, img.shape[1], dtype=torch.bool, device=tokens.device), tmask,
-                           torch.ones(b, 1, dtype=torch.bool, device=tokens.device)], dim=1)
+        valid = torch.cat(
+            [
+                torch.ones(b, img.shape[1], dtype=torch.bool, device=tokens.device),
+                tmask,
+                torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
+            ],
+            dim=1,
+        )
         h = self.prefix_norm(self.prefix_encoder(tokens, src_key_padding_mask=~valid))
         w = valid.float()[..., None]
         pooled = (h * w).sum(1) / w.sum(1)

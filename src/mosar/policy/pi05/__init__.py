@@ -5,4 +5,13 @@ from mosar.policy.pi05.config import PI05, PI05_TINY, SIZES, Pi05Config
 from mosar.policy.pi05.keys import lerobot_state_dict, load_lerobot_state_dict
 from mosar.policy.pi05.modeling import ARCHITECTURE, Pi05Policy
 
-__all__ = ["ARCHITECTURE", "PI05", "PI05_TINY", "SIZES", "Pi05Config", "Pi05Policy", "lerobot_state_dict", "load_lerobot_state_dict"]
+__all__ = [
+    "ARCHITECTURE",
+    "PI05",
+    "PI05_TINY",
+    "SIZES",
+    "Pi05Config",
+    "Pi05Policy",
+    "lerobot_state_dict",
+    "load_lerobot_state_dict",
+]

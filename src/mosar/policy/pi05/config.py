@@ -64,11 +64,15 @@ class Pi05Config:
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"num_heads {self.num_heads} must be a multiple of num_kv_heads {self.num_kv_heads}")
         if self.vision_image_size % self.patch_size:
-            raise ValueError(f"vision_image_size {self.vision_image_size} must be a multiple of patch_size {self.patch_size}")
+            raise ValueError(
+                f"vision_image_size {self.vision_image_size} must be a multiple of patch_size {self.patch_size}"
+            )
         if self.expert_width % 2:
             raise ValueError(f"expert_width {self.expert_width} must be even (sinusoidal time embedding)")
         if not 0 <= self.open_loop_steps <= self.chunk_horizon:
-            raise ValueError(f"open_loop_steps must be in [1, H={self.chunk_horizon}] (or 0 for H), got {self.open_loop_steps}")
+            raise ValueError(
+                f"open_loop_steps must be in [1, H={self.chunk_horizon}] (or 0 for H), got {self.open_loop_steps}"
+            )
         if not self.cameras:
             raise ValueError("pi0.5 config: at least one camera")
 
@@ -96,10 +100,30 @@ PI05 = Pi05Config()
 
 #: A random pi0.5 small enough for CPU tests (widths 64 / 32, depth 2, one-layer SigLIP at 32 px).
 PI05_TINY = replace(
-    PI05, vlm_width=64, vlm_mlp_dim=128, depth=2, num_heads=2, num_kv_heads=1, head_dim=16, vocab_size=512,
-    expert_width=32, expert_mlp_dim=64, vision_width=32, vision_mlp_dim=64, vision_layers=1, vision_heads=2,
-    patch_size=8, vision_image_size=32, chunk_horizon=8, max_action_dim=8, max_state_dim=8, max_token_len=96,
-    lora_rank=4, lora_alpha=4.0, value_hidden=32, image_size=32,
+    PI05,
+    vlm_width=64,
+    vlm_mlp_dim=128,
+    depth=2,
+    num_heads=2,
+    num_kv_heads=1,
+    head_dim=16,
+    vocab_size=512,
+    expert_width=32,
+    expert_mlp_dim=64,
+    vision_width=32,
+    vision_mlp_dim=64,
+    vision_layers=1,
+    vision_heads=2,
+    patch_size=8,
+    vision_image_size=32,
+    chunk_horizon=8,
+    max_action_dim=8,
+    max_state_dim=8,
+    max_token_len=96,
+    lora_rank=4,
+    lora_alpha=4.0,
+    value_hidden=32,
+    image_size=32,
 )
 
 SIZES = {"pi05": PI05, "tiny": PI05_TINY}

@@ -30,12 +30,21 @@ def is_mosar_checkpoint(directory: str | Path) -> bool:
 
 def config_from_lerobot(base: Pi05Config, lerobot_config: dict) -> Pi05Config:
     """The sizes LeRobot's pi05 config.json states (chunk, padded dims, prompt length, image size)."""
-    variants = (lerobot_config.get("paligemma_variant", "gemma_2b"), lerobot_config.get("action_expert_variant", "gemma_300m"))
+    variants = (
+        lerobot_config.get("paligemma_variant", "gemma_2b"),
+        lerobot_config.get("action_expert_variant", "gemma_300m"),
+    )
     if variants != ("gemma_2b", "gemma_300m"):
-        raise ValueError(f"LeRobot config names variants {variants}; this port maps gemma_2b / gemma_300m (pass --size for others)")
+        raise ValueError(
+            f"LeRobot config names variants {variants}; this port maps gemma_2b / gemma_300m (pass --size for others)"
+        )
     kw = {}
-    for ours, theirs in (("chunk_horizon", "chunk_size"), ("max_action_dim", "max_action_dim"),
-                         ("max_state_dim", "max_state_dim"), ("max_token_len", "tokenizer_max_length")):
+    for ours, theirs in (
+        ("chunk_horizon", "chunk_size"),
+        ("max_action_dim", "max_action_dim"),
+        ("max_state_dim", "max_state_dim"),
+        ("max_token_len", "tokenizer_max_length"),
+    ):
         if theirs in lerobot_config:
             kw[ours] = int(lerobot_config[theirs])
     if "image_resolution" in lerobot_config:
@@ -43,8 +52,14 @@ def config_from_lerobot(base: Pi05Config, lerobot_config: dict) -> Pi05Config:
     return replace(base, **kw)
 
 
-def make_pi05_checkpoint(out: str | Path, tokenizer: str | Path, size: str = "pi05", lerobot: str | Path | None = None,
-                         seed: int = 0, **overrides) -> Path:
+def make_pi05_checkpoint(
+    out: str | Path,
+    tokenizer: str | Path,
+    size: str = "pi05",
+    lerobot: str | Path | None = None,
+    seed: int = 0,
+    **overrides,
+) -> Path:
     """Write a MOSAR pi0.5 checkpoint to ``out``. ``size``: a key of ``SIZES``; ``lerobot``: a
     directory with LeRobot's pi05 ``model.safetensors`` (and optionally its ``config.json``);
     ``overrides``: Pi05Config fields (e.g. ``action_dim``, ``open_loop_steps``). Everything is

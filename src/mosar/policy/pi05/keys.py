@@ -70,8 +70,10 @@ def load_lerobot_state_dict(policy, state: dict[str, Tensor], strict: bool = Tru
     expected_missing = [n for n in missing if ".lora_" in n or n.startswith("value_head.")]
     other_missing = sorted(set(missing) - set(expected_missing))
     if strict and (other_missing or unexpected or bad_shape):
-        raise ValueError(f"LeRobot pi05 weights do not match this configuration: missing {other_missing[:5]}, "
-                         f"unexpected {sorted(unexpected)[:5]}, wrong shape {bad_shape[:5]}")
+        raise ValueError(
+            f"LeRobot pi05 weights do not match this configuration: missing {other_missing[:5]}, "
+            f"unexpected {sorted(unexpected)[:5]}, wrong shape {bad_shape[:5]}"
+        )
     with torch.no_grad():
         for target, value in load.items():
             ours[target].copy_(value.to(ours[target].dtype))

@@ -126,17 +126,39 @@ class _Wrapper(nn.Module):
 class _PaliGemmaWithExpert(nn.Module):
     def __init__(self, cfg: Pi05Config) -> None:
         super().__init__()
-        text = dict(hidden_size=cfg.vlm_width, intermediate_size=cfg.vlm_mlp_dim, num_hidden_layers=cfg.depth,
-                    num_attention_heads=cfg.num_heads, num_key_value_heads=cfg.num_kv_heads, head_dim=cfg.head_dim,
-                    vocab_size=cfg.vocab_size, hidden_activation="gelu_pytorch_tanh", rms_norm_eps=cfg.rms_norm_eps)
-        vision = dict(hidden_size=cfg.vision_width, intermediate_size=cfg.vision_mlp_dim, num_hidden_layers=cfg.vision_layers,
-                      num_attention_heads=cfg.vision_heads, patch_size=cfg.patch_size, image_size=cfg.vision_image_size,
-                      projection_dim=cfg.vlm_width, vision_use_head=False)
-        pg = PaliGemmaConfig(text_config=text, vision_config=vision, projection_dim=cfg.vlm_width, vocab_size=cfg.vocab_size,
-                             image_token_index=cfg.vocab_size - 1)
+        text = dict(
+            hidden_size=cfg.vlm_width,
+            intermediate_size=cfg.vlm_mlp_dim,
+            num_hidden_layers=cfg.depth,
+            num_attention_heads=cfg.num_heads,
+            num_key_value_heads=cfg.num_kv_heads,
+            head_dim=cfg.head_dim,
+            vocab_size=cfg.vocab_size,
+            hidden_activation="gelu_pytorch_tanh",
+            rms_norm_eps=cfg.rms_norm_eps,
+        )
+        vision = dict(
+            hidden_size=cfg.vision_width,
+            intermediate_size=cfg.vision_mlp_dim,
+            num_hidden_layers=cfg.vision_layers,
+            num_attention_heads=cfg.vision_heads,
+            patch_size=cfg.patch_size,
+            image_size=cfg.vision_image_size,
+            projection_dim=cfg.vlm_width,
+            vision_use_head=False,
+        )
+        pg = PaliGemmaConfig(
+            text_config=text,
+            vision_config=vision,
+            projection_dim=cfg.vlm_width,
+            vocab_size=cfg.vocab_size,
+            image_token_index=cfg.vocab_size - 1,
+        )
         pg.text_config._attn_implementation = "sdpa"
         self.paligemma = _Wrapper(PaliGemmaModel(pg))
-        expert = GemmaModel(GemmaConfig(**{**text, "hidden_size": cfg.expert_width, "intermediate_size": cfg.expert_mlp_dim}))
+        expert = GemmaModel(
+            GemmaConfig(**{**text, "hidden_size": cfg.expert_width, "intermediate_size": cfg.expert_mlp_dim})
+        )
         expert.embed_tokens = None  # the expert reads action tokens, never words
         for layer in expert.layers:
             layer.input_layernorm = AdaRMSNorm(cfg.expert_width, cfg.expert_width, cfg.rms_norm_eps)
@@ -180,10 +202,16 @@ class Pi05Policy(GroupModes, nn.Module):
         self.chunk_horizon, self.action_dim = cfg.chunk_horizon, cfg.action_dim
         self.open_loop_steps = cfg.open_loop_steps or cfg.chunk_horizon
         self.model = _Pi05Core(cfg)
-        inject_adapter_in_model(LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha, lora_dropout=0.0,
-                                           target_modules=list(LORA_TARGETS)), self.model.paligemma_with_expert.vlm)
-        self.value_head = nn.Sequential(nn.LayerNorm(cfg.vlm_width), nn.Linear(cfg.vlm_width, cfg.value_hidden), nn.GELU(),
-                                        nn.Linear(cfg.value_hidden, 1))
+        inject_adapter_in_model(
+            LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha, lora_dropout=0.0, target_modules=list(LORA_TARGETS)),
+            self.model.paligemma_with_expert.vlm,
+        )
+        self.value_head = nn.Sequential(
+            nn.LayerNorm(cfg.vlm_width),
+            nn.Linear(cfg.vlm_width, cfg.value_hidden),
+            nn.GELU(),
+            nn.Linear(cfg.value_hidden, 1),
+        )
         self.set_mode("posttrain")
 
     # ---- parameter groups and modes (Table A1)
@@ -191,8 +219,13 @@ class Pi05Policy(GroupModes, nn.Module):
         pwe = self.model.paligemma_with_expert
         pg = pwe.paligemma.model
         vlm = [(n, p) for n, p in pwe.vlm.named_parameters()]
-        expert_mods = [pwe.gemma_expert, self.model.action_in_proj, self.model.action_out_proj, self.model.time_mlp_in,
-                       self.model.time_mlp_out]
+        expert_mods = [
+            pwe.gemma_expert,
+            self.model.action_in_proj,
+            self.model.action_out_proj,
+            self.model.time_mlp_in,
+            self.model.time_mlp_out,
+        ]
         return {
             "vision": [*pg.vision_tower.parameters(), *pg.multi_modal_projector.parameters()],
             "language_base": [p for n, p in vlm if "lora_" not in n],
@@ -232,7 +265,9 @@ class Pi05Policy(GroupModes, nn.Module):
         """Token ids and validity ``(B, T)`` of the pi0.5 prompts (state discretised into the text)."""
         bins = discretize_state(state.detach().float().cpu().numpy(), self.cfg.state_bins, self.cfg.max_state_dim)
         texts = [format_prompt(p, b) for p, b in zip(prompts, bins)]
-        enc = self.tokenizer(texts, padding="longest", truncation=True, max_length=self.cfg.max_token_len, return_tensors="pt")
+        enc = self.tokenizer(
+            texts, padding="longest", truncation=True, max_length=self.cfg.max_token_len, return_tensors="pt"
+        )
         ids = enc["input_ids"]
         if int(ids.max()) >= self.cfg.vocab_size:
             raise ValueError(f"tokenizer id {int(ids.max())} is outside the model's vocabulary ({self.cfg.vocab_size})")
@@ -266,7 +301,9 @@ class Pi05Policy(GroupModes, nn.Module):
         return m.action_in_proj(x), cond
 
     def _actions_out(self, h: Tensor) -> Tensor:
-        return self.model.action_out_proj(h.float().to(self.model.action_out_proj.weight.dtype)).float()[..., : self.action_dim]
+        return self.model.action_out_proj(h.float().to(self.model.action_out_proj.weight.dtype)).float()[
+            ..., : self.action_dim
+        ]
 
     # ---- the policy interface
     def encode_prefix(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Prefix:
@@ -299,7 +336,9 @@ class Pi05Policy(GroupModes, nn.Module):
         b, hz = x.shape[:2]
         pos = prefix.cache["n_valid"][:, None] + torch.arange(hz, device=x.device)[None]
         cos, sin = vlm.rotary_emb(x, pos)
-        mask = torch.cat([prefix.mask[:, None, :].expand(b, hz, -1), torch.ones(b, hz, hz, dtype=torch.bool, device=x.device)], dim=2)
+        mask = torch.cat(
+            [prefix.mask[:, None, :].expand(b, hz, -1), torch.ones(b, hz, hz, dtype=torch.bool, device=x.device)], dim=2
+        )
         for layer, (pk, pv) in zip(expert.layers, prefix.cache["kv"]):
             s = _Stream(layer, _expert_norm, x, cond, cos, sin)
             k, v = torch.cat([pk.to(s.k.dtype), s.k], dim=2), torch.cat([pv.to(s.v.dtype), s.v], dim=2)
@@ -321,8 +360,10 @@ class Pi05Policy(GroupModes, nn.Module):
         cos, sin = pwe.vlm.rotary_emb(tokens, pos)
         h = [tokens, x]
         for vl, el in zip(pwe.vlm.layers, pwe.expert.layers):
-            streams = [_Stream(vl, _vlm_norm, h[0], None, cos[:, :tp], sin[:, :tp]),
-                       _Stream(el, _expert_norm, h[1], cond, cos[:, tp:], sin[:, tp:])]
+            streams = [
+                _Stream(vl, _vlm_norm, h[0], None, cos[:, :tp], sin[:, :tp]),
+                _Stream(el, _expert_norm, h[1], cond, cos[:, tp:], sin[:, tp:]),
+            ]
             q = torch.cat([s.q for s in streams], dim=2)
             k = torch.cat([s.k.to(q.dtype) for s in streams], dim=2)
             v = torch.cat([s.v.to(q.dtype) for s in streams], dim=2)
@@ -338,4 +379,3 @@ class Pi05Policy(GroupModes, nn.Module):
         """Files a checkpoint carries besides weights and config: the tokenizer, so it is self-contained."""
         f = self.tokenizer_path / TOKENIZER_FILE if self.tokenizer_path.is_dir() else self.tokenizer_path
         return {TOKENIZER_FILE: f.read_bytes()}
-
