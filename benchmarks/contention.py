@@ -1,13 +1,15 @@
 """How much slower is one training iteration beside a competing CPU-bound process, and which thread setting helps?
 
 One ``cpu``-preset iteration (``--method``, default grpo) from the packaged base, each in a fresh subprocess:
-alone, then beside ``--competitors`` busy processes (pure-Python loops, one core each), under each thread
+alone, then beside ``--competitors`` busy processes (``--competitor``: pure-Python loops, one core each, or torch
+matmul loops at torch's default threads, as another training job), under each thread
 setting: torch's default threads with OpenMP's default wait policy, ``OMP_WAIT_POLICY=PASSIVE`` (idle OpenMP
 threads sleep instead of spinning), and one torch thread. Prints each iteration's time and its ratio to the idle
 default, side by side in one run (the machine is noisy: compare ratios within a run, not across runs).
 
     python benchmarks/contention.py                  # ~10 min on 2 cores
     python benchmarks/contention.py --method mosar --competitors 1
+    python benchmarks/contention.py --competitor torch   # beside another torch job (OpenMP threads on both sides)
 """
 
 from __future__ import annotations
@@ -41,7 +43,10 @@ print(json.dumps({k: m[k] for k in ("time/total", "time/rollout", "time/rl", "ti
                  | {"torch_threads": torch.get_num_threads()}))
 """
 
-BUSY = "while True: pass"
+COMPETITORS = {
+    "python": "while True: pass",  # one core, no threads
+    "torch": "import torch\na = torch.randn(768, 768)\nwhile True:\n    a @ a",  # another torch job: default threads
+}
 
 SETTINGS = {"default": ({}, 0), "passive": ({"OMP_WAIT_POLICY": "PASSIVE"}, 0), "1 thread": ({}, 1)}
 
@@ -62,13 +67,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--method", default="grpo", choices=["grpo", "ppo", "mosar"])
     ap.add_argument("--competitors", type=int, default=1, help="busy processes beside the contended runs")
+    ap.add_argument(
+        "--competitor",
+        default="python",
+        choices=list(COMPETITORS),
+        help="python: a pure-Python loop (one core); torch: matmuls at torch's default threads, as another training job",
+    )
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     a = ap.parse_args()
     rows = [("alone", s, one_iteration(a.method, *SETTINGS[s])) for s in ("default",)]
-    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(a.competitors)]
+    busy = [subprocess.Popen([sys.executable, "-c", COMPETITORS[a.competitor]]) for _ in range(a.competitors)]
     try:
         time.sleep(1.0)
-        rows += [(f"beside {a.competitors} busy", s, one_iteration(a.method, *SETTINGS[s])) for s in a.settings]
+        rows += [
+            (f"beside {a.competitors} {a.competitor}", s, one_iteration(a.method, *SETTINGS[s])) for s in a.settings
+        ]
     finally:
         for p in busy:
             p.kill()
