@@ -233,9 +233,8 @@ class TrainConfig:
                     f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}"
                 )
             if self.teacher_candidates not in ("training", "training+table-a4"):
-                from mosar.eval.protocols import (
-                    load_prompt_file,
-                )  # startup: protocols load MuJoCo; a candidates file is rare
+                # startup: protocols load MuJoCo; a candidates file is rare
+                from mosar.eval.protocols import load_prompt_file  # startup
 
                 missing = set(self.tasks) - set(load_prompt_file(self.teacher_candidates))
                 if missing:
