@@ -163,6 +163,7 @@ def test_dagger_success_is_each_tasks_share_of_successful_rollouts():
     assert got.keys() == want.keys() and all(abs(got[t] - want[t]) < 1e-12 for t in want)
 
 
+@pytest.mark.slow
 def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_rounds(tmp_path):
     torch.manual_seed(0)
     init = save_policy(tmp_path / "init", BuiltinVLA(CFG).eval())

@@ -81,6 +81,7 @@ def _run(world, cfg, tmp_path, tag):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["mosar", "grpo"])
 def test_two_gloo_ranks_keep_identical_parameters_and_aggregate_metrics(tiny_base, tmp_path, method):
     cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, method=method, iterations=2)

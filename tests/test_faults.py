@@ -195,6 +195,7 @@ def test_a_signal_outside_a_critical_section_interrupts_and_inside_one_waits():
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
 
 
+@pytest.mark.slow
 def test_sigterm_during_training_keeps_the_checkpoint_and_resume_finishes(tiny_base, tmp_path):
     out = tmp_path / "run"
     cmd = [

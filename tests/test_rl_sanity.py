@@ -29,6 +29,7 @@ def _climb(tmp_path, method: str, control: str = "none", iterations: int = 6) ->
     return [r["success"] for r in climb(cfg, iterations, base_samples=32)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["grpo", "ppo"])
 def test_true_advantages_climb_on_a_clean_reward(tmp_path, method):
     s = _climb(tmp_path, method)
@@ -36,6 +37,7 @@ def test_true_advantages_climb_on_a_clean_reward(tmp_path, method):
     assert s[-1] >= 0.85, s
 
 
+@pytest.mark.slow
 def test_negated_advantages_fall(tmp_path):
     s = _climb(tmp_path, "grpo", "negate", iterations=4)
     assert s[-1] <= s[0] - 0.15, s

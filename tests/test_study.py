@@ -16,6 +16,7 @@ from mosar.eval.summary import read_episodes, write_episodes
 from mosar.study import CORE, SIZES, evaluated, plan_runs, resolve_methods, run_configs, study
 
 
+@pytest.mark.slow
 def test_quick_study_writes_every_table_and_report_only_reproduces_it(tmp_path, capsys):
     torch.manual_seed(0)
     policy = BuiltinVLA(BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4))
