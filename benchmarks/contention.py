@@ -48,7 +48,12 @@ COMPETITORS = {
     "torch": "import torch\na = torch.randn(768, 768)\nwhile True:\n    a @ a",  # another torch job: default threads
 }
 
-SETTINGS = {"default": ({}, 0), "passive": ({"OMP_WAIT_POLICY": "PASSIVE"}, 0), "1 thread": ({}, 1)}
+# "default": OpenMP's own wait policy (mosar sets PASSIVE unless told not to); "passive": what mosar now sets
+SETTINGS = {
+    "default": ({"MOSAR_OMP_DEFAULT": "1"}, 0),
+    "passive": ({"OMP_WAIT_POLICY": "PASSIVE"}, 0),
+    "1 thread": ({"MOSAR_OMP_DEFAULT": "1"}, 1),
+}
 
 
 def one_iteration(method: str, env: dict, threads: int) -> dict:

@@ -1,6 +1,7 @@
 """The console script exists, lists its subcommands and refuses bad input with a clear message."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -168,3 +169,15 @@ def test_ctrl_c_and_sigterm_end_in_one_line_with_the_signals_exit_code(monkeypat
     monkeypatch.setitem(cli.COMMANDS, "constants", sigterm)
     assert cli.main(["constants"]) == 143
     assert "interrupted by SIGTERM" in capsys.readouterr().err
+
+
+def test_importing_mosar_sets_a_passive_openmp_wait_policy_unless_one_is_chosen():
+    """Beside another torch job OpenMP's spinning cost 4.25x, a passive policy 1.85x (results/contention)."""
+    code = "import os, mosar; print(os.environ.get('OMP_WAIT_POLICY'))"
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "MOSAR_OMP_DEFAULT")}
+    run = lambda **extra: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", code], env={**env, **extra}, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert run() == "PASSIVE"
+    assert run(OMP_WAIT_POLICY="ACTIVE") == "ACTIVE"  # the user's choice stands
+    assert run(MOSAR_OMP_DEFAULT="1") == "None"  # OpenMP's own default, on request
