@@ -89,6 +89,10 @@ class Rollout:
     success: np.ndarray  # (n_env,)
     outcome: np.ndarray | None = None  # (n_env,) object: each episode's outcome (mosar.envs.outcomes; "" if none)
 
+    def __post_init__(self) -> None:
+        if self.outcome is None:  # a backend or a test that reports none: every episode a plain one
+            self.outcome = np.full(len(self.success), "", dtype=object)
+
 
 @dataclass
 class Batch:
@@ -134,9 +138,7 @@ def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
         out[k] = np.concatenate([getattr(r, k) for r in waves], axis=1)
     for k in ("final_value", "success"):
         out[k] = np.concatenate([getattr(r, k) for r in waves])
-    out["outcome"] = np.concatenate(
-        [np.full(n_env, "", dtype=object) if r.outcome is None else r.outcome for r in waves]
-    )
+    out["outcome"] = np.concatenate([r.outcome for r in waves])
     return Rollout(**out)
 
 
@@ -312,8 +314,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
     def episode_scores(self, raw: Rollout) -> np.ndarray:
         """Each episode's score for the RL step: its success, plus ``grasp_bonus`` for a failure that held a picked
         object (mosar.rl.rewards; 0 by default, the paper's reward)."""
-        outcomes = raw.outcome if raw.outcome is not None else np.full(len(raw.success), "", dtype=object)
-        return episode_scores(raw.success, list(outcomes), self.cfg.grasp_bonus)
+        return episode_scores(raw.success, list(raw.outcome), self.cfg.grasp_bonus)
 
     @staticmethod
     def chunk_rewards(raw: Rollout, score: np.ndarray) -> np.ndarray:
