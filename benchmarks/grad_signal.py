@@ -16,7 +16,8 @@ shuffled within their groups; critic advantages given random signs). The grid:
 - ``logp``: the chunk's log-prob over all H steps (Eq. A3) or the ``executed`` steps only;
 - ``params``: which parameters the gradient is over (``expert``; ``expert+lora``).
 
-The stochastic window J and the noise level change the rollouts: ``--window`` makes a pool with another J.
+The stochastic window J and the noise level change the rollouts: ``--window`` makes a pool with another J,
+``--noisy-chunks m`` one whose episodes take the stochastic step in m chunks only (the rest deterministic).
 Prints a table and writes ``OUT/signal.json`` and ``OUT/signal.md``; the pool is kept in ``OUT/pool.pt``
 (a second run with other settings reuses it).
 
@@ -68,10 +69,11 @@ def collect_pool(trainer: Trainer, waves: int, progress: Progress) -> dict:
         trainer.iteration = w
         plans, _ = trainer.plan()
         raw = trainer.rollout(plans)
+        noisy = raw.noisy  # --noisy-chunks: only the chunks that took a stochastic step carry a transition
         for k in keep:
-            parts[k].append(getattr(raw, k))
-        parts["prompt"] += [plans[e].prompt for e in raw.env.tolist()]
-        parts["episode"].append(raw.env + w * n)
+            parts[k].append(getattr(raw, k)[noisy])
+        parts["prompt"] += [plans[e].prompt for e in raw.env[noisy].tolist()]
+        parts["episode"].append(raw.env[noisy] + w * n)
         ep_success.append(raw.success.astype(np.float32))
         ep_group.append(w * (n // trainer.group_size) + np.arange(n) // trainer.group_size)
         ep_chunks.append(raw.valid.sum(0))
@@ -166,12 +168,16 @@ def episode_gradients(
     progress: Progress,
     label: str,
 ) -> torch.Tensor:
-    """Per episode the sketch of ``grad sum_t w_t log p_t`` (``weights`` None: w = 1, the score sum)."""
-    episodes = torch.unique(pool["episode"]).tolist()
-    out = torch.zeros(len(episodes), sketch.buckets)
-    bar = progress.add_task(label, total=len(episodes))
-    for j, e in enumerate(episodes):
+    """Per episode the sketch of ``grad sum_t w_t log p_t`` (``weights`` None: w = 1, the score sum); an episode
+    without a stochastic transition (``--noisy-chunks``, all of them after its end) has a zero gradient."""
+    n_ep = len(pool["success"])
+    out = torch.zeros(n_ep, sketch.buckets)
+    bar = progress.add_task(label, total=n_ep)
+    for e in range(n_ep):
         rows = torch.nonzero(pool["episode"] == e).squeeze(1)
+        if len(rows) == 0:
+            progress.advance(bar)
+            continue
         prompts = [pool["prompt"][i] for i in rows.tolist()]
         with torch.set_grad_enabled(with_lora):
             prefix = policy.encode_prefix(pool["vision"][rows], pool["state"][rows], prompts)
@@ -187,7 +193,7 @@ def episode_gradients(
         w = torch.ones(len(rows)) if weights is None else weights[rows]
         grads = torch.autograd.grad((w * logp).sum(), params, allow_unused=True)
         flat = torch.cat([(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params)])
-        out[j] = sketch(flat)
+        out[e] = sketch(flat)
         progress.advance(bar)
     return out
 
@@ -238,6 +244,12 @@ def main() -> None:
         default=[0.0],
         help="group advantages on success + this bonus for a failure that held a picked object (0: success)",
     )
+    ap.add_argument(
+        "--noisy-chunks",
+        type=int,
+        default=0,
+        help="chunks per episode that take the stochastic step (0: every chunk; group advantages only)",
+    )
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--perms", type=int, default=200, help="permutations of the whole-batch test (pairwise_signal)")
     ap.add_argument("--buckets", type=int, default=2**16)
@@ -245,6 +257,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/grad_signal")
     a = ap.parse_args()
+    if a.noisy_chunks and "critic" in a.advs:
+        ap.error(
+            "--noisy-chunks keeps only the noisy chunks' transitions: the critic's GAE needs every chunk (--advs group)"
+        )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = replace(
@@ -254,6 +270,7 @@ def main() -> None:
         envs_per_task=a.envs,
         grpo_group_size=a.rollouts_per_state,
         stochastic_window=a.window,
+        noisy_chunks=a.noisy_chunks,
         checkpoint=a.checkpoint or str(packaged_base()),
         out=str(out / "trainer"),
         seed=a.seed,
@@ -265,7 +282,8 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     t0 = time.perf_counter()
     with Progress() as progress:
-        pool_path = out / f"pool_J{a.window}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
+        quiet = f"_m{a.noisy_chunks}" if a.noisy_chunks else ""
+        pool_path = out / f"pool_J{a.window}{quiet}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
         if pool_path.exists():
             pool = torch.load(pool_path, weights_only=False)
         else:
@@ -407,6 +425,7 @@ def main() -> None:
         "task": a.task,
         "checkpoint": cfg.checkpoint,
         "window": a.window,
+        "noisy_chunks": a.noisy_chunks,
         "waves": a.waves,
         "envs": a.envs,
         "rollouts_per_state": k_pool,
@@ -419,7 +438,7 @@ def main() -> None:
         "critic_explained_variance": critic.get("explained_variance"),
         "outcomes": outcomes,
     }
-    write_json_atomic(out / f"signal_J{a.window}.json", {"meta": meta, "rows": rows, "tests": tests})
+    write_json_atomic(out / f"signal_J{a.window}{quiet}.json", {"meta": meta, "rows": rows, "tests": tests})
     lines = [
         "| adv | grasp bonus | k | log-prob | params | episodes | split-half cos | null | per-episode SNR | episodes for cos 0.5 |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -444,7 +463,7 @@ def main() -> None:
             f"{r['rho']:+.4f} | {r['null_mean']:+.4f} ± {r['null_sd']:.4f} | {r['p']:.3f} | {r['snr_per_episode']:.2e} |"
         )
     table = "\n".join(lines)
-    write_text_atomic(out / f"signal_J{a.window}.md", table + "\n")
+    write_text_atomic(out / f"signal_J{a.window}{quiet}.md", table + "\n")
     print(table)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mosar.flow.sampling import sde_mean_std, transition_logprob
+from mosar.flow.sampling import euler_sample, hybrid_sample, sde_mean_std, transition_logprob
 from mosar.method.config import SMOKE_TRAIN
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
@@ -150,7 +150,7 @@ def test_ppo_logs_its_critics_explained_variance(make):
 
 def test_grpo_with_drop_uniform_groups_keeps_only_the_mixed_groups_samples(make):
     kept, full = (make(method="grpo", grpo_group_size=2, drop_uniform_groups=drop) for drop in (True, False))
-    assert kept.drops_uniform_samples and not full.drops_uniform_samples
+    assert kept.actor_only_batch and full.actor_only_batch
     plans, _ = kept.plan()
     raw = kept.rollout(plans)
     raw.success = np.array([1, 0, 0, 0, 1, 1, 0, 1], dtype=raw.success.dtype)  # groups 0 and 3 mixed
@@ -161,9 +161,12 @@ def test_grpo_with_drop_uniform_groups_keeps_only_the_mixed_groups_samples(make)
     assert torch.equal(b.actor_adv, b_full.actor_adv[b_full.actor_adv != 0]), "the same advantages, in order"
     raw.success[:] = 0  # every group uniform: too few samples to drop to, the batch stays whole
     assert len(kept.build_batch(raw, plans)) == len(raw.env)
-    assert not make(
-        method="ppo", rollouts_per_state=2, drop_uniform_groups=True
-    ).drops_uniform_samples  # the critic needs them
+    ppo = make(method="ppo", rollouts_per_state=2, drop_uniform_groups=True)
+    assert not ppo.actor_only_batch  # the critic needs them
+    plans, _ = ppo.plan()
+    raw = ppo.rollout(plans)
+    raw.success = np.array([1, 0, 0, 0, 1, 1, 0, 1], dtype=raw.success.dtype)
+    assert len(ppo.build_batch(raw, plans)) == len(raw.env)
 
 
 def test_a_resampled_null_averages_to_zero_where_one_realisation_need_not():
@@ -211,3 +214,55 @@ def test_pairwise_signal_recovers_a_known_signal_share_and_its_permutation_test_
     assert test["p"] == pytest.approx(0.02) and abs(test["null_mean"]) < 0.01
     pure = permutation_signal(noise(), noise, groups, 49)
     assert abs(pure["rho"]) < 0.01 and pure["p"] > 0.02
+
+
+def test_a_chunk_left_quiet_is_the_deterministic_chunk_and_carries_no_transition():
+    """hybrid_sample's ``noisy`` mask: a False row follows Eq. A1 at every step (the Euler chunk of the same x_1),
+    reports step -1 and log-prob 0; a True row takes its stochastic step as before."""
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(5, 5, generator=g) * 0.3
+    field = lambda x, tt: x @ w + tt[:, None, None]  # noqa: E731
+    x1 = torch.randn(6, 4, 5, generator=g)
+    noisy = torch.tensor([True, False, True, False, False, True])
+    hs = hybrid_sample(field, x1, 10, 3, 0.5, torch.Generator().manual_seed(1), noisy=noisy)
+    euler = euler_sample(field, x1, 10)
+    torch.testing.assert_close(hs.actions[~noisy], euler[~noisy], rtol=0, atol=1e-6)
+    assert (hs.actions[noisy] - euler[noisy]).abs().amax(dim=(1, 2)).min() > 1e-3, "the noisy rows took their step"
+    assert hs.step_index[~noisy].eq(-1).all() and (hs.step_index[noisy] >= 0).all()
+    assert hs.logp[~noisy].eq(0).all() and hs.logp[noisy].ne(0).all()
+    with pytest.raises(ValueError, match="noisy must be a \\(6,\\) bool tensor"):
+        hybrid_sample(field, x1, 10, 3, 0.5, noisy=torch.ones(6))
+
+
+def test_noisy_chunks_give_each_episode_m_stochastic_chunks_and_the_actor_only_those(make):
+    tr = make(method="grpo", grpo_group_size=2, noisy_chunks=1, iterations=1)
+    plan = tr.noisy_plan(tr.num_envs, 2)
+    assert plan.shape == (2, tr.num_envs) and plan.sum(0).eq(1).all(), "one of the two chunks per episode"
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    for e in range(tr.num_envs):
+        assert int(raw.noisy[raw.env == e].sum()) <= 1
+    assert (raw.logp[~raw.noisy] == 0).all() and raw.t[~raw.noisy].eq(0).all()
+    raw.success = np.array([1, 0] * (tr.num_envs // 2), dtype=raw.success.dtype)  # every group mixed
+    b = tr.build_batch(raw, plans)
+    assert b.noisy.all() and len(b) == int(raw.noisy.sum()), "GRPO's actor-only batch keeps only the noisy chunks"
+    m = tr.iteration_step()
+    assert np.isfinite(m["actor_loss"]) and m["first_minibatch_ratio_dev"] < 1e-3
+
+
+def test_ppo_with_noisy_chunks_trains_its_critic_on_every_chunk_and_its_actor_on_the_noisy_ones(make):
+    tr = make(method="ppo", noisy_chunks=1, iterations=1)
+    plans, _ = tr.plan()
+    raw = tr.rollout(plans)
+    b = tr.build_batch(raw, plans)
+    assert len(b) == len(raw.env) and not b.noisy.all(), "the value loss sees every chunk"
+    assert (b.actor_adv[~b.noisy] == 0).all() and (b.actor_adv[b.noisy] != 0).any()
+    m = tr.iteration_step()  # a quiet chunk's zero transition in the ratio would give a non-finite or off-policy one
+    assert np.isfinite(m["actor_loss"]) and np.isfinite(m["value_loss"]) and m["first_minibatch_ratio_dev"] < 1e-3
+
+
+def test_noisy_chunks_is_checked_against_the_episode_and_the_method():
+    with pytest.raises(ValueError, match="noisy_chunks must be in \\[0, episode_chunks=2\\], got 3"):
+        replace(SMOKE_TRAIN, method="grpo", noisy_chunks=3)
+    with pytest.raises(ValueError, match="noisy_chunks shapes the RL step's exploration, which 'opsd-s'"):
+        replace(SMOKE_TRAIN, method="opsd-s", noisy_chunks=1)

@@ -132,6 +132,7 @@ def hybrid_sample(
     generator: torch.Generator | None = None,
     step_index: Tensor | None = None,
     xi: Tensor | None = None,
+    noisy: Tensor | None = None,
 ) -> HybridSample:
     """Hybrid ODE-SDE sampling for rollouts (App. B.3).
 
@@ -139,6 +140,9 @@ def hybrid_sample(
     the ``N = num_steps`` steps; that step follows the SDE of Eq. A2, all others follow Eq. A1.
     ``step_index`` ``(B,)`` and ``xi`` ``(B, H, D)`` (standard normal), when given, are those draws
     made elsewhere (evaluation draws them per episode) instead of from ``generator``.
+    ``noisy`` ``(B,)`` bool, when given: the rows where it is False take no stochastic step (Eq. A1 at
+    every step, the deterministic chunk; not in the paper, ``--noisy-chunks``); they come back with
+    ``step_index`` -1, ``logp`` 0 and zero ``x_t`` / ``x_next`` / ``t``.
     """
     if not 1 <= stochastic_window <= num_steps:
         raise ValueError(f"stochastic_window must be in [1, {num_steps}], got {stochastic_window}")
@@ -150,6 +154,10 @@ def hybrid_sample(
     elif step_index.shape != (batch,) or int(step_index.min()) < 0 or int(step_index.max()) >= stochastic_window:
         raise ValueError(f"step_index must be ({batch},) in [0, {stochastic_window}), got {tuple(step_index.shape)}")
     step_index = step_index.to(x1.device)
+    if noisy is not None:
+        if noisy.shape != (batch,) or noisy.dtype != torch.bool:
+            raise ValueError(f"noisy must be a ({batch},) bool tensor, got {tuple(noisy.shape)} {noisy.dtype}")
+        step_index = torch.where(noisy.to(x1.device), step_index, torch.full_like(step_index, -1))
     x = x1
     x_before = torch.zeros_like(x1, dtype=torch.float32)
     x_after = torch.zeros_like(x1, dtype=torch.float32)

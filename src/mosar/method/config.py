@@ -93,6 +93,7 @@ class TrainConfig:
     grasp_bonus: float = (
         0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
     )
+    noisy_chunks: int = 0  # chunks of an episode that take the sampler's stochastic step, drawn per episode (0: every chunk, the paper's; the rest deterministic, Eq. A1; the RL step credits the noisy ones)
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     rollout_waves: int = (
         1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
@@ -252,6 +253,12 @@ class TrainConfig:
         if self.drop_uniform_groups and not self.uses_rl:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
         check_grasp_bonus(self.grasp_bonus)
+        if not 0 <= self.noisy_chunks <= self.episode_chunks:
+            raise ValueError(
+                f"noisy_chunks must be in [0, episode_chunks={self.episode_chunks}], got {self.noisy_chunks}"
+            )
+        if self.noisy_chunks and not self.uses_rl:
+            raise ValueError(f"noisy_chunks shapes the RL step's exploration, which {self.method!r} does not take")
         if self.grasp_bonus and not self.uses_rl:
             raise ValueError(f"grasp_bonus shapes the RL step's reward, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):

@@ -88,10 +88,13 @@ class Rollout:
     final_value: np.ndarray  # (n_env,): V of the last observation after a time-limit truncation
     success: np.ndarray  # (n_env,)
     outcome: np.ndarray | None = None  # (n_env,) object: each episode's outcome (mosar.envs.outcomes; "" if none)
+    noisy: Tensor | None = None  # per sample: its chunk took the stochastic step (noisy_chunks; None: every one)
 
     def __post_init__(self) -> None:
         if self.outcome is None:  # a backend or a test that reports none: every episode a plain one
             self.outcome = np.full(len(self.success), "", dtype=object)
+        if self.noisy is None:
+            self.noisy = torch.ones(len(self.env), dtype=torch.bool)
 
 
 @dataclass
@@ -112,6 +115,11 @@ class Batch:
     returns: Tensor
     actor_adv: Tensor
     env: Tensor
+    noisy: Tensor | None = None  # the sample's chunk took the stochastic step (the actor loss runs on these; None: all)
+
+    def __post_init__(self) -> None:
+        if self.noisy is None:
+            self.noisy = torch.ones(len(self.task), dtype=torch.bool)
 
     def __len__(self) -> int:
         return self.task.shape[0]
@@ -131,7 +139,7 @@ class Batch:
 def concat_rollouts(waves: list[Rollout], n_env: int) -> Rollout:
     """Rollout waves of the same ``n_env`` envs as one rollout of ``len(waves) * n_env`` episodes: wave w's env e
     becomes env ``w * n_env + e`` (a group of k adjacent envs stays a group)."""
-    per_sample = ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "chunk")
+    per_sample = ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "chunk", "noisy")
     out = {k: torch.cat([getattr(r, k) for r in waves]) for k in per_sample}
     out["env"] = torch.cat([r.env + w * n_env for w, r in enumerate(waves)])
     for k in ("rewards", "term", "trunc", "valid", "values"):  # (L, n_env) each
@@ -197,11 +205,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (
             cfg.value_detach or not cfg.uses_value
         )
-        # drop_uniform_groups where the loss is the actor's alone (no critic, anchor or distillation): the
-        # zero-advantage samples leave the batch, so the update costs only the groups that carry signal
-        self.drops_uniform_samples = (
-            cfg.drop_uniform_groups and not cfg.uses_value and not cfg.uses_distillation and cfg.rl_anchor == 0
-        )
+        # where the loss is the actor's alone (no critic, anchor or distillation), a sample with no actor signal
+        # (a uniform group's under drop_uniform_groups, a deterministic chunk's under noisy_chunks) leaves the batch:
+        # the update costs only the samples that carry signal
+        self.actor_only_batch = not cfg.uses_value and not cfg.uses_distillation and cfg.rl_anchor == 0
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
@@ -226,8 +233,10 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         n_env, L = self.num_envs, cfg.episode_chunks
         active = np.ones(n_env, dtype=bool)
         rec: dict[str, list] = {
-            k: [] for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk")
+            k: []
+            for k in ("vision", "state", "x_t", "x_next", "t", "actions", "logp", "value", "env", "chunk", "noisy")
         }
+        noisy_plan = self.noisy_plan(n_env, L)  # (L, n_env): the chunks that take the stochastic step
         rewards = np.zeros((L, n_env), np.float32)
         term = np.zeros((L, n_env), bool)
         trunc = np.zeros((L, n_env), bool)
@@ -246,8 +255,16 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 vision = pol.encode_vision(images)
                 prefix = pol.encode_prefix(vision, state, prompts)
                 v = pol.value(prefix).float() if cfg.uses_value else torch.zeros(len(idx), device=dev)
+                noisy = None if noisy_plan is None else noisy_plan[c, idx]
                 hs = sample_actions_hybrid(
-                    pol, prefix, x1, cfg.num_denoise_steps, cfg.stochastic_window, cfg.noise_level, self.gen
+                    pol,
+                    prefix,
+                    x1,
+                    cfg.num_denoise_steps,
+                    cfg.stochastic_window,
+                    cfg.noise_level,
+                    self.gen,
+                    noisy=noisy,
                 )
                 logp = (
                     hs.logp
@@ -281,6 +298,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 rec[key].append(val)
             rec["env"].append(torch.as_tensor(idx))
             rec["chunk"].append(torch.full((len(idx),), c))
+            rec["noisy"].append(torch.ones(len(idx), dtype=torch.bool) if noisy is None else noisy)
             valid[c, idx] = True
             values[c, idx] = v.cpu().numpy()
             rewards[c, idx] = step.reward[idx]
@@ -310,6 +328,18 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             success=success,
             outcome=outcome,
         )
+
+    def noisy_plan(self, n_env: int, chunks: int) -> Tensor | None:
+        """``noisy_chunks`` m > 0: per env the m chunks of the episode (of ``chunks``, uniformly, without replacement)
+        whose sampling takes the stochastic step, as an (L, n_env) bool; the others run deterministic (Eq. A1), so an
+        outcome that differs within a group is credited to m decisions instead of every chunk's. None: every chunk."""
+        m = self.cfg.noisy_chunks
+        if not m:
+            return None
+        plan = torch.zeros((chunks, n_env), dtype=torch.bool)
+        for e in range(n_env):
+            plan[torch.randperm(chunks, generator=self.gen)[:m], e] = True
+        return plan
 
     def episode_scores(self, raw: Rollout) -> np.ndarray:
         """Each episode's score for the RL step: its success, plus ``grasp_bonus`` for a failure that held a picked
@@ -357,11 +387,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
-        keep = torch.ones(len(env), dtype=torch.bool)
+        keep = raw.noisy.clone()  # the samples the actor learns from: the chunks that took a stochastic step
         if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
-            keep = mixed_group_mask(torch.from_numpy(score), self.group_size)[torch.from_numpy(env)]
+            keep &= mixed_group_mask(torch.from_numpy(score), self.group_size)[torch.from_numpy(env)]
         if cfg.group_advantages:
-            actor_adv = adv.to(torch.float32)
+            actor_adv = adv.to(torch.float32) * raw.noisy
         else:
             actor_adv = torch.zeros(len(env), dtype=torch.float32)
             actor_adv[keep] = normalize_over_ranks(adv[keep])
@@ -387,11 +417,12 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             returns.to(dev),
             actor_adv.to(dev),
             raw.env,
+            raw.noisy,
         )
-        if self.drops_uniform_samples and int(keep.sum()) >= cfg.num_minibatches:
+        if self.actor_only_batch and not bool(keep.all()) and int(keep.sum()) >= cfg.num_minibatches:
             batch = batch.subset(
                 keep
-            )  # a zero-advantage sample adds nothing to the actor-only loss: neither kept nor computed
+            )  # a sample outside keep adds nothing to the actor-only loss: neither kept nor run
         return batch
 
     # ------------------------------------------------------------------ gate
@@ -436,15 +467,20 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                 not self.rl_prefix_fixed
             ):  # U_R trains no prefix parameter: no graph through it
                 prefix, field_fn = self._velocity(self.policy, b.vision[mb], b.state[mb], prompts)
+            rows = self._noisy_rows(b, mb)  # the actor's samples: those whose chunk took a stochastic step
+            if rows is not None:
+                field_fn = lambda x, t, sub=prefix.select(rows): self.policy.velocity(sub, x, t)  # noqa: E731
+            act = mb if rows is None else mb[rows]
             logp = transition_logprob(
-                field_fn, b.x_t[mb], b.x_next[mb], b.t[mb], cfg.num_denoise_steps, cfg.noise_level, self.logp_steps
+                field_fn, b.x_t[act], b.x_next[act], b.t[act], cfg.num_denoise_steps, cfg.noise_level, self.logp_steps
             )
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
-        actor = dual_clip_actor_loss(logp, b.logp[mb], b.actor_adv[mb], cfg.clip_eps, cfg.dual_clip)
+        actor = dual_clip_actor_loss(logp, b.logp[act], b.actor_adv[act], cfg.clip_eps, cfg.dual_clip)
         warmup = self.iteration < cfg.value_warmup  # value warm-up: the critic learns before the actor moves
-        loss = torch.zeros((), device=self.device) if warmup else actor.loss.mean()  # no actor gradient at all
+        no_actor = warmup or len(act) == 0  # no actor gradient at all
+        loss = torch.zeros((), device=self.device) if no_actor else actor.loss.mean()
         loss = loss if anchor is None or warmup else loss + cfg.rl_anchor * anchor
         logs = {} if anchor is None else {"anchor_loss": float(anchor.detach())}
         vloss = torch.zeros((), device=self.device)
@@ -453,25 +489,32 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             loss = loss + cfg.value_loss_coef * vloss
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")
-        dev = float((actor.ratio.detach() - 1).abs().max())
+        dev = float((actor.ratio.detach() - 1).abs().max()) if len(act) else 0.0
         if first and dev > cfg.ratio_tolerance:
             raise RuntimeError(
                 f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
                 f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy"
             )
         self.policy.zero_grad(set_to_none=True)  # also the rl_freeze groups, whose gradient U_R leaves unused
-        loss.backward()
+        if loss.requires_grad:  # no graph: a minibatch without a noisy chunk in an actor-only loss
+            loss.backward()
         average_gradients(self._params(self.opt_r))
         set_lr(self.opt_r, self.step_sizes["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
         clipped_step(self.opt_r, cfg.max_grad_norm)
-        return {
-            "actor_loss": float(actor.loss.detach().mean()),
-            "value_loss": float(vloss.detach()),
-            "clip_fraction": float(actor.clip_fraction),
-            "approx_kl": float(actor.approx_kl),
-            "ratio_dev": dev,
-            **logs,
-        }
+        if len(act):
+            logs.update(
+                actor_loss=float(actor.loss.detach().mean()),
+                clip_fraction=float(actor.clip_fraction),
+                approx_kl=float(actor.approx_kl),
+                ratio_dev=dev,
+            )
+        return {"value_loss": float(vloss.detach()), **logs}
+
+    @staticmethod
+    def _noisy_rows(b: Batch, mb: Tensor) -> Tensor | None:
+        """Positions within ``mb`` of the samples whose chunk took the stochastic step; None when all did."""
+        noisy = b.noisy[mb]
+        return None if bool(noisy.all()) else torch.nonzero(noisy).squeeze(1)
 
     @torch.no_grad()
     def teacher_targets(self, b: Batch, idx: Tensor, teachers: dict[int, str]) -> Tensor:

@@ -44,6 +44,24 @@ class Prefix:
             {k: _repeat_batch(v, times) for k, v in self.cache.items()},
         )
 
+    def select(self, rows: Tensor) -> "Prefix":
+        """The rows ``rows`` (int64 indices) of the batch, cached tensors with them."""
+        return Prefix(
+            self.tokens[rows],
+            self.mask[rows],
+            self.pooled[rows],
+            {k: _select_batch(v, rows) for k, v in self.cache.items()},
+        )
+
+
+def _select_batch(value, rows: Tensor):
+    """``value`` (a tensor, or lists / tuples of them) at the rows ``rows`` of dim 0."""
+    if isinstance(value, Tensor):
+        return value[rows.to(value.device)]
+    if isinstance(value, (list, tuple)):
+        return type(value)(_select_batch(v, rows) for v in value)
+    return value
+
 
 def _repeat_batch(value, times: int):
     """``value`` (a tensor, or lists / tuples of them) repeated ``times`` times along dim 0."""
@@ -102,8 +120,18 @@ def sample_actions_hybrid(
     generator: torch.Generator | None = None,
     step_index: Tensor | None = None,
     xi: Tensor | None = None,
+    noisy: Tensor | None = None,
 ) -> HybridSample:
-    """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3); ``step_index`` / ``xi``: draws made elsewhere."""
+    """Rollout chunk with the hybrid ODE-SDE sampler (App. B.3); ``step_index`` / ``xi``: draws made elsewhere;
+    ``noisy``: the rows that take a stochastic step (None: all)."""
     return hybrid_sample(
-        lambda x, t: policy.velocity(prefix, x, t), noise, num_steps, window, noise_level, generator, step_index, xi
+        lambda x, t: policy.velocity(prefix, x, t),
+        noise,
+        num_steps,
+        window,
+        noise_level,
+        generator,
+        step_index,
+        xi,
+        noisy,
     )
