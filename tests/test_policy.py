@@ -14,7 +14,9 @@ import torch
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.policy import sample_actions
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-from mosar.policy.checkpoint import load_policy, save_policy, write_checksums
+from mosar.cli import main as cli_main
+from mosar.policy.bases import PACKAGED_BASES, base_names, find_base, packaged_base
+from mosar.policy.checkpoint import load_policy, resolve_checkpoint, save_policy, write_checksums
 
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)
 
@@ -216,15 +218,13 @@ def test_packaged_base_checkpoint_loads():
 
 
 def test_a_packaged_base_is_found_by_its_bare_name(tmp_path, monkeypatch):
-    from mosar.policy.checkpoint import packaged_base, resolve_checkpoint
-
     monkeypatch.chdir(tmp_path)  # no ./base_v4 here: the name means the packaged base
     assert resolve_checkpoint("base_v4") == packaged_base("base_v4") != packaged_base("base")
     assert resolve_checkpoint("./base_v4") == Path("base_v4")  # a path, not a name: a typo is not the packaged base
     assert json.loads((resolve_checkpoint("base_v4") / "meta.json").read_text())["kind"] == "base"
     (tmp_path / "base_v4").mkdir()  # a directory of that name here wins
     assert resolve_checkpoint("base_v4") == Path("base_v4")
-    with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
+    with pytest.raises(FileNotFoundError, match="no policy checkpoint.*packaged bases: base-v9a, base, base-v4"):
         load_policy("base_v9z")  # neither here nor packaged
 
 
@@ -384,3 +384,21 @@ def test_any_config_json_is_accepted_or_named_in_one_line(changes):
         assert "\n" not in str(e) and len(str(e)) < 400
     else:
         assert 8 <= cfg.image_size <= 512 and cfg.width % cfg.heads == 0 and set(cfg.cameras) <= {"external", "wrist"}
+
+
+def test_every_packaged_base_is_there_under_each_of_its_names_and_acts_in_the_suite_the_registry_says():
+    assert packaged_base() == packaged_base("base-v9a") == packaged_base("base")
+    assert packaged_base("base-v4") == packaged_base("base_v4") != packaged_base("base")
+    assert packaged_base("base-v5") is None and find_base("nope") is None
+    names = base_names()
+    assert len(names) == len(set(names)), "a name means one base"
+    for b in PACKAGED_BASES:
+        assert (b.path / "model.safetensors").exists(), b.name
+        suite = load_policy(b.path).cfg.suite  # base v4's config names none: made before versions, it is v1's
+        assert suite == b.suite, f"{b.name}: its config says suite {suite}, the registry {b.suite}"
+
+
+def test_mosar_bases_lists_every_name(capsys):
+    assert cli_main(["bases"]) == 0
+    out = capsys.readouterr().out
+    assert all(n in out for n in base_names()) and "suite v1" in out

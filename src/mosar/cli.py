@@ -11,6 +11,7 @@ from typing import Annotated, Literal
 import tyro
 
 from mosar.pretrain import PretrainConfig
+from mosar.policy.bases import PACKAGED_BASES
 from mosar.suites import SUITE
 
 
@@ -360,6 +361,14 @@ def pi05_cmd(
     return 0
 
 
+def bases_cmd() -> int:
+    """List the packaged bases (--checkpoint NAME takes any name or alias; 'base' is the current one)."""
+    for b in PACKAGED_BASES:
+        names = ", ".join((b.name, *b.aliases))
+        print(f"{names:20s} suite {b.suite}  {b.made}\n{'':20s} {b.path}")
+    return 0
+
+
 def _train_placeholder() -> int:
     """Post-train with MOSAR or a baseline: mosar train [--preset cpu|smoke|paper-robolab] [--method ...] (see mosar train --help)."""
     return 0
@@ -374,6 +383,7 @@ COMMANDS = {
     "pretrain": _pretrain,
     "calibrate": calibrate,
     "pi05": pi05_cmd,
+    "bases": bases_cmd,
     "train": _train_placeholder,
     "eval": eval_cmd,
     "serve": serve_cmd,

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from mosar import __version__
+from mosar.policy.bases import base_names, packaged_base  # noqa: F401  (packaged_base re-exported)
 
 WEIGHTS, CONFIG, META, CHECKSUMS = "model.safetensors", "config.json", "meta.json", "checksums.json"
 
@@ -109,15 +110,6 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     return d
 
 
-def packaged_base(name: str = "base") -> Path | None:
-    """A base checkpoint shipped in the package (``mosar.data/<name>``, made by ``mosar pretrain``): ``base``
-    is the current one (v9a), ``base_v4`` the one before it; None when it is not there."""
-    from importlib import resources
-
-    p = Path(str(resources.files("mosar.data").joinpath(name)))
-    return p if (p / WEIGHTS).exists() else None
-
-
 def read_metadata(directory: str | Path) -> dict:
     p = Path(directory) / META
     return json.loads(p.read_text()) if p.exists() else {}
@@ -140,8 +132,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
     """A policy directory from what a user may pass: the directory itself, a ``mosar train`` run
     directory (its ``latest`` iteration) or that run's ``latest`` pointer file. An unreadable ``latest``
     falls back, with a message, to the newest ``iter_*`` directory. A bare name (no ``/``, no leading ``.``)
-    that names no path here but a packaged base (``base``, ``base_v4``) is that packaged base, with a
-    message, so that ``--checkpoint base_v4`` works in any directory and from an installed wheel."""
+    that names no path here but a packaged base (``mosar.policy.bases``: ``base``, ``base-v9a``, ``base-v4``) is that
+    packaged base, with a message, so that ``--checkpoint base-v4`` works in any directory and from an installed
+    wheel."""
     d = Path(path)
     bare = isinstance(path, str) and "/" not in path and not path.startswith(".")
     if bare and not d.exists() and (shipped := packaged_base(path)) is not None:
@@ -189,7 +182,10 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
 
     d = resolve_checkpoint(directory)
     if not (d / CONFIG).exists() or not (d / WEIGHTS).exists():
-        raise FileNotFoundError(f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS})")
+        raise FileNotFoundError(
+            f"no policy checkpoint at {str(d)!r} (expected {CONFIG} and {WEIGHTS}; "
+            f"packaged bases: {', '.join(base_names())})"
+        )
     verify_checkpoint(d)
     info = json.loads((d / CONFIG).read_text())
     if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
