@@ -104,6 +104,12 @@ def main() -> None:
         help="RL score of a failure that held a picked object (0: success only)",
     )
     ap.add_argument(
+        "--noisy-chunks",
+        type=int,
+        default=0,
+        help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
+    )
+    ap.add_argument(
         "--rollout-waves",
         type=int,
         default=1,
@@ -183,6 +189,7 @@ def main() -> None:
             num_minibatches=a.num_minibatches,
             baseline_controller=a.baseline_controller,
             grasp_bonus=a.grasp_bonus,
+            noisy_chunks=a.noisy_chunks,
             **groups,
             **extra,
         )
@@ -214,7 +221,7 @@ def main() -> None:
     print(
         f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
         f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
-        f"grasp bonus {a.grasp_bonus:g}), lr {a.lr:g}, "
+        f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}), lr {a.lr:g}, "
         f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
     )
     curves = {
