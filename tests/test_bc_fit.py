@@ -1,18 +1,13 @@
-"""benchmarks/bc_fit.py: the base's chunk against the expert's, in physical units, over the executed steps."""
-
-import importlib.util
-from pathlib import Path
+"""mosar.diagnostics.bc_fit (benchmarks/bc_fit.py drives it): the base's chunk against the expert's, in
+physical units, over the executed steps."""
 
 import numpy as np
 import torch
 
+from mosar.diagnostics import bc_fit
 from mosar.envs.scenes import TASKS
 from mosar.policy.act import policy_actions
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
-
-spec = importlib.util.spec_from_file_location("bc_fit", Path(__file__).parents[1] / "benchmarks" / "bc_fit.py")
-bc_fit = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(bc_fit)
 
 
 def test_fit_measures_the_executed_steps_in_centimetres_against_an_independent_computation():

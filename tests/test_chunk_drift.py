@@ -1,20 +1,12 @@
-"""benchmarks/chunk_drift.py: per-channel change of a policy's chunk against the base's, at the base's
-states (real MuJoCo, the packaged base)."""
-
-import importlib.util
-from pathlib import Path
+"""mosar.diagnostics.chunk_drift (benchmarks/chunk_drift.py drives it): per-channel change of a policy's chunk
+against the base's, at the base's states (real MuJoCo, the packaged base)."""
 
 import numpy as np
 
+from mosar.diagnostics import chunk_drift as drift
 from mosar.envs.scenes import TASKS
 from mosar.eval.run import eval_settings
 from mosar.policy.checkpoint import load_policy, packaged_base
-
-spec = importlib.util.spec_from_file_location(
-    "chunk_drift", Path(__file__).parents[1] / "benchmarks" / "chunk_drift.py"
-)
-drift = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(drift)
 
 
 def test_the_base_against_itself_moves_nothing_and_a_shifted_z_target_shows_in_z_only(monkeypatch):

@@ -1,23 +1,15 @@
-"""benchmarks/distill_drift.py: offline Eq. 2 distillation of a copy of the base at the base's own states
-(real MuJoCo, the packaged base, the real text encoder)."""
+"""mosar.diagnostics.distill_drift (benchmarks/distill_drift.py drives it): offline Eq. 2 distillation of a copy
+of the base at the base's own states (real MuJoCo, the packaged base, the real text encoder)."""
 
 import copy
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from mosar.diagnostics import distill_drift as dd
 from mosar.eval.run import eval_settings
 from mosar.flow.sampling import euler_sample
 from mosar.policy.checkpoint import load_policy, packaged_base
-
-BENCH = Path(__file__).parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCH))  # distill_drift imports chunk_drift as a sibling script
-spec = importlib.util.spec_from_file_location("distill_drift", BENCH / "distill_drift.py")
-dd = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(dd)
 
 
 class ShiftedTeacher:

@@ -1,13 +1,7 @@
-"""benchmarks/outcome_shift.py: outcome shares paired per prompt and the base -> method transitions."""
+"""mosar.diagnostics.outcome_shift (benchmarks/outcome_shift.py drives it): outcome shares paired per prompt
+and the base -> method transitions."""
 
-import importlib.util
-from pathlib import Path
-
-spec = importlib.util.spec_from_file_location(
-    "outcome_shift", Path(__file__).parents[1] / "benchmarks" / "outcome_shift.py"
-)
-shift = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(shift)
+from mosar.diagnostics import outcome_shift as shift
 
 
 def _row(prompt, layout, outcome, protocol="unseen"):

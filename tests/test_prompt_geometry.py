@@ -1,22 +1,13 @@
-"""benchmarks/prompt_geometry.py: nearest-instruction margins against the scene's mirror task, per-prompt rates."""
-
-import importlib.util
-import sys
-from pathlib import Path
+"""mosar.diagnostics.prompt_geometry (benchmarks/prompt_geometry.py drives it): nearest-instruction margins
+against the scene's mirror task, per-prompt rates."""
 
 import numpy as np
 import pytest
 
 from mosar.data.pretrain_instructions import pretrain_instructions
+from mosar.diagnostics import prompt_geometry as geo
 from mosar.envs.scenes import TASKS
 from mosar.policy.builtin.text import TextEncoder
-
-spec = importlib.util.spec_from_file_location(
-    "prompt_geometry", Path(__file__).parents[1] / "benchmarks" / "prompt_geometry.py"
-)
-geo = importlib.util.module_from_spec(spec)
-sys.modules["prompt_geometry"] = geo  # its dataclass looks its module up
-spec.loader.exec_module(geo)
 
 
 @pytest.fixture(scope="module")
