@@ -35,49 +35,22 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from mosar.io import read_metrics, write_json_atomic  # noqa: E402
+from mosar.io import write_json_atomic  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import PairedComparison, compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
 from mosar.method.trainer import train_to_end  # noqa: E402
-
-
-def rollout_success(eval_dir: Path) -> list[float]:
-    """Rollout success per iteration, from the training log that travels with the evaluation."""
-    return [
-        float(r["success"]) for r in read_metrics(eval_dir / "train_metrics.jsonl")
-    ]  # rollout success of the iteration (every env rolls out that iteration's prompt)
-
-
-def evaluated_run(eval_dir: Path, iterations: int) -> bool:
-    """Whether a run was trained to its end and evaluated: its training log is copied beside the evaluation
-    only after the evaluation is complete."""
-    log = eval_dir / "train_metrics.jsonl"
-    return (eval_dir / "summary.json").exists() and log.exists() and len(read_metrics(log)) >= iterations
-
-
-def prompt_trend(eval_dir: Path) -> list[float]:
-    """Per training prompt drawn at two iterations or more, its rollout success at the last draw minus the first:
-    the within-prompt change, which the iteration curve mixes with which prompt each iteration drew (prompts
-    differ by up to 55 points at one policy on the raisin box). Empty where the log names no prompt (``--prompts teacher``, old logs)."""
-    draws: dict[str, list[float]] = {}
-    for r in read_metrics(eval_dir / "train_metrics.jsonl"):
-        for task, prompt in (r.get("rl_prompt") or {}).items():
-            draws.setdefault(f"{task}: {prompt}", []).append(float(r["success"]))
-    return [d[-1] - d[0] for d in draws.values() if len(d) >= 2]
-
-
-def episode_rates(rows: list[dict]) -> dict[tuple, float]:
-    """Success per episode (task, prompt, seed, layout)."""
-    return {(r["task"], r["prompt"], r["seed"], r["layout"]): float(r["success"]) for r in rows}
-
-
-def pooled(rates_by_seed: list[dict[tuple, float]]) -> dict[tuple, float]:
-    """Per episode, the mean over the seeds (the episodes every seed has)."""
-    common = sorted(set.intersection(*(set(r) for r in rates_by_seed)))
-    return {k: float(np.mean([r[k] for r in rates_by_seed])) for k in common}
+from mosar.diagnostics.milestone import (  # noqa: E402
+    episode_rates,
+    evaluated_run,
+    milestone_summary,
+    milestone_verdict,
+    pooled,
+    prompt_trend,
+    rollout_success,
+)
 
 
 def main() -> None:
@@ -300,64 +273,6 @@ def table(
                 f"{np.mean(deltas):+.3f} +- {np.std(deltas, ddof=1) / np.sqrt(len(deltas)):.3f} over {len(deltas)} prompt-runs"
             )
     return vs_base["none"], vs_controls
-
-
-RANDOM_CONTROLS = (
-    "random",
-    "shuffle",
-)  # shuffle: GRPO's group advantages permuted at random among the group's episodes
-
-
-def milestone_verdict(
-    vs_base: PairedComparison, vs_controls: dict[str, PairedComparison], seeds: int, iterations: int
-) -> tuple[bool, list[str]]:
-    """The milestone's conditions, each with its measured value: the true run >= 15 points over the base and >= 10
-    over every control (one of them random: ``random``, or GRPO's matched ``shuffle``), each at t >= 3, from >= 2
-    distinct seeds pooled, within <= 30 iterations (as the runs' training logs count them)."""
-    tol = 1e-9  # +15.0 computed as 0.1499999... still meets it
-    checks = [
-        (
-            f"true - base {100 * vs_base.mean_difference:+.1f} points, t {vs_base.t_statistic:.2f} (need >= +15, t >= 3)",
-            vs_base.mean_difference >= 0.15 - tol and vs_base.t_statistic >= 3,
-        )
-    ]
-    checks += [
-        (
-            f"true - {c} {100 * d.mean_difference:+.1f} points, t {d.t_statistic:.2f} (need >= +10, t >= 3)",
-            d.mean_difference >= 0.10 - tol and d.t_statistic >= 3,
-        )
-        for c, d in vs_controls.items()
-    ]
-    if not set(vs_controls) & set(RANDOM_CONTROLS):
-        checks.append((f"no random-advantage control (need one of {', '.join(RANDOM_CONTROLS)})", False))
-    checks += [
-        (f"{seeds} seed(s) pooled (need >= 2)", seeds >= 2),
-        (f"{iterations} iterations (need <= 30)", iterations <= 30),
-    ]
-    return all(ok for _, ok in checks), [f"  {'met ' if ok else 'MISS'} {text}" for text, ok in checks]
-
-
-def milestone_summary(
-    vs_base: PairedComparison,
-    vs_controls: dict[str, PairedComparison],
-    seeds: list[int],
-    iterations: int,
-    met: bool,
-    settings: dict,
-) -> dict:
-    """The attempt's numbers in points (the true run against the base and against each control, paired per
-    episode, seeds pooled) with the settings that made them: what ``summary.json`` beside its README holds."""
-    return {
-        "gain": 100 * vs_base.mean_difference,
-        "t": vs_base.t_statistic,
-        "gain_vs_control": {c: 100 * d.mean_difference for c, d in vs_controls.items()},
-        "t_vs_control": {c: d.t_statistic for c, d in vs_controls.items()},
-        "pairs": vs_base.prompts,
-        "seeds": list(seeds),
-        "iterations": iterations,
-        "met": met,
-        "settings": settings,
-    }
 
 
 def plot_rollouts(curves: dict[str, list[list[float]]], path: Path, title: str) -> None:

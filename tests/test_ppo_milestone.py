@@ -1,19 +1,13 @@
-"""benchmarks/ppo_milestone.py: the milestone's verdict names each condition with its measured value and is
+"""mosar.diagnostics.milestone (benchmarks/ppo_milestone.py drives it): the milestone's verdict names each condition with its measured value and is
 met only when every one holds."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from mosar.eval.stats import PairedComparison
 
-spec = importlib.util.spec_from_file_location(
-    "ppo_milestone", Path(__file__).parents[1] / "benchmarks" / "ppo_milestone.py"
-)
-ppo_milestone = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(ppo_milestone)
+from mosar.diagnostics import milestone as ppo_milestone
 
 
 def _d(mean: float, t: float) -> PairedComparison:
