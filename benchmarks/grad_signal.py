@@ -17,7 +17,8 @@ shuffled within their groups; critic advantages given random signs). The grid:
 - ``params``: which parameters the gradient is over (``expert``; ``expert+lora``).
 
 The stochastic window J and the noise level change the rollouts: ``--window`` makes a pool with another J,
-``--noisy-chunks m`` one whose episodes take the stochastic step in m chunks only (the rest deterministic).
+``--noisy-chunks m`` one whose episodes take the stochastic step in m chunks only (the rest deterministic),
+``--shared-noise`` one whose groups share x_1 at every chunk (their outcomes part by the stochastic steps alone).
 Prints a table and writes ``OUT/signal.json`` and ``OUT/signal.md``; the pool is kept in ``OUT/pool.pt``
 (a second run with other settings reuses it).
 
@@ -250,6 +251,11 @@ def main() -> None:
         default=0,
         help="chunks per episode that take the stochastic step (0: every chunk; group advantages only)",
     )
+    ap.add_argument(
+        "--shared-noise",
+        action="store_true",
+        help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
+    )
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--perms", type=int, default=200, help="permutations of the whole-batch test (pairwise_signal)")
     ap.add_argument("--buckets", type=int, default=2**16)
@@ -271,6 +277,7 @@ def main() -> None:
         grpo_group_size=a.rollouts_per_state,
         stochastic_window=a.window,
         noisy_chunks=a.noisy_chunks,
+        shared_noise=a.shared_noise,
         checkpoint=a.checkpoint or str(packaged_base()),
         out=str(out / "trainer"),
         seed=a.seed,
@@ -282,7 +289,7 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     t0 = time.perf_counter()
     with Progress() as progress:
-        quiet = f"_m{a.noisy_chunks}" if a.noisy_chunks else ""
+        quiet = (f"_m{a.noisy_chunks}" if a.noisy_chunks else "") + ("_crn" if a.shared_noise else "")
         pool_path = out / f"pool_J{a.window}{quiet}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
         if pool_path.exists():
             pool = torch.load(pool_path, weights_only=False)
@@ -426,6 +433,7 @@ def main() -> None:
         "checkpoint": cfg.checkpoint,
         "window": a.window,
         "noisy_chunks": a.noisy_chunks,
+        "shared_noise": a.shared_noise,
         "waves": a.waves,
         "envs": a.envs,
         "rollouts_per_state": k_pool,

@@ -83,6 +83,11 @@ def main() -> None:
         help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
     )
     ap.add_argument(
+        "--shared-noise",
+        action="store_true",
+        help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
+    )
+    ap.add_argument(
         "--rollout-waves",
         type=int,
         default=1,
@@ -163,6 +168,7 @@ def main() -> None:
             baseline_controller=a.baseline_controller,
             grasp_bonus=a.grasp_bonus,
             noisy_chunks=a.noisy_chunks,
+            shared_noise=a.shared_noise,
             **groups,
             **extra,
         )
@@ -194,7 +200,7 @@ def main() -> None:
     print(
         f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
         f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
-        f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}), lr {a.lr:g}, "
+        f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}{', x_1 shared in a group' if a.shared_noise else ''}), lr {a.lr:g}, "
         f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
     )
     curves = {

@@ -266,3 +266,22 @@ def test_noisy_chunks_is_checked_against_the_episode_and_the_method():
         replace(SMOKE_TRAIN, method="grpo", noisy_chunks=3)
     with pytest.raises(ValueError, match="noisy_chunks shapes the RL step's exploration, which 'opsd-s'"):
         replace(SMOKE_TRAIN, method="opsd-s", noisy_chunks=1)
+
+
+def test_shared_noise_gives_a_group_one_x1_so_its_rollouts_part_only_at_the_stochastic_steps(make):
+    shared = make(method="grpo", grpo_group_size=2, shared_noise=True, iterations=1)
+    x1 = shared.initial_noise(np.arange(shared.num_envs))
+    assert torch.equal(x1[0], x1[1]) and torch.equal(x1[2], x1[3]) and not torch.equal(x1[1], x1[2])
+    # nothing stochastic but x_1 (no noisy chunk): a group's rollouts are one rollout twice; without sharing they part
+    for tr, same in ((shared, True), (make(method="grpo", grpo_group_size=2, iterations=1), False)):
+        tr.noisy_plan = lambda n_env, chunks: torch.zeros((chunks, n_env), dtype=torch.bool)
+        raw = tr.rollout(tr.plan()[0])
+        first = raw.chunk == 0
+        a = raw.actions[first][torch.argsort(raw.env[first])]
+        assert torch.allclose(a[0], a[1]) == same and torch.allclose(a[2], a[3]) == same
+
+
+def test_shared_noise_needs_groups():
+    with pytest.raises(ValueError, match="shared_noise shares x_1 within a group.*groups of 1"):
+        replace(SMOKE_TRAIN, method="ppo", shared_noise=True)
+    assert replace(SMOKE_TRAIN, method="ppo", rollouts_per_state=2, shared_noise=True).shared_noise

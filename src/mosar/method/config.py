@@ -94,6 +94,7 @@ class TrainConfig:
         0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
     )
     noisy_chunks: int = 0  # chunks of an episode that take the sampler's stochastic step, drawn per episode (0: every chunk, the paper's; the rest deterministic, Eq. A1; the RL step credits the noisy ones)
+    shared_noise: bool = False  # a group's k rollouts of one initial state draw the same x_1 at every chunk (common random numbers: their outcomes differ by the sampler's stochastic steps alone, which the RL step credits; not in the paper)
     value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
     rollout_waves: int = (
         1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
@@ -259,6 +260,11 @@ class TrainConfig:
             )
         if self.noisy_chunks and not self.uses_rl:
             raise ValueError(f"noisy_chunks shapes the RL step's exploration, which {self.method!r} does not take")
+        if self.shared_noise and (not self.uses_rl or self.group_size < 2):
+            raise ValueError(
+                "shared_noise shares x_1 within a group of rollouts of one initial state: it needs an RL method with"
+                f" groups (grpo_group_size, or rollouts_per_state >= 2); got method {self.method!r}, groups of {self.group_size}"
+            )
         if self.grasp_bonus and not self.uses_rl:
             raise ValueError(f"grasp_bonus shapes the RL step's reward, which {self.method!r} does not take")
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):

@@ -250,7 +250,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             idx = np.nonzero(active)[0]
             images, state = to_device(*obs_to_torch(obs, pol.cfg.cameras, idx), device=dev)  # one transfer in per chunk
             prompts = [plans[i].prompt for i in idx]
-            x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(dev)
+            x1 = self.initial_noise(idx).to(dev)
             with autocast(dev):
                 vision = pol.encode_vision(images)
                 prefix = pol.encode_prefix(vision, state, prompts)
@@ -328,6 +328,16 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             success=success,
             outcome=outcome,
         )
+
+    def initial_noise(self, idx: np.ndarray) -> Tensor:
+        """x_1 of this chunk for the active envs ``idx``: independent draws, or with ``shared_noise`` one draw per group
+        of k envs that share an initial state (common random numbers), so the group's rollouts part only where the
+        sampler's stochastic step (the transition the RL step credits) sends them apart."""
+        if not self.cfg.shared_noise:
+            return torch.randn((len(idx), self.H, self.D), generator=self.gen)
+        group = torch.as_tensor(idx // self.group_size)
+        draws = torch.randn((-(-self.num_envs // self.group_size), self.H, self.D), generator=self.gen)
+        return draws[group]
 
     def noisy_plan(self, n_env: int, chunks: int) -> Tensor | None:
         """``noisy_chunks`` m > 0: per env the m chunks of the episode (of ``chunks``, uniformly, without replacement)
