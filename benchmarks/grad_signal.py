@@ -252,6 +252,9 @@ def main() -> None:
         help="chunks per episode that take the stochastic step (0: every chunk; group advantages only)",
     )
     ap.add_argument(
+        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the stochastic step's nu (Eq. A2)"
+    )
+    ap.add_argument(
         "--shared-noise",
         action="store_true",
         help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
@@ -278,6 +281,7 @@ def main() -> None:
         stochastic_window=a.window,
         noisy_chunks=a.noisy_chunks,
         shared_noise=a.shared_noise,
+        noise_level=a.noise_level,
         checkpoint=a.checkpoint or str(packaged_base()),
         out=str(out / "trainer"),
         seed=a.seed,
@@ -290,6 +294,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with Progress() as progress:
         quiet = (f"_m{a.noisy_chunks}" if a.noisy_chunks else "") + ("_crn" if a.shared_noise else "")
+        quiet += f"_nu{a.noise_level:g}" if a.noise_level != CPU_TRAIN.noise_level else ""
         pool_path = out / f"pool_J{a.window}{quiet}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
         if pool_path.exists():
             pool = torch.load(pool_path, weights_only=False)
@@ -434,6 +439,7 @@ def main() -> None:
         "window": a.window,
         "noisy_chunks": a.noisy_chunks,
         "shared_noise": a.shared_noise,
+        "noise_level": a.noise_level,
         "waves": a.waves,
         "envs": a.envs,
         "rollouts_per_state": k_pool,

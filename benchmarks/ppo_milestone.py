@@ -83,6 +83,9 @@ def main() -> None:
         help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
     )
     ap.add_argument(
+        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the rollouts' stochastic step nu (Eq. A2)"
+    )
+    ap.add_argument(
         "--shared-noise",
         action="store_true",
         help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
@@ -169,6 +172,7 @@ def main() -> None:
             grasp_bonus=a.grasp_bonus,
             noisy_chunks=a.noisy_chunks,
             shared_noise=a.shared_noise,
+            noise_level=a.noise_level,
             **groups,
             **extra,
         )
@@ -179,9 +183,7 @@ def main() -> None:
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
     samplers = {
         "eval": dict(sampler="euler"),
-        "eval_hybrid": dict(
-            sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window, noise_level=CPU_TRAIN.noise_level
-        ),
+        "eval_hybrid": dict(sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window, noise_level=a.noise_level),
     }
     samplers = {k: v for k, v in samplers.items() if k == "eval" or a.hybrid_eval}
     if not a.report_only:
@@ -200,7 +202,7 @@ def main() -> None:
     print(
         f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
         f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}, "
-        f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}{', x_1 shared in a group' if a.shared_noise else ''}), lr {a.lr:g}, "
+        f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}{', x_1 shared in a group' if a.shared_noise else ''}, nu {a.noise_level:g}), lr {a.lr:g}, "
         f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
     )
     curves = {
