@@ -52,6 +52,7 @@ from mosar.rl.advantages import gae, grpo_advantages, normalize_advantages, shuf
 from mosar.rl.signal import (
     CountSketch,
     episodes_for_cosine,
+    group_outcome_spread,
     permutation_signal,
     snr_from_rho,  # noqa: E402
     split_half_cosines,
@@ -310,6 +311,9 @@ def main() -> None:
         )
         outcomes = dict(Counter(pool.get("outcome", [])).most_common())
         print(f"outcomes: {outcomes}")
+        spread = {k: group_outcome_spread(pool["success"][np.arange(n_ep) % pool["group_size"] < k], k) for k in a.ks}
+        for k, sp in spread.items():
+            print(f"groups of {k}: {sp['mixed']:.0%} mixed, {sp['within']:.0%} of the success variance within groups")
         if any(a.grasp_bonus) and "outcome" not in pool:
             raise SystemExit(
                 f"{pool_path} has no episode outcomes (made before --grasp-bonus): remove it to roll a new pool"
@@ -451,6 +455,7 @@ def main() -> None:
         "pool_seconds": t_pool,
         "critic_explained_variance": critic.get("explained_variance"),
         "outcomes": outcomes,
+        "group_spread": {str(k): v for k, v in spread.items()},
     }
     write_json_atomic(out / f"signal_J{a.window}{quiet}.json", {"meta": meta, "rows": rows, "tests": tests})
     lines = [

@@ -13,7 +13,14 @@ from mosar.method.config import SMOKE_TRAIN
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.rl.advantages import explained_variance
-from mosar.rl.signal import CountSketch, cosine, episodes_for_cosine, split_half_cosines, split_half_snr
+from mosar.rl.signal import (
+    CountSketch,
+    cosine,
+    episodes_for_cosine,
+    group_outcome_spread,
+    split_half_cosines,
+    split_half_snr,
+)
 
 
 def test_the_executed_steps_log_prob_is_the_gaussian_marginal_over_those_steps():
@@ -285,3 +292,14 @@ def test_shared_noise_needs_groups():
     with pytest.raises(ValueError, match="shared_noise shares x_1 within a group.*groups of 1"):
         replace(SMOKE_TRAIN, method="ppo", shared_noise=True)
     assert replace(SMOKE_TRAIN, method="ppo", rollouts_per_state=2, shared_noise=True).shared_noise
+
+
+def test_group_outcome_spread_against_a_hand_count():
+    s = np.array([1, 0, 1, 1, 0, 0, 1, 1], dtype=float)  # groups of 2: mixed, uniform, uniform, uniform
+    got = group_outcome_spread(s, 2)
+    assert got["mixed"] == pytest.approx(0.25)
+    # within: group variances 0.25, 0, 0, 0 -> mean 1/16; total variance of five 1s in 8: 5/8 * 3/8
+    assert got["within"] == pytest.approx((1 / 16) / (15 / 64))
+    assert group_outcome_spread(np.repeat([0.0, 1.0], 4), 4)["within"] == 0.0  # each group uniform
+    with pytest.raises(ValueError, match="7 episodes do not split into groups of 2"):
+        group_outcome_spread(np.ones(7), 2)

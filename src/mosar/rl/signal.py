@@ -122,3 +122,20 @@ def snr_from_rho(rho: float, episodes_per_group: float) -> float:
     (``rho = k r / (k r + 1)``; rho <= 0: no measurable signal, 0)."""
     c = min(rho, 0.999)
     return max(c, 0.0) / (1.0 - c) / episodes_per_group
+
+
+def group_outcome_spread(scores: np.ndarray, k: int) -> dict:
+    """How much of the episodes' score variance lies within groups of ``k`` rollouts of one initial state (adjacent
+    episodes): ``mixed`` the share of groups whose scores are not all equal (the groups with an actor signal under
+    group advantages), ``within`` the mean within-group variance over the total variance (population variances).
+    With x_1 shared in a group (``shared_noise``), ``within`` is the share of the outcome the sampler's stochastic
+    steps decide; drawn afresh, x_1 decides the rest, and the RL step's score gradient does not see it."""
+    s = np.asarray(scores, dtype=np.float64)
+    if k < 1 or len(s) % k:
+        raise ValueError(f"{len(s)} episodes do not split into groups of {k}")
+    g = s.reshape(-1, k)
+    total = s.var()
+    return {
+        "mixed": float((g.max(1) > g.min(1)).mean()),
+        "within": float(g.var(1).mean() / total) if total > 0 else float("nan"),
+    }
