@@ -4,7 +4,7 @@ The base's deterministic chunk (teacher instruction, the checkpoint's Euler step
 at frames the *expert* visited, on two splits: frames of its own training demonstrations, and frames of
 fresh clean demonstrations on the evaluation's layouts (seed 7, never trained on); and at the states the
 *policy* visits on those layouts, acting under the teacher instruction, each labelled with the chunk the
-expert resumed there would run (DAgger's label, ``mosar.dagger``). Per split and task: the
+expert resumed there would run (DAgger's label, ``mosar.pretrain.dagger``). Per split and task: the
 error of the executed part of the chunk's TCP target (x-y in cm: median and 90th percentile over frames; z;
 and over x, y, z and yaw as a share of the expert actions' own spread: 1 - R^2), and how often the gripper command has the wrong sign. A base
 that fits the expert's states but not its own suffers compounding error; one with a large error on the training frames underfits; one that fits the training frames only
@@ -29,7 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from mosar.envs.scenes import TASKS  # noqa: E402
-from mosar.dagger import collect_dagger_job  # noqa: E402
+from mosar.pretrain.dagger import collect_dagger_job  # noqa: E402
 from mosar.diagnostics.bc_fit import fit  # noqa: E402
 from mosar.eval.run import eval_settings  # noqa: E402
 from mosar.policy.act import executed_steps  # noqa: E402

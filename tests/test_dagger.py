@@ -1,4 +1,4 @@
-"""DAgger with chunks (mosar.dagger): the expert labels, from a copy of the state, the chunk it would run
+"""DAgger with chunks (mosar.pretrain.dagger): the expert labels, from a copy of the state, the chunk it would run
 there, leaving the policy's env untouched; its frames keep their own chunk labels and the specific
 instruction in pretraining."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mosar.dagger import dagger_episode, expert_chunk
+from mosar.pretrain.dagger import dagger_episode, expert_chunk
 from mosar.envs.expert import ScriptedExpert
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig

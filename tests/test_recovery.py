@@ -1,4 +1,4 @@
-"""Recovery demonstrations (mosar.recovery): the expert's part of an episode that a policy began,
+"""Recovery demonstrations (mosar.pretrain.recovery): the expert's part of an episode that a policy began,
 with the expert's own labels; their frames always carry the specific instruction in pretraining."""
 
 import json
@@ -12,7 +12,7 @@ from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import save_policy
 from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, merge_demos, pretrain
-from mosar.recovery import recovery_episode
+from mosar.pretrain.recovery import recovery_episode
 
 TASK = "MustardInRightBin"
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)

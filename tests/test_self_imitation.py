@@ -1,4 +1,4 @@
-"""Success-filtered self-imitation (mosar.self_imitation): the policy's own episodes, labelled with the
+"""Success-filtered self-imitation (mosar.pretrain.self_imitation): the policy's own episodes, labelled with the
 actions the env executed, kept only when they succeed, and taught under the specific instruction."""
 
 import json
@@ -12,7 +12,7 @@ from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig
 from mosar.policy.checkpoint import load_policy, packaged_base, save_policy
 from mosar.pretrain import ChunkDataset, PretrainConfig, batch_prompts, merge_demos, pretrain
-from mosar.self_imitation import collect_self_job, self_episode
+from mosar.pretrain.self_imitation import collect_self_job, self_episode
 
 TASK = "MustardInRightBin"
 CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1, chunk_horizon=4)

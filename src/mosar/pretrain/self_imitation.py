@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from mosar.policy.act import executed_steps, policy_actions
-from mosar.recovery import policy_rollouts
+from mosar.pretrain.recovery import policy_rollouts
 
 FRAME_KEYS = ("external", "wrist", "state", "action")
 

@@ -36,9 +36,9 @@ from mosar.policy.checkpoint import (
     sha256_file,
 )
 from mosar.policy.device import autocast, resolve_device, to_device
-from mosar.dagger import collect_dagger_job
-from mosar.recovery import collect_recovery_job
-from mosar.self_imitation import collect_self_job
+from mosar.pretrain.dagger import collect_dagger_job
+from mosar.pretrain.recovery import collect_recovery_job
+from mosar.pretrain.self_imitation import collect_self_job
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig, at_resolution
 
@@ -74,7 +74,7 @@ class PretrainConfig:
     train_language_lora: bool = False  # also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)
     flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
     recovery_episodes_per_task: int = (
-        0  # recovery demonstrations per task (policy first, then the expert; mosar.recovery)
+        0  # recovery demonstrations per task (policy first, then the expert; mosar.pretrain.recovery)
     )
     recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
     recovery_seed: int = 2000  # layout seed of the recovery episodes
@@ -89,7 +89,7 @@ class PretrainConfig:
         str, ...
     ] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
     dagger_share: float = 0.0  # share of each batch drawn from the DAgger frames (0: every frame alike)
-    self_episodes_per_task: int = 0  # self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.self_imitation)
+    self_episodes_per_task: int = 0  # self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.pretrain.self_imitation)
     self_policy: str = ""  # the policy those rollouts are drawn from (default: init)
     self_seed: int = 5000  # layout seed of the self-imitation rollouts
     self_noise: float = 0.5  # noise level nu of their hybrid ODE-SDE sampler (0: the deterministic sampler)
@@ -240,7 +240,7 @@ def collect_demos(
     extra: tuple = (),
 ) -> dict:
     """Collect (or load, when ``path`` exists) the demonstrations; written atomically as .npz.
-    ``job`` collects one worker's share (``_collect_job``; ``mosar.recovery.collect_recovery_job``) of
+    ``job`` collects one worker's share (``_collect_job``; ``mosar.pretrain.recovery.collect_recovery_job``) of
     ``(task, env indices, cfg, *extra)``."""
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
