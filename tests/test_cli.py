@@ -1,11 +1,17 @@
 """The console script exists, lists its subcommands and refuses bad input with a clear message."""
 
+import ast
+import inspect
 import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
+
+import pytest
 
 from mosar.cli import main
+from mosar.method.config import TrainConfig, literal_choices
 
 
 def test_help_lists_subcommands():
@@ -181,3 +187,24 @@ def test_importing_mosar_sets_a_passive_openmp_wait_policy_unless_one_is_chosen(
     assert run() == "PASSIVE"
     assert run(OMP_WAIT_POLICY="ACTIVE") == "ACTIVE"  # the user's choice stands
     assert run(MOSAR_OMP_DEFAULT="1") == "None"  # OpenMP's own default, on request
+
+
+def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(capsys):
+    """tyro reads a field's docstring (the string after it) as its --help line; a comment inside a wrapped default
+    is lost (ruff's wrapping did that once), so every TrainConfig field carries a docstring."""
+    tree = ast.parse(inspect.getsource(TrainConfig))
+    body = tree.body[0].body
+    missing = [
+        node.target.id
+        for node, after in zip(body, body[1:] + [None])
+        if isinstance(node, ast.AnnAssign)
+        and not (isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and after.value.value.strip())
+    ]
+    assert not missing, f"TrainConfig fields without a help line: {missing}"
+    assert {"method", "teacher", "logp_steps", "env_backend"} <= set(literal_choices(TrainConfig))
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "{mosar,ppo,grpo,opsd-s,opsd-m}" in out and "chunks of an episode that take the sampler's stochastic" in out
+    with pytest.raises(ValueError, match="unknown logp_steps 'some'; choices: all, executed"):
+        replace(TrainConfig(), logp_steps="some")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from functools import cache
+from typing import Literal, get_args, get_origin, get_type_hints
 from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
@@ -11,121 +13,176 @@ from mosar.envs.scenes import TASKS, TRAINING_TASKS
 from mosar.method.gate import GateConfig, tau_lo_from_budget
 from mosar.rl.rewards import check_grasp_bonus
 
-METHODS = ("mosar", "ppo", "grpo", "opsd-s", "opsd-m")
-ABLATIONS = ("none", "shared-optimizer", "no-task-weights", "no-rl")
+Method = Literal["mosar", "ppo", "grpo", "opsd-s", "opsd-m"]
+Ablation = Literal["none", "shared-optimizer", "no-task-weights", "no-rl"]
+METHODS: tuple[str, ...] = get_args(Method)
+ABLATIONS: tuple[str, ...] = get_args(Ablation)
 POSTTRAINED_GROUPS = ("language_lora", "prefix", "expert")  # policy groups that freeze / rl_freeze may name
 _P = PAPER_ROBOLAB
+
+
+@cache
+def literal_choices(cls: type) -> dict[str, tuple]:
+    """The dataclass ``cls``'s fields typed ``Literal[...]``, each with its values (what ``__post_init__`` checks and
+    tyro offers as choices)."""
+    return {f: get_args(t) for f, t in get_type_hints(cls).items() if get_origin(t) is Literal}
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Settings of ``mosar train``; Table A1 names in the comments."""
 
-    method: str = "mosar"  # mosar | ppo | grpo | opsd-s | opsd-m
-    ablation: str = "none"  # MOSAR only: none | shared-optimizer | no-task-weights | no-rl
-    checkpoint: str = "base"  # base policy to post-train (default: the packaged base; a run or policy directory)
-    out: str = "runs/mosar"  # run directory (logs, TensorBoard, checkpoints)
-    resume: bool = False  # continue from out/ if it holds a checkpoint
-    seed: int = 0  # training seed (layouts, prompts, sampler noise)
+    method: Method = "mosar"
+    """mosar | ppo | grpo | opsd-s | opsd-m"""
+    ablation: Ablation = "none"
+    """MOSAR only: none | shared-optimizer | no-task-weights | no-rl"""
+    checkpoint: str = "base"
+    """base policy to post-train (default: the packaged base; a run or policy directory)"""
+    out: str = "runs/mosar"
+    """run directory (logs, TensorBoard, checkpoints)"""
+    resume: bool = False
+    """continue from out/ if it holds a checkpoint"""
+    seed: int = 0
+    """training seed (layouts, prompts, sampler noise)"""
     iterations: int = 20
-    tasks: tuple[str, ...] = TRAINING_TASKS  # K training tasks
+    """training iterations (each: rollouts, the RL and distillation updates of Alg. 1)"""
+    tasks: tuple[str, ...] = TRAINING_TASKS
+    """K training tasks"""
     envs_per_task: int = 32
-    teacher_envs_per_task: int = 16  # teacher 16, students 6 + 5 + 5
+    """envs per training task, one episode each per rollout wave"""
+    teacher_envs_per_task: int = 16
+    """MOSAR: envs per task under the teacher prompt (the rest split among the students by student_env_split)"""
     student_env_split: tuple[int, ...] = (6, 5, 5)
-    num_student_prompts: int = 3  # M
-    episode_chunks: int = 30  # L: chunks per episode (time limit = L x H control steps)
-    epochs: int = 16  # E
-    num_minibatches: int = 2  # per epoch (|B~| = |B| / 2 in Table A1)
-    num_denoise_steps: int = _P.num_denoise_steps  # N
-    stochastic_window: int = _P.stochastic_window  # J
-    noise_level: float = _P.noise_level  # nu
+    """envs per student prompt (M entries; teacher envs + these = envs_per_task)"""
+    num_student_prompts: int = 3
+    """M: student prompts per task"""
+    episode_chunks: int = 30
+    """L: chunks per episode (time limit = L x H control steps)"""
+    epochs: int = 16
+    """E: epochs over the batch per iteration"""
+    num_minibatches: int = 2
+    """per epoch (|B~| = |B| / 2 in Table A1)"""
+    num_denoise_steps: int = _P.num_denoise_steps
+    """N: Euler / SDE denoising steps per chunk"""
+    stochastic_window: int = _P.stochastic_window
+    """J: the stochastic step is drawn among the first J of the N steps (App. B.3)"""
+    noise_level: float = _P.noise_level
+    """nu: noise level of the SDE step (Eq. A2)"""
     gate: GateConfig = _P.gate
+    """the task-weight gate (Eq. 6-8: EMA of the success rates, tau_lo / tau_hi, the brake)"""
     clip_eps: float = _P.clip_eps
+    """PPO ratio clip epsilon (Eq. A4)"""
     dual_clip: float = _P.dual_clip
+    """dual-clip constant c_d for negative advantages (Eq. A4)"""
     value_clip: float = _P.value_clip
+    """value-loss clip (App. B.3)"""
     gamma: float = _P.gamma
+    """discount (GAE)"""
     gae_lambda: float = _P.gae_lambda
+    """GAE lambda"""
     alpha_s: float = _P.alpha_s
-    eta_0: float = _P.eta_0  # base RL step size
-    distill_lr_scale: float = _P.distill_lr_scale  # eta_D = 0.55 c_i eta_0
+    """alpha_S: scale of the student samples' RL advantages (Eq. 10)"""
+    eta_0: float = _P.eta_0
+    """base RL step size"""
+    distill_lr_scale: float = _P.distill_lr_scale
+    """eta_D = 0.55 c_i eta_0"""
     cosine_iterations: int = _P.cosine_iterations
+    """iterations of the cosine step-size schedule c_i (App. A.3)"""
     cosine_floor: float = _P.cosine_floor
+    """floor of the cosine schedule c_i"""
     clip_fraction_target: float = _P.clip_fraction_target
+    """f*: the clip fraction the step-size controller aims at (App. A.3)"""
     controller_max_factor: float = _P.controller_max_factor
+    """largest factor the controller changes s by in one iteration"""
     scale_min: float = _P.scale_min
+    """lower bound of the controller's scale s"""
     scale_max: float = _P.scale_max
+    """upper bound of the controller's scale s"""
     value_lr: float = _P.value_lr
+    """AdamW rate of the value head"""
     value_loss_coef: float = _P.value_loss_coef
-    freeze: tuple[
-        str, ...
-    ] = ()  # policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)
-    rl_freeze: tuple[
-        str, ...
-    ] = ()  # groups the RL step leaves alone (its AdamW omits them); distillation still trains them
-    value_detach: bool = False  # the value loss trains the value head only, not the shared prefix / LoRA
-    baseline_lr: float = _P.baseline_lr  # PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations
-    distill_loss: str = (
-        "flow"  # flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)
-    )
-    teacher: str = "auto"  # who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)
-    teacher_ema_tau: float = 0.9  # teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration
-    rl_anchor: float = (
-        0.0  # beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)
-    )
-    anchor_prompt: str = "own"  # rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)
-    anchor_scope: str = "all"  # what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)
-    rl_prompts: str = "train"  # PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher
+    """weight of the value loss in the RL step"""
+    freeze: tuple[str, ...] = ()
+    """policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)"""
+    rl_freeze: tuple[str, ...] = ()
+    """groups the RL step leaves alone (its AdamW omits them); distillation still trains them"""
+    value_detach: bool = False
+    """the value loss trains the value head only, not the shared prefix / LoRA"""
+    baseline_lr: float = _P.baseline_lr
+    """PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations"""
+    distill_loss: Literal["flow", "velocity"] = "flow"
+    """flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)"""
+    teacher: Literal["auto", "frozen", "current", "ratchet", "ema"] = "auto"
+    """who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)"""
+    teacher_ema_tau: float = 0.9
+    """teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration"""
+    rl_anchor: float = 0.0
+    """beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)"""
+    anchor_prompt: Literal["own", "teacher"] = "own"
+    """rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)"""
+    anchor_scope: Literal["all", "expert"] = "all"
+    """what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)"""
+    rl_prompts: Literal["train", "teacher"] = "train"
+    """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher"""
     grpo_group_size: int = _P.grpo_group_size
-    rl_advantage: str = "gae"  # MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)
-    teacher_selection: str = (
-        "fixed"  # MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)
-    )
-    teacher_candidates: str = (
-        "training"  # auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml
-    )
-    teacher_explore_iterations: int = (
-        3  # auto: iterations in which every env rolls out a candidate, before the first choice
-    )
-    rollouts_per_state: int = (
-        1  # k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size
-    )
-    drop_uniform_groups: bool = False  # the actor loss skips groups of k whose episodes all succeeded or all failed
-    grasp_bonus: float = (
-        0.0  # RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)
-    )
-    noisy_chunks: int = 0  # chunks of an episode that take the sampler's stochastic step, drawn per episode (0: every chunk, the paper's; the rest deterministic, Eq. A1; the RL step credits the noisy ones)
-    shared_noise: bool = False  # a group's k rollouts of one initial state draw the same x_1 at every chunk (common random numbers: their outcomes differ by the sampler's stochastic steps alone, which the RL step credits; not in the paper)
-    value_warmup: int = 0  # first iterations in which the RL step trains the value loss only (no actor term)
-    rollout_waves: int = (
-        1  # rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)
-    )
-    logp_steps: str = (
-        "all"  # the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)
-    )
-    baseline_controller: bool = (
-        False  # PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)
-    )
+    """GRPO: rollouts per initial state whose successes are standardised together (App. A.5)"""
+    rl_advantage: Literal["gae", "group"] = "gae"
+    """MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)"""
+    teacher_selection: Literal["fixed", "auto"] = "fixed"
+    """MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)"""
+    teacher_candidates: str = "training"
+    """auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml"""
+    teacher_explore_iterations: int = 3
+    """auto: iterations in which every env rolls out a candidate, before the first choice"""
+    rollouts_per_state: int = 1
+    """k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size"""
+    drop_uniform_groups: bool = False
+    """the actor loss skips groups of k whose episodes all succeeded or all failed"""
+    grasp_bonus: float = 0.0
+    """RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)"""
+    noisy_chunks: int = 0
+    """chunks of an episode that take the sampler's stochastic step, drawn per episode (0: every chunk, the paper's; the rest deterministic, Eq. A1; the RL step credits the noisy ones)"""
+    shared_noise: bool = False
+    """a group's k rollouts of one initial state draw the same x_1 at every chunk (common random numbers: their outcomes differ by the sampler's stochastic steps alone, which the RL step credits; not in the paper)"""
+    value_warmup: int = 0
+    """first iterations in which the RL step trains the value loss only (no actor term)"""
+    rollout_waves: int = 1
+    """rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)"""
+    logp_steps: Literal["all", "executed"] = "all"
+    """the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)"""
+    baseline_controller: bool = False
+    """PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)"""
     max_grad_norm: float = _P.adamw.max_grad_norm
-    workers: int = 0  # env worker processes (0: one per core)
-    env_backend: str = "subproc"  # subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)
-    ray_address: str = "local"  # env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT
-    threads: int = 0  # torch threads (0: default)
-    device: str = "cpu"  # auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)
-    advantage_control: str = "none"  # diagnostics: none | negate | random | shuffle (GRPO: each group's advantages
-    # permuted among its episodes) -- actor advantages replaced; must not help
-    controller: str = (
-        "clip"  # step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)
-    )
-    drift_target: float = 1e-4  # controller == drift: target mean squared change of the Euler chunk per iteration
-    probe_per_cell: int = 8  # drift probe: stored observations per task x condition (0: off)
-    ratio_tolerance: float = 1e-3  # first-minibatch check |rho - 1|
+    """gradient clipping (total L2 norm) of every step (App. A.3)"""
+    workers: int = 0
+    """env worker processes (0: one per core)"""
+    env_backend: Literal["subproc", "ray"] = "subproc"
+    """subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)"""
+    ray_address: str = "local"
+    """env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT"""
+    threads: int = 0
+    """torch threads (0: default)"""
+    device: str = "cpu"
+    """auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)"""
+    advantage_control: Literal["none", "negate", "random", "shuffle"] = "none"
+    """diagnostics: none | negate | random | shuffle (GRPO: each group's advantages permuted among its episodes) --
+    actor advantages replaced; must not help"""
+    controller: Literal["clip", "drift"] = "clip"
+    """step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)"""
+    drift_target: float = 1e-4
+    """controller == drift: target mean squared change of the Euler chunk per iteration"""
+    probe_per_cell: int = 8
+    """drift probe: stored observations per task x condition (0: off)"""
+    ratio_tolerance: float = 1e-3
+    """first-minibatch check |rho - 1|"""
     tensorboard: bool = True
+    """write TensorBoard event files beside metrics.jsonl"""
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; methods: {', '.join(METHODS)}")
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"unknown ablation {self.ablation!r}; ablations: {', '.join(ABLATIONS)}")
+        for name, choices in literal_choices(type(self)).items():  # every Literal field: a known value
+            value = getattr(self, name)
+            if value not in choices:
+                raise ValueError(f"unknown {name} {value!r}; choices: {', '.join(choices)}")
         for field, what in (("freeze", "freeze"), ("rl_freeze", "keep out of the RL step")):
             for g in getattr(self, field):
                 if g not in POSTTRAINED_GROUPS:
@@ -136,12 +193,6 @@ class TrainConfig:
             )
         if self.ablation == "shared-optimizer" and self.rl_freeze:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
-        if self.advantage_control not in ("none", "negate", "random", "shuffle"):
-            raise ValueError(
-                f"unknown advantage_control {self.advantage_control!r}; choices: none, negate, random, shuffle"
-            )
-        if self.rl_advantage not in ("gae", "group"):
-            raise ValueError(f"unknown rl_advantage {self.rl_advantage!r}; choices: gae, group")
         if self.rl_advantage == "group" and self.method != "mosar":
             raise ValueError(
                 f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {self.method!r} "
@@ -154,14 +205,8 @@ class TrainConfig:
                 f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
                 f"(use 'random'{', or rl_advantage group' if self.method == 'mosar' else ''})"
             )
-        if self.controller not in ("clip", "drift"):
-            raise ValueError(f"unknown controller {self.controller!r}; choices: clip, drift")
         if not self.drift_target > 0:
             raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
-        if self.distill_loss not in ("flow", "velocity"):
-            raise ValueError(f"unknown distill_loss {self.distill_loss!r}; choices: flow, velocity")
-        if self.teacher not in ("auto", "frozen", "current", "ratchet", "ema"):
-            raise ValueError(f"unknown teacher {self.teacher!r}; choices: auto, frozen, current, ratchet, ema")
         if self.teacher == "ratchet" and (self.method != "mosar" or self.teacher_selection == "auto"):
             raise ValueError(
                 "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
@@ -181,17 +226,11 @@ class TrainConfig:
                 f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
                 f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take"
             )
-        if self.anchor_prompt not in ("own", "teacher"):
-            raise ValueError(f"unknown anchor_prompt {self.anchor_prompt!r}; choices: own, teacher")
-        if self.anchor_scope not in ("all", "expert"):
-            raise ValueError(f"unknown anchor_scope {self.anchor_scope!r}; choices: all, expert")
         if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
             raise ValueError(
                 f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
                 " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them"
             )
-        if self.rl_prompts not in ("train", "teacher"):
-            raise ValueError(f"unknown rl_prompts {self.rl_prompts!r}; choices: train, teacher")
         if self.ablation != "none" and self.method != "mosar":
             raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
         if not self.tasks:
@@ -218,8 +257,6 @@ class TrainConfig:
                 raise ValueError("every prompt condition needs at least one env")
         if self.method == "opsd-m" and self.envs_per_task % 2:
             raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
-        if self.teacher_selection not in ("fixed", "auto"):
-            raise ValueError(f"unknown teacher_selection {self.teacher_selection!r}; choices: fixed, auto")
         if self.teacher_selection == "auto" and self.rl_advantage == "group":  # exploration deals prompts env by env
             raise ValueError(
                 "teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
@@ -282,8 +319,6 @@ class TrainConfig:
                 f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
                 " a group holds one prompt condition (the teacher's, or the students')"
             )
-        if self.logp_steps not in ("all", "executed"):
-            raise ValueError(f"unknown logp_steps {self.logp_steps!r}; choices: all, executed")
         if self.rollout_waves < 1:
             raise ValueError(f"rollout_waves must be >= 1, got {self.rollout_waves}")
         if self.baseline_controller and self.method not in ("ppo", "grpo"):
@@ -298,8 +333,6 @@ class TrainConfig:
             raise ValueError(
                 f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}"
             )
-        if self.env_backend not in ("subproc", "ray"):
-            raise ValueError(f"unknown env_backend {self.env_backend!r}; use subproc or ray")
         for name in ("eta_0", "value_lr", "baseline_lr", "noise_level"):
             v = getattr(self, name)
             if not v > 0:
