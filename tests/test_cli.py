@@ -12,6 +12,7 @@ import pytest
 
 from mosar.cli import main
 from mosar.method.config import TrainConfig, literal_choices
+from mosar.pretrain import PretrainConfig
 
 
 def test_help_lists_subcommands():
@@ -208,3 +209,15 @@ def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(
     assert "{mosar,ppo,grpo,opsd-s,opsd-m}" in out and "chunks of an episode that take the sampler's stochastic" in out
     with pytest.raises(ValueError, match="unknown logp_steps 'some'; choices: all, executed"):
         replace(TrainConfig(), logp_steps="some")
+
+
+def test_every_pretrain_option_has_a_help_line():
+    tree = ast.parse(inspect.getsource(PretrainConfig))
+    body = tree.body[0].body
+    missing = [
+        node.target.id
+        for node, after in zip(body, body[1:] + [None])
+        if isinstance(node, ast.AnnAssign)
+        and not (isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant))
+    ]
+    assert not missing, f"PretrainConfig fields without a help line: {missing}"

@@ -47,57 +47,96 @@ from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig, at_resolution
 class PretrainConfig:
     """Settings of ``mosar pretrain`` (every field overridable from the CLI)."""
 
-    out: str = "runs/base"  # run directory: demos, resumable state, and the base checkpoint in out/base
-    suite: str = SUITE  # tabletop suite version the demonstrations are collected on (mosar.suites)
-    tasks: tuple[str, ...] = tuple(TASKS)  # all ten tasks
-    episodes_per_task: int = 60  # expert demonstrations per task
-    demo_seed: int = 1000  # layout seed of the demonstrations (evaluation uses seeds 7-10)
-    noise_fraction: float = 0.5  # share of demos whose executed actions get noise (labels stay clean)
-    noise_std: float = 0.04  # std of that noise on the normalised x, y, z targets
-    steps: int = 3000  # optimizer steps
+    out: str = "runs/base"
+    """run directory: demos, resumable state, and the base checkpoint in out/base"""
+    suite: str = SUITE
+    """tabletop suite version the demonstrations are collected on (mosar.suites)"""
+    tasks: tuple[str, ...] = tuple(TASKS)
+    """tasks the demonstrations cover (default: all ten)"""
+    episodes_per_task: int = 60
+    """expert demonstrations per task"""
+    demo_seed: int = 1000
+    """layout seed of the demonstrations (evaluation uses seeds 7-10)"""
+    noise_fraction: float = 0.5
+    """share of demos whose executed actions get noise (labels stay clean)"""
+    noise_std: float = 0.04
+    """std of that noise on the normalised x, y, z targets"""
+    steps: int = 3000
+    """optimizer steps"""
     batch_size: int = 128
+    """samples per BC step"""
     lr: float = 3e-4
+    """AdamW rate of the BC steps (after warm-up)"""
     weight_decay: float = 0.01
+    """AdamW weight decay"""
     warmup: int = 100
-    augment_shift: int = 3  # random image shift (pixels), DrQ-style
-    seed: int = 0  # training seed
-    workers: int = 0  # demo-collection processes (0: one per core)
+    """linear warm-up steps of the rate"""
+    augment_shift: int = 3
+    """random image shift (pixels), DrQ-style"""
+    seed: int = 0
+    """training seed"""
+    workers: int = 0
+    """demo-collection processes (0: one per core)"""
     checkpoint_every: int = 250
-    time_limit: int = 150  # control steps per demo episode
+    """steps between resumable training-state saves"""
+    time_limit: int = 150
+    """control steps per demo episode"""
     image_size: int = 64
+    """camera resolution of the built-in VLA (pixels, square)"""
     chunk_horizon: int = 8
-    threads: int = 0  # torch threads (0: leave torch's default)
-    device: str = "cpu"  # auto | cpu | cuda[:i] for the policy's training steps (bf16 autocast on CUDA, loss in fp32)
-    init: str = ""  # start from this base checkpoint instead of a fresh network (fine-tuning a base)
-    specific_share: float = 0.0  # share of samples labelled with the task's specific instruction (rest: uniform pool)
-    instruction_pool: str = "all"  # the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)
-    train_language_lora: bool = False  # also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)
-    flow_samples: int = 1  # (noise, time) draws per observation: the action expert is trained K times per prefix
-    recovery_episodes_per_task: int = (
-        0  # recovery demonstrations per task (policy first, then the expert; mosar.pretrain.recovery)
-    )
-    recovery_policy: str = ""  # the policy that acts before the expert takes over (default: init)
-    recovery_seed: int = 2000  # layout seed of the recovery episodes
-    recovery_max_takeover: int = 90  # the expert takes over at a control step drawn from 0..this
-    recovery_num_steps: int = 10  # Euler steps of that policy
-    dagger_episodes_per_task: int = (
-        0  # DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan
-    )
-    dagger_policy: str = ""  # the policy DAgger rolls out (default: init)
-    dagger_seed: int = 4000  # layout seed of the DAgger episodes
-    dagger_data: tuple[
-        str, ...
-    ] = ()  # earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)
-    dagger_share: float = 0.0  # share of each batch drawn from the DAgger frames (0: every frame alike)
-    self_episodes_per_task: int = 0  # self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.pretrain.self_imitation)
-    self_policy: str = ""  # the policy those rollouts are drawn from (default: init)
-    self_seed: int = 5000  # layout seed of the self-imitation rollouts
-    self_noise: float = 0.5  # noise level nu of their hybrid ODE-SDE sampler (0: the deterministic sampler)
-    self_window: int = 3  # its stochastic-step window J (of recovery_num_steps Euler steps)
-    sloppy_episodes_per_task: int = 0  # demonstrations of a sloppy operator, labelled with pool phrasings only
-    sloppy_std: float = 0.05  # std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)
-    sloppy_rho: float = 0.9  # AR(1) coefficient of that noise (per control step)
-    sloppy_seed: int = 3000  # layout seed of the sloppy demonstrations
+    """H: control steps per action chunk of the built-in VLA"""
+    threads: int = 0
+    """torch threads (0: leave torch's default)"""
+    device: str = "cpu"
+    """auto | cpu | cuda[:i] for the policy's training steps (bf16 autocast on CUDA, loss in fp32)"""
+    init: str = ""
+    """start from this base checkpoint instead of a fresh network (fine-tuning a base)"""
+    specific_share: float = 0.0
+    """share of samples labelled with the task's specific instruction (rest: uniform pool)"""
+    instruction_pool: str = "all"
+    """the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)"""
+    train_language_lora: bool = False
+    """also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)"""
+    flow_samples: int = 1
+    """(noise, time) draws per observation: the action expert is trained K times per prefix"""
+    recovery_episodes_per_task: int = 0
+    """recovery demonstrations per task (policy first, then the expert; mosar.pretrain.recovery)"""
+    recovery_policy: str = ""
+    """the policy that acts before the expert takes over (default: init)"""
+    recovery_seed: int = 2000
+    """layout seed of the recovery episodes"""
+    recovery_max_takeover: int = 90
+    """the expert takes over at a control step drawn from 0..this"""
+    recovery_num_steps: int = 10
+    """Euler steps of that policy"""
+    dagger_episodes_per_task: int = 0
+    """DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan"""
+    dagger_policy: str = ""
+    """the policy DAgger rolls out (default: init)"""
+    dagger_seed: int = 4000
+    """layout seed of the DAgger episodes"""
+    dagger_data: tuple[str, ...] = ()
+    """earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)"""
+    dagger_share: float = 0.0
+    """share of each batch drawn from the DAgger frames (0: every frame alike)"""
+    self_episodes_per_task: int = 0
+    """self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.pretrain.self_imitation)"""
+    self_policy: str = ""
+    """the policy those rollouts are drawn from (default: init)"""
+    self_seed: int = 5000
+    """layout seed of the self-imitation rollouts"""
+    self_noise: float = 0.5
+    """noise level nu of their hybrid ODE-SDE sampler (0: the deterministic sampler)"""
+    self_window: int = 3
+    """its stochastic-step window J (of recovery_num_steps Euler steps)"""
+    sloppy_episodes_per_task: int = 0
+    """demonstrations of a sloppy operator, labelled with pool phrasings only"""
+    sloppy_std: float = 0.05
+    """std of its AR(1) noise on the normalised x, y, z targets (gripper: 3x)"""
+    sloppy_rho: float = 0.9
+    """AR(1) coefficient of that noise (per control step)"""
+    sloppy_seed: int = 3000
+    """layout seed of the sloppy demonstrations"""
 
     def __post_init__(self) -> None:
         check_suite(self.suite)
