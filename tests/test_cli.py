@@ -190,17 +190,21 @@ def test_importing_mosar_sets_a_passive_openmp_wait_policy_unless_one_is_chosen(
     assert run(MOSAR_OMP_DEFAULT="1") == "None"  # OpenMP's own default, on request
 
 
-def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(capsys):
-    """tyro reads a field's docstring (the string after it) as its --help line; a comment inside a wrapped default
-    is lost (ruff's wrapping did that once), so every TrainConfig field carries a docstring."""
-    tree = ast.parse(inspect.getsource(TrainConfig))
-    body = tree.body[0].body
-    missing = [
+def fields_without_help(cls: type) -> list[str]:
+    """The dataclass fields of ``cls`` with no docstring after them (tyro's --help line)."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return [
         node.target.id
         for node, after in zip(body, body[1:] + [None])
         if isinstance(node, ast.AnnAssign)
         and not (isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and after.value.value.strip())
     ]
+
+
+def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(capsys):
+    """tyro reads a field's docstring (the string after it) as its --help line; a comment inside a wrapped default
+    is lost (ruff's wrapping did that once), so every TrainConfig field carries a docstring."""
+    missing = fields_without_help(TrainConfig)
     assert not missing, f"TrainConfig fields without a help line: {missing}"
     assert {"method", "teacher", "logp_steps", "env_backend"} <= set(literal_choices(TrainConfig))
     with pytest.raises(SystemExit):
@@ -212,12 +216,5 @@ def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(
 
 
 def test_every_pretrain_option_has_a_help_line():
-    tree = ast.parse(inspect.getsource(PretrainConfig))
-    body = tree.body[0].body
-    missing = [
-        node.target.id
-        for node, after in zip(body, body[1:] + [None])
-        if isinstance(node, ast.AnnAssign)
-        and not (isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant))
-    ]
+    missing = fields_without_help(PretrainConfig)
     assert not missing, f"PretrainConfig fields without a help line: {missing}"
