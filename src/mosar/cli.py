@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
+from mosar.method.config import PRESETS, TrainConfig, train_preset
 from mosar.pretrain import PretrainConfig
 from mosar.policy.bases import PACKAGED_BASES
 from mosar.suites import SUITE
@@ -429,27 +430,36 @@ def _pi05_train_config(cfg, tokenizer: str, size: str):
     return replace(cfg, checkpoint=str(target))
 
 
+@dataclass(frozen=True)
+class TrainCommand:
+    """``mosar train``: the trainer's settings (TrainConfig, flattened: --method, --iterations, ...) and the policy
+    kind ``--checkpoint`` holds."""
+
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")]
+    policy: Literal["builtin", "pi05"] = "builtin"
+    """builtin (the built-in VLA) | pi05 (a MOSAR pi0.5 checkpoint, or LeRobot pi05 weights in --checkpoint, imported
+    once into OUT/pi05_base)"""
+    tokenizer: str = ""
+    """--policy pi05 with LeRobot weights: the PaliGemma tokenizer directory"""
+    pi05_size: Literal["pi05", "tiny"] = "pi05"
+    """--policy pi05 with LeRobot weights: the architecture size they were made at"""
+
+
 def train_main(argv: list[str]) -> int:
     """``mosar train [--preset cpu|smoke|paper-robolab] [--FIELD VALUE ...]``: the preset sets the
     defaults, every TrainConfig field is overridable."""
-    from mosar.method.config import PRESETS, TrainConfig, train_preset  # startup
-
     args = list(argv)
-    preset = _pop_option(args, "--preset", "cpu")
-    policy_kind = _pop_option(args, "--policy", "builtin")
-    tokenizer = _pop_option(args, "--tokenizer", "")
-    pi05_size = _pop_option(args, "--pi05-size", "pi05")
-    if policy_kind not in ("builtin", "pi05"):
-        raise ValueError(f"unknown --policy {policy_kind!r}; policies: builtin, pi05")
+    preset = _pop_option(args, "--preset", "cpu")  # which defaults tyro then parses against
     default = train_preset(preset)
-    cfg = tyro.cli(
-        TrainConfig,
-        default=default,
+    command = tyro.cli(
+        TrainCommand,
+        default=TrainCommand(config=default),
         args=args,
         prog="mosar train",
-        description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)}; "
-        "--policy pi05 --tokenizer DIR [--pi05-size pi05|tiny] imports LeRobot pi05 weights from --checkpoint).",
+        description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)} "
+        "sets the defaults below).",
     )
+    cfg, policy_kind, tokenizer, pi05_size = command.config, command.policy, command.tokenizer, command.pi05_size
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)
     from mosar.envs.vector import RestartBudgetExhausted  # startup
