@@ -210,7 +210,7 @@ def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = " ".join(capsys.readouterr().out.split())
-    assert "{mosar,ppo,grpo,opsd-s,opsd-m}" in out and "chunks of an episode that take the sampler's stochastic" in out
+    assert "{mosar,ppo,grpo,opsd-s,opsd-m}" in out and "m: chunks of each episode" in out
     with pytest.raises(ValueError, match="unknown logp_steps 'some'; choices: all, executed"):
         replace(TrainConfig(), logp_steps="some")
 

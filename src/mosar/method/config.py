@@ -37,7 +37,8 @@ class TrainConfig:
     ablation: Ablation = "none"
     """MOSAR only: none | shared-optimizer | no-task-weights | no-rl"""
     checkpoint: str = "base"
-    """base policy to post-train (default: the packaged base; a run or policy directory)"""
+    """base policy to post-train: a packaged base's name (`mosar bases`: base, base-v9a, base-v4) or a run or policy
+    directory"""
     out: str = "runs/mosar"
     """run directory (logs, TensorBoard, checkpoints)"""
     resume: bool = False
@@ -141,9 +142,13 @@ class TrainConfig:
     grasp_bonus: float = 0.0
     """RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)"""
     noisy_chunks: int = 0
-    """chunks of an episode that take the sampler's stochastic step, drawn per episode (0: every chunk, the paper's; the rest deterministic, Eq. A1; the RL step credits the noisy ones)"""
+    """m: chunks of each episode, drawn per episode, that take the sampler's stochastic step; the rest are the
+    deterministic Euler chunk (Eq. A1) and the RL step credits only the m (not in the paper); 0: every chunk, the
+    paper's"""
     shared_noise: bool = False
-    """a group's k rollouts of one initial state draw the same x_1 at every chunk (common random numbers: their outcomes differ by the sampler's stochastic steps alone, which the RL step credits; not in the paper)"""
+    """a group's rollouts of one initial state (grpo_group_size with group advantages, else rollouts_per_state >= 2)
+    draw the same x_1 at every chunk (common random numbers: their outcomes part by the sampler's stochastic steps
+    alone, which the RL step credits; not in the paper)"""
     value_warmup: int = 0
     """first iterations in which the RL step trains the value loss only (no actor term)"""
     rollout_waves: int = 1
@@ -165,8 +170,8 @@ class TrainConfig:
     device: str = "cpu"
     """auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)"""
     advantage_control: Literal["none", "negate", "random", "shuffle"] = "none"
-    """diagnostics: none | negate | random | shuffle (GRPO: each group's advantages permuted among its episodes) --
-    actor advantages replaced; must not help"""
+    """diagnostics, the actor advantages replaced (must not help): none | negate | random | shuffle (GRPO: each
+    group's advantages permuted among its episodes)"""
     controller: Literal["clip", "drift"] = "clip"
     """step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)"""
     drift_target: float = 1e-4
