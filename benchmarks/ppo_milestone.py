@@ -235,7 +235,9 @@ def main() -> None:
             write_json_atomic(root / "summary.json", milestone_summary(vs_base, vs_controls, seeds, ran, met, settings))
             print(f"summary: {root / 'summary.json'}")
     plot_rollouts(
-        curves, root / "rollout_success.png", f"{a.task}, {a.prompts} prompts, {a.envs} episodes per iteration"
+        curves,
+        root / "rollout_success.png",
+        f"{a.task}, {a.prompts} prompts, {a.envs * a.rollout_waves} episodes per update ({a.rollout_waves} wave(s))",
     )
 
 
