@@ -45,6 +45,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from mosar.flow.sampling import transition_logprob  # noqa: E402
 from mosar.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
+from mosar.diagnostics.options import add_exploration_args, exploration_fields  # noqa: E402
 from mosar.method.trainer import Trainer  # noqa: E402
 from mosar.policy.checkpoint import packaged_base  # noqa: E402
 from mosar.rl.rewards import episode_scores  # noqa: E402
@@ -246,20 +247,7 @@ def main() -> None:
         default=[0.0],
         help="group advantages on success + this bonus for a failure that held a picked object (0: success)",
     )
-    ap.add_argument(
-        "--noisy-chunks",
-        type=int,
-        default=0,
-        help="chunks per episode that take the stochastic step (0: every chunk; group advantages only)",
-    )
-    ap.add_argument(
-        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the stochastic step's nu (Eq. A2)"
-    )
-    ap.add_argument(
-        "--shared-noise",
-        action="store_true",
-        help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
-    )
+    add_exploration_args(ap)
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--perms", type=int, default=200, help="permutations of the whole-batch test (pairwise_signal)")
     ap.add_argument("--buckets", type=int, default=2**16)
@@ -280,9 +268,7 @@ def main() -> None:
         envs_per_task=a.envs,
         grpo_group_size=a.rollouts_per_state,
         stochastic_window=a.window,
-        noisy_chunks=a.noisy_chunks,
-        shared_noise=a.shared_noise,
-        noise_level=a.noise_level,
+        **exploration_fields(a),
         checkpoint=a.checkpoint or str(packaged_base()),
         out=str(out / "trainer"),
         seed=a.seed,

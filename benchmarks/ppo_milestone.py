@@ -41,6 +41,7 @@ from mosar.eval.run import evaluate  # noqa: E402
 from mosar.eval.stats import PairedComparison, compare  # noqa: E402
 from mosar.eval.summary import read_episodes  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
+from mosar.diagnostics.options import add_exploration_args, exploration_fields  # noqa: E402
 from mosar.method.trainer import train_to_end  # noqa: E402
 from mosar.diagnostics.milestone import (  # noqa: E402
     episode_rates,
@@ -76,20 +77,7 @@ def main() -> None:
         default=0.0,
         help="RL score of a failure that held a picked object (0: success only)",
     )
-    ap.add_argument(
-        "--noisy-chunks",
-        type=int,
-        default=0,
-        help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
-    )
-    ap.add_argument(
-        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the rollouts' stochastic step nu (Eq. A2)"
-    )
-    ap.add_argument(
-        "--shared-noise",
-        action="store_true",
-        help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
-    )
+    add_exploration_args(ap)
     ap.add_argument(
         "--rollout-waves",
         type=int,
@@ -170,9 +158,7 @@ def main() -> None:
             num_minibatches=a.num_minibatches,
             baseline_controller=a.baseline_controller,
             grasp_bonus=a.grasp_bonus,
-            noisy_chunks=a.noisy_chunks,
-            shared_noise=a.shared_noise,
-            noise_level=a.noise_level,
+            **exploration_fields(a),
             **groups,
             **extra,
         )

@@ -1,0 +1,31 @@
+"""The rollouts' exploration options the diagnostic scripts share (``benchmarks/grad_signal.py``,
+``benchmarks/ppo_milestone.py``): one definition of the flags and of the TrainConfig fields they set."""
+
+from __future__ import annotations
+
+import argparse
+
+from mosar.method.config import CPU_TRAIN
+
+
+def add_exploration_args(ap: argparse.ArgumentParser) -> None:
+    """``--noisy-chunks``, ``--noise-level``, ``--shared-noise`` (TrainConfig's noisy_chunks, noise_level, shared_noise)."""
+    ap.add_argument(
+        "--noisy-chunks",
+        type=int,
+        default=0,
+        help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
+    )
+    ap.add_argument(
+        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the rollouts' stochastic step nu (Eq. A2)"
+    )
+    ap.add_argument(
+        "--shared-noise",
+        action="store_true",
+        help="a group's rollouts draw the same x_1 at every chunk (common random numbers)",
+    )
+
+
+def exploration_fields(a: argparse.Namespace) -> dict:
+    """The TrainConfig fields those flags set."""
+    return {"noisy_chunks": a.noisy_chunks, "noise_level": a.noise_level, "shared_noise": a.shared_noise}
