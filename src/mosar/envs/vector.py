@@ -25,7 +25,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from mosar.envs.scenes import get_task
+from mosar.envs.suite import as_suite, check_tasks
 
 
 @dataclass(frozen=True)
@@ -77,21 +77,9 @@ def stack_obs(items: list[dict]) -> dict:
 class EnvGroup:
     """The envs one worker owns; also the serial backend's engine."""
 
-    def __init__(self, specs: Sequence[EnvSpec], config, seed: int, render: bool) -> None:
-        from mosar.envs.tabletop import TabletopEnv  # lazy: MuJoCo loads in the env workers
-
-        self.envs = [
-            TabletopEnv(
-                s.task,
-                config,
-                seed=seed if s.seed is None else s.seed,
-                env_index=s.env_index,
-                distractors=s.distractors,
-                render=render,
-                also_score=s.also_score,
-            )
-            for s in specs
-        ]
+    def __init__(self, specs: Sequence[EnvSpec], suite, seed: int, render: bool) -> None:
+        suite = as_suite(suite)
+        self.envs = [suite.make_env(s, seed, render) for s in specs]
         self.last_obs: list[dict | None] = [None] * len(self.envs)
         self.done = [False] * len(self.envs)
 
@@ -400,8 +388,7 @@ def make_envs(
     specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True, num_workers: int | None = None
 ) -> EnvBackend:
     """Serial envs for ``num_workers == 0``, worker processes otherwise (default: one per core)."""
-    for s in specs:
-        get_task(s.task)  # refuse an unknown task before starting any process
+    check_tasks(as_suite(config), [s.task for s in specs])  # refuse an unknown task before starting any process
     if num_workers == 0:
         return SerialEnvs(specs, config, seed, render)
     return SubprocEnvs(specs, config, seed, render, num_workers)

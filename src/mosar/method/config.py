@@ -8,8 +8,8 @@ from typing import Literal, get_args, get_origin, get_type_hints
 from dataclasses import asdict, dataclass, replace
 
 from mosar.constants import PAPER_ROBOLAB
-from mosar.data import task_prompts
-from mosar.envs.scenes import TASKS, TRAINING_TASKS
+from mosar.envs.scenes import TRAINING_TASKS
+from mosar.envs.suite import check_tasks, get_suite, train_prompts
 from mosar.method.gate import GateConfig, tau_lo_from_budget
 from mosar.rl.rewards import check_grasp_bonus
 
@@ -47,6 +47,8 @@ class TrainConfig:
     """training seed (layouts, prompts, sampler noise)"""
     iterations: int = 20
     """training iterations (each: rollouts, the RL and distillation updates of Alg. 1)"""
+    env_suite: str = "tabletop"
+    """the benchmark: tabletop (the built-in MuJoCo suite) | package.module:factory (docs/envs.md)"""
     tasks: tuple[str, ...] = TRAINING_TASKS
     """K training tasks"""
     envs_per_task: int = 32
@@ -240,15 +242,14 @@ class TrainConfig:
             raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
         if not self.tasks:
             raise ValueError("tasks is empty: train on at least one task")
-        for t in self.tasks:
-            if t not in TASKS:
-                raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
+        suite = get_suite(self.env_suite)  # its catalogue only: no env starts here
+        check_tasks(suite, self.tasks)
         for name in ("workers", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
-        if self.method in ("mosar", "opsd-s", "opsd-m"):
+        if self.method in ("mosar", "opsd-s", "opsd-m") or self.rl_prompts == "train":
             for t in self.tasks:
-                task_prompts(t)  # a training task needs a prompt set
+                train_prompts(suite, t)  # a training task needs its prompt pool
         if self.method == "mosar":
             if self.teacher_envs_per_task + sum(self.student_env_split) != self.envs_per_task:
                 raise ValueError(

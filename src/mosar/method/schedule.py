@@ -12,7 +12,6 @@ import numpy as np
 import torch
 
 from mosar.data import PERTURBATION_TYPES
-from mosar.envs.scenes import TASKS
 from mosar.eval.protocols import load_prompt_file
 from mosar.method.dist import all_reduce_sum
 from mosar.method.teacher_select import TeacherSelector
@@ -56,7 +55,7 @@ class Schedule:
             cands = {t: [p.text for p in self.prompt_sets[t].train] for t in cfg.tasks}
             if cfg.teacher_candidates == "training+table-a4":
                 for t in cfg.tasks:
-                    cands[t] += [TASKS[t].instructions[k] for k in ("vague", "default", "specific")]
+                    cands[t] += [self.suite.task(t).instructions[k] for k in ("vague", "default", "specific")]
         else:
             data = load_prompt_file(cfg.teacher_candidates)
             cands = {t: [text for text, _ in data[t]] for t in cfg.tasks}
@@ -73,7 +72,7 @@ class Schedule:
         plans: list[EnvPlan] = []
         teachers: dict[int, str] = {}
         for k, task in enumerate(cfg.tasks):
-            spec = TASKS[task]
+            spec = self.suite.task(task)
             if cfg.method == "mosar" and self.selector is not None and self.selector.exploring(self.iteration):
                 # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
                 plans += [

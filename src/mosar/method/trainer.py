@@ -14,8 +14,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mosar.data import task_prompts
-from mosar.envs.scenes import TASKS
 from mosar.policy.act import executed_steps, obs_to_torch
 from mosar.flow.distill import (
     distillation_loss,
@@ -57,6 +55,7 @@ from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
+from mosar.envs.suite import get_suite
 from mosar.envs.vector import EnvSpec, make_envs
 from mosar.policy.checkpoint import load_policy
 
@@ -179,8 +178,11 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         )
         self.teacher_policy = self.frozen_teacher or (self.held_teacher.policy if self.held_teacher else None)
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
-        self.prompt_sets = {t: task_prompts(t) for t in cfg.tasks}
-        self.teacher_prompts = [TASKS[t].instructions["specific"] for t in cfg.tasks]  # p_T of each task index
+        self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
+        self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
+        self.suite = get_suite(cfg.env_suite, self.env_config)  # the benchmark: its tasks, prompt pools and envs
+        self.prompt_sets = {t: self.suite.task(t).prompts for t in cfg.tasks}
+        self.teacher_prompts = [self.suite.task(t).instructions["specific"] for t in cfg.tasks]  # p_T of each task
         self.gate = TaskGate(cfg.gate)
         self.selector = self._make_selector() if cfg.teacher_selection == "auto" else None
         self.scale = 1.0  # s of the step-size controller
@@ -195,7 +197,6 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             for j in range(cfg.envs_per_task):
                 specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
         self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
-        self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
         self.logp_steps = (
             self.k_exec if cfg.logp_steps == "executed" else None
         )  # the PPO ratio's chunk steps (None: all H)
@@ -209,15 +210,12 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         # (a uniform group's under drop_uniform_groups, a deterministic chunk's under noisy_chunks) leaves the batch:
         # the update costs only the samples that carry signal
         self.actor_only_batch = not cfg.uses_value and not cfg.uses_distillation and cfg.rl_anchor == 0
-        self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
         mine = [specs[i] for i in self.own]
         if envs is None and cfg.env_backend == "ray":
             from mosar.envs.ray_envs import RayEnvs  # optional: the [ray] extra
 
-            envs = RayEnvs(
-                mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address
-            )
-        self.envs = envs or make_envs(mine, self.env_config, seed=cfg.seed, num_workers=cfg.workers or None)
+            envs = RayEnvs(mine, self.suite, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address)
+        self.envs = envs or make_envs(mine, self.suite, seed=cfg.seed, num_workers=cfg.workers or None)
         self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
