@@ -9,6 +9,9 @@ from mosar.envs.reach import GOALS, ReachEnv, ReachSuite
 from mosar.envs.suite import Suite, SuiteEnv, TabletopSuite, as_suite, get_suite
 from mosar.envs.tabletop import EnvConfig, TabletopEnv
 from mosar.envs.vector import EnvSpec, SerialEnvs, SubprocEnvs, make_envs
+from mosar.eval.calibrate import calibrate
+from mosar.eval.run import evaluate
+from mosar.eval.summary import read_episodes
 from mosar.method.config import SMOKE_TRAIN
 
 
@@ -95,3 +98,34 @@ def test_a_config_names_its_suite_tasks():
     with pytest.raises(ValueError, match="no training prompts"):
         replace(SMOKE_TRAIN, tasks=("RubiksCubeOrBanana",))  # an OOD task has no pool to train on
     assert replace(SMOKE_TRAIN, env_suite="mosar.envs.reach:suite", tasks=("ReachBlue",)).tasks == ("ReachBlue",)
+
+
+def test_evaluation_and_calibration_run_on_another_suite(tiny_base, tmp_path):
+    """The paper's protocols over the reach suite's tasks and prompt pools; a protocol it cannot serve is refused
+    before any episode."""
+    reach = "mosar.envs.reach:suite"
+    summary = evaluate(
+        tiny_base,
+        ["trained", "unseen", "teacher"],
+        str(tmp_path / "e"),
+        trials=2,
+        reps=1,
+        seeds=(7,),
+        workers=0,
+        progress=False,
+        env_suite=reach,
+        num_steps=2,
+        time_limit=8,
+    )
+    rows = read_episodes(tmp_path / "e" / "episodes.csv")
+    assert {r["task"] for r in rows} == set(GOALS) and summary["suite"].startswith(reach)
+    pools = {p.text for t in GOALS for p in ReachSuite().task(t).prompts.train + ReachSuite().task(t).prompts.unseen}
+    teacher = {ReachSuite().task(t).instructions["specific"] for t in GOALS}
+    assert {r["prompt"] for r in rows} == pools | teacher
+    assert len(rows) == 2 * (10 + 3 + 2)
+    for proto, match in (("ood", "no held-out"), ("goal-swap", "no goal-swap mirror")):
+        with pytest.raises(ValueError, match=match):
+            evaluate(tiny_base, [proto], str(tmp_path / proto), workers=0, env_suite=reach)
+    cal = calibrate(tiny_base, trials=2, workers=0, env_suite=reach)
+    assert set(cal["tasks"]) == set(GOALS) and cal["other_tasks"] == {}
+    assert cal["episodes"] == 2 * (2 + 10 * 4 + 3 * 4)

@@ -152,13 +152,15 @@ def calibrate(
     out: str | None = None,
     open_loop_steps: int | None = None,
     suite: str = "",
+    env_suite: str = "tabletop",
 ) -> int:
     """Check a base checkpoint against the paper's premise (teacher strong, paraphrases weaker and uneven).
     --open-loop-steps: steps of each chunk executed before re-planning (default: the checkpoint's own);
-    --suite: the suite version to run on (default: the checkpoint's own; v2 and v3 render alike)."""
+    --suite: the suite version to run on (default: the checkpoint's own; v2 and v3 render alike);
+    --env-suite tabletop|package.module:factory: the benchmark (docs/envs.md)."""
     from mosar.eval.calibrate import calibrate as run  # startup
 
-    run(checkpoint, trials, workers or None, out, open_loop_steps, suite)
+    run(checkpoint, trials, workers or None, out, open_loop_steps, suite, env_suite)
     return 0
 
 
@@ -177,13 +179,15 @@ def eval_cmd(
     device: str = "cpu",
     open_loop_steps: int | None = None,
     sampler: str = "euler",
+    env_suite: str = "tabletop",
 ) -> int:
     """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
     --open-loop-steps: steps of each chunk executed before re-planning (default: the policy's own);
     --sampler euler|hybrid: the deterministic sampler (the paper's evaluation) or the rollouts' ODE-SDE one (J 3, nu 0.5);
     --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
-    --device auto|cpu|cuda[:i] (bf16 autocast on CUDA)."""
+    --device auto|cpu|cuda[:i] (bf16 autocast on CUDA); --env-suite tabletop|package.module:factory: the
+    benchmark (docs/envs.md)."""
     from mosar.eval.run import evaluate  # startup
 
     if not checkpoint and not server:
@@ -210,6 +214,7 @@ def eval_cmd(
         device=device,
         open_loop_steps=open_loop_steps,
         sampler=sampler,
+        env_suite=env_suite,
     )
     return 0
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mosar.envs.scenes import TASKS, TRAINING_TASKS
+from mosar.envs.suite import Suite, TabletopSuite, get_suite
 from mosar.envs.tabletop import env_config_for
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
@@ -30,23 +30,28 @@ from mosar.policy.act import executed_steps
 from mosar.policy.checkpoint import load_policy
 
 
-def calibration_requests(trials: int = 40) -> list:
-    reqs = P.teacher(trials=trials) + P.trained(reps=1) + P.unseen(reps=1)
-    others = [t for t in TASKS if t not in TRAINING_TASKS]
+def calibration_requests(trials: int = 40, suite: Suite | None = None) -> list:
+    suite = suite or TabletopSuite()
+    kw = {"suite": suite}
+    reqs = P.teacher(trials=trials, **kw) + P.trained(reps=1, **kw) + P.unseen(reps=1, **kw)
+    training = suite.tasks("train")
+    others = [t for t in suite.tasks() if t not in training]
     per_seed = -(-trials // len(P.EVAL_SEEDS))
     for t in others:
         reqs += [
             r
             for r in P._prompt_cells(
-                "default", t, [(TASKS[t].instructions["default"], "default")], P.EVAL_SEEDS, per_seed
+                "default", t, [(suite.task(t).instructions["default"], "default")], P.EVAL_SEEDS, per_seed
             )
         ][:trials]
     return reqs
 
 
-def summarise(rows: list[dict]) -> dict:
+def summarise(rows: list[dict], suite: Suite | None = None) -> dict:
+    suite = suite or TabletopSuite()
+    training = suite.tasks("train")
     out: dict = {"tasks": {}, "other_tasks": {}}
-    for task in TRAINING_TASKS:
+    for task in training:
         trows = [r for r in rows if r["task"] == task]
         teacher = [r["success"] for r in trows if r["protocol"] == "teacher"]
         train_rates = per_prompt_rates([r for r in trows if r["protocol"] == "trained"])
@@ -66,16 +71,16 @@ def summarise(rows: list[dict]) -> dict:
                 "unseen_cv>=0.30": bool(cv >= 0.30) if cv == cv else False,
             },
         }
-    for task in TASKS:
-        if task in TRAINING_TASKS:
+    for task in suite.tasks():
+        if task in training:
             continue
         s = [r["success"] for r in rows if r["task"] == task]
         out["other_tasks"][task] = {"default": float(np.mean(s)), "episodes": len(s), "band>0": float(np.mean(s)) > 0}
-    out["premise"] = premise(out, rows)
+    out["premise"] = premise(out, rows, training)
     return out
 
 
-def premise(summary: dict, rows: list[dict]) -> dict:
+def premise(summary: dict, rows: list[dict], training: tuple[str, ...] | None = None) -> dict:
     """The premise from a calibration: its five numbers and whether each target holds (the language
     share is reported, not a target)."""
     tasks = summary["tasks"].values()
@@ -85,7 +90,7 @@ def premise(summary: dict, rows: list[dict]) -> dict:
         "gap_mean": float(np.mean(gaps)),
         "gap_min": min(gaps),
         "unseen_language_share": language_share_of_failures(
-            [r for r in rows if r["protocol"] == "unseen" and r["task"] in TRAINING_TASKS]
+            [r for r in rows if r["protocol"] == "unseen" and r["task"] in (training or TabletopSuite().tasks("train"))]
         ),
         "other_min": min((s["default"] for s in summary["other_tasks"].values()), default=float("nan")),
     }
@@ -105,9 +110,11 @@ def calibrate(
     out: str | None = None,
     open_loop_steps: int | None = None,
     suite: str = "",
+    env_suite: str = "tabletop",
 ) -> dict:
     """Run the calibration episodes (teacher, training and unseen prompts, the other tasks' default
-    instruction) on the checkpoint's suite, or ``suite`` when given; print and write the premise checks."""
+    instruction) on the checkpoint's suite version, or ``suite`` when given, of the benchmark ``env_suite``
+    (``mosar.envs.suite.get_suite``); print and write the premise checks."""
     from rich.console import Console
     from rich.table import Table
 
@@ -116,11 +123,12 @@ def calibrate(
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     env_config = env_config_for(policy, suite=suite)  # an unknown suite fails here
-    reqs = calibration_requests(trials)
+    bench = get_suite(env_suite, env_config)
+    reqs = calibration_requests(trials, bench)
     t0 = time.perf_counter()
-    results = run_episodes(policy, reqs, env_config, workers=workers, open_loop_steps=k_exec)
+    results = run_episodes(policy, reqs, bench, workers=workers, open_loop_steps=k_exec)
     rows = [r.row() for r in results]
-    summary = summarise(rows) | {
+    summary = summarise(rows, bench) | {
         "checkpoint": checkpoint,
         "episodes": len(rows),
         "seconds": time.perf_counter() - t0,

@@ -11,8 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-from mosar.data import INSTRUCTION_LEVELS, PERTURBATION_TYPES, task_prompts
-from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TASKS, TRAINING_TASKS
+from mosar.data import INSTRUCTION_LEVELS, PERTURBATION_TYPES
+from mosar.envs.suite import Suite, TabletopSuite, train_prompts
 from mosar.eval.rollout import EpisodeRequest
 
 EVAL_SEEDS = (7, 8, 9, 10)
@@ -35,36 +35,46 @@ def _prompt_cells(
     return out
 
 
+def _suite(suite: Suite | None) -> Suite:
+    return TabletopSuite() if suite is None else suite
+
+
 def trained(
-    tasks: Sequence[str] = TRAINING_TASKS, reps: int = 2, seeds: Sequence[int] = EVAL_SEEDS
+    tasks: Sequence[str] | None = None, reps: int = 2, seeds: Sequence[int] = EVAL_SEEDS, suite: Suite | None = None
 ) -> list[EpisodeRequest]:
-    """The 10 training prompts per task, each ``reps`` (2) times per seed, seeds 7-10."""
+    """The 10 training prompts per task, each ``reps`` (2) times per seed, seeds 7-10 (tasks: the suite's training
+    tasks)."""
+    suite = _suite(suite)
     return [
         r
-        for t in tasks
-        for r in _prompt_cells("trained", t, [(p.text, p.type) for p in task_prompts(t).train], seeds, reps)
+        for t in tasks or suite.tasks("train")
+        for r in _prompt_cells("trained", t, [(p.text, p.type) for p in train_prompts(suite, t)], seeds, reps)
     ]
 
 
 def unseen(
-    tasks: Sequence[str] = TRAINING_TASKS, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS
+    tasks: Sequence[str] | None = None, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS, suite: Suite | None = None
 ) -> list[EpisodeRequest]:
     """The 25 held-out prompts per task, once per seed, seeds 7-10."""
-    return [
-        r
-        for t in tasks
-        for r in _prompt_cells("unseen", t, [(p.text, p.type) for p in task_prompts(t).unseen], seeds, reps)
-    ]
+    suite = _suite(suite)
+    out = []
+    for t in tasks or suite.tasks("train"):
+        pool = suite.task(t).prompts
+        if pool is None or not pool.unseen:
+            raise ValueError(f"task {t!r} of suite {suite.name!r} has no unseen prompts")
+        out += _prompt_cells("unseen", t, [(p.text, p.type) for p in pool.unseen], seeds, reps)
+    return out
 
 
 def teacher(
-    tasks: Sequence[str] = TRAINING_TASKS, trials: int = 40, seeds: Sequence[int] = EVAL_SEEDS
+    tasks: Sequence[str] | None = None, trials: int = 40, seeds: Sequence[int] = EVAL_SEEDS, suite: Suite | None = None
 ) -> list[EpisodeRequest]:
     """The teacher prompt (the specific instruction), ``trials`` episodes per task over the seeds."""
+    suite = _suite(suite)
     per_seed = -(-trials // len(seeds))
     out = []
-    for t in tasks:
-        cells = _prompt_cells("teacher", t, [(TASKS[t].instructions["specific"], "teacher")], seeds, per_seed)
+    for t in tasks or suite.tasks("train"):
+        cells = _prompt_cells("teacher", t, [(suite.task(t).instructions["specific"], "teacher")], seeds, per_seed)
         out += cells[:trials]
     return out
 
@@ -77,7 +87,9 @@ def _levels(
     levels: Sequence[str],
     distractors: bool = False,
     scorer_of=None,
+    suite: Suite | None = None,
 ) -> list[EpisodeRequest]:
+    suite = _suite(suite)
     out = []
     for t in tasks:
         for lv in levels:
@@ -85,7 +97,7 @@ def _levels(
                 out.append(
                     EpisodeRequest(
                         t,
-                        TASKS[t].instructions[lv],
+                        suite.task(t).instructions[lv],
                         lv,
                         seed,
                         i,
@@ -98,29 +110,50 @@ def _levels(
 
 
 def ood(
-    tasks: Sequence[str] = OOD_TASKS, trials: int = 12, seed: int = 7, levels: Sequence[str] = INSTRUCTION_LEVELS
+    tasks: Sequence[str] | None = None,
+    trials: int = 12,
+    seed: int = 7,
+    levels: Sequence[str] = INSTRUCTION_LEVELS,
+    suite: Suite | None = None,
 ) -> list[EpisodeRequest]:
-    """Unseen tasks with their vague / default / specific instructions, 12 trials each, layout seed 7."""
-    return _levels("ood", tasks, trials, seed, levels)
+    """Unseen tasks (the suite's ood split) with their vague / default / specific instructions, 12 trials each,
+    layout seed 7."""
+    suite = _suite(suite)
+    tasks = tasks or suite.tasks("ood")
+    if not tasks:
+        raise ValueError(f"suite {suite.name!r} has no held-out (ood) tasks")
+    return _levels("ood", tasks, trials, seed, levels, suite=suite)
 
 
-def goal_swap(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 24, seed: int = 7) -> list[EpisodeRequest]:
+def goal_swap(
+    tasks: Sequence[str] | None = None, trials: int = 24, seed: int = 7, suite: Suite | None = None
+) -> list[EpisodeRequest]:
     """The mirror task's default instruction, scored on the swapped goal (the mirror task's own
     scorer), 24 trials per task, layout seed 7. The original task's scorer is recorded too, so the
     bowl pair's episodes that satisfy both scorers can be counted."""
+    suite = _suite(suite)
+    swap = suite.goal_swap()
+    tasks = tasks or suite.tasks("train")
+    missing = [t for t in tasks if t not in swap]
+    if missing:
+        raise ValueError(f"suite {suite.name!r} has no goal-swap mirror of {', '.join(missing)}")
     return _levels(
         "goal-swap",
-        [GOAL_SWAP[t] for t in tasks],
+        [swap[t] for t in tasks],
         trials,
         seed,
         ("default",),
-        scorer_of=lambda mirror: {v: k for k, v in GOAL_SWAP.items()}[mirror],
+        scorer_of=lambda mirror: {v: k for k, v in swap.items()}[mirror],
+        suite=suite,
     )
 
 
-def distractors(tasks: Sequence[str] = TRAINING_TASKS, trials: int = 24, seed: int = 7) -> list[EpisodeRequest]:
+def distractors(
+    tasks: Sequence[str] | None = None, trials: int = 24, seed: int = 7, suite: Suite | None = None
+) -> list[EpisodeRequest]:
     """The training scenes with the three visual distractors, default instruction, 24 trials."""
-    return _levels("distractors", tasks, trials, seed, ("default",), distractors=True)
+    suite = _suite(suite)
+    return _levels("distractors", tasks or suite.tasks("train"), trials, seed, ("default",), True, suite=suite)
 
 
 PROMPT_TYPES = set(PERTURBATION_TYPES) | set(INSTRUCTION_LEVELS) | {"teacher", "custom"}
@@ -152,7 +185,7 @@ def _no_alias_loader():
     return NoAliases
 
 
-def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
+def load_prompt_file(path: str | Path, suite: Suite | None = None) -> dict[str, list[tuple[str, str]]]:
     """A user prompt file (YAML or JSON): ``{task: [{text: ..., type: ...}, ...]}``, validated;
     an unknown task, an empty, over-long or non-UTF-8 text or an unknown type raises naming the entry. At most
     ``MAX_PROMPT_FILE_BYTES``, no YAML aliases, ``MAX_PROMPTS_PER_TASK`` entries of ``MAX_PROMPT_CHARS``."""
@@ -179,9 +212,10 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
     if not isinstance(data, dict) or not data:
         raise ValueError(f"prompt file {str(p)!r} must map task names to lists of {{text, type}} entries")
     out: dict[str, list[tuple[str, str]]] = {}
+    known = _suite(suite).tasks()
     for task, entries in data.items():
-        if not isinstance(task, str) or task not in TASKS:
-            raise ValueError(f"prompt file {str(p)!r}: unknown task {_short(task)}; known tasks: {', '.join(TASKS)}")
+        if not isinstance(task, str) or task not in known:
+            raise ValueError(f"prompt file {str(p)!r}: unknown task {_short(task)}; known tasks: {', '.join(known)}")
         if not isinstance(entries, list) or not entries:
             raise ValueError(f"prompt file {str(p)!r}: task {task!r} needs a non-empty list of entries")
         if len(entries) > MAX_PROMPTS_PER_TASK:
@@ -215,8 +249,10 @@ def load_prompt_file(path: str | Path) -> dict[str, list[tuple[str, str]]]:
     return out
 
 
-def from_prompt_file(path: str | Path, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS) -> list[EpisodeRequest]:
-    data = load_prompt_file(path)
+def from_prompt_file(
+    path: str | Path, reps: int = 1, seeds: Sequence[int] = EVAL_SEEDS, suite: Suite | None = None
+) -> list[EpisodeRequest]:
+    data = load_prompt_file(path, suite)
     return [r for task, prompts in data.items() for r in _prompt_cells("prompts", task, prompts, seeds, reps)]
 
 

@@ -1,5 +1,5 @@
-"""Closed-loop evaluation episodes of a policy on the tabletop suite: batched inference in this
-process, envs in worker processes, the deterministic sampler (App. A.6)."""
+"""Closed-loop evaluation episodes of a policy on an env suite (the built-in tabletop one by default): batched
+inference in this process, envs in worker processes, the deterministic sampler (App. A.6)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from mosar.policy.act import executed_steps, policy_actions
-from mosar.envs.scenes import get_task
-from mosar.envs.tabletop import env_config_for
+from mosar.envs.suite import as_suite, check_tasks
+from mosar.envs.tabletop import EnvConfig, env_config_for
 from mosar.envs.vector import EnvSpec, SubprocEnvs
 
 
@@ -90,13 +90,11 @@ def run_episodes(
     then the policy re-plans. ``sde`` = (J, nu): chunks from the hybrid sampler (see :func:`policy_actions`)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    for r in requests:
-        get_task(r.task)
-        if r.scorer:
-            get_task(r.scorer)
-    env_config = env_config or env_config_for(policy)
-    if env_config.image_size != policy.cfg.image_size:
+    env_config = env_config or env_config_for(policy)  # an EnvConfig (the built-in suite) or any Suite
+    if isinstance(env_config, EnvConfig) and env_config.image_size != policy.cfg.image_size:
         raise ValueError(f"env image size {env_config.image_size} != policy image size {policy.cfg.image_size}")
+    suite = as_suite(env_config)
+    check_tasks(suite, [r.task for r in requests] + [r.scorer for r in requests if r.scorer])
     k_exec = executed_steps(policy, open_loop_steps)
     policy.eval()
     results: list[EpisodeResult | None] = [None] * len(requests)
@@ -114,7 +112,7 @@ def run_episodes(
             batch = list(requests[start : start + wave])
             specs = [r.env_spec() for r in batch]
             if backend is None:
-                backend = SubprocEnvs(specs, env_config, num_workers=workers)
+                backend = SubprocEnvs(specs, suite, num_workers=workers)
             else:
                 backend.reconfigure(specs)
             obs = backend.reset([r.prompt for r in batch])

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from mosar.envs.scenes import TRAINING_TASKS
+from mosar.envs.suite import Suite, TabletopSuite, get_suite
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity, prompts_digest
@@ -32,19 +32,23 @@ def build_requests(
     prompts: str | None = None,
     tasks: Sequence[str] | None = None,
     seeds: Sequence[int] | None = None,
+    suite: Suite | None = None,
 ) -> list:
-    """The episode requests of ``protocols``; ``seeds`` replaces the layout seeds of the prompt
-    protocols (7-10) and, by its first entry, the single seed of the others (7). ``tasks`` are training tasks
-    (the ``ood`` protocol runs the held-out tasks whatever they are); a bad count or task is named here."""
+    """The episode requests of ``protocols`` on ``suite`` (default: the built-in one); ``seeds`` replaces the layout
+    seeds of the prompt protocols (7-10) and, by its first entry, the single seed of the others (7). ``tasks`` are
+    training tasks (the ``ood`` protocol runs the held-out tasks whatever they are); a bad count or task is named
+    here."""
+    suite = suite or TabletopSuite()
     for name, v in (("trials", trials), ("reps", reps)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"--{name} must be an integer >= 1, got {v!r}")
+    training = suite.tasks("train")
     for t in tasks or ():
-        if t not in TRAINING_TASKS:
-            raise ValueError(f"unknown training task {t!r} in --tasks; training tasks: {', '.join(TRAINING_TASKS)}")
+        if t not in training:
+            raise ValueError(f"unknown training task {t!r} in --tasks; training tasks: {', '.join(training)}")
     reqs = []
     for proto in protocols:
-        kw: dict = {}
+        kw: dict = {"suite": suite}
         if seeds:
             if proto in ("trained", "unseen", "prompts", "teacher"):
                 kw["seeds"] = tuple(seeds)
@@ -102,6 +106,7 @@ def evaluate(
     sampler: str = "euler",
     stochastic_window: int = 3,
     noise_level: float = 0.5,
+    env_suite: str = "tabletop",
 ) -> dict:
     """Evaluate ``checkpoint`` on ``protocols``; everything is validated before any episode runs.
     Results already in ``out/episodes.csv`` for the same checkpoint and protocol are kept (resume).
@@ -113,7 +118,8 @@ def evaluate(
     re-planning (default: the policy's own, see ``mosar.eval.rollout.executed_steps``). ``sampler``:
     euler (the deterministic sampler every protocol of the paper uses) | hybrid (the rollouts' ODE-SDE
     sampler with ``stochastic_window`` J and ``noise_level`` nu, Table A1's by default: a diagnostic of
-    what RL optimises; each episode's draws are its own, so two policies see the same noise)."""
+    what RL optimises; each episode's draws are its own, so two policies see the same noise). ``env_suite``: the
+    benchmark (``mosar.envs.suite.get_suite``: tabletop, or package.module:factory)."""
     from rich.console import Console
 
     for p in protocols:
@@ -125,7 +131,7 @@ def evaluate(
         raise ValueError("sampler 'hybrid' needs a local checkpoint (a server returns Euler chunks)")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
         raise ValueError(f"--workers must be an integer >= 0 (0: one per core), got {workers!r}")
-    reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds)
+    reqs = build_requests(protocols, trials, reps, prompts, tasks, seeds, get_suite(env_suite))
     check_writable_dir(out)
     if server:
         policy = RemotePolicy(server)
@@ -136,6 +142,9 @@ def evaluate(
         policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
+    suite = get_suite(env_suite, env_config)  # the envs, at the policy's camera size and the time limit
+    # the identity's suite: the built-in suite's version, as before; another suite's name and version
+    suite_label = env_config.suite if env_suite == "tabletop" else f"{env_suite} ({env_config.suite})"
     sde = None
     if sampler == "hybrid":
         if not (1 <= stochastic_window <= num_steps and noise_level > 0):
@@ -158,7 +167,7 @@ def evaluate(
             else checkpoint_digest(resolve_checkpoint(checkpoint))
         )
         identity = eval_identity(
-            digest, sampler_label, num_steps, k_exec, env_config.suite, env_config.time_limit, prompts_digest(prompts)
+            digest, sampler_label, num_steps, k_exec, suite_label, env_config.time_limit, prompts_digest(prompts)
         )
         kept = json.loads((out_dir / "summary.json").read_text()) if (out_dir / "summary.json").exists() else {}
         legacy_match = bool(kept) and (
@@ -177,7 +186,7 @@ def evaluate(
             for proto in dict.fromkeys(r.protocol for r in todo):
                 preqs = [r for r in todo if r.protocol == proto]
                 if backend is None:
-                    backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], env_config, num_workers=workers)
+                    backend = SubprocEnvs([r.env_spec() for r in preqs[:WAVE]], suite, num_workers=workers)
                 base_rows = list(rows)
                 # written after every wave: an interrupted evaluation (a killed server, Ctrl-C) resumes at that wave
                 on_wave = lambda done_results, base_rows=base_rows: write_episodes(
@@ -186,7 +195,7 @@ def evaluate(
                 results = run_episodes(
                     policy,
                     preqs,
-                    env_config,
+                    suite,
                     num_steps,
                     workers=workers,
                     progress=progress,
@@ -211,7 +220,7 @@ def evaluate(
             "num_steps": num_steps,
             "time_limit": env_config.time_limit,
             "open_loop_steps": k_exec,
-            "suite": env_config.suite,
+            "suite": suite_label,
             "sampler": sampler_label,
         }
         write_json_atomic(out_dir / "summary.json", summary)
