@@ -22,6 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
+from mosar.envs.suite import as_suite
 from mosar.envs.vector import (
     BatchStep,
     EnvSpec,
@@ -87,13 +88,16 @@ class RayEnvs:
         timeout: float = 300.0,
         max_restarts: int = 3,
     ) -> None:
+        self.suite = as_suite(config)  # an EnvConfig: the built-in suite
+        if getattr(self.suite, "python", ""):
+            raise ValueError(f"suite {self.suite.name!r} runs in its own interpreter: use --env-backend subproc")
         import ray
 
         connect(address)
         self._ray = ray
         self.specs = list(specs)
         self.num_envs = len(self.specs)
-        self._args = (config, seed, render)
+        self._args = (self.suite, seed, render)
         self.timeout, self.max_restarts, self.restarts, self.window_restarts = timeout, max_restarts, 0, 0
         total = int(ray.cluster_resources().get("CPU", 1))
         workers = max(1, min(num_workers or total, self.num_envs))
@@ -157,7 +161,7 @@ class RayEnvs:
         return stack_obs([o for items in parts for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        a = check_actions(actions, self.num_envs)
+        a = check_actions(actions, self.num_envs, self.suite.action_dim)
         parts = self._call("step_chunk", lambda i, sl: (a[sl],))
         return collate([r for items in parts for r in items])
 

@@ -191,3 +191,14 @@ def train_prompts(suite: Suite, task: str) -> tuple[Prompt, ...]:
     if p is None or not p.train:
         raise ValueError(f"task {task!r} of suite {suite.name!r} has no training prompts to train on")
     return p.train
+
+
+def check_policy_fits(suite: Suite, policy) -> None:
+    """Refuse a policy whose action or state size is not the suite's, before any env starts (a policy without
+    the attribute, e.g. a remote one, is not checked on it)."""
+    acts = getattr(policy, "action_dim", None)
+    if acts is not None and acts != suite.action_dim:
+        raise ValueError(f"the policy acts in {acts}-d actions; suite {suite.name!r} takes {suite.action_dim}-d")
+    state = getattr(getattr(policy, "cfg", None), "state_dim", None)
+    if state is not None and state != suite.state_dim:
+        raise ValueError(f"the policy reads a {state}-d state; suite {suite.name!r} gives {suite.state_dim}-d")

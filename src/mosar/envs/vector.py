@@ -25,6 +25,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from mosar.envs.foreign import ForeignWorker
 from mosar.envs.suite import as_suite, check_tasks
 
 
@@ -135,12 +136,10 @@ def collate(results: list[tuple]) -> BatchStep:
     )
 
 
-def check_actions(actions: np.ndarray, n: int) -> np.ndarray:
-    from mosar.envs.tabletop import ACTION_DIM  # lazy: MuJoCo loads in the env workers
-
+def check_actions(actions: np.ndarray, n: int, dim: int) -> np.ndarray:
     a = np.asarray(actions, dtype=np.float64)
-    if a.ndim != 3 or a.shape[0] != n or a.shape[2] != ACTION_DIM:
-        raise ValueError(f"actions must have shape (N={n}, H, {ACTION_DIM}), got {a.shape}")
+    if a.ndim != 3 or a.shape[0] != n or a.shape[2] != dim:
+        raise ValueError(f"actions must have shape (N={n}, H, {dim}), got {a.shape}")
     if not np.all(np.isfinite(a)):
         bad = sorted({int(i) for i in np.argwhere(~np.isfinite(a))[:, 0]})
         raise ValueError(f"actions of envs {bad} contain non-finite values")
@@ -165,7 +164,13 @@ class SerialEnvs:
     """All envs in this process (tests, debugging, one-core machines)."""
 
     def __init__(self, specs: Sequence[EnvSpec], config=None, seed: int = 0, render: bool = True) -> None:
-        self._args = (config, seed, render)
+        self.suite = as_suite(config)
+        if getattr(self.suite, "python", ""):
+            raise ValueError(
+                f"suite {self.suite.name!r} runs in its own interpreter ({self.suite.python}): use worker processes"
+                " (SubprocEnvs, --workers >= 1), not serial envs"
+            )
+        self._args = (self.suite, seed, render)
         self.reconfigure(specs)
 
     def reconfigure(self, specs: Sequence[EnvSpec]) -> None:
@@ -179,7 +184,7 @@ class SerialEnvs:
         return stack_obs(self._group.reset(batch_instructions(instructions, self.num_envs), episode))
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        return collate(self._group.step_chunk(check_actions(actions, self.num_envs)))
+        return collate(self._group.step_chunk(check_actions(actions, self.num_envs, self.suite.action_dim)))
 
     @property
     def envs(self):
@@ -253,8 +258,9 @@ class SubprocEnvs:
     ) -> None:
         self.specs = list(specs)
         self.num_envs = len(self.specs)
+        self.suite = as_suite(config)  # an EnvConfig: the built-in suite
         self.config, self.seed, self.render, self.timeout, self.max_restarts = (
-            config,
+            self.suite,
             seed,
             render,
             timeout,
@@ -282,10 +288,13 @@ class SubprocEnvs:
 
     def _start(self, w: int) -> None:
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(
-            target=_worker, args=(child, self.specs[self._slices[w]], self.config, self.seed, self.render), daemon=True
-        )
-        proc.start()
+        args = (self.specs[self._slices[w]], self.config, self.seed, self.render)
+        if getattr(self.suite, "python", ""):  # a suite whose simulator lives in another venv (mosar.envs.foreign)
+            proc = ForeignWorker(self.suite.python, child, args)
+            proc.start_with(parent)
+        else:
+            proc = self._ctx.Process(target=_worker, args=(child, *args), daemon=True)
+            proc.start()
         child.close()
         self._conns[w], self._procs[w] = parent, proc
 
@@ -296,7 +305,11 @@ class SubprocEnvs:
                 raise WorkerLost(f"env worker {w} was silent for {self.timeout:.0f} s")
             status, payload = conn.recv()
         except (EOFError, OSError, ConnectionError):
-            raise WorkerLost(f"env worker {w} (pid {self._procs[w].pid}) exited unexpectedly") from None
+            said = self._procs[w].last_output() if hasattr(self._procs[w], "last_output") else ""
+            raise WorkerLost(
+                f"env worker {w} (pid {self._procs[w].pid}) exited unexpectedly"
+                + (f"; its last output: {said}" if said else "")
+            ) from None
         if status != "ok":
             raise RuntimeError(f"env worker failed: {payload}")
         return payload
@@ -359,7 +372,7 @@ class SubprocEnvs:
         return stack_obs([o for items in replies for o in items])
 
     def step_chunk(self, actions: np.ndarray) -> BatchStep:
-        a = check_actions(actions, self.num_envs)
+        a = check_actions(actions, self.num_envs, self.suite.action_dim)
         replies = self._call(lambda w, sl: ("step", a[sl]))
         return collate([r for items in replies for r in items])
 

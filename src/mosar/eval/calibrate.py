@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mosar.envs.suite import Suite, TabletopSuite, get_suite
+from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.tabletop import env_config_for
 from mosar.eval import protocols as P
 from mosar.eval.stats import coefficient_of_variation, per_prompt_rates
@@ -124,6 +124,7 @@ def calibrate(
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     env_config = env_config_for(policy, suite=suite)  # an unknown suite fails here
     bench = get_suite(env_suite, env_config)
+    check_policy_fits(bench, policy)
     reqs = calibration_requests(trials, bench)
     t0 = time.perf_counter()
     results = run_episodes(policy, reqs, bench, workers=workers, open_loop_steps=k_exec)

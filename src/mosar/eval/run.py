@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from mosar.envs.suite import Suite, TabletopSuite, get_suite
+from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
 from mosar.eval.identity import check_identity, checkpoint_digest, eval_identity, prompts_digest
@@ -143,6 +143,7 @@ def evaluate(
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     suite = get_suite(env_suite, env_config)  # the envs, at the policy's camera size and the time limit
+    check_policy_fits(suite, policy)
     # the identity's suite: the built-in suite's version, as before; another suite's name and version
     suite_label = env_config.suite if env_suite == "tabletop" else f"{env_suite} ({env_config.suite})"
     sde = None
