@@ -95,8 +95,12 @@ def main() -> None:
     ap.add_argument(
         "--baseline-controller",
         action="store_true",
-        help="the step size scaled by the drift controller (a trust region)",
+        help="the step size s x --lr, s set by the drift controller (a trust region; no cosine under it)",
     )
+    ap.add_argument(
+        "--drift-target", type=float, default=CPU_TRAIN.drift_target, help="the controller's target drift per iteration"
+    )
+    ap.add_argument("--scale-max", type=float, default=CPU_TRAIN.scale_max, help="the controller's largest s")
     ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
     ap.add_argument(
         "--controls",
@@ -157,6 +161,8 @@ def main() -> None:
             epochs=a.epochs,
             num_minibatches=a.num_minibatches,
             baseline_controller=a.baseline_controller,
+            drift_target=a.drift_target,
+            scale_max=a.scale_max,
             grasp_bonus=a.grasp_bonus,
             **exploration_fields(a),
             **groups,

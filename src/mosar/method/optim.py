@@ -116,7 +116,9 @@ class Optimizers:
         with c_i a cosine over ``cosine_iterations`` scheduled iterations (App. A.3); the
         shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller (App. C.1). Baselines: one rate,
         a cosine from ``baseline_lr`` over the run's own ``iterations`` (App. A.5: "a cosine learning
-        rate starting from 5e-6" for the 20 iterations they train)."""
+        rate starting from 5e-6" for the 20 iterations they train); with ``baseline_controller``, s ``baseline_lr``
+        (the controller sets the rate, as it sets MOSAR's eta_R: a cosine under it would halve the mean step and
+        leave a tenth at the end, where the controller's cap stops it making up the loss)."""
         cfg, i = self.cfg, self.iteration
         if cfg.method == "mosar":
             c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
@@ -124,9 +126,14 @@ class Optimizers:
                 eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
             else:
                 eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
+        elif (
+            cfg.uses_controller
+        ):  # baseline_controller: s baseline_lr, the controller in place of the cosine (as eta_R)
+            c = 1.0
+            eta_r = eta_d = cfg.baseline_lr * self.scale
         else:
             c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
-            eta_r = eta_d = cfg.baseline_lr * c * (self.scale if cfg.uses_controller else 1.0)
+            eta_r = eta_d = cfg.baseline_lr * c
         self.step_sizes = {
             "eta_R": eta_r if self.opt_r is not None else 0.0,
             "eta_D": eta_d if self.opt_d is not None else 0.0,
