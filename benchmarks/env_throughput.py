@@ -7,7 +7,12 @@
 
 Each mode for every suite version (default v1 and v2) in one run, with the ratio of the last to the first.
 
+With ``--compare SUITE`` (an env suite, e.g. mosar.envs.libero:libero_object) it instead measures, side by side in
+one run, the built-in suite and that one through the same batched workers, with both cameras at the built-in VLA's
+64 px and without cameras, and prints the ratio.
+
 Usage: .venv/bin/python benchmarks/env_throughput.py [--task T] [--envs 16] [--workers 2] [--seconds 3] [--suites v1 v2]
+       .venv/bin/python benchmarks/env_throughput.py --compare mosar.envs.libero:libero_object [--envs 4]
 Target on a 2-core machine: >= 250 control steps/s aggregate with two 64x64 cameras.
 """
 
@@ -28,6 +33,42 @@ def _timed(fn, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def compare(other: str, n_envs: int, workers: int, chunk: int, seconds: float, suite_version: str) -> None:
+    """Control steps/s of the built-in suite and ``other`` through SubprocEnvs, with and without cameras."""
+    from mosar.envs.suite import get_suite
+    from mosar.envs.tabletop import EnvConfig
+    from mosar.envs.vector import EnvSpec, SubprocEnvs
+
+    rng = np.random.default_rng(0)
+    limit = 10_000  # no episode ends while timed
+    cfg = EnvConfig(image_size=64, time_limit=limit, suite=suite_version)
+    suites = {"tabletop " + suite_version: get_suite("tabletop", cfg), other: get_suite(other, cfg)}
+    rows: dict[str, dict[str, float]] = {}
+    for label, suite in suites.items():
+        task = suite.tasks("train")[0]
+        for render in (True, False):
+            t0 = time.perf_counter()
+            venv = SubprocEnvs(
+                [EnvSpec(task, i) for i in range(n_envs)], suite, seed=0, render=render, num_workers=workers
+            )
+            venv.reset()
+            start = time.perf_counter() - t0
+            small = 0.1 * (suite.action_dim == 7)  # LIBERO's delta actions: small moves; the tabletop's targets: any
+
+            def batched() -> int:
+                a = rng.uniform(-1, 1, (n_envs, chunk, suite.action_dim)) * (small or 1.0)
+                return int(venv.step_chunk(a).executed.sum())
+
+            key = f"N={n_envs} W={workers} H={chunk}, " + ("two 64 px cameras" if render else "no cameras")
+            rows.setdefault(key, {})[label] = _timed(batched, seconds)
+            rows.setdefault(f"start-up + reset of {n_envs} envs (s)", {})[label] = start
+            venv.close()
+    names = list(suites)
+    print(f"{'mode':44s}" + "".join(f"{n[:26]:>28s}" for n in names) + f"{'ratio':>8s}")
+    for k, r in rows.items():
+        print(f"{k:44s}" + "".join(f"{r[n]:28.1f}" for n in names) + f"{r[names[1]] / r[names[0]]:8.3f}")
+
+
 def main() -> None:
     from mosar.envs.tabletop import EnvConfig, TabletopEnv  # selects the GL backend before mujoco loads
     from mosar.envs.vector import EnvSpec, SubprocEnvs
@@ -41,7 +82,11 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=15)
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--suites", nargs="+", default=["v1", "v2"], help="suite versions measured side by side")
+    p.add_argument("--compare", default="", help="an env suite measured beside the built-in one (its first version)")
     args = p.parse_args()
+    if args.compare:
+        compare(args.compare, args.envs, args.workers, args.chunk, args.seconds, args.suites[0])
+        return
     rng = np.random.default_rng(0)
 
     results: dict[str, dict[str, float]] = {}

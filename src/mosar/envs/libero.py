@@ -133,11 +133,14 @@ class LiberoEnv:
         info = reg.get_task(names.index(task))
         self.time_limit, self._render, self.instruction = int(time_limit), render, info.language
         bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
-        size = image_size if render else 8  # robosuite always renders its cameras; small when unused
-        self.env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size)
+        # without cameras no renderer at all: rendering is ~90 % of a step under software GL (57 ms a 64 px camera)
+        cams = {"camera_heights": image_size, "camera_widths": image_size}
+        off = {"has_offscreen_renderer": False, "use_camera_obs": False}
+        self.env = OffScreenRenderEnv(bddl_file_name=bddl, **(cams if render else off))
         self.env.seed(int(seed))
-        states = reg.get_task_init_states(names.index(task))
-        self.init_state = states[env_index % len(states)]
+        self.states = reg.get_task_init_states(names.index(task))
+        self.init_state = self.states[env_index % len(self.states)]
+        self.last_raw: dict = {}  # robosuite's last observation (privileged state: the scripted expert reads it)
         self.steps, self.succeeded, self.also_result, self.outcome = 0, False, {}, ""
 
     def reset(self, instruction: str | None = None, episode: int | None = None) -> dict:
@@ -147,6 +150,7 @@ class LiberoEnv:
         raw = self.env.set_init_state(self.init_state)
         for _ in range(SETTLE_STEPS):
             raw, _, _, _ = self.env.step(NO_OP)
+        self.last_raw = raw
         self.steps, self.succeeded, self.outcome = 0, False, ""
         return libero_observation(raw, self.instruction, self._render)
 
@@ -157,6 +161,7 @@ class LiberoEnv:
         executed, terminated, truncated, raw = 0, False, False, None
         for a in acts:
             raw, _, done, _ = self.env.step(a)
+            self.last_raw = raw
             self.steps += 1
             executed += 1
             terminated = bool(done)
