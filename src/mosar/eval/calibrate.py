@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mosar.envs.normalize import normalized
 from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.tabletop import env_config_for
 from mosar.eval import protocols as P
@@ -123,7 +124,7 @@ def calibrate(
     policy = load_policy(checkpoint)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
     env_config = env_config_for(policy, suite=suite)  # an unknown suite fails here
-    bench = get_suite(env_suite, env_config)
+    bench = normalized(get_suite(env_suite, env_config), getattr(policy, "normalization", None))
     check_policy_fits(bench, policy)
     reqs = calibration_requests(trials, bench)
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from mosar.envs.normalize import normalized
 from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P
@@ -142,7 +143,8 @@ def evaluate(
         policy = load_policy(checkpoint).to(resolve_device(device))
         num_steps, env_config = eval_settings(checkpoint, policy, num_steps, time_limit)
     k_exec = executed_steps(policy, open_loop_steps)  # a bad value fails here, before any episode
-    suite = get_suite(env_suite, env_config)  # the envs, at the policy's camera size and the time limit
+    # the envs, at the policy's camera size and the time limit, behind its state / action normalisation if any
+    suite = normalized(get_suite(env_suite, env_config), getattr(policy, "normalization", None))
     check_policy_fits(suite, policy)
     # the identity's suite: the built-in suite's version, as before; another suite's name and version
     suite_label = env_config.suite if env_suite == "tabletop" else f"{env_suite} ({env_config.suite})"

@@ -55,6 +55,7 @@ from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
+from mosar.envs.normalize import normalized
 from mosar.envs.suite import check_policy_fits, get_suite
 from mosar.envs.vector import EnvSpec, make_envs
 from mosar.policy.checkpoint import load_policy
@@ -180,7 +181,8 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
         self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
-        self.suite = get_suite(cfg.env_suite, self.env_config)  # the benchmark: its tasks, prompt pools and envs
+        # the benchmark (its tasks, prompt pools and envs), behind the policy's state / action normalisation if any
+        self.suite = normalized(get_suite(cfg.env_suite, self.env_config), getattr(self.policy, "normalization", None))
         check_policy_fits(self.suite, self.policy)
         self.prompt_sets = {t: self.suite.task(t).prompts for t in cfg.tasks}
         self.teacher_prompts = [self.suite.task(t).instructions["specific"] for t in cfg.tasks]  # p_T of each task

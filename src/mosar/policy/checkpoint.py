@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from mosar.envs.normalize import FILE as NORMALIZATION_FILE
+from mosar.envs.normalize import load as load_normalization
 from mosar import __version__
 from mosar.policy.bases import base_names, packaged_base  # noqa: F401  (packaged_base re-exported)
 
@@ -104,6 +106,9 @@ def save_policy(directory: str | Path, policy, metadata: dict | None = None) -> 
     arch = getattr(policy, "architecture", ARCHITECTURE)
     _atomic_bytes(d / CONFIG, json.dumps({"architecture": arch, "config": policy.cfg.to_dict()}, indent=2).encode())
     extra = policy.extra_files() if hasattr(policy, "extra_files") else {}  # e.g. pi0.5's tokenizer.json
+    norm = getattr(policy, "normalization", None)  # the state / action statistics it acts with (LeRobot's)
+    if norm is not None:
+        extra[NORMALIZATION_FILE] = json.dumps(norm.to_dict(), indent=1).encode()
     for name, data in extra.items():
         _atomic_bytes(d / name, data)
     write_checksums(d, [WEIGHTS, CONFIG, META, *extra])
@@ -208,6 +213,7 @@ def load_policy(directory: str | Path, map_location: str = "cpu"):
             f"{builtin.ARCHITECTURE!r} and {pi05.ARCHITECTURE!r}"
         )
     load_matching_state(policy, read_weights(d, map_location), d)
+    policy.normalization = load_normalization(d)  # None: the policy acts in the env's own units
     return policy
 
 

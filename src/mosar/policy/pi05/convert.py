@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from mosar.policy.pi05.config import SIZES, Pi05Config
+from mosar.envs.normalize import from_lerobot
 from mosar.policy.pi05.keys import load_lerobot_state_dict
 from mosar.policy.pi05.modeling import Pi05Policy
 
@@ -86,4 +87,10 @@ def make_pi05_checkpoint(
     if weights is not None:
         report = load_lerobot_state_dict(policy, load_file(str(weights)))
         meta["lerobot_import"] = {"missing (LoRA, value head)": len(report["missing"]), "unused": report["unexpected"]}
+        if d.is_dir() and (d / "policy_preprocessor.json").is_file():  # its dataset statistics, applied as LeRobot does
+            policy.normalization = from_lerobot(d)
+            meta["normalization"] = {
+                "state": policy.normalization.state_mode,
+                "action": policy.normalization.action_mode,
+            }
     return save_policy(out, policy, meta)
