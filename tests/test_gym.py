@@ -13,7 +13,9 @@ from mosar.envs.tabletop import EnvConfig, TabletopEnv
 
 def test_every_task_is_registered_and_one_passes_the_env_checker():
     for task in TASKS:
-        assert f"mosar/{task}-v1" in gym.registry
+        assert f"mosar/{task}-v1" in gym.registry and f"mosar/{task}-v3" in gym.registry
+    for v in ("v1", "v2", "v3"):  # the id's version is the suite version the env runs
+        assert gym.make(f"mosar/SauceBottlesCrate-{v}", image_size=32).unwrapped.env.config.suite == v
     env = gym.make("mosar/SauceBottlesCrate-v1", image_size=32, time_limit=24, chunk_horizon=4)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=3)
@@ -29,7 +31,7 @@ def test_every_task_is_registered_and_one_passes_the_env_checker():
 
 def test_a_seed_gives_the_suites_layout_and_the_expert_succeeds_through_gym():
     env = gym.make(
-        "mosar/MustardInRightBin-v1", image_size=32, chunk_horizon=1, instruction="put the mustard in the right bin"
+        "mosar/MustardInRightBin-v3", image_size=32, chunk_horizon=1, instruction="put the mustard in the right bin"
     )
     obs, _ = env.reset(seed=7)
     ref = TabletopEnv("MustardInRightBin", EnvConfig(image_size=32), seed=7, env_index=0)

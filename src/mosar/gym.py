@@ -1,7 +1,7 @@
 """The tabletop suite as gymnasium environments (optional extra ``[gym]``).
 
     import gymnasium as gym
-    import mosar.gym  # registers mosar/<Task>-v1 for every task (or: gym.make("mosar.gym:mosar/<Task>-v1"))
+    import mosar.gym  # registers mosar/<Task>-vN for every task and suite version N (v1: the packaged bases')
     env = gym.make("mosar/SauceBottlesCrate-v1", instruction="put the red bottle in the crate")
     vec = gym.make_vec("mosar/MustardInRightBin-v1", num_envs=8, vectorization_mode="async")
 
@@ -25,9 +25,7 @@ from mosar.data import prompt_sets
 from mosar.data.pretrain_instructions import pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.envs.tabletop import ACTION_DIM, STATE_DIM, EnvConfig, TabletopEnv, layout_for_env
-from mosar.suites import SUITE
-
-VERSION = 1
+from mosar.suites import SUITE, SUITES, check_suite
 
 
 def _charset(extra: str = "") -> str:
@@ -120,17 +118,23 @@ class TabletopGymEnv(gymnasium.Env):
         self.env.close()
 
 
-def env_id(task: str) -> str:
-    return f"mosar/{task}-v{VERSION}"
+def env_id(task: str, suite: str = SUITE) -> str:
+    """``mosar/<Task>-v<n>``: the id's version is the suite version (``mosar.suites``) the env runs."""
+    return f"mosar/{task}-{check_suite(suite)}"
 
 
 def register_envs() -> None:
-    """Register ``mosar/<Task>-v1`` for every task (idempotent)."""
-    for task in TASKS:
-        if env_id(task) not in gymnasium.registry:
-            gymnasium.register(
-                env_id(task), entry_point="mosar.gym:TabletopGymEnv", kwargs={"task": task}, disable_env_checker=True
-            )
+    """Register ``mosar/<Task>-vN`` for every task and suite version N (idempotent): ``-v1`` is suite v1 (the
+    packaged bases'), ``-v3`` the current one."""
+    for suite in SUITES:
+        for task in TASKS:
+            if env_id(task, suite) not in gymnasium.registry:
+                gymnasium.register(
+                    env_id(task, suite),
+                    entry_point="mosar.gym:TabletopGymEnv",
+                    kwargs={"task": task, "suite": suite},
+                    disable_env_checker=True,
+                )
 
 
 register_envs()
