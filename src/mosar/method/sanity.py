@@ -19,7 +19,8 @@ import torch
 from mosar.flow.sampling import euler_sample
 from mosar.method.config import TrainConfig
 from mosar.method.schedule import EnvPlan
-from mosar.method.trainer import Rollout, Trainer
+from mosar.method.batch import Rollout
+from mosar.method.trainer import Trainer
 from mosar.policy.act import obs_to_torch
 from mosar.policy.device import autocast
 from mosar.policy.interface import sample_actions_hybrid

@@ -6,18 +6,15 @@ A mixin of ``Trainer``."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from mosar.data import PERTURBATION_TYPES
 from mosar.eval.protocols import load_prompt_file
+from mosar.method.batch import Rollout
 from mosar.method.dist import all_reduce_sum
 from mosar.method.teacher_select import TeacherSelector
-
-if TYPE_CHECKING:
-    from mosar.method.trainer import Rollout  # cycle: the trainer imports this module (annotations only)
 
 
 @dataclass
