@@ -107,6 +107,11 @@ def test_bad_arguments_get_one_line_before_any_start_up(tiny_base, tmp_path, cap
             "unknown training task 'NoSuch'",
         ),
         (
+            ["eval", "--checkpoint", tiny_base, "--out", str(tmp_path / "e7b"), "--protocols", "distractors"]
+            + ["--tasks", "NoSuch"],
+            "unknown training task 'NoSuch'",
+        ),
+        (
             [
                 "eval",
                 "--checkpoint",

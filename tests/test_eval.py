@@ -270,9 +270,13 @@ def test_tiny_evaluation_end_to_end(tmp_path):
         evaluate(
             str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(other_prompts), reps=1, workers=1, progress=False
         )
-    (tmp_path / "ev" / "identity.json").write_text("[1]")
-    with pytest.raises(ValueError, match="identity.json' is not an evaluation identity"):
-        evaluate(str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False)
+    for garbage in ("[1]", "{not json", b"\xff\xfe"):  # a list, broken JSON, not UTF-8: each named in one line
+        path = tmp_path / "ev" / "identity.json"
+        path.write_bytes(garbage) if isinstance(garbage, bytes) else path.write_text(garbage)
+        with pytest.raises(ValueError, match="identity.json' is not an evaluation identity"):
+            evaluate(
+                str(ck), ["prompts"], str(tmp_path / "ev"), prompts=str(prompts), reps=1, workers=1, progress=False
+            )
 
 
 def test_episode_noise_does_not_depend_on_the_batch():

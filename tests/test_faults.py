@@ -309,3 +309,14 @@ def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(
     err = capsys.readouterr().err
     assert code == 5 and "No space left on device" in err and "iter_0001) is intact" in err and "Traceback" not in err
     load_policy(out)  # the last checkpoint loads
+    # a full disk at start-up (the run directory, config.json) is one line too, before any rollout
+    real_init = Trainer.__init__
+
+    def init(self, cfg, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run2" / "config.json"))
+
+    monkeypatch.setattr(Trainer, "__init__", init)
+    code = main(["train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(tmp_path / "run2")])
+    err = capsys.readouterr().err
+    assert code == 5 and "could not start: No space left on device" in err and "Traceback" not in err
+    monkeypatch.setattr(Trainer, "__init__", real_init)

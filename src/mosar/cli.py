@@ -472,7 +472,11 @@ def train_main(argv: list[str]) -> int:
     from mosar.method.trainer import NonFiniteLoss, Trainer  # startup
     from mosar.policy.checkpoint import read_pointer  # startup
 
-    trainer = Trainer(cfg)
+    try:  # start-up writes too (the run directory, config.json): a full disk there is one line as well
+        trainer = Trainer(cfg)
+    except OSError as err:
+        print(f"mosar train: could not start: {err.strerror or err} ({err.filename or cfg.out})", file=sys.stderr)
+        return 5
     try:
         trainer.run()
     except NonFiniteLoss as err:
