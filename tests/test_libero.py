@@ -135,3 +135,16 @@ def test_the_scripted_expert_succeeds_through_the_adapters_success_detection():
         "pick_up_the_alphabet_soup_and_place_it_in_the_basket": 2,
         "pick_up_the_cream_cheese_and_place_it_in_the_basket": 2,
     }
+
+
+@pytest.mark.slow
+@needs_libero
+def test_the_expert_records_a_libero_episode(tmp_path):
+    import imageio.v2 as imageio
+
+    s = L.LiberoSuite("libero_object", time_limit=12)
+    success, steps, path = L.record_expert(s, s.tasks()[0], tmp_path / "a.gif", env_index=3, size=32)
+    frames = imageio.mimread(path)
+    assert not success and steps == 12 and len(frames) == 12 and frames[0].shape[:2] == (32, 64)
+    with pytest.raises(ValueError, match="unknown task 'Nope'"):
+        L.record_expert(s, "Nope", tmp_path / "b.gif")

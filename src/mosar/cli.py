@@ -121,18 +121,35 @@ def record(
     size: int = 160,
     instruction: str | None = None,
     checkpoint: str | None = None,
+    env_suite: str = "tabletop",
 ) -> int:
-    """Record an episode of the scripted expert, or of a policy with --checkpoint (external | wrist camera), to a GIF or MP4."""
-    from mosar.envs.scenes import get_task  # startup
-    from mosar.envs.tools import record_episode  # startup
-
-    get_task(task)
+    """Record an episode of the scripted expert, or of a policy with --checkpoint (external | wrist camera), to a GIF or MP4.
+    --env-suite mosar.envs.libero:libero_object (...): LIBERO's scripted expert at stored layout --env-index."""
     from mosar.io import check_writable_dir  # startup
 
-    check_writable_dir(Path(out).parent, "--out's directory")  # before the episode, not after it
-    success, steps, path = record_episode(
-        task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint
-    )
+    if Path(out).suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"recording needs a .gif or .mp4 path, got {out!r}")
+    if env_suite != "tabletop":
+        from mosar.envs.libero import LiberoSuite, record_expert  # startup
+        from mosar.envs.suite import get_suite  # startup
+
+        suite = get_suite(env_suite)
+        if not isinstance(suite, LiberoSuite) or checkpoint or distractors or instruction:
+            raise ValueError(
+                f"--env-suite {env_suite!r}: recording takes the tabletop suite or LIBERO's scripted expert "
+                "(no --checkpoint, --distractors or --instruction there)"
+            )
+        check_writable_dir(Path(out).parent, "--out's directory")
+        success, steps, path = record_expert(suite, task, out, env_index, size)
+    else:
+        from mosar.envs.scenes import get_task  # startup
+        from mosar.envs.tools import record_episode  # startup
+
+        get_task(task)
+        check_writable_dir(Path(out).parent, "--out's directory")  # before the episode, not after it
+        success, steps, path = record_episode(
+            task, out, seed, env_index, distractors, size, instruction, checkpoint=checkpoint
+        )
     print(f"{task}: {'success' if success else 'failure'} after {steps} control steps -> {path}")
     return 0
 

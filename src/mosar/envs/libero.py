@@ -26,6 +26,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -34,6 +35,7 @@ from typing import Mapping
 import numpy as np
 
 from mosar.data import Prompt, TaskPrompts
+from mosar.envs.foreign import package_path
 from mosar.envs.suite import Split, SuiteTask, unknown_task
 
 SETUP = "bash scripts/setup.sh --libero"
@@ -262,3 +264,32 @@ def libero_goal(config=None) -> LiberoSuite:
 
 def libero_10(config=None) -> LiberoSuite:
     return libero("libero_10", config)
+
+
+def record_expert(suite: LiberoSuite, task: str, out, env_index: int = 0, size: int = 160, fps: int = 20):
+    """One episode of the scripted expert (``mosar.envs.libero_expert``) on ``task`` at stored layout ``env_index``,
+    run in the LIBERO interpreter, its external | wrist views written to ``out`` (GIF, or MP4 with
+    imageio-ffmpeg); (success, control steps, path)."""
+    import imageio.v2 as imageio  # here: this module also runs in LIBERO's venv, which lacks it
+
+    tasks = suite.tasks()
+    if task not in tasks:
+        raise unknown_task(task, tasks)
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "frames.npz"
+        cmd = [suite.python, "-m", "mosar.envs.libero_expert", "--benchmark", suite.benchmark]
+        cmd += ["--tasks", str(tasks.index(task)), "--record", str(npz), "--env-index", str(env_index)]
+        cmd += ["--size", str(size), "--limit", str(suite.time_limit)]
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+        run = subprocess.run(cmd, env=env | {"PYTHONPATH": package_path()}, capture_output=True, text=True)
+        if run.returncode or not npz.exists():
+            tail = (run.stderr.strip().splitlines() or ["no output"])[-1]
+            raise RuntimeError(f"the LIBERO expert's recording failed: {tail[:300]}")
+        data = np.load(npz)
+        frames, success, steps = list(data["frames"]), bool(data["success"]), int(data["steps"])
+    out = Path(out)
+    if out.suffix.lower() == ".mp4":
+        imageio.mimsave(out, frames, fps=fps)
+    else:
+        imageio.mimsave(out, frames, duration=1000 / fps, loop=0)
+    return success, steps, out

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from mosar.envs.libero import libero_observation
+
 GAIN = 20.0  # OSC input per metre of error: 1 (the controller's 5 cm a step at most) at 5 cm
 YAW_GAIN = 2.0
 OPEN, CLOSED = -1.0, 1.0
@@ -105,8 +107,9 @@ def grasp_plan(env, obj: str, container: str) -> tuple[np.ndarray, float, float,
     return point, opening, float(size[2]), axis
 
 
-def expert_episode(env, limit: int = 280) -> tuple[bool, int]:
-    """Run the expert on a reset ``LiberoEnv`` (its ``env`` the LIBERO env); (success, control steps)."""
+def expert_episode(env, limit: int = 280, frames: list | None = None) -> tuple[bool, int]:
+    """Run the expert on a reset ``LiberoEnv`` (its ``env`` the LIBERO env); (success, control steps). ``frames``:
+    each step's external | wrist view appended (the env built with cameras)."""
     inner, _, _ = _model(env)
     obj, container = inner.obj_of_interest[:2]
     raw = env.last_raw
@@ -145,6 +148,9 @@ def expert_episode(env, limit: int = 280) -> tuple[bool, int]:
         if done:
             phase, t_phase = phase + 1, 0
         raw, _, success, _ = inner_step(env, action)
+        if frames is not None:
+            view = libero_observation(raw, "", True)
+            frames.append(np.concatenate([view["external"], view["wrist"]], axis=1))
         steps += 1
         t_phase += 1
         if success:
@@ -168,8 +174,21 @@ def main() -> None:  # pragma: no cover - runs in the LIBERO interpreter
     p.add_argument("--states", type=int, default=50, help="stored initial states per task (from the first)")
     p.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: all)")
     p.add_argument("--limit", type=int, default=280)
+    p.add_argument("--record", default="", help="one episode's frames to this .npz (task --tasks[0], --env-index)")
+    p.add_argument("--env-index", type=int, default=0)
+    p.add_argument("--size", type=int, default=160, help="--record: camera size (pixels)")
     a = p.parse_args()
     reg = benchmark.get_benchmark_dict()[a.benchmark]()
+    if a.record:
+        name = reg.get_task((a.tasks or [0])[0]).name
+        env = LiberoEnv(a.benchmark, name, 0, a.env_index, a.size, a.limit, render=True)
+        env.reset()
+        frames: list = []
+        success, steps = expert_episode(env, a.limit, frames)
+        env.close()
+        np.savez_compressed(a.record, frames=np.stack(frames), success=success, steps=steps)
+        print("MOSAR-EXPERT" + json.dumps({"task": name, "success": bool(success), "steps": int(steps)}))
+        return
     out = {}
     t0 = time.perf_counter()
     for i in a.tasks if a.tasks is not None else range(reg.n_tasks):
