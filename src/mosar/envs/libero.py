@@ -43,8 +43,6 @@ SETTLE_STEPS = 10  # openpi's num_steps_wait: no-op steps after a reset while ob
 #: openpi's per-suite episode limits (control steps at 20 Hz), the --time-limit to pass for its protocol
 TIME_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 NO_OP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
-POOL_SIZE = 16  # built LIBERO envs a worker keeps for reuse (by bddl file and camera size); each is reset on use
-_POOL: dict[tuple, list] = {}  # this worker process's pool (mosar.envs.libero runs in the LIBERO interpreter)
 
 _CATALOGUE = r"""
 import json, os, sys, yaml
@@ -140,11 +138,7 @@ class LiberoEnv:
         # without cameras no renderer at all: rendering is ~90 % of a step under software GL (57 ms a 64 px camera)
         cams = {"camera_heights": image_size, "camera_widths": image_size}
         off = {"has_offscreen_renderer": False, "use_camera_obs": False}
-        self._key = (bddl, image_size if render else 0)
-        pooled = _POOL.pop(self._key, [])
-        self.env = pooled.pop() if pooled else OffScreenRenderEnv(bddl_file_name=bddl, **(cams if render else off))
-        if pooled:
-            _POOL[self._key] = pooled
+        self.env = OffScreenRenderEnv(bddl_file_name=bddl, **(cams if render else off))
         self.env.seed(int(seed))
         self.states = reg.get_task_init_states(names.index(task))
         self.init_state = self.states[env_index % len(self.states)]
@@ -182,14 +176,7 @@ class LiberoEnv:
         return libero_observation(raw, self.instruction, self._render), float(terminated), terminated, truncated, info
 
     def close(self) -> None:
-        """Back to this worker's pool (a LIBERO env takes ~10 s to build; the next wave's env of the task reuses it),
-        the least recently pooled closed beyond ``POOL_SIZE``."""
-        _POOL.setdefault(self._key, []).append(self.env)
-        while sum(len(v) for v in _POOL.values()) > POOL_SIZE:
-            oldest = next(iter(_POOL))
-            _POOL[oldest].pop(0).close()
-            if not _POOL[oldest]:
-                del _POOL[oldest]
+        self.env.close()
 
 
 @dataclass(frozen=True)
