@@ -1,4 +1,4 @@
-"""A policy's state / action normalisation as LeRobot applies it (mosar.envs.normalize), at the env boundary."""
+"""A policy's state / action normalisation as LeRobot applies it (mosar.normalize), at the env boundary."""
 
 import json
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.numpy import save_file
 
-from mosar.envs.normalize import Normalization, NormalizedSuite, from_lerobot, normalize, normalized, unnormalize
+from mosar.normalize import Normalization, NormalizedSuite, from_lerobot, normalize, normalized, unnormalize
 from mosar.envs.reach import ReachSuite
 from mosar.envs.vector import EnvSpec, SerialEnvs, SubprocEnvs
 from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig

@@ -4,7 +4,7 @@ against the scene's mirror task, per-prompt rates."""
 import numpy as np
 import pytest
 
-from mosar.data.pretrain_instructions import pretrain_instructions
+from mosar.envs.pretrain_instructions import pretrain_instructions
 from mosar.diagnostics import prompt_geometry as geo
 from mosar.envs.scenes import TASKS
 from mosar.policy.builtin.text import TextEncoder

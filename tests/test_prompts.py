@@ -29,7 +29,7 @@ def test_paper_results_are_packaged():
 
 def test_pretraining_instructions_exclude_the_paper_prompts():
     from mosar.data import all_paper_prompts, normalise
-    from mosar.data.pretrain_instructions import pretrain_instructions
+    from mosar.envs.pretrain_instructions import pretrain_instructions
 
     paper = all_paper_prompts()
     assert len(paper) == 4 * 35
@@ -41,7 +41,7 @@ def test_pretraining_instructions_exclude_the_paper_prompts():
 
 
 def test_table_a4_pool_holds_the_three_built_in_instructions_only():
-    from mosar.data.pretrain_instructions import OWN, pretrain_instructions
+    from mosar.envs.pretrain_instructions import OWN, pretrain_instructions
     from mosar.pretrain import PretrainConfig
 
     for task in TASKS:

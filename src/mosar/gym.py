@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mosar.data import prompt_sets
-from mosar.data.pretrain_instructions import pretrain_instructions
+from mosar.envs.pretrain_instructions import pretrain_instructions
 from mosar.envs.scenes import TASKS
 from mosar.envs.tabletop import ACTION_DIM, STATE_DIM, EnvConfig, TabletopEnv, layout_for_env
 from mosar.suites import SUITE, SUITES, check_suite

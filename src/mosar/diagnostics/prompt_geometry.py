@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from mosar.data import task_prompts
-from mosar.data.pretrain_instructions import pretrain_instructions
+from mosar.envs.pretrain_instructions import pretrain_instructions
 from mosar.envs.outcomes import LANGUAGE_FAILURES
 from mosar.envs.scenes import TASKS
 from mosar.eval.stats import per_prompt_rates as success_rates

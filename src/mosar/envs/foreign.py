@@ -84,7 +84,7 @@ class ForeignWorker:
 def main() -> None:  # pragma: no cover - runs in the foreign interpreter
     from multiprocessing.connection import Connection
 
-    from mosar.envs.vector import _worker
+    from mosar.envs.vector import _worker  # cycle: vector starts these workers
 
     conn = Connection(int(sys.argv[1]))
     specs, suite, seed, render = conn.recv()

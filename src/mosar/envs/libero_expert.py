@@ -167,7 +167,7 @@ def inner_step(env, action):
 def main() -> None:  # pragma: no cover - runs in the LIBERO interpreter
     from libero.libero import benchmark
 
-    from mosar.envs.libero import LiberoEnv
+    from mosar.envs.libero import LiberoEnv  # lazy: main only (the module's functions take an env)
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--benchmark", default="libero_object")

@@ -22,9 +22,9 @@ import numpy as np
 from mosar.data import Prompt, TaskPrompts, task_prompts
 from mosar.envs.scenes import GOAL_SWAP, OOD_TASKS, TASKS, TRAINING_TASKS, get_task
 
-if TYPE_CHECKING:  # the env classes load MuJoCo: only inside the workers
-    from mosar.envs.tabletop import EnvConfig
-    from mosar.envs.vector import EnvSpec
+if TYPE_CHECKING:  # lazy: types only (the env classes load MuJoCo, only inside the workers)
+    from mosar.envs.tabletop import EnvConfig  # lazy: a type only
+    from mosar.envs.vector import EnvSpec  # lazy: a type only (vector imports this module)
 
 Split = Literal["train", "ood", "mirror"]
 #: the instruction levels every task names (Table A4): a vague, the default and a specific (teacher) one
@@ -138,7 +138,7 @@ class TabletopSuite:
         return dict(GOAL_SWAP)
 
     def make_env(self, spec: EnvSpec, seed: int, render: bool) -> SuiteEnv:
-        from mosar.envs.tabletop import TabletopEnv  # MuJoCo loads in the env workers
+        from mosar.envs.tabletop import TabletopEnv  # lazy: MuJoCo loads in the env workers
 
         return TabletopEnv(
             spec.task,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mosar.envs.normalize import normalized
+from mosar.normalize import normalized
 from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.tabletop import env_config_for
 from mosar.eval import protocols as P

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from mosar.envs.normalize import normalized
+from mosar.normalize import normalized
 from mosar.envs.suite import Suite, TabletopSuite, check_policy_fits, get_suite
 from mosar.envs.vector import SubprocEnvs
 from mosar.eval import protocols as P

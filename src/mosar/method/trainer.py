@@ -56,7 +56,7 @@ from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
 from mosar.envs.tabletop import env_config_for
-from mosar.envs.normalize import normalized
+from mosar.normalize import normalized
 from mosar.envs.suite import check_policy_fits, get_suite
 from mosar.envs.vector import EnvSpec, make_envs
 from mosar.policy.checkpoint import load_policy

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from mosar.envs.normalize import FILE as NORMALIZATION_FILE
-from mosar.envs.normalize import load as load_normalization
+from mosar.normalize import FILE as NORMALIZATION_FILE
+from mosar.normalize import load as load_normalization
 from mosar import __version__
 from mosar.policy.bases import base_names, packaged_base  # noqa: F401  (packaged_base re-exported)
 

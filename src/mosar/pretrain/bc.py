@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mosar.data.pretrain_instructions import POOLS, pretrain_instructions
+from mosar.envs.pretrain_instructions import POOLS, pretrain_instructions
 from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
 from mosar.suites import SUITE, check_suite

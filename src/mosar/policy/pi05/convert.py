@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from mosar.policy.pi05.config import SIZES, Pi05Config
-from mosar.envs.normalize import from_lerobot
+from mosar.normalize import from_lerobot
 from mosar.policy.pi05.keys import load_lerobot_state_dict
 from mosar.policy.pi05.modeling import Pi05Policy
 
