@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-from mosar.envs.foreign import package_path
+from mosar.envs.foreign import foreign_env
 from mosar.envs.libero import libero_python
 from mosar.io import write_json_atomic
 
@@ -39,9 +38,7 @@ def main() -> None:
     ]
     if a.tasks is not None:
         cmd += ["--tasks", *map(str, a.tasks)]
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")} | {
-        "PYTHONPATH": package_path()
-    }
+    env = foreign_env()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     result = None
     for line in proc.stdout:  # the per-task lines as they come

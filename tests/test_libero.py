@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mosar.envs import libero as L
-from mosar.envs.foreign import package_path
+from mosar.envs.foreign import foreign_env
 from mosar.envs.suite import check_policy_fits, get_suite
 from mosar.envs.vector import EnvSpec, SerialEnvs, SubprocEnvs
 from mosar.method.config import SMOKE_TRAIN
@@ -127,7 +127,7 @@ def test_libero_envs_run_in_their_own_interpreter_and_survive_a_lost_worker():
 def test_the_scripted_expert_succeeds_through_the_adapters_success_detection():
     """The expert (privileged state) on two stored layouts of a can and of the flat box beside a tall can."""
     cmd = [str(L.libero_python()), "-m", "mosar.envs.libero_expert", "--tasks", "0", "1", "--states", "2"]
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": package_path()}
+    env = foreign_env()
     run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     line = next(x for x in run.stdout.splitlines() if x.startswith("MOSAR-EXPERT"))
     result = json.loads(line[len("MOSAR-EXPERT") :])

@@ -31,6 +31,13 @@ def package_path() -> str:
     return d
 
 
+def foreign_env() -> dict[str, str]:
+    """The environment of a process in another interpreter: this one's, less its Python paths and venv, with only
+    the ``mosar`` package on ``PYTHONPATH``."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    return env | {"PYTHONPATH": package_path()}
+
+
 class ForeignWorker:
     """A worker process in interpreter ``python`` behind the members ``SubprocEnvs`` uses of a
     ``multiprocessing.Process`` (pid, is_alive, join, kill, terminate)."""
@@ -38,8 +45,7 @@ class ForeignWorker:
     def __init__(self, python: str, child_conn, args: tuple) -> None:
         if not Path(python).exists():
             raise FileNotFoundError(f"env worker interpreter {python!r} does not exist")
-        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
-        env |= {"PYTHONPATH": package_path(), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+        env = foreign_env() | {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         fd = child_conn.fileno()
         self.log = Path(package_path()) / f"worker-{os.getpid()}-{id(self)}.log"
         with open(self.log, "wb") as log:

@@ -35,8 +35,8 @@ from typing import Mapping
 import numpy as np
 
 from mosar.data import Prompt, TaskPrompts
-from mosar.envs.foreign import package_path
-from mosar.envs.suite import Split, SuiteTask, unknown_task
+from mosar.envs.foreign import foreign_env
+from mosar.envs.suite import Split, SuiteTask, run_chunk, unknown_task
 
 SETUP = "bash scripts/setup.sh --libero"
 SETTLE_STEPS = 10  # openpi's num_steps_wait: no-op steps after a reset while objects fall into place
@@ -160,20 +160,15 @@ class LiberoEnv:
         acts = np.asarray(actions, dtype=np.float64)
         if acts.ndim != 2 or acts.shape[1] != 7 or not np.all(np.isfinite(acts)):
             raise ValueError(f"a LIBERO action chunk must be finite with shape (H, 7), got {acts.shape}")
-        executed, terminated, truncated, raw = 0, False, False, None
-        for a in acts:
-            raw, _, done, _ = self.env.step(a)
-            self.last_raw = raw
-            self.steps += 1
-            executed += 1
-            terminated = bool(done)
-            truncated = not terminated and self.steps >= self.time_limit
-            if terminated or truncated:
-                self.succeeded = terminated
-                self.outcome = "success" if terminated else ""
-                break
+        executed, terminated, truncated = run_chunk(self, acts, self._step)
         info = {"success": self.succeeded, "executed": executed, "steps": self.steps}
-        return libero_observation(raw, self.instruction, self._render), float(terminated), terminated, truncated, info
+        obs = libero_observation(self.last_raw, self.instruction, self._render)
+        return obs, float(terminated), terminated, truncated, info
+
+    def _step(self, a: np.ndarray) -> bool:
+        """One control step; LIBERO's ``done`` is its success."""
+        self.last_raw, _, done, _ = self.env.step(a)
+        return bool(done)
 
     def close(self) -> None:
         self.env.close()
@@ -267,8 +262,7 @@ def record_expert(suite: LiberoSuite, task: str, out, env_index: int = 0, size: 
         cmd = [suite.python, "-m", "mosar.envs.libero_expert", "--benchmark", suite.benchmark]
         cmd += ["--tasks", str(tasks.index(task)), "--record", str(npz), "--env-index", str(env_index)]
         cmd += ["--size", str(size), "--limit", str(suite.time_limit)]
-        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-        run = subprocess.run(cmd, env=env | {"PYTHONPATH": package_path()}, capture_output=True, text=True)
+        run = subprocess.run(cmd, env=foreign_env(), capture_output=True, text=True)
         if run.returncode or not npz.exists():
             tail = (run.stderr.strip().splitlines() or ["no output"])[-1]
             raise RuntimeError(f"the LIBERO expert's recording failed: {tail[:300]}")

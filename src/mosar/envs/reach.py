@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 
 from mosar.data import Prompt, TaskPrompts
-from mosar.envs.suite import SuiteTask, Split, unknown_task
+from mosar.envs.suite import Split, SuiteTask, run_chunk, unknown_task
 
 SPEED = 0.08  # largest move per control step (unit square)
 RADIUS = 0.12  # success: the point within this distance of its goal
@@ -78,21 +78,16 @@ class ReachEnv:
         acts = np.asarray(actions, dtype=np.float64)
         if acts.ndim != 2 or acts.shape[1] != ReachSuite.action_dim or not np.all(np.isfinite(acts)):
             raise ValueError(f"action chunk must be finite with shape (H, {ReachSuite.action_dim}), got {acts.shape}")
-        executed, terminated, truncated = 0, False, False
-        for a in acts:
-            target = (np.clip(a[:2], -1, 1) + 1) / 2  # [-1, 1] -> the unit square
-            move = target - self.pos
-            self.pos = self.pos + move * min(1.0, SPEED / max(float(np.linalg.norm(move)), 1e-9))
-            self.steps += 1
-            executed += 1
-            terminated = bool(np.linalg.norm(self.pos - self.goal) < RADIUS)
-            truncated = not terminated and self.steps >= self.time_limit
-            if terminated or truncated:
-                self.succeeded = terminated
-                self.outcome = "success" if terminated else "never_grasped"
-                break
+        executed, terminated, truncated = run_chunk(self, acts, self._step, failure="never_grasped")
         info = {"success": self.succeeded, "executed": executed, "steps": self.steps}
         return self.observation(), float(terminated), terminated, truncated, info
+
+    def _step(self, a: np.ndarray) -> bool:
+        """One control step toward the commanded (x, y); whether the point is at its goal."""
+        target = (np.clip(a[:2], -1, 1) + 1) / 2  # [-1, 1] -> the unit square
+        move = target - self.pos
+        self.pos = self.pos + move * min(1.0, SPEED / max(float(np.linalg.norm(move)), 1e-9))
+        return bool(np.linalg.norm(self.pos - self.goal) < RADIUS)
 
     def observation(self) -> dict:
         obs = {"state": np.array([*(2 * self.pos - 1), 0, 0, 1, 0], dtype=np.float32), "instruction": self.instruction}

@@ -193,6 +193,23 @@ def train_prompts(suite: Suite, task: str) -> tuple[Prompt, ...]:
     return p.train
 
 
+def run_chunk(env, actions: np.ndarray, step, failure: str = "") -> tuple[int, bool, bool]:
+    """Run ``step(action) -> success`` over a chunk's actions until the episode ends: success, or ``env.steps``
+    reaching ``env.time_limit``. Counts ``env.steps``; at the end sets ``env.succeeded`` and ``env.outcome``
+    (``success`` or ``failure``). Returns (control steps executed, terminated, truncated)."""
+    executed, terminated, truncated = 0, False, False
+    for a in actions:
+        terminated = bool(step(a))
+        env.steps += 1
+        executed += 1
+        truncated = not terminated and env.steps >= env.time_limit
+        if terminated or truncated:
+            env.succeeded = terminated
+            env.outcome = "success" if terminated else failure
+            break
+    return executed, terminated, truncated
+
+
 def check_policy_fits(suite: Suite, policy) -> None:
     """Refuse a policy whose action or state size is not the suite's, before any env starts (a policy without
     the attribute, e.g. a remote one, is not checked on it)."""
