@@ -24,6 +24,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from mosar.flow.sampling import euler_sample, sde_mean_std, transition_logprob  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
 from mosar.method.drift import action_drift  # noqa: E402
+from mosar.method.optim import Optimizers  # noqa: E402
 from mosar.method.trainer import Trainer  # noqa: E402
 from mosar.rl.advantages import normalize_advantages  # noqa: E402
 
@@ -94,8 +95,8 @@ def main() -> None:
             for g, params in groups.items():
                 for p in params:
                     p.requires_grad_(g in subset)
-            tr._build_optimizers()
-            tr._set_rates()
+            tr.optim = Optimizers(tr.cfg, tr.method, pol)
+            tr.optim.set_rates(tr.iteration, tr.scale)
             batch.actor_adv = adv
             gen = torch.Generator().manual_seed(3)
             for step in range(args.steps):

@@ -15,6 +15,7 @@ import torch
 import torch.multiprocessing as mp
 
 from mosar.method.config import SMOKE_TRAIN
+from mosar.method.schedule import owned_envs
 
 
 def _free_port() -> int:
@@ -106,10 +107,6 @@ def test_two_gloo_ranks_keep_identical_parameters_and_aggregate_metrics(tiny_bas
 
 
 def test_envs_that_do_not_split_over_the_ranks_are_refused(tiny_base, tmp_path, monkeypatch):
-    from mosar.method.trainer import Trainer
 
-    tr = Trainer.__new__(Trainer)
-    tr.cfg, tr.world, tr.rank = replace(SMOKE_TRAIN, envs_per_task=4, method="grpo", grpo_group_size=2), 4, 0
-    tr.group_size = 2  # what __init__ sets from grpo_group_size
     with pytest.raises(ValueError, match="does not split over 4 ranks"):
-        tr._owned_envs(8)
+        owned_envs(8, envs_per_task=4, unit=2, rank=0, world=4)  # GRPO groups of 2 over 4 ranks

@@ -6,6 +6,10 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import get_args
+
+from mosar.method.config import Method
+from mosar.method.methods import METHODS
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "mosar"
 REASONS = ("startup", "lazy", "cycle", "optional")
@@ -63,3 +67,22 @@ def test_configuration_imports_without_mujoco():
     code = "import sys, mosar.method.config, mosar.cli; print('mujoco' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_no_branch_on_the_method_name_outside_the_method_registry():
+    """What differs between methods is supplied by mosar.method.methods; elsewhere a method is not told apart by
+    its name or ablation."""
+    branch = re.compile(r"\b(method|ablation)\s*(==|!=|\bin\b|\bnot in\b)\s*[(\"']")
+    hits = [
+        f"{f.relative_to(SRC)}:{i}: {line.strip()}"
+        for f in sorted(SRC.rglob("*.py"))
+        if f.name != "methods.py"
+        for i, line in enumerate(f.read_text().splitlines(), 1)
+        if branch.search(line) and "step_chunk" not in line  # a worker's RPC method, not a training method
+    ]
+    assert hits == []
+    assert branch.search('if cfg.method == "mosar":') and branch.search("elif self.ablation in ('no-rl',)")
+
+
+def test_every_method_choice_is_registered():
+    assert set(get_args(Method)) == set(METHODS)

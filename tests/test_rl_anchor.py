@@ -95,7 +95,9 @@ def test_anchor_scope_sets_which_groups_its_gradient_reaches(make, scope, anchor
             p.add_(0.02 * torch.randn(p.shape, generator=torch.Generator().manual_seed(5)))
     tr.policy.zero_grad(set_to_none=True)
     own = [batch.prompts[i] for i in mb.tolist()]
-    tr.anchor_loss(batch, mb, tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], own), own).backward()
+    tr.anchor.loss(
+        tr.policy, batch, mb, tr.policy.encode_prefix(batch.vision[mb], batch.state[mb], own), own, tr.gen
+    ).backward()
     groups = tr.policy.parameter_groups()
     reached = {
         g: sum(float(p.grad.abs().sum()) for p in groups[g] if p.grad is not None)

@@ -94,10 +94,12 @@ def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
         )
         tr.iteration_step()  # drift << target: s grows by the cap
         assert tr.scale == pytest.approx(tr.cfg.controller_max_factor)
-        rates = tr._set_rates()
+        rates = tr.optim.set_rates(tr.iteration, tr.scale)
         assert rates["eta_R"] == pytest.approx(tr.cfg.baseline_lr * tr.scale)  # the controller, no cosine under it
         tr.iteration_step()
-        assert tr._set_rates()["eta_R"] == pytest.approx(tr.cfg.baseline_lr * tr.cfg.controller_max_factor**2)
+        assert tr.optim.set_rates(tr.iteration, tr.scale)["eta_R"] == pytest.approx(
+            tr.cfg.baseline_lr * tr.cfg.controller_max_factor**2
+        )
         off = make(method=method, iterations=3, **({"grpo_group_size": 2} if method == "grpo" else {}))
         off.iteration_step()
         assert off.scale == 1.0, "without the option the paper's baselines keep their cosine rate"

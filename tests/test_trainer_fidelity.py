@@ -156,7 +156,9 @@ def test_mosar_distillation_rate_is_cosine_scaled_and_baselines_cosine_over_thei
     assert tr.step_sizes["eta_D"] == pytest.approx(0.55 * tr.cfg.eta_0)
     ppo = make(method="ppo", iterations=4)
     ppo.iteration = 3
-    assert ppo._set_rates()["eta_R"] == pytest.approx(ppo.cfg.baseline_lr * cosine_factor(3, 4, ppo.cfg.cosine_floor))
+    assert ppo.optim.set_rates(ppo.iteration, ppo.scale)["eta_R"] == pytest.approx(
+        ppo.cfg.baseline_lr * cosine_factor(3, 4, ppo.cfg.cosine_floor)
+    )
 
 
 def test_grpo_uses_its_group_advantages_without_a_second_normalisation(make):
@@ -176,7 +178,7 @@ def test_opsd_m_ties_are_broken_at_random(make):
         plans, _ = tr.plan()
         raw = SimpleNamespace(success=np.zeros(tr.num_envs, dtype=bool))  # every pair tied (only .success is read)
         a = next(p.prompt for p in plans if p.task == 0 and p.condition == "opsd-a")
-        teachers = tr.opsd_m_teachers(raw, plans)
+        teachers = tr.schedule.choose_teachers(raw, plans, {})
         picked.add(teachers[0] == a)
     assert picked == {True, False}
 
@@ -201,7 +203,7 @@ def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
     ]
     for i in range(3):
         tr.iteration = other.iteration = i
-        assert tr._shuffle_roles(markers) == other._shuffle_roles(markers)
+        assert tr.schedule.shuffle_roles(markers, i) == other.schedule.shuffle_roles(markers, i)
 
 
 def test_scaled_presets_keep_the_papers_rate_ratio_and_the_gate_rule():

@@ -1,4 +1,4 @@
-"""What one iteration carries: the raw rollouts (per sample and per chunk x env) and the flat batch B the updates
+"""What one iteration carries: each env's plan, the raw rollouts (per sample and per chunk x env) and the flat batch B the updates
 read; rollout waves joined into one rollout."""
 
 from __future__ import annotations
@@ -8,6 +8,16 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 from torch import Tensor
+
+
+@dataclass
+class EnvPlan:
+    """What one env does this iteration."""
+
+    task: int  # index into cfg.tasks
+    prompt: str
+    is_student: bool  # its samples are distilled (and alpha_S-scaled in the actor term)
+    condition: str  # teacher | student | rl | opsd-a | opsd-b ...
 
 
 @dataclass

@@ -11,6 +11,7 @@ from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TRAINING_TASKS
 from mosar.envs.suite import check_tasks, get_suite, train_prompts
 from mosar.method.gate import GateConfig, tau_lo_from_budget
+from mosar.method.methods import TrainingMethod, method_of
 from mosar.rl.rewards import check_grasp_bonus
 
 Method = Literal["mosar", "ppo", "grpo", "opsd-s", "opsd-m"]
@@ -198,31 +199,17 @@ class TrainConfig:
             raise ValueError(
                 f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train"
             )
-        if self.ablation == "shared-optimizer" and self.rl_freeze:
-            raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
-        if self.rl_advantage == "group" and self.method != "mosar":
-            raise ValueError(
-                f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {self.method!r} "
-                f"{'has them already' if self.method == 'grpo' else 'does not take it (use method grpo)'}"
-            )
-        if self.rl_advantage == "group" and self.ablation == "no-rl":
-            raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
         if self.advantage_control == "shuffle" and not self.group_advantages:
             raise ValueError(
                 f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
-                f"(use 'random'{', or rl_advantage group' if self.method == 'mosar' else ''})"
+                f"(use 'random'{self.training_method.shuffle_hint})"
             )
+        self.training_method.validate()  # the options this method does not take (mosar.method.methods)
         if not self.drift_target > 0:
             raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
-        if self.teacher == "ratchet" and (self.method != "mosar" or self.teacher_selection == "auto"):
-            raise ValueError(
-                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
-                f"with teacher_selection hand only (got method {self.method!r}, teacher_selection "
-                f"{self.teacher_selection!r})"
-            )
         if not 0.0 <= self.teacher_ema_tau < 1.0:
             raise ValueError(f"teacher_ema_tau must be in [0, 1), got {self.teacher_ema_tau}")
-        if self.teacher != "auto" and self.method not in ("opsd-s", "opsd-m", "mosar"):
+        if self.teacher != "auto" and not self.uses_distillation:
             raise ValueError(
                 f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}"
             )
@@ -230,16 +217,13 @@ class TrainConfig:
             raise ValueError(f"rl_anchor must be a finite number >= 0, got {self.rl_anchor}")
         if self.rl_anchor > 0 and not self.uses_rl:
             raise ValueError(
-                f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.method!r}"
-                f"{'' if self.ablation == 'none' else ' (' + self.ablation + ')'} does not take"
+                f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.training_method.label} does not take"
             )
         if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
             raise ValueError(
                 f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
                 " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them"
             )
-        if self.ablation != "none" and self.method != "mosar":
-            raise ValueError(f"ablation {self.ablation!r} applies to method 'mosar', not {self.method!r}")
         if not self.tasks:
             raise ValueError("tasks is empty: train on at least one task")
         suite = get_suite(self.env_suite)  # its catalogue only: no env starts here
@@ -247,32 +231,15 @@ class TrainConfig:
         for name in ("workers", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
-        if self.method in ("mosar", "opsd-s", "opsd-m") or self.rl_prompts == "train":
+        if self.training_method.needs_prompt_pool:
             for t in self.tasks:
                 train_prompts(suite, t)  # a training task needs its prompt pool
-        if self.method == "mosar":
-            if self.teacher_envs_per_task + sum(self.student_env_split) != self.envs_per_task:
-                raise ValueError(
-                    f"teacher envs {self.teacher_envs_per_task} + student split {self.student_env_split} != envs_per_task {self.envs_per_task}"
-                )
-            if len(self.student_env_split) != self.num_student_prompts:
-                raise ValueError(
-                    f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})"
-                )
-            if min(self.student_env_split) < 1 or self.teacher_envs_per_task < 1:
-                raise ValueError("every prompt condition needs at least one env")
-        if self.method == "opsd-m" and self.envs_per_task % 2:
-            raise ValueError(f"opsd-m splits a task's envs in halves; envs_per_task {self.envs_per_task} must be even")
         if self.teacher_selection == "auto" and self.rl_advantage == "group":  # exploration deals prompts env by env
             raise ValueError(
                 "teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
                 "rl_advantage 'group': use one of them"
             )
         if self.teacher_selection == "auto":
-            if self.method != "mosar":
-                raise ValueError(
-                    f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {self.method!r} has none"
-                )
             if self.teacher_explore_iterations < 1 or self.teacher_explore_iterations >= self.iterations:
                 raise ValueError(
                     f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}"
@@ -320,18 +287,8 @@ class TrainConfig:
             )
         if self.group_advantages and self.envs_per_task % self.grpo_group_size:
             raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
-        if self.group_advantages and self.method == "mosar" and self.teacher_envs_per_task % self.grpo_group_size:
-            raise ValueError(
-                f"grpo groups of {self.grpo_group_size} must divide teacher_envs_per_task {self.teacher_envs_per_task}:"
-                " a group holds one prompt condition (the teacher's, or the students')"
-            )
         if self.rollout_waves < 1:
             raise ValueError(f"rollout_waves must be >= 1, got {self.rollout_waves}")
-        if self.baseline_controller and self.method not in ("ppo", "grpo"):
-            raise ValueError(
-                f"baseline_controller scales PPO's / GRPO's step size; method {self.method!r} "
-                f"{'has its controller already' if self.method == 'mosar' else 'takes no RL step'}"
-            )
         for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -345,25 +302,30 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {v}")
 
     @property
+    def training_method(self) -> TrainingMethod:
+        """The method object (mosar.method.methods) that supplies what this method runs."""
+        return method_of(self)
+
+    @property
     def uses_rl(self) -> bool:
-        return self.method in ("mosar", "ppo", "grpo") and self.ablation != "no-rl"
+        return self.training_method.uses_rl
 
     @property
     def uses_distillation(self) -> bool:
-        return self.method in ("mosar", "opsd-s", "opsd-m")
+        return self.training_method.uses_distillation
 
     @property
     def frozen_teacher(self) -> bool:
         """Whether the teacher targets come from the frozen base rather than the current policy (sg[pi_theta],
         Eq. 1). The paper's OPSD baselines distill the frozen base; MOSAR, the current policy."""
         return self.uses_distillation and (
-            self.teacher == "frozen" or (self.teacher == "auto" and self.method != "mosar")
+            self.teacher == "frozen" or (self.teacher == "auto" and self.training_method.auto_teacher_frozen)
         )
 
     @property
     def group_advantages(self) -> bool:
         """Whether the RL step's advantage is GRPO's group-standardised episode success (App. A.5) rather than GAE."""
-        return self.uses_rl and (self.method == "grpo" or self.rl_advantage == "group")
+        return self.training_method.group_advantages
 
     @property
     def group_size(self) -> int:
@@ -374,9 +336,7 @@ class TrainConfig:
     def uses_controller(self) -> bool:
         """Whether the step-size controller sets s each iteration: MOSAR's RL step (App. A.3; not in the
         shared-optimizer ablation), PPO / GRPO with ``baseline_controller``."""
-        if not self.uses_rl:
-            return False
-        return self.ablation != "shared-optimizer" if self.method == "mosar" else self.baseline_controller
+        return self.training_method.uses_controller
 
     @property
     def uses_value(self) -> bool:

@@ -9,7 +9,6 @@ import torch
 from torch import nn
 
 from mosar.constants import AdamWConfig
-from mosar.rl.schedule import cosine_factor
 
 ParamGroups = Sequence[dict]
 
@@ -78,65 +77,48 @@ def rms_gradient(optimizer: torch.optim.AdamW) -> float:
 
 
 class Optimizers:
-    """The AdamW states of ``Trainer`` and the step sizes of each iteration (a mixin): MOSAR's two
-    separate states psi_R / psi_D (Alg. 1), or one shared (App. C.1), or a baseline's one."""
+    """The AdamW states of a run and the step sizes of each iteration: MOSAR's two separate states psi_R / psi_D
+    (Alg. 1), or one shared (App. C.1), or a baseline's one; which, and their rates, the method says
+    (mosar.method.methods)."""
 
-    def _groups(self):
-        pol = [p for n, p in self.policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
-        val = list(self.policy.value_head.parameters())
-        return pol, val
-
-    def _build_optimizers(self) -> None:
-        cfg = self.cfg
-        pol, val = self._groups()
+    def __init__(self, cfg, method, policy) -> None:
+        self.cfg, self.method = cfg, method
+        pol = [p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
+        val = list(policy.value_head.parameters())
         adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
-        kept_out = {id(p) for g in cfg.rl_freeze for p in self.policy.parameter_groups()[g]}
+        kept_out = {id(p) for g in cfg.rl_freeze for p in policy.parameter_groups()[g]}
         rl_groups = [
             {"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}
         ]  # rl_freeze: not moved by U_R
         if cfg.uses_value:
-            rl_groups.append(
-                {"params": val, "lr_scale": cfg.value_lr / (cfg.eta_0 if cfg.method == "mosar" else cfg.baseline_lr)}
-            )
-        self.opt_r = self.opt_d = None
-        if cfg.method == "mosar":
-            if cfg.uses_rl:
-                self.opt_r = make_adamw(rl_groups, cfg.eta_0, adam)
-            if cfg.ablation == "shared-optimizer":
-                self.opt_d = self.opt_r  # one AdamW state fed by both steps (App. C.1)
-            else:
-                self.opt_d = make_adamw([{"params": pol}], cfg.eta_0, adam)
-        elif cfg.method in ("ppo", "grpo"):
-            self.opt_r = make_adamw(rl_groups, cfg.baseline_lr, adam)
-        else:  # opsd-s / opsd-m
-            self.opt_d = make_adamw([{"params": pol}], cfg.baseline_lr, adam)
+            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / method.rl_rate})
+        self.opt_r, self.opt_d = method.optimizers(rl_groups, pol, adam)
+        self.step_sizes: dict[str, float] = {}
 
-    def _set_rates(self) -> dict:
-        """The step sizes of this iteration. MOSAR: eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0
-        with c_i a cosine over ``cosine_iterations`` scheduled iterations (App. A.3); the
-        shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller (App. C.1). Baselines: one rate,
-        a cosine from ``baseline_lr`` over the run's own ``iterations`` (App. A.5: "a cosine learning
-        rate starting from 5e-6" for the 20 iterations they train); with ``baseline_controller``, s ``baseline_lr``
-        (the controller sets the rate, as it sets MOSAR's eta_R: a cosine under it would halve the mean step and
-        leave a tenth at the end, where the controller's cap stops it making up the loss)."""
-        cfg, i = self.cfg, self.iteration
-        if cfg.method == "mosar":
-            c = cosine_factor(i, cfg.cosine_iterations, cfg.cosine_floor)
-            if cfg.ablation == "shared-optimizer":
-                eta_r, eta_d = cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0
-            else:
-                eta_r, eta_d = self.scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0
-        elif (
-            cfg.uses_controller
-        ):  # baseline_controller: s baseline_lr, the controller in place of the cosine (as eta_R)
-            c = 1.0
-            eta_r = eta_d = cfg.baseline_lr * self.scale
-        else:
-            c = cosine_factor(i, cfg.iterations, cfg.cosine_floor)
-            eta_r = eta_d = cfg.baseline_lr * c
+    def set_rates(self, iteration: int, scale: float) -> dict:
+        """The step sizes of iteration ``iteration`` with the controller's ``scale``: ``eta_R``, ``eta_D`` (0 for a
+        step the method does not take) and the cosine factor."""
+        eta_r, eta_d, c = self.method.rates(iteration, scale)
         self.step_sizes = {
             "eta_R": eta_r if self.opt_r is not None else 0.0,
             "eta_D": eta_d if self.opt_d is not None else 0.0,
             "cosine": c,
         }
         return self.step_sizes
+
+    @property
+    def shared(self) -> bool:
+        """One AdamW state serves both steps (the shared-optimizer ablation)."""
+        return self.opt_r is not None and self.opt_r is self.opt_d
+
+    def state_dict(self) -> dict:
+        return {
+            "opt_r": self.opt_r.state_dict() if self.opt_r is not None else None,
+            "opt_d": self.opt_d.state_dict() if self.opt_d is not None and not self.shared else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["opt_r"] is not None:
+            self.opt_r.load_state_dict(state["opt_r"])
+        if state["opt_d"] is not None:
+            self.opt_d.load_state_dict(state["opt_d"])

@@ -18,7 +18,7 @@ import torch
 
 from mosar.flow.sampling import euler_sample
 from mosar.method.config import TrainConfig
-from mosar.method.schedule import EnvPlan
+from mosar.method.batch import EnvPlan
 from mosar.method.batch import Rollout
 from mosar.method.trainer import Trainer
 from mosar.policy.act import obs_to_torch

@@ -6,12 +6,14 @@ teacher targets regenerated at theta_{i+1/2} and a distillation step U_D with it
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
+from rich.console import Console
 from torch import Tensor
 
 from mosar.policy.act import executed_steps, obs_to_torch
@@ -24,16 +26,17 @@ from mosar.flow.distill import (
 from mosar.flow.sampling import euler_sample, transition_logprob
 from mosar.io import check_writable_dir
 from mosar.method.anchor import Anchor
-from mosar.method.batch import Batch, Rollout, concat_rollouts
-from mosar.method.checkpointing import Checkpointing, SignalGuard
+from mosar.method.batch import Batch, EnvPlan, Rollout, concat_rollouts
+from mosar.method.checkpointing import RunDir, SignalGuard, check_same_config, progress_bar, report_line
 from mosar.method.config import TrainConfig
-from mosar.method.schedule import EnvPlan, Schedule
+from mosar.method.schedule import PromptSchedule, owned_envs
 from mosar.method.teacher_update import HeldTeacher
 from mosar.method.dist import (
     all_reduce_max,
     all_reduce_min,
     all_reduce_sum,
     average_gradients,
+    barrier,
     init_from_env,
     mean_over_ranks,
     normalize_over_ranks,
@@ -41,6 +44,8 @@ from mosar.method.dist import (
 from mosar.method.drift import Probe, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
+from mosar.io import exclusive_dir
+from mosar.policy.checkpoint import load_matching_state
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import sample_actions_hybrid
 from mosar.rl.advantages import (
@@ -49,7 +54,6 @@ from mosar.rl.advantages import (
     gae,
     grpo_advantages,
     mixed_group_mask,
-    scale_actor_advantages,
     shuffle_within_groups,
 )
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
@@ -66,9 +70,13 @@ class NonFiniteLoss(FloatingPointError):
     """Raised when a loss is NaN or infinite; the last good checkpoint is kept."""
 
 
-class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
+class Trainer:
+    """One run of a method (``cfg.method``, mosar.method.methods): its policy, envs and the pieces it is composed
+    of (the prompt schedule, the AdamW states, the gate, the held teacher, the RL anchor, the run directory)."""
+
     def __init__(self, cfg: TrainConfig, envs=None, progress: bool = True) -> None:
         self.cfg = cfg
+        self.method = cfg.training_method  # what differs between MOSAR, PPO, GRPO, OPSD-S, OPSD-M
         self.rank, self.world = init_from_env()  # torchrun: data-parallel learners (mosar.method.dist)
         self.progress = progress and self.rank == 0
         self._guard = SignalGuard()
@@ -100,22 +108,25 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         # the benchmark (its tasks, prompt pools and envs), behind the policy's state / action normalisation if any
         self.suite = normalized(get_suite(cfg.env_suite, self.env_config), getattr(self.policy, "normalization", None))
         check_policy_fits(self.suite, self.policy)
-        self.prompt_sets = {t: self.suite.task(t).prompts for t in cfg.tasks}
-        self.teacher_prompts = [self.suite.task(t).instructions["specific"] for t in cfg.tasks]  # p_T of each task
+        self.schedule = PromptSchedule(cfg, self.method, self.suite)  # each iteration's prompts and roles
+        self.teacher_prompts = self.schedule.teacher_prompts  # p_T of each task
+        self.anchor = (
+            Anchor(self.reference, self.teacher_prompts, cfg.anchor_prompt, cfg.anchor_scope, self.device)
+            if cfg.rl_anchor > 0
+            else None
+        )
         self.gate = TaskGate(cfg.gate)
-        self.selector = self._make_selector() if cfg.teacher_selection == "auto" else None
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
         self.gen = torch.Generator().manual_seed(cfg.seed + 7919 * self.rank)  # each rank its own sampler noise
-        self.np_rng = np.random.default_rng([cfg.seed, 17])
-        self._build_optimizers()
-        self._set_rates()
+        self.optim = Optimizers(cfg, self.method, self.policy)
+        self.optim.set_rates(self.iteration, self.scale)
         self.group_size = cfg.group_size
         specs = []
         for k, task in enumerate(cfg.tasks):
             for j in range(cfg.envs_per_task):
                 specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
-        self.own = self._owned_envs(len(specs))  # this rank's envs (all of them in one process)
+        self.own = owned_envs(len(specs), cfg.envs_per_task, self.group_size, self.rank, self.world)  # this rank's
         self.logp_steps = (
             self.k_exec if cfg.logp_steps == "executed" else None
         )  # the PPO ratio's chunk steps (None: all H)
@@ -138,7 +149,30 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
         self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
-        self.writer = None
+        self.run_dir = RunDir(self.out, self.rank, self.world, cfg.tensorboard)
+        self.checkpointed_metrics: dict | None = None  # the record kept in the checkpoint resumed from
+
+    @property
+    def opt_r(self):
+        """psi_R, the RL step's AdamW state (None: the method takes no RL step)."""
+        return self.optim.opt_r
+
+    @property
+    def opt_d(self):
+        """psi_D, the distillation step's (the same object as psi_R in the shared-optimizer ablation)."""
+        return self.optim.opt_d
+
+    @property
+    def step_sizes(self) -> dict:
+        return self.optim.step_sizes
+
+    @property
+    def selector(self):
+        return self.schedule.selector
+
+    def plan(self) -> tuple[list[EnvPlan], dict[int, str]]:
+        """This iteration's prompt plan: per env its prompt and role, per task its teacher prompt."""
+        return self.schedule.plan(self.iteration)
 
     # ------------------------------------------------------------------ rollouts
     @torch.no_grad()
@@ -326,8 +360,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             actor_adv = -actor_adv
         elif cfg.advantage_control == "random":
             actor_adv = torch.randn(actor_adv.shape, generator=self.gen) * keep
-        if cfg.method == "mosar":
-            actor_adv = scale_actor_advantages(actor_adv, is_student, cfg.alpha_s)
+        actor_adv = self.method.actor_advantages(actor_adv, is_student)  # MOSAR: alpha_S on the students'
         dev = self.device
         batch = Batch(
             raw.vision,
@@ -370,13 +403,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             r_t = ts / tn if tn else float("nan")
             r_s = ss / sn if sn else float("nan")
             self.success_rates[k] = (r_t, r_s)
-            if cfg.method == "mosar" and tn == 0:  # auto teacher still exploring: nothing to distil, the gate waits
-                weights[k] = 0.0
-            elif cfg.method == "mosar":
-                w = self.gate.update(task, r_t, r_s)
-                weights[k] = 1.0 if cfg.ablation == "no-task-weights" else w
-            else:
-                weights[k] = 1.0
+            weights[k] = self.method.task_weight(self.gate, task, r_t, r_s, tn)  # MOSAR: the gate's; else 1
         return weights
 
     # ------------------------------------------------------------------ update steps
@@ -403,7 +430,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             )
             vprefix = prefix.detach() if cfg.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
-            anchor = self.anchor_loss(b, mb, prefix, prompts) if cfg.rl_anchor > 0 else None
+            anchor = self.anchor.loss(self.policy, b, mb, prefix, prompts, self.gen) if self.anchor else None
         actor = dual_clip_actor_loss(logp, b.logp[act], b.actor_adv[act], cfg.clip_eps, cfg.dual_clip)
         warmup = self.iteration < cfg.value_warmup  # value warm-up: the critic learns before the actor moves
         no_actor = warmup or len(act) == 0  # no actor gradient at all
@@ -526,18 +553,17 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             waves.append(self.rollout(wave_plans, episode=self.iteration * self.cfg.rollout_waves + w))
             plans += wave_plans
         raw = waves[0] if len(waves) == 1 else concat_rollouts(waves, self.num_envs)
-        if self.cfg.method == "opsd-m":
-            teachers = self.opsd_m_teachers(raw, plans)
+        teachers = self.schedule.choose_teachers(raw, plans, teachers)  # OPSD-M: the better prompt of its pair
         weights = self.update_gate(raw, plans)
         if self.selector is not None:
-            self.observe_teachers(raw, plans)
+            self.schedule.observe_teachers(raw, plans, self.iteration)
         return plans, teachers, raw, weights, self.build_batch(raw, plans)
 
     def iteration_step(self) -> dict:
         cfg = self.cfg
         times = {"rollout": 0.0, "rl": 0.0, "teacher_targets": 0.0, "distill": 0.0}
         t0 = time.perf_counter()
-        rates = self._set_rates()
+        rates = self.optim.set_rates(self.iteration, self.scale)
         plans, teachers, raw, weights, batch = self.collect()
         times["rollout"] = time.perf_counter() - t0
         if (
@@ -630,10 +656,7 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
                     }
                 )
             metrics[f"{task}/w"] = weights[k]
-        if cfg.method in (
-            "ppo",
-            "grpo",
-        ):  # the one prompt each task rolled out (--rl-prompts train draws one per iteration)
+        if self.method.reports_rl_prompt:  # the one prompt each task rolled out (--rl-prompts train draws one each)
             n = len(plans) // cfg.rollout_waves
             if cfg.rollout_waves == 1:
                 metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
@@ -679,6 +702,103 @@ class Trainer(Checkpointing, Schedule, Optimizers, Anchor):
             return {}
         sums = all_reduce_sum(torch.tensor([[float(np.sum(logs.get(k, []))), len(logs.get(k, []))] for k in keys]))
         return {k: s / n for k, (s, n) in zip(keys, sums.tolist()) if n}
+
+    # ------------------------------------------------------------------ state, checkpoints and the run loop
+    def state_dict(self, metrics: dict | None = None) -> dict:
+        """What a checkpoint holds besides the weights; ``metrics``: the record of the iteration just finished,
+        kept so that resume can restore its log line."""
+        return {
+            "iteration": self.iteration,
+            "scale": self.scale,
+            "gate": self.gate.state_dict(),
+            **self.optim.state_dict(),  # opt_r, opt_d
+            "gen": self.gen.get_state(),
+            **self.schedule.state_dict(),  # np_rng, selector
+            "config": self.cfg.to_dict(),
+            "probe": self.probe.state_dict() if self.probe is not None else None,
+            "metrics": metrics,
+            "held_teacher": self.held_teacher.state_dict() if self.held_teacher is not None else None,
+        }
+
+    def load_state_dict(self, state: dict, rank_state: dict | None = None) -> None:
+        self.optim.load_state_dict(state)
+        self.gate.load_state_dict(state["gate"])
+        self.scale = state["scale"]
+        self.iteration = state["iteration"]
+        self.checkpointed_metrics = state.get("metrics")  # the last finished iteration's record (None: older ones)
+        self.gen.set_state(state["gen"])
+        self.schedule.load_state_dict(state)
+        self.probe = Probe.from_state(state["probe"]) if state.get("probe") else None
+        if self.held_teacher is not None:  # the ratchet's snapshot / the EMA, as the interrupted run held it
+            self.held_teacher.load_state_dict(state["held_teacher"])
+        if rank_state is not None:  # data-parallel: this rank's own sampler and probe
+            self.gen.set_state(rank_state["gen"])
+            self.probe = Probe.from_state(rank_state["probe"]) if rank_state.get("probe") else None
+
+    def save(self, metrics: dict | None = None) -> Path:
+        """Atomic checkpoint of iteration ``self.iteration`` (mosar.method.checkpointing.RunDir)."""
+        cfg = self.cfg
+        meta = {
+            "kind": "posttrained",
+            "method": cfg.method,
+            "ablation": cfg.ablation,
+            "iteration": self.iteration,
+            "seed": cfg.seed,
+            "train_config": cfg.to_dict(),
+            "base": cfg.checkpoint,
+        }
+        rank_state = {"gen": self.gen.get_state(), "probe": self.probe.state_dict() if self.probe is not None else None}
+        state = self.state_dict(metrics) if self.rank == 0 else {}
+        return self.run_dir.save(self.iteration, self.policy, meta, state, rank_state)
+
+    def load(self) -> bool:
+        """Resume from out/latest if present (the newest intact kept iteration); returns whether it did."""
+        found = self.run_dir.load()
+        if found is None:
+            return False
+        d, state, weights, rank_state = found
+        check_same_config(self.out, self.cfg, state["config"])
+        load_matching_state(self.policy, weights, d)  # a renamed or missing tensor is refused, not skipped
+        self.load_state_dict(state, rank_state)
+        return True
+
+    def log(self, metrics: dict) -> None:
+        self.run_dir.log(metrics)
+
+    def run(self) -> list[dict]:
+        """Iterations to ``cfg.iterations``, each checkpointed and logged; resumes with ``cfg.resume``."""
+        console = Console()
+        self.out.mkdir(parents=True, exist_ok=True)
+        with exclusive_dir(self.out, "training run") if self.rank == 0 else contextlib.nullcontext():
+            if self.cfg.resume and self.load():
+                console.print(f"resumed {self.out} at iteration {self.iteration}")
+                if self.rank == 0:
+                    self.run_dir.repair_log(self.iteration, self.checkpointed_metrics, console)
+            elif (self.out / "latest").exists():
+                raise ValueError(
+                    f"{self.out} already holds a run; pass --resume to continue it or choose another --out"
+                )
+            else:
+                self.run_dir.start(self.cfg)
+            barrier()
+            history = []
+            bar = progress_bar(self.cfg.method, console, self.progress)
+            task = bar.add_task("train", total=self.cfg.iterations, completed=self.iteration)
+            with bar, self._guard:
+                while self.iteration < self.cfg.iterations:
+                    m = self.iteration_step()
+                    with self._guard.critical():  # a signal here waits until the checkpoint and its log line are in
+                        self.save(m)
+                        self.log(m)
+                    history.append(m)
+                    if self.rank == 0:
+                        bar.update(task, completed=self.iteration)
+                        console.print(report_line(m, self.cfg.tasks))
+            return history
+
+    def close(self) -> None:
+        self.envs.close()
+        self.run_dir.close()
 
 
 def train_to_end(cfg: TrainConfig, progress: bool = True) -> None:

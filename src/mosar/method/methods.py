@@ -1,0 +1,342 @@
+"""The methods as registered objects: what MOSAR, PPO, GRPO, OPSD-S and OPSD-M (and MOSAR's ablations) supply to the
+one iteration of Alg. 1 that ``Trainer`` runs: which steps run (U_R, U_D), the prompt plan of a task, the teacher
+of the distillation step, the task weight, the actor's advantage scaling, the AdamW states and their step sizes,
+and the checks of the options a method takes. Nothing outside this module branches on the method's name.
+
+A new method is a subclass registered in ``METHODS`` (and a value of ``TrainConfig.method``)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar
+
+import torch
+from torch import Tensor
+
+from mosar.data import PERTURBATION_TYPES
+from mosar.method.batch import EnvPlan, Rollout
+from mosar.method.dist import all_reduce_sum
+from mosar.method.gate import TaskGate
+from mosar.method.optim import make_adamw
+from mosar.rl.advantages import scale_actor_advantages
+from mosar.rl.schedule import cosine_factor
+
+if TYPE_CHECKING:  # annotations only: the config's properties ask the method, the schedule asks it for its plan
+    from mosar.method.config import TrainConfig  # cycle
+    from mosar.method.schedule import PromptSchedule  # cycle
+
+
+class TrainingMethod:
+    """The defaults: a method with neither step. Subclasses say what they run and supply its pieces."""
+
+    name: ClassVar[str]
+    distills: ClassVar[bool] = False  # U_D with teacher targets
+    rl: ClassVar[bool] = False  # U_R (PPO over the denoising chain)
+    auto_teacher_frozen: ClassVar[bool] = True  # what teacher 'auto' means: the frozen base (OPSD) or the policy
+    reports_rl_prompt: ClassVar[bool] = False  # log the prompt each task rolled out
+    takes_baseline_controller: ClassVar[bool] = False  # the drift controller on the baseline's rate
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+
+    @property
+    def label(self) -> str:
+        """The method as messages name it."""
+        return repr(self.cfg.method)
+
+    # ---------------------------------------------------------------- which steps run
+    @property
+    def uses_rl(self) -> bool:
+        return self.rl
+
+    @property
+    def uses_distillation(self) -> bool:
+        return self.distills
+
+    @property
+    def group_advantages(self) -> bool:
+        """Whether the RL step's advantage is GRPO's group-standardised episode score (App. A.5) rather than GAE."""
+        return False
+
+    @property
+    def uses_controller(self) -> bool:
+        """Whether the step-size controller sets s each iteration."""
+        return False
+
+    @property
+    def needs_prompt_pool(self) -> bool:
+        """Whether a task's training prompts are drawn (a task without a pool is refused)."""
+        return self.distills
+
+    @property
+    def rl_rate(self) -> float:
+        """The RL step's base rate (the value head's rate is a multiple of it)."""
+        return self.cfg.baseline_lr
+
+    # ---------------------------------------------------------------- checks
+    def validate(self) -> None:
+        """Refuse the options this method does not take (the generic checks are ``TrainConfig``'s)."""
+        cfg = self.cfg
+        if cfg.rl_advantage == "group":
+            raise ValueError(
+                f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {cfg.method!r} "
+                f"{self.group_advantage_note}"
+            )
+        if cfg.ablation != "none":
+            raise ValueError(f"ablation {cfg.ablation!r} applies to method 'mosar', not {cfg.method!r}")
+        if cfg.teacher == "ratchet":
+            raise ValueError(
+                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
+                f"with teacher_selection fixed only (got method {cfg.method!r}, teacher_selection "
+                f"{cfg.teacher_selection!r})"
+            )
+        if cfg.teacher_selection == "auto":
+            raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {cfg.method!r} has none")
+        if cfg.baseline_controller and not self.takes_baseline_controller:
+            raise ValueError(
+                f"baseline_controller scales PPO's / GRPO's step size; method {cfg.method!r} takes no RL step"
+            )
+
+    group_advantage_note: ClassVar[str] = "does not take it (use method grpo)"
+    shuffle_hint: ClassVar[str] = ""  # what to use instead of advantage_control shuffle
+
+    # ---------------------------------------------------------------- one iteration's pieces
+    def plan_task(self, sched: PromptSchedule, k: int, task: str, iteration: int) -> tuple[list[EnvPlan], str | None]:
+        """Alg. 1 line 1 for task ``k``: every env's prompt and role, and the task's teacher prompt (None: none)."""
+        raise NotImplementedError
+
+    def choose_teachers(
+        self, sched: PromptSchedule, raw: Rollout, plans: list[EnvPlan], teachers: dict[int, str]
+    ) -> dict[int, str]:
+        """The teacher prompts of the distillation step once the rollouts are in (default: the plan's)."""
+        return teachers
+
+    def task_weight(self, gate: TaskGate, task: str, r_t: float, r_s: float, teacher_episodes: float) -> float:
+        """w_k held during the update (Alg. 1 lines 5-7): 1 unless the method gates its tasks."""
+        return 1.0
+
+    def actor_advantages(self, adv: Tensor, is_student: Tensor) -> Tensor:
+        """The actor's advantages as the RL loss takes them (default: unchanged)."""
+        return adv
+
+    def optimizers(
+        self, rl_groups: list[dict], distill_params: list, adam
+    ) -> tuple[torch.optim.AdamW | None, torch.optim.AdamW | None]:
+        """``(psi_R, psi_D)``: the AdamW states of the steps that run (None where a step does not)."""
+        opt_r = make_adamw(rl_groups, self.cfg.baseline_lr, adam) if self.uses_rl else None
+        opt_d = make_adamw([{"params": distill_params}], self.cfg.baseline_lr, adam) if self.uses_distillation else None
+        return opt_r, opt_d
+
+    def rates(self, iteration: int, scale: float) -> tuple[float, float, float]:
+        """``(eta_R, eta_D, c)`` of this iteration. Baselines: one rate, a cosine from ``baseline_lr`` over the run's
+        own ``iterations`` (App. A.5: "a cosine learning rate starting from 5e-6" for the 20 iterations they train)."""
+        cfg = self.cfg
+        c = cosine_factor(iteration, cfg.iterations, cfg.cosine_floor)
+        return cfg.baseline_lr * c, cfg.baseline_lr * c, c
+
+
+class PPO(TrainingMethod):
+    """PPO over the denoising chain (App. A.5): every env of a task under one prompt (a training prompt drawn per
+    iteration, or the teacher prompt), GAE advantages from the value head."""
+
+    name = "ppo"
+    rl = True
+    reports_rl_prompt = True
+    takes_baseline_controller = True
+
+    @property
+    def uses_controller(self) -> bool:
+        return self.cfg.baseline_controller  # a trust region on the measured drift (not in the paper)
+
+    @property
+    def needs_prompt_pool(self) -> bool:
+        return self.cfg.rl_prompts == "train"
+
+    def plan_task(self, sched, k, task, iteration):
+        cfg = self.cfg
+        if cfg.rl_prompts == "teacher":
+            prompt = sched.teacher_prompts[k]
+        else:
+            pool = [p.text for p in sched.prompt_sets[task].train]
+            prompt = pool[int(sched.np_rng.integers(len(pool)))]
+        return [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task, None
+
+    def rates(self, iteration, scale):
+        if self.uses_controller:  # s baseline_lr: the controller in place of the cosine (as MOSAR's eta_R)
+            return self.cfg.baseline_lr * scale, self.cfg.baseline_lr * scale, 1.0
+        return super().rates(iteration, scale)
+
+
+class GRPO(PPO):
+    """PPO's step on GRPO's group advantages: k rollouts of one initial state, standardised (App. A.5)."""
+
+    name = "grpo"
+    group_advantage_note = "has them already"
+
+    @property
+    def group_advantages(self) -> bool:
+        return True
+
+
+class OPSDS(TrainingMethod):
+    """OPSD-S (App. A.5): every env under the task's vague instruction, relabelled by the frozen base under the
+    specific one."""
+
+    name = "opsd-s"
+    distills = True
+
+    def plan_task(self, sched, k, task, iteration):
+        teacher = sched.teacher_prompts[k]
+        return [EnvPlan(k, sched.instructions[task]["vague"], True, "student")] * self.cfg.envs_per_task, teacher
+
+
+class OPSDM(OPSDS):
+    """OPSD-M (App. A.5): one perturbation type per iteration, its two training prompts on half the envs each; the
+    one with the higher rollout success teaches, the other learns."""
+
+    name = "opsd-m"
+
+    def validate(self) -> None:
+        super().validate()
+        if self.cfg.envs_per_task % 2:
+            raise ValueError(
+                f"opsd-m splits a task's envs in halves; envs_per_task {self.cfg.envs_per_task} must be even"
+            )
+
+    def plan_task(self, sched, k, task, iteration):
+        ptype = PERTURBATION_TYPES[int(sched.np_rng.integers(len(PERTURBATION_TYPES)))]
+        a, b = [p.text for p in sched.prompt_sets[task].train if p.type == ptype][:2]
+        half = self.cfg.envs_per_task // 2
+        return [EnvPlan(k, a, True, "opsd-a")] * half + [EnvPlan(k, b, True, "opsd-b")] * half, None
+
+    def choose_teachers(self, sched, raw, plans, teachers):
+        teachers = {}
+        for k in range(len(self.cfg.tasks)):
+            by = {}
+            for cond in ("opsd-a", "opsd-b"):
+                ids = [i for i, p in enumerate(plans) if p.task == k and p.condition == cond]
+                hits, n = all_reduce_sum(torch.tensor([float(raw.success[ids].sum()), len(ids)])).tolist()
+                by[cond] = (hits / n, plans[ids[0]].prompt, ids)
+            if by["opsd-a"][0] == by["opsd-b"][0]:  # a tie: broken at random with the run's generator
+                best = ("opsd-a", "opsd-b")[int(sched.np_rng.integers(2))]
+            else:
+                best = "opsd-a" if by["opsd-a"][0] > by["opsd-b"][0] else "opsd-b"
+            teachers[k] = by[best][1]
+            for i in by[best][2]:
+                plans[i] = EnvPlan(k, plans[i].prompt, False, "opsd-teacher")
+        return teachers
+
+
+class MOSAR(TrainingMethod):
+    """MOSAR (Alg. 1): per task a teacher prompt on ``teacher_envs_per_task`` envs and M student prompts on the rest,
+    the RL step on all of them (alpha_S on the students' advantages), the distillation step on the students' with the
+    gate's task weights, separate AdamW states, eta_R set by the controller and eta_D by a cosine. Its ablations
+    (Table 7) are options of this method: ``shared-optimizer``, ``no-task-weights``, ``no-rl``."""
+
+    name = "mosar"
+    distills = True
+    rl = True
+    auto_teacher_frozen = False  # the current policy teaches (sg[pi_theta], Eq. 1)
+    shuffle_hint = ", or rl_advantage group"
+
+    @property
+    def label(self) -> str:
+        return repr(self.name) + ("" if self.cfg.ablation == "none" else f" ({self.cfg.ablation})")
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.cfg.ablation != "no-rl"
+
+    @property
+    def group_advantages(self) -> bool:
+        return self.uses_rl and self.cfg.rl_advantage == "group"
+
+    @property
+    def uses_controller(self) -> bool:
+        return self.uses_rl and self.cfg.ablation != "shared-optimizer"  # App. A.3; not in App. C.1's ablation
+
+    @property
+    def rl_rate(self) -> float:
+        return self.cfg.eta_0
+
+    def validate(self) -> None:
+        cfg = self.cfg
+        if cfg.ablation == "shared-optimizer" and cfg.rl_freeze:
+            raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
+        if cfg.rl_advantage == "group" and cfg.ablation == "no-rl":
+            raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
+        if cfg.teacher == "ratchet" and cfg.teacher_selection == "auto":
+            raise ValueError(
+                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
+                f"with teacher_selection fixed only (got method {cfg.method!r}, teacher_selection "
+                f"{cfg.teacher_selection!r})"
+            )
+        if cfg.teacher_envs_per_task + sum(cfg.student_env_split) != cfg.envs_per_task:
+            raise ValueError(
+                f"teacher envs {cfg.teacher_envs_per_task} + student split {cfg.student_env_split} != envs_per_task "
+                f"{cfg.envs_per_task}"
+            )
+        if len(cfg.student_env_split) != cfg.num_student_prompts:
+            raise ValueError(
+                f"student_env_split {cfg.student_env_split} needs one entry per student prompt "
+                f"(M={cfg.num_student_prompts})"
+            )
+        if min(cfg.student_env_split) < 1 or cfg.teacher_envs_per_task < 1:
+            raise ValueError("every prompt condition needs at least one env")
+        if self.group_advantages and cfg.grpo_group_size >= 1 and cfg.teacher_envs_per_task % cfg.grpo_group_size:
+            raise ValueError(
+                f"grpo groups of {cfg.grpo_group_size} must divide teacher_envs_per_task {cfg.teacher_envs_per_task}:"
+                " a group holds one prompt condition (the teacher's, or the students')"
+            )
+        if cfg.baseline_controller:
+            raise ValueError(
+                f"baseline_controller scales PPO's / GRPO's step size; method {cfg.method!r} has its controller already"
+            )
+
+    def plan_task(self, sched, k, task, iteration):
+        cfg, sel = self.cfg, sched.selector
+        if sel is not None and sel.exploring(iteration):
+            # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
+            return [
+                EnvPlan(k, p, True, "explore") for p in sel.exploration_prompts(task, iteration, cfg.envs_per_task)
+            ], None
+        pool = sel.students(task) if sel is not None else [p.text for p in sched.prompt_sets[task].train]
+        students = [pool[i] for i in sched.np_rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
+        teacher = sel.teacher(task) if sel is not None else sched.teacher_prompts[k]
+        plans = [EnvPlan(k, teacher, False, "teacher")] * cfg.teacher_envs_per_task
+        for s, n in zip(students, cfg.student_env_split):
+            plans += [EnvPlan(k, s, True, "student")] * n
+        return plans, teacher
+
+    def task_weight(self, gate, task, r_t, r_s, teacher_episodes):
+        if teacher_episodes == 0:  # auto teacher still exploring: nothing to distil, the gate waits
+            return 0.0
+        w = gate.update(task, r_t, r_s)
+        return 1.0 if self.cfg.ablation == "no-task-weights" else w
+
+    def actor_advantages(self, adv, is_student):
+        return scale_actor_advantages(adv, is_student, self.cfg.alpha_s)
+
+    def optimizers(self, rl_groups, distill_params, adam):
+        opt_r = make_adamw(rl_groups, self.cfg.eta_0, adam) if self.uses_rl else None
+        if self.cfg.ablation == "shared-optimizer":
+            return opt_r, opt_r  # one AdamW state fed by both steps (App. C.1)
+        return opt_r, make_adamw([{"params": distill_params}], self.cfg.eta_0, adam)
+
+    def rates(self, iteration, scale):
+        """eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0 with c_i a cosine over ``cosine_iterations``
+        scheduled iterations (App. A.3); the shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller
+        (App. C.1)."""
+        cfg = self.cfg
+        c = cosine_factor(iteration, cfg.cosine_iterations, cfg.cosine_floor)
+        if cfg.ablation == "shared-optimizer":
+            return cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0, c
+        return scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0, c
+
+
+#: every method by ``TrainConfig.method``
+METHODS: dict[str, type[TrainingMethod]] = {m.name: m for m in (MOSAR, PPO, GRPO, OPSDS, OPSDM)}
+
+
+def method_of(cfg: TrainConfig) -> TrainingMethod:
+    """The method object of a configuration."""
+    return METHODS[cfg.method](cfg)
