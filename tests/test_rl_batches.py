@@ -118,7 +118,7 @@ def test_each_ppo_iteration_logs_the_prompt_it_rolled_out(make):
     tr = make(method="ppo", iterations=1)
     m = tr.iteration_step()
     assert set(m["rl_prompt"]) == set(tr.cfg.tasks)
-    assert all(m["rl_prompt"][t] in {p.text for p in tr.prompt_sets[t].train} for t in tr.cfg.tasks)
+    assert all(m["rl_prompt"][t] in {p.text for p in tr.schedule.prompt_sets[t].train} for t in tr.cfg.tasks)
     tr = make(method="ppo", rl_prompts="teacher", iterations=1)
     m = tr.iteration_step()
     assert m["rl_prompt"] == {t: tr.teacher_prompts[k] for k, t in enumerate(tr.cfg.tasks)}

@@ -143,9 +143,9 @@ class RunDir:
         older = sorted((d for d in self.out.glob("iter_*") if d.is_dir() and d not in named), reverse=True)
         return named + older
 
-    def load(self) -> tuple[Path, dict, dict, dict | None] | None:
-        """The newest intact kept iteration: its directory, trainer state, policy weights and this rank's own state
-        (None on rank 0); None when there is none to resume. A kept iteration whose files are missing, truncated or
+    def load(self) -> tuple[Path, dict, dict] | None:
+        """The newest intact kept iteration: its directory, trainer state and policy weights; None when there is none
+        to resume. A kept iteration whose files are missing, truncated or
         corrupted (checksums.json) is skipped, with a message, for the one before."""
         candidates = self.resume_candidates()
         if not candidates:
@@ -167,8 +167,11 @@ class RunDir:
             raise ValueError(f"cannot resume {self.out}: no kept iteration is intact ({'; '.join(problems)})")
         if problems:
             console.print(f"[yellow]resuming from {d.name} instead[/]")
-        mine = torch.load(d / f"rank{self.rank}_state.pt", weights_only=False) if self.rank > 0 else None
-        return d, state, weights, mine
+        return d, state, weights
+
+    def rank_state(self, d: Path) -> dict | None:
+        """This rank's own state kept beside checkpoint ``d`` (its sampler and probe); None on rank 0."""
+        return torch.load(d / f"rank{self.rank}_state.pt", weights_only=False) if self.rank > 0 else None
 
     def start(self, cfg: TrainConfig) -> None:
         """A new run: no log, the configuration written beside it."""

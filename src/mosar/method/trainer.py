@@ -756,10 +756,10 @@ class Trainer:
         found = self.run_dir.load()
         if found is None:
             return False
-        d, state, weights, rank_state = found
-        check_same_config(self.out, self.cfg, state["config"])
+        d, state, weights = found
+        check_same_config(self.out, self.cfg, state["config"])  # before anything is read into this run
         load_matching_state(self.policy, weights, d)  # a renamed or missing tensor is refused, not skipped
-        self.load_state_dict(state, rank_state)
+        self.load_state_dict(state, self.run_dir.rank_state(d))
         return True
 
     def log(self, metrics: dict) -> None:
