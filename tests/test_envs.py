@@ -10,6 +10,8 @@ from mosar.envs import EnvSpec, SerialEnvs, SubprocEnvs, TabletopEnv, make_envs
 from mosar.envs.expert import ScriptedExpert, run_expert_episode
 from mosar.envs.scenes import DISTRACTORS, TASKS, TRAINING_TASKS
 from mosar.envs.tabletop import ACTION_DIM, EnvConfig, layout_for_env, yaw_quat
+from mosar.policy.bases import PACKAGED_BASES
+from mosar.suites import SUITE
 
 
 @pytest.mark.parametrize("task", list(TASKS))
@@ -255,3 +257,9 @@ def test_worker_processes_match_serial():
     assert np.array_equal(outs[0].obs["external"], outs[1].obs["external"])
     assert np.array_equal(outs[0].obs["state"], outs[1].obs["state"])
     assert outs[1].obs["instruction"] == ["a", "b", "c"]
+
+
+def test_the_default_suite_is_the_packaged_bases():
+    """What a user pretrains, records or makes as a gym env with no --suite acts where the packaged bases do."""
+    assert {b.suite for b in PACKAGED_BASES} == {SUITE}
+    assert EnvConfig().suite == SUITE

@@ -182,7 +182,7 @@ def calibrate(
 
 
 def eval_cmd(
-    checkpoint: str = "",
+    checkpoint: str = "base",
     server: str = "",
     protocols: tuple[str, ...] = ("unseen",),
     out: str = "runs/eval",
@@ -202,13 +202,16 @@ def eval_cmd(
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
     --open-loop-steps: steps of each chunk executed before re-planning (default: the policy's own);
     --sampler euler|hybrid: the deterministic sampler (the paper's evaluation) or the rollouts' ODE-SDE one (J 3, nu 0.5);
+    --checkpoint: a run, a policy directory or a packaged base's name (default: base, the packaged base);
     --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
     --device auto|cpu|cuda[:i] (bf16 autocast on CUDA); --env-suite tabletop|package.module:factory: the
     benchmark (docs/envs.md)."""
     from mosar.eval.run import evaluate  # startup
 
     if not checkpoint and not server:
-        raise ValueError("pass --checkpoint RUN_OR_DIR or --server ws://HOST:PORT")
+        raise ValueError("pass --checkpoint RUN_OR_DIR_OR_BASE or --server ws://HOST:PORT")
+    if server:
+        checkpoint = ""  # the served policy is evaluated, not the default base
 
     if tasks and "ood" in protocols:
         raise ValueError(
@@ -237,7 +240,7 @@ def eval_cmd(
 
 
 def serve_cmd(
-    checkpoint: str,
+    checkpoint: str = "base",
     host: str = "127.0.0.1",
     port: int = 8000,
     num_steps: int | None = None,
@@ -249,6 +252,7 @@ def serve_cmd(
     text_cache: int = 1024,
 ) -> int:
     """Serve a policy over openpi's websocket protocol (openpi_client.WebsocketClientPolicy drives it; GET /healthz).
+    --checkpoint: a run, a policy directory or a packaged base's name (default: base, the packaged base);
     --num-steps: Euler steps (default: the checkpoint's training N, else 10); --device auto|cpu|cuda[:i];
     --max-connections: clients served at once (more are refused with close code 1013); --idle-timeout: seconds
     a client may stay silent before it is disconnected; --text-cache: prompts whose features are kept (LRU)."""

@@ -125,7 +125,7 @@ def env_id(task: str, suite: str = SUITE) -> str:
 
 def register_envs() -> None:
     """Register ``mosar/<Task>-vN`` for every task and suite version N (idempotent): ``-v1`` is suite v1 (the
-    packaged bases'), ``-v3`` the current one."""
+    packaged bases' and the default), ``-v3`` the newest."""
     for suite in SUITES:
         for task in TASKS:
             if env_id(task, suite) not in gymnasium.registry:

@@ -1,7 +1,7 @@
 """Versions of the built-in tabletop suite (a leaf module: the env builds them, a policy's config
 records the one it was trained on, every evaluation file the one it ran on).
 
-- ``v3`` (current): v2 with the weld engaging while the gripper is *closing* on an object both pads
+- ``v3`` (the newest): v2 with the weld engaging while the gripper is *closing* on an object both pads
   touch (the command drives the pads closer than they are: something blocks them; one control step), as
   OmniGibson's assisted grasp does, instead of only once the command has passed the object's width:
   a round object (the bowls) pinched slightly off-centre was squeezed out before the weld engaged.
@@ -9,7 +9,9 @@ records the one it was trained on, every evaluation file the one it ran on).
 - ``v2``: assisted grasp (a weld engages when the command squeezes below an object's width and both
   pads touch it), physics at 60 Hz, gripper opening rate-limited, an external camera that frames the
   workspace.
-- ``v1``: friction grasps only, physics at 240 Hz, the original wide external camera (base v4's suite).
+- ``v1`` (the default): friction grasps only, physics at 240 Hz, the original wide external camera: the suite of
+  every packaged base (mosar.policy.bases) and of every study, so what a new user pretrains, records, or makes as a
+  gym env acts where the packaged base does.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ SUITES: dict[str, dict] = {
     "v2": _V2,
     "v3": {**_V2, "engage": "closing", "assist_close_steps": 1},  # v2 but the engage rule: renders as v2
 }
-SUITE = "v3"  # the current version
+SUITE = "v1"  # the default: the packaged bases' suite (tests/test_envs.py checks they agree)
+LATEST_SUITE = "v3"  # the newest version
 LEGACY_SUITE = "v1"  # the suite of a checkpoint whose config names none (made before versions existed)
 
 
