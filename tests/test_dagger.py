@@ -29,7 +29,8 @@ CFG = BuiltinVLAConfig(image_size=32, width=64, prefix_layers=1, expert_layers=1
 
 
 def _env(render=True):
-    return TabletopEnv(TASK, EnvConfig(image_size=32), seed=4000, env_index=1, render=render)
+    """On suite v3, whose assisted grasp attaches what the gripper holds (the carry phase reads it)."""
+    return TabletopEnv(TASK, EnvConfig(image_size=32, suite="v3"), seed=4000, env_index=1, render=render)
 
 
 def _to_carrying(env):

@@ -34,7 +34,7 @@ def test_a_seed_gives_the_suites_layout_and_the_expert_succeeds_through_gym():
         "mosar/MustardInRightBin-v3", image_size=32, chunk_horizon=1, instruction="put the mustard in the right bin"
     )
     obs, _ = env.reset(seed=7)
-    ref = TabletopEnv("MustardInRightBin", EnvConfig(image_size=32), seed=7, env_index=0)
+    ref = TabletopEnv("MustardInRightBin", EnvConfig(image_size=32, suite="v3"), seed=7, env_index=0)
     np.testing.assert_array_equal(obs["external"], ref.reset()["external"])
     assert obs["instruction"] == "put the mustard in the right bin"
     again, _ = env.reset(seed=7)
