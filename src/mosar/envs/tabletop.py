@@ -5,7 +5,7 @@ hinge joints, two position-controlled fingers with bounded force).
 
 Suite versions (``EnvConfig.suite``; every evaluation file records the one it ran on):
 
-- ``v3`` (default): v2 with OmniGibson's engage rule — the weld engages once the command drives the
+- ``v3`` (the newest, ``mosar.suites.LATEST_SUITE``): v2 with OmniGibson's engage rule — the weld engages once the command drives the
   pads closer than they are (the gripper closes on something that blocks it) for ``assist_close_steps``
   (1) control step while both pads touch the object, instead of v2's "the command has squeezed below
   the object's width" (by then a bowl pinched off-centre had been squeezed out). Rendered as v2.
@@ -16,9 +16,9 @@ Suite versions (``EnvConfig.suite``; every evaluation file records the one it ra
   (``RELEASE_MARGIN``).
   Physics at 60 Hz (the paper's rate), and an external camera that frames the workspace (objects span
   several pixels at 64 x 64).
-- ``v1``: friction grasps only (nothing welded), physics at 240 Hz (MuJoCo's friction grasps of small
-  objects need finer steps), the original wide external camera. The v4 base was made on it; a checkpoint
-  records its suite and is evaluated on it.
+- ``v1`` (the default, ``mosar.suites.SUITE``): friction grasps only (nothing welded), physics at 240 Hz (MuJoCo's
+  friction grasps of small objects need finer steps), the original wide external camera; the suite of every
+  packaged base (v4, v9a) and every study. A checkpoint records its suite and is evaluated on it.
 
 Action: one control step is a normalised end-effector target ``a in [-1, 1]^5`` =
 (x, y, z, yaw, gripper); the gripper value maps linearly from -1 (fully open, 11 cm) to +1 (closed).

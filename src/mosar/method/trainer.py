@@ -413,7 +413,7 @@ class Trainer:
 
     def rl_step(self, b: Batch, mb: Tensor, first: bool) -> dict:
         """U_R: PPO on Eq. 10 over the minibatch (dual clip A4, clipped value loss, alpha_S); with
-        ``rl_anchor`` = beta > 0, plus beta times ``anchor_loss`` (not in the paper)."""
+        ``rl_anchor`` = beta > 0, plus beta times ``Anchor.loss`` (mosar.method.anchor; logged as ``anchor_loss``; not in the paper)."""
         cfg = self.cfg
         prompts = [b.prompts[i] for i in mb.tolist()]
         with autocast(self.device):  # bf16 on CUDA; the log-prob and the losses are fp32 (App. B.3)
