@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from mosar.method.config import SMOKE_TRAIN, TrainConfig
+from mosar.method.config import PRESETS, RUN_LABELS, SMOKE_TRAIN, TrainConfig, train_preset
 from mosar.method.trainer import NonFiniteLoss, Trainer
 
 
@@ -196,3 +196,11 @@ def test_first_minibatch_ratio_check_catches_off_policy_logprobs(tiny_base, tmp_
             tr.rl_step(batch, torch.arange(len(batch)), first=True)
     finally:
         tr.close()
+
+
+@pytest.mark.parametrize("size", list(PRESETS))
+def test_every_run_label_builds_at_every_size(size):
+    """`mosar train --preset SIZE:LABEL` is a valid configuration for every size and label (none refused)."""
+    for label in RUN_LABELS:
+        cfg = train_preset(f"{size}:{label}")
+        assert (cfg.method, cfg.ablation) == RUN_LABELS[label][:2]

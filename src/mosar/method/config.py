@@ -402,6 +402,7 @@ SMOKE_TRAIN = replace(
     stochastic_window=2,
     workers=0,
     tensorboard=False,
+    teacher_explore_iterations=1,  # of 2: every run label builds at this size (mosar-auto-teacher explores first)
 )
 
 PRESETS = {"paper-robolab": PAPER_ROBOLAB_TRAIN, "cpu": CPU_TRAIN, "smoke": SMOKE_TRAIN}
