@@ -48,7 +48,6 @@ def _learners(ranks: int, iterations: int = 3) -> float:
             "-m",
             "mosar",
             "train",
-            "--preset",
             "smoke",
             "--checkpoint",
             str(packaged_base()),

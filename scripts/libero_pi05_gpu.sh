@@ -28,7 +28,7 @@ mosar eval --checkpoint "$OUT/base" --out "$OUT/eval_base" "${EVAL[@]}"
 echo "[libero_pi05] base evaluated: $(( $(date +%s) - t0 )) s"
 # two MOSAR iterations on the first two tasks (their two training paraphrases as students; 56 chunks x 5 = 280 steps)
 TRAIN_TASKS=$(echo $TASKS | cut -d' ' -f1-2)
-mosar train --checkpoint "$OUT/base" --env-suite "$SUITE" --tasks $TRAIN_TASKS --preset paper-robolab \
+mosar train paper-robolab --checkpoint "$OUT/base" --env-suite "$SUITE" --tasks $TRAIN_TASKS \
   --envs-per-task 16 --teacher-envs-per-task 8 --student-env-split 4 4 --num-student-prompts 2 \
   --episode-chunks 56 --iterations 2 --device cuda --workers 16 --out "$OUT/mosar"
 echo "[libero_pi05] trained: $(( $(date +%s) - t0 )) s"

@@ -10,8 +10,8 @@ from dataclasses import replace
 
 import pytest
 
-from mosar.cli import main
-from mosar.method.config import TrainConfig, literal_choices
+from mosar.cli import main, parse_train_args
+from mosar.method.config import TrainConfig, literal_choices, train_preset
 from mosar.pretrain import PretrainConfig
 
 
@@ -223,3 +223,16 @@ def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(
 def test_every_pretrain_option_has_a_help_line():
     missing = fields_without_help(PretrainConfig)
     assert not missing, f"PretrainConfig fields without a help line: {missing}"
+
+
+def test_train_configurations_are_named_first_and_fields_override_them():
+    """`mosar train [NAME] [--FIELD VALUE]`: the name picks the defaults (cpu when none), a run label adds its method
+    and overrides, later fields override those; the old --preset option is refused with the new spelling."""
+    assert parse_train_args([]).config == train_preset("cpu")
+    smoke_ppo = parse_train_args(["smoke:ppo", "--iterations", "3"]).config
+    assert smoke_ppo == replace(train_preset("smoke:ppo"), iterations=3) and smoke_ppo.method == "ppo"
+    assert parse_train_args(["--method", "grpo"]).config == replace(train_preset("cpu"), method="grpo")
+    anchored = parse_train_args(["cpu:mosar-anchor", "--rl-anchor", "0.5"]).config
+    assert (anchored.rl_anchor, anchored.anchor_prompt) == (0.5, "teacher")  # the label's other override stays
+    with pytest.raises(ValueError, match="name the configuration first, as in 'mosar train smoke"):
+        parse_train_args(["--preset", "smoke"])

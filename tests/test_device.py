@@ -37,7 +37,6 @@ def test_train_refuses_a_missing_gpu_before_any_rollout(tiny_base, tmp_path, cap
 
     args = [
         "train",
-        "--preset",
         "smoke",
         "--checkpoint",
         tiny_base,

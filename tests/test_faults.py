@@ -203,7 +203,6 @@ def test_sigterm_during_training_keeps_the_checkpoint_and_resume_finishes(tiny_b
         "-m",
         "mosar.cli",
         "train",
-        "--preset",
         "smoke",
         "--checkpoint",
         tiny_base,
@@ -294,7 +293,6 @@ def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(
     code = main(
         [
             "train",
-            "--preset",
             "smoke",
             "--checkpoint",
             tiny_base,
@@ -316,7 +314,7 @@ def test_a_full_disk_during_training_ends_in_one_line_and_the_checkpoint_stands(
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run2" / "config.json"))
 
     monkeypatch.setattr(Trainer, "__init__", init)
-    code = main(["train", "--preset", "smoke", "--checkpoint", tiny_base, "--out", str(tmp_path / "run2")])
+    code = main(["train", "smoke", "--checkpoint", tiny_base, "--out", str(tmp_path / "run2")])
     err = capsys.readouterr().err
     assert code == 5 and "could not start: No space left on device" in err and "Traceback" not in err
     monkeypatch.setattr(Trainer, "__init__", real_init)

@@ -238,7 +238,6 @@ def test_cli_makes_imports_trains_and_serves_a_tiny_pi05(tokenizer_dir, tmp_path
     out = tmp_path / "run"
     args = [
         "train",
-        "--preset",
         "smoke",
         "--policy",
         "pi05",

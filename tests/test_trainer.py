@@ -200,7 +200,7 @@ def test_first_minibatch_ratio_check_catches_off_policy_logprobs(tiny_base, tmp_
 
 @pytest.mark.parametrize("size", list(PRESETS))
 def test_every_run_label_builds_at_every_size(size):
-    """`mosar train --preset SIZE:LABEL` is a valid configuration for every size and label (none refused)."""
+    """`mosar train SIZE:LABEL` is a valid configuration for every size and label (none refused)."""
     for label in RUN_LABELS:
         cfg = train_preset(f"{size}:{label}")
         assert (cfg.method, cfg.ablation) == RUN_LABELS[label][:2]

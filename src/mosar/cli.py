@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from mosar.method.config import PRESETS, TrainConfig, train_preset
+from mosar.method.config import PRESETS, RUN_LABELS, TrainConfig, train_preset
 from mosar.pretrain import PretrainConfig
 from mosar.policy.bases import PACKAGED_BASES
 from mosar.suites import SUITE
@@ -420,18 +420,6 @@ COMMANDS = {
 }
 
 
-def _pop_option(args: list[str], flag: str, default: str) -> str:
-    """Remove ``flag VALUE`` from ``args`` and return VALUE (or ``default``)."""
-    if flag not in args:
-        return default
-    i = args.index(flag)
-    if i + 1 >= len(args):
-        raise ValueError(f"{flag} needs a value")
-    value = args[i + 1]
-    del args[i : i + 2]
-    return value
-
-
 def _pi05_train_config(cfg, tokenizer: str, size: str):
     """``--policy pi05``: a MOSAR pi0.5 checkpoint is used as it is; a LeRobot pi05 directory is
     imported once into ``OUT/pi05_base`` (with ``--tokenizer``) and training starts from there."""
@@ -471,20 +459,52 @@ class TrainCommand:
     """--policy pi05 with LeRobot weights: the architecture size they were made at"""
 
 
-def train_main(argv: list[str]) -> int:
-    """``mosar train [--preset cpu|smoke|paper-robolab] [--FIELD VALUE ...]``: the preset sets the
-    defaults, every TrainConfig field is overridable."""
-    args = list(argv)
-    preset = _pop_option(args, "--preset", "cpu")  # which defaults tyro then parses against
-    default = train_preset(preset)
-    command = tyro.cli(
-        TrainCommand,
-        default=TrainCommand(config=default),
-        args=args,
+PRESET_HELP = {
+    "paper-robolab": "Table A1 as printed (4 B300 GPUs in the paper; far too slow on a CPU)",
+    "cpu": "scaled for a 2-core CPU, each change from Table A1 measured (docs/training.md#presets); the default",
+    "smoke": "seconds per iteration, for tests",
+}
+
+
+def train_presets() -> dict[str, TrainCommand]:
+    """Every named configuration ``mosar train`` starts from: each size preset (``cpu``, ``smoke``, ``paper-robolab``)
+    alone and with each run label (``cpu:mosar-anchor``: the preset with that label's method, ablation and overrides,
+    ``RUN_LABELS``)."""
+    names = [*PRESETS, *(f"{size}:{label}" for size in PRESETS for label in RUN_LABELS)]
+    return {name: TrainCommand(config=train_preset(name)) for name in names}
+
+
+def parse_train_args(argv: list[str]) -> TrainCommand:
+    """``mosar train [PRESET[:LABEL]] [--FIELD VALUE ...]``: the named configuration (default ``cpu``) sets the
+    defaults, every TrainConfig field is overridable (tyro's subcommands from defaults, as openpi's
+    ``overridable_config_cli``)."""
+    if "--preset" in argv:  # the option this replaced: say how it is written now, before any parsing
+        value = argv[argv.index("--preset") + 1] if argv.index("--preset") + 1 < len(argv) else "NAME"
+        raise ValueError(
+            f"--preset is gone: name the configuration first, as in 'mosar train {value} [--FIELD VALUE ...]'"
+        )
+    presets = train_presets()
+    descriptions = {
+        name: (
+            PRESET_HELP[name]
+            if name in PRESETS
+            else f"the {name.partition(':')[0]} preset, run label {name.partition(':')[2]}"
+        )
+        for name in presets
+    }
+    return tyro.cli(
+        tyro.extras.subcommand_type_from_defaults(presets, descriptions),
+        default=presets["cpu"],
+        args=argv,
         prog="mosar train",
-        description=f"Post-train a policy with MOSAR or a baseline (preset {preset!r}; --preset {'|'.join(PRESETS)} "
-        "sets the defaults below).",
+        description="Post-train a policy with MOSAR or a baseline: name a configuration (default cpu; SIZE:LABEL adds a "
+        "run label's method, ablation and overrides), then override any field.",
+        config=(tyro.conf.CascadeSubcommandArgs,),  # fields without a configuration name apply to the default
     )
+
+
+def train_main(argv: list[str]) -> int:
+    command = parse_train_args(argv)
     cfg, policy_kind, tokenizer, pi05_size = command.config, command.policy, command.tokenizer, command.pi05_size
     if policy_kind == "pi05":
         cfg = _pi05_train_config(cfg, tokenizer, pi05_size)

@@ -418,7 +418,7 @@ def legacy_config(saved: dict) -> dict:
     return saved
 
 
-#: every runnable configuration by name: label -> (TrainConfig.method, ablation, overrides). `mosar train --preset
+#: every runnable configuration by name: label -> (TrainConfig.method, ablation, overrides). `mosar train
 #: SIZE:LABEL` and `mosar study --methods LABEL` read this one table. The paper's methods and Table 7's ablations:
 PAPER_LABELS = {
     "ppo": ("ppo", "none", {}),
