@@ -6,11 +6,15 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import fields as dataclass_fields
 from dataclasses import replace
+from typing import get_args
 
 import pytest
 
-from mosar.cli import main, parse_train_args
+from mosar.cli import EvalCommand, Protocol, main, parse_train_args
+from mosar.eval.protocols import PROTOCOLS
+from mosar.eval.run import evaluate
 from mosar.method.config import TrainConfig, literal_choices, train_preset
 from mosar.pretrain import PretrainConfig
 
@@ -236,3 +240,9 @@ def test_train_configurations_are_named_first_and_fields_override_them():
     assert (anchored.rl_anchor, anchored.anchor_prompt) == (0.5, "teacher")  # the label's other override stays
     with pytest.raises(ValueError, match="name the configuration first, as in 'mosar train smoke"):
         parse_train_args(["--preset", "smoke"])
+
+
+def test_eval_offers_exactly_the_protocols_that_exist():
+    assert get_args(Protocol) == PROTOCOLS
+    fields = {f.name for f in dataclass_fields(EvalCommand)}
+    assert set(inspect.signature(evaluate).parameters) >= fields - {"checkpoint", "server", "protocols", "out"}

@@ -181,33 +181,53 @@ def calibrate(
     return 0
 
 
-def eval_cmd(
-    checkpoint: str = "base",
-    server: str = "",
-    protocols: tuple[str, ...] = ("unseen",),
-    out: str = "runs/eval",
-    trials: int | None = None,
-    reps: int | None = None,
-    prompts: str | None = None,
-    workers: int = 0,
-    tasks: tuple[str, ...] = (),
-    num_steps: int | None = None,
-    time_limit: int | None = None,
-    device: str = "cpu",
-    open_loop_steps: int | None = None,
-    sampler: str = "euler",
-    env_suite: str = "tabletop",
-) -> int:
-    """Evaluate a checkpoint on the paper's protocols (trained, unseen, ood, goal-swap, distractors, teacher, prompts).
-    --num-steps: Euler steps (default: the checkpoint's training N, else 10); --time-limit: control steps per episode;
-    --open-loop-steps: steps of each chunk executed before re-planning (default: the policy's own);
-    --sampler euler|hybrid: the deterministic sampler (the paper's evaluation) or the rollouts' ODE-SDE one (J 3, nu 0.5);
-    --checkpoint: a run, a policy directory or a packaged base's name (default: base, the packaged base);
-    --server ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint;
-    --device auto|cpu|cuda[:i] (bf16 autocast on CUDA); --env-suite tabletop|package.module:factory: the
-    benchmark (docs/envs.md)."""
+Protocol = Literal["trained", "unseen", "ood", "goal-swap", "distractors", "teacher", "prompts"]
+
+
+@dataclass(frozen=True)
+class EvalCommand:
+    """``mosar eval``: what to evaluate, on which protocols, and how the episodes run."""
+
+    checkpoint: str = "base"
+    """a run (its latest iteration), a policy directory or a packaged base's name (`mosar bases`; base: the packaged
+    base)"""
+    server: str = ""
+    """ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint"""
+    protocols: tuple[Protocol, ...] = ("unseen",)
+    """the paper's protocols (docs/evaluation.md); prompts: your own file (--prompts)"""
+    out: str = "runs/eval"
+    """evaluation directory (episodes.csv, summary.json, report.md); an interrupted evaluation resumes there"""
+    trials: int | None = None
+    """episodes per task of the ood / goal-swap / distractors / teacher protocols (default: each protocol's)"""
+    reps: int | None = None
+    """repetitions of each prompt of the trained / unseen / prompts protocols (default: each protocol's)"""
+    prompts: str | None = None
+    """a prompt file ({task: [{text, type}]}, YAML or JSON); adds the prompts protocol"""
+    workers: int = 0
+    """env worker processes (0: one per core)"""
+    tasks: tuple[str, ...] = ()
+    """training tasks to evaluate (default: all of the suite's)"""
+    num_steps: int | None = None
+    """Euler steps (default: the checkpoint's training N, else 10)"""
+    time_limit: int | None = None
+    """control steps per episode (default: the suite's)"""
+    device: str = "cpu"
+    """auto | cpu | cuda[:i] (bf16 autocast on CUDA)"""
+    open_loop_steps: int | None = None
+    """steps of each chunk executed before re-planning (default: the policy's own)"""
+    sampler: Literal["euler", "hybrid"] = "euler"
+    """euler: the deterministic sampler (the paper's evaluation) | hybrid: the rollouts' ODE-SDE one (J 3, nu 0.5)"""
+    env_suite: str = "tabletop"
+    """the benchmark: tabletop | package.module:factory (docs/envs.md)"""
+
+
+def eval_cmd(config: Annotated[EvalCommand, tyro.conf.arg(name="")] = EvalCommand()) -> int:
+    """Evaluate a checkpoint, or a policy behind a server, on the paper's protocols (trained, unseen, ood, goal-swap,
+    distractors, teacher, prompts); paired statistics come from `mosar report`."""
     from mosar.eval.run import evaluate  # startup
 
+    c = config
+    checkpoint, server, protocols, tasks, prompts = c.checkpoint, c.server, c.protocols, c.tasks, c.prompts
     if not checkpoint and not server:
         raise ValueError("pass --checkpoint RUN_OR_DIR_OR_BASE or --server ws://HOST:PORT")
     if server:
@@ -222,19 +242,19 @@ def eval_cmd(
     evaluate(
         checkpoint,
         protocols,
-        out,
-        trials,
-        reps,
+        c.out,
+        c.trials,
+        c.reps,
         prompts,
-        workers or None,
+        c.workers or None,
         tasks or None,
-        num_steps=num_steps,
-        time_limit=time_limit,
+        num_steps=c.num_steps,
+        time_limit=c.time_limit,
         server=server or None,
-        device=device,
-        open_loop_steps=open_loop_steps,
-        sampler=sampler,
-        env_suite=env_suite,
+        device=c.device,
+        open_loop_steps=c.open_loop_steps,
+        sampler=c.sampler,
+        env_suite=c.env_suite,
     )
     return 0
 
