@@ -95,7 +95,7 @@ def main() -> None:
             for g, params in groups.items():
                 for p in params:
                     p.requires_grad_(g in subset)
-            tr.optim = Optimizers(tr.cfg, tr.method, pol)
+            tr.optim = Optimizers(tr.cfg, pol)
             tr.optim.set_rates(tr.iteration, tr.scale)
             batch.actor_adv = adv
             gen = torch.Generator().manual_seed(3)

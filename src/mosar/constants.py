@@ -10,6 +10,16 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 
+def check_env_split(teacher_envs: int, student_split: tuple[int, ...], envs_per_task: int, num_students: int) -> None:
+    """A task's envs dealt as MOSAR deals them: the teacher's plus one count per student prompt, adding up."""
+    if teacher_envs + sum(student_split) != envs_per_task:
+        raise ValueError(
+            f"teacher envs {teacher_envs} + student split {student_split} != envs_per_task {envs_per_task}"
+        )
+    if len(student_split) != num_students:
+        raise ValueError(f"student_env_split {student_split} needs one entry per student prompt (M={num_students})")
+
+
 @dataclass(frozen=True)
 class GateConfig:
     """Constants of the gate (Table A1; REALM deltas in App. A.6)."""
@@ -140,15 +150,9 @@ class PaperConstants:
         return asdict(self)
 
     def __post_init__(self) -> None:
-        if self.teacher_envs_per_task + sum(self.student_env_split) != self.envs_per_task:
-            raise ValueError(
-                f"teacher envs {self.teacher_envs_per_task} + student split {self.student_env_split} "
-                f"!= envs_per_task {self.envs_per_task}"
-            )
-        if len(self.student_env_split) != self.num_student_prompts:
-            raise ValueError(
-                f"student_env_split {self.student_env_split} needs one entry per student prompt (M={self.num_student_prompts})"
-            )
+        check_env_split(
+            self.teacher_envs_per_task, self.student_env_split, self.envs_per_task, self.num_student_prompts
+        )
         if not 1 <= self.open_loop_steps <= self.chunk_horizon:
             raise ValueError(f"open_loop_steps must be in [1, H={self.chunk_horizon}], got {self.open_loop_steps}")
         if self.episode_chunks * self.open_loop_steps < self.time_limit_steps:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from functools import cache
+from functools import cache, cached_property
 from typing import Literal, get_args, get_origin, get_type_hints
 from dataclasses import asdict, dataclass, replace
 
@@ -301,9 +301,10 @@ class TrainConfig:
             if not v > 0:
                 raise ValueError(f"{name} must be > 0, got {v}")
 
-    @property
+    @cached_property
     def training_method(self) -> TrainingMethod:
-        """The method object (mosar.method.methods) that supplies what this method runs."""
+        """The method object (mosar.method.methods) that supplies what this method runs; made once per config (the
+        properties below, read in the rollout and update loops, ask it)."""
         return method_of(self)
 
     @property

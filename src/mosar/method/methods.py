@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, ClassVar
 import torch
 from torch import Tensor
 
+from mosar.constants import check_env_split
 from mosar.data import PERTURBATION_TYPES
 from mosar.method.batch import EnvPlan, Rollout
 from mosar.method.dist import all_reduce_sum
@@ -25,6 +26,13 @@ if TYPE_CHECKING:  # annotations only: the config's properties ask the method, t
     from mosar.method.schedule import PromptSchedule  # cycle
 
 
+def _ratchet_refusal(cfg: TrainConfig) -> str:
+    return (
+        "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR with "
+        f"teacher_selection fixed only (got method {cfg.method!r}, teacher_selection {cfg.teacher_selection!r})"
+    )
+
+
 class TrainingMethod:
     """The defaults: a method with neither step. Subclasses say what they run and supply its pieces."""
 
@@ -34,6 +42,8 @@ class TrainingMethod:
     auto_teacher_frozen: ClassVar[bool] = True  # what teacher 'auto' means: the frozen base (OPSD) or the policy
     reports_rl_prompt: ClassVar[bool] = False  # log the prompt each task rolled out
     takes_baseline_controller: ClassVar[bool] = False  # the drift controller on the baseline's rate
+    group_advantage_note: ClassVar[str] = "does not take it (use method grpo)"  # why rl_advantage group is refused
+    shuffle_hint: ClassVar[str] = ""  # what to use instead of advantage_control shuffle
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
@@ -84,20 +94,13 @@ class TrainingMethod:
         if cfg.ablation != "none":
             raise ValueError(f"ablation {cfg.ablation!r} applies to method 'mosar', not {cfg.method!r}")
         if cfg.teacher == "ratchet":
-            raise ValueError(
-                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
-                f"with teacher_selection fixed only (got method {cfg.method!r}, teacher_selection "
-                f"{cfg.teacher_selection!r})"
-            )
+            raise ValueError(_ratchet_refusal(cfg))
         if cfg.teacher_selection == "auto":
             raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {cfg.method!r} has none")
         if cfg.baseline_controller and not self.takes_baseline_controller:
             raise ValueError(
                 f"baseline_controller scales PPO's / GRPO's step size; method {cfg.method!r} takes no RL step"
             )
-
-    group_advantage_note: ClassVar[str] = "does not take it (use method grpo)"
-    shuffle_hint: ClassVar[str] = ""  # what to use instead of advantage_control shuffle
 
     # ---------------------------------------------------------------- one iteration's pieces
     def plan_task(self, sched: PromptSchedule, k: int, task: str, iteration: int) -> tuple[list[EnvPlan], str | None]:
@@ -265,21 +268,8 @@ class MOSAR(TrainingMethod):
         if cfg.rl_advantage == "group" and cfg.ablation == "no-rl":
             raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
         if cfg.teacher == "ratchet" and cfg.teacher_selection == "auto":
-            raise ValueError(
-                "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR "
-                f"with teacher_selection fixed only (got method {cfg.method!r}, teacher_selection "
-                f"{cfg.teacher_selection!r})"
-            )
-        if cfg.teacher_envs_per_task + sum(cfg.student_env_split) != cfg.envs_per_task:
-            raise ValueError(
-                f"teacher envs {cfg.teacher_envs_per_task} + student split {cfg.student_env_split} != envs_per_task "
-                f"{cfg.envs_per_task}"
-            )
-        if len(cfg.student_env_split) != cfg.num_student_prompts:
-            raise ValueError(
-                f"student_env_split {cfg.student_env_split} needs one entry per student prompt "
-                f"(M={cfg.num_student_prompts})"
-            )
+            raise ValueError(_ratchet_refusal(cfg))
+        check_env_split(cfg.teacher_envs_per_task, cfg.student_env_split, cfg.envs_per_task, cfg.num_student_prompts)
         if min(cfg.student_env_split) < 1 or cfg.teacher_envs_per_task < 1:
             raise ValueError("every prompt condition needs at least one env")
         if self.group_advantages and cfg.grpo_group_size >= 1 and cfg.teacher_envs_per_task % cfg.grpo_group_size:

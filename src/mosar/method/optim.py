@@ -81,8 +81,8 @@ class Optimizers:
     (Alg. 1), or one shared (App. C.1), or a baseline's one; which, and their rates, the method says
     (mosar.method.methods)."""
 
-    def __init__(self, cfg, method, policy) -> None:
-        self.cfg, self.method = cfg, method
+    def __init__(self, cfg, policy) -> None:
+        self.cfg, self.method = cfg, cfg.training_method
         pol = [p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
         val = list(policy.value_head.parameters())
         adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
@@ -91,8 +91,8 @@ class Optimizers:
             {"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}
         ]  # rl_freeze: not moved by U_R
         if cfg.uses_value:
-            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / method.rl_rate})
-        self.opt_r, self.opt_d = method.optimizers(rl_groups, pol, adam)
+            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / self.method.rl_rate})
+        self.opt_r, self.opt_d = self.method.optimizers(rl_groups, pol, adam)
         self.step_sizes: dict[str, float] = {}
 
     def set_rates(self, iteration: int, scale: float) -> dict:

@@ -10,7 +10,6 @@ import torch
 from mosar.eval.protocols import load_prompt_file
 from mosar.method.batch import EnvPlan, Rollout
 from mosar.method.dist import all_reduce_sum
-from mosar.method.methods import TrainingMethod
 from mosar.method.teacher_select import TeacherSelector
 
 
@@ -32,8 +31,8 @@ class PromptSchedule:
     p_T (the specific instruction), the auto teacher's ``selector`` (``teacher_selection`` auto) and the run's
     prompt generator ``np_rng``."""
 
-    def __init__(self, cfg, method: TrainingMethod, suite) -> None:
-        self.cfg, self.method = cfg, method
+    def __init__(self, cfg, suite) -> None:
+        self.cfg, self.method = cfg, cfg.training_method
         self.prompt_sets = {t: suite.task(t).prompts for t in cfg.tasks}
         self.instructions = {t: suite.task(t).instructions for t in cfg.tasks}
         self.teacher_prompts = [self.instructions[t]["specific"] for t in cfg.tasks]  # p_T of each task

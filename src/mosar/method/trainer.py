@@ -108,7 +108,7 @@ class Trainer:
         # the benchmark (its tasks, prompt pools and envs), behind the policy's state / action normalisation if any
         self.suite = normalized(get_suite(cfg.env_suite, self.env_config), getattr(self.policy, "normalization", None))
         check_policy_fits(self.suite, self.policy)
-        self.schedule = PromptSchedule(cfg, self.method, self.suite)  # each iteration's prompts and roles
+        self.schedule = PromptSchedule(cfg, self.suite)  # each iteration's prompts and roles
         self.teacher_prompts = self.schedule.teacher_prompts  # p_T of each task
         self.anchor = (
             Anchor(self.reference, self.teacher_prompts, cfg.anchor_prompt, cfg.anchor_scope, self.device)
@@ -119,7 +119,7 @@ class Trainer:
         self.scale = 1.0  # s of the step-size controller
         self.iteration = 0
         self.gen = torch.Generator().manual_seed(cfg.seed + 7919 * self.rank)  # each rank its own sampler noise
-        self.optim = Optimizers(cfg, self.method, self.policy)
+        self.optim = Optimizers(cfg, self.policy)
         self.optim.set_rates(self.iteration, self.scale)
         self.group_size = cfg.group_size
         specs = []
