@@ -75,6 +75,7 @@ class Batch:
         None  # rl_objective flow: each sample's fixed draws (S, M, H, D) and (S, M) (mosar.rl.fpo)
     )
     flow_t: Tensor | None = None
+    mc_returns: Tensor | None = None  # value_fit_steps: each sample's Monte-Carlo discounted return (mosar.rl.critic)
 
     def __post_init__(self) -> None:
         if self.noisy is None:

@@ -154,6 +154,13 @@ class TrainConfig:
     alone, which the RL step credits; not in the paper)"""
     value_warmup: int = 0
     """first iterations in which the RL step trains the value loss only (no actor term)"""
+    value_fit_steps: int = 0
+    """after each update, this many Adam steps (a fresh state, rate value_fit_lr) fit the value head alone to the batch's
+    Monte-Carlo discounted returns on its prefix features (mosar.rl.critic): the next iteration's GAE uses a critic fitted
+    to every batch so far; 0: the PPO value loss alone (the paper's). Logs value_mc_explained_variance, the critic's
+    fit to each batch's returns before it saw it (not in the paper)"""
+    value_fit_lr: float = 1e-3
+    """value_fit_steps' Adam rate"""
     rollout_waves: int = 1
     """rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)"""
     logp_steps: Literal["all", "executed"] = "all"
@@ -339,6 +346,11 @@ class TrainConfig:
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
             raise ValueError(
                 f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0"
+            )
+        if self.value_fit_steps < 0 or (self.value_fit_steps and not self.uses_value) or self.value_fit_lr <= 0:
+            raise ValueError(
+                f"value_fit_steps {self.value_fit_steps} (value_fit_lr {self.value_fit_lr}) needs a method with a value"
+                " head (ppo, mosar with rl_advantage gae), >= 0 steps and a rate > 0"
             )
         if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
             raise ValueError(

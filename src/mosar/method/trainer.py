@@ -48,7 +48,7 @@ from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.io import exclusive_dir
 from mosar.policy.checkpoint import load_matching_state
 from mosar.policy.device import autocast, resolve_device, to_device
-from mosar.policy.interface import sample_actions_hybrid
+from mosar.policy.interface import Prefix, sample_actions_hybrid
 from mosar.rl.advantages import (
     episode_weights,
     explained_variance_from_moments,
@@ -58,6 +58,7 @@ from mosar.rl.advantages import (
     mixed_group_mask,
     shuffle_within_groups,
 )
+from mosar.rl.critic import discounted_returns, explained_variance, fit_value_head
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
@@ -350,13 +351,17 @@ class Trainer:
             next_values[:-1] = values[1:]
             trunc = raw.trunc
             next_values[trunc] = np.broadcast_to(raw.final_value, values.shape)[trunc]
+            rewards = torch.from_numpy(self.chunk_rewards(raw, score))
             a, r = gae(
-                *(torch.from_numpy(x) for x in (self.chunk_rewards(raw, score), values, next_values, raw.term, trunc)),
+                rewards,
+                *(torch.from_numpy(x) for x in (values, next_values, raw.term, trunc)),
                 cfg.gamma,
                 cfg.gae_lambda,
             )
             adv = a[chunk, env]
             returns = r[chunk, env]
+            if cfg.value_fit_steps:
+                mc = discounted_returns(rewards, *(torch.from_numpy(x) for x in (raw.term, trunc)), cfg.gamma)
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
@@ -399,9 +404,42 @@ class Trainer:
             batch = batch.subset(
                 keep
             )  # a sample outside keep adds nothing to the actor-only loss: neither kept nor run
+        if cfg.value_fit_steps:
+            batch.mc_returns = mc[chunk, env]
         if cfg.rl_objective == "flow":
             self.flow_old_losses(batch)
         return batch
+
+    def fit_critic(self, b: Batch) -> dict:
+        """value_fit_steps: the value head fitted alone to the batch's Monte-Carlo returns on its prefix features
+        (mosar.rl.critic), after the update; logs the critic's explained variance of these returns before (the
+        rollouts' values: a critic that had not seen this batch) and after."""
+        cfg = self.cfg
+        size = max(1, -(-len(b) // cfg.num_minibatches))
+        with torch.no_grad(), autocast(self.device):
+            feats = torch.cat(
+                [
+                    self.policy.encode_prefix(b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()]).pooled
+                    for mb in torch.arange(len(b)).split(size)
+                ]
+            ).float()
+        ones = torch.ones(len(b), 1, dtype=torch.bool, device=feats.device)
+
+        def value(f: Tensor) -> Tensor:
+            return self.policy.value(Prefix(f[:, None], ones[: len(f)], f))  # the value head reads the pooled features
+
+        target = b.mc_returns.to(feats.device)
+        head = self.policy.parameter_groups()["value"]
+        loss = fit_value_head(
+            value, head, feats, target, cfg.value_fit_steps, cfg.value_fit_lr, self.gen, average_gradients
+        )
+        with torch.no_grad():
+            after = value(feats)
+        return {
+            "value_mc_explained_variance": explained_variance(b.value.cpu(), b.mc_returns),
+            "value_fit_explained_variance": explained_variance(after.cpu(), b.mc_returns),
+            "value_fit_loss": loss,
+        }
 
     @torch.no_grad()
     def flow_old_losses(self, b: Batch) -> None:
@@ -664,6 +702,7 @@ class Trainer:
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
+        fit = self.fit_critic(batch) if cfg.value_fit_steps else {}
         samples, hits, episodes = all_reduce_sum(
             torch.tensor([len(batch), float(raw.success.sum()), len(raw.success)])
         ).tolist()  # over every rank
@@ -682,6 +721,7 @@ class Trainer:
                 explained_variance_moments(batch.value.cpu(), batch.returns.cpu())
             )  # every rank's samples
             metrics["value_explained_variance"] = explained_variance_from_moments(moments)
+        metrics.update(fit)
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:
