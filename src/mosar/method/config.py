@@ -204,6 +204,11 @@ class TrainConfig:
     """step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)"""
     drift_target: float = 1e-4
     """controller == drift: target mean squared change of the Euler chunk per iteration"""
+    drift_cap: float = 0.0
+    """a trust region on each update (not in the paper): where the probe's drift of the Euler chunk after the
+    iteration's update exceeds drift_cap, the update of every trained group but the value head is scaled back, by
+    sqrt(cap / drift) up to 3 times, before the next rollouts; the controller bounds the drift's mean, this each
+    step (0: none; needs probe_per_cell)"""
     probe_per_cell: int = 8
     """drift probe: stored observations per task x condition (0: off)"""
     ratio_tolerance: float = 1e-3
@@ -347,6 +352,8 @@ class TrainConfig:
             raise ValueError(
                 f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0"
             )
+        if self.drift_cap < 0 or (self.drift_cap and not self.probe_per_cell):
+            raise ValueError(f"drift_cap {self.drift_cap} must be >= 0 and needs the probe (probe_per_cell > 0)")
         if self.value_fit_steps < 0 or (self.value_fit_steps and not self.uses_value) or self.value_fit_lr <= 0:
             raise ValueError(
                 f"value_fit_steps {self.value_fit_steps} (value_fit_lr {self.value_fit_lr}) needs a method with a value"

@@ -58,6 +58,11 @@ class Probe:
             prefix = policy.encode_prefix(self.vision, self.state, self.prompts)
             return euler_sample(lambda x, t: policy.velocity(prefix, x, t), self.x1, num_steps).float()
 
+    def peek(self, policy, num_steps: int) -> float:
+        """The drift since the last ``measure`` (the per-iteration drift so far), the reference left as it is."""
+        a = self.actions(policy, num_steps)
+        return 0.0 if self.reference is None else action_drift(a, self.reference)
+
     def measure(self, policy, num_steps: int) -> dict[str, float]:
         """``drift``: mean squared change of the Euler chunk since the last call (per iteration);
         ``drift_total``: since the first call; per cell as ``drift/<task>/<condition>``."""
@@ -89,6 +94,14 @@ def action_drift(actions: Tensor, reference: Tensor) -> float:
 
 def snapshot(groups: dict[str, list[torch.nn.Parameter]]) -> dict[str, list[Tensor]]:
     return {name: [p.detach().clone() for p in params] for name, params in groups.items()}
+
+
+@torch.no_grad()
+def shrink_update(before: dict[str, list[Tensor]], groups: dict[str, list[torch.nn.Parameter]], alpha: float) -> None:
+    """``theta <- theta_before + alpha (theta - theta_before)`` for every parameter of ``groups``, in place."""
+    for name, params in groups.items():
+        for p, b in zip(params, before[name]):
+            p.copy_(b + alpha * (p - b))
 
 
 def update_norms(before: dict[str, list[Tensor]], groups: dict[str, list[torch.nn.Parameter]]) -> dict[str, float]:

@@ -42,7 +42,7 @@ from mosar.method.dist import (
     mean_over_ranks,
     normalize_over_ranks,
 )
-from mosar.method.drift import Probe, snapshot, update_norms
+from mosar.method.drift import Probe, shrink_update, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.io import exclusive_dir
@@ -410,6 +410,23 @@ class Trainer:
             self.flow_old_losses(batch)
         return batch
 
+    def cap_drift(self, before: dict, groups: dict) -> dict:
+        """drift_cap: the iteration's update scaled back toward ``before`` (the value head left as it is) while the
+        probe's drift since the last iteration exceeds the cap, by sqrt(cap / drift) (the drift grows as the step's
+        square) up to 3 times; logs the drift before the cap and the factor the update was scaled by."""
+        cfg = self.cfg
+        actor = {k: v for k, v in groups.items() if k != "value"}
+        drift = mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
+        out, factor = {"drift_uncapped": drift}, 1.0
+        for _ in range(3):
+            if drift <= cfg.drift_cap:
+                break
+            alpha = (cfg.drift_cap / drift) ** 0.5
+            shrink_update(before, actor, alpha)
+            factor *= alpha
+            drift = mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
+        return out | {"drift_cap_factor": factor}
+
     def fit_critic(self, b: Batch) -> dict:
         """value_fit_steps: the value head fitted alone to the batch's Monte-Carlo returns on its prefix features
         (mosar.rl.critic), after the update; logs the critic's explained variance of these returns before (the
@@ -702,6 +719,7 @@ class Trainer:
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
+        capped = self.cap_drift(before, groups) if cfg.drift_cap else {}
         fit = self.fit_critic(batch) if cfg.value_fit_steps else {}
         samples, hits, episodes = all_reduce_sum(
             torch.tensor([len(batch), float(raw.success.sum()), len(raw.success)])
@@ -721,7 +739,7 @@ class Trainer:
                 explained_variance_moments(batch.value.cpu(), batch.returns.cpu())
             )  # every rank's samples
             metrics["value_explained_variance"] = explained_variance_from_moments(moments)
-        metrics.update(fit)
+        metrics.update(fit | capped)
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:
