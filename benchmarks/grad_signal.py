@@ -43,6 +43,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from mosar.flow.sampling import transition_logprob  # noqa: E402
+from mosar.rl.critic import fit_value_head  # noqa: E402
 from mosar.rl.fpo import flow_draws, flow_matching_losses  # noqa: E402
 from mosar.io import write_json_atomic, write_text_atomic  # noqa: E402
 from mosar.method.config import CPU_TRAIN  # noqa: E402
@@ -114,18 +115,18 @@ def pooled_features(policy, pool: dict, batch: int = 512) -> torch.Tensor:
 
 
 def fit_critic(policy, feats: torch.Tensor, returns: torch.Tensor, train: torch.Tensor, steps: int, seed: int):
-    """A copy of the policy's value head fitted (Adam, MSE) on the ``train`` samples; returns the head."""
+    """A copy of the policy's value head fitted (Adam 1e-3, MSE, mosar.rl.critic) on the ``train`` samples."""
     torch.manual_seed(seed)
     head = copy.deepcopy(policy.value_head).requires_grad_(True)
-    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
-    idx = torch.nonzero(train).squeeze(1)
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        mb = idx[torch.randint(len(idx), (256,), generator=g)]
-        loss = (head(feats[mb]).squeeze(-1) - returns[mb]).pow(2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit_value_head(
+        lambda f: head(f).squeeze(-1),
+        list(head.parameters()),
+        feats[train],
+        returns[train],
+        steps,
+        1e-3,
+        torch.Generator().manual_seed(seed),
+    )
     return head
 
 
