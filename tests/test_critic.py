@@ -89,8 +89,40 @@ def test_the_trainer_fits_the_value_head_to_the_batchs_returns(tmp_path, monkeyp
         (dict(method="grpo", value_fit_steps=10), "value_fit_steps"),
         (dict(method="ppo", value_fit_steps=-1), "value_fit_steps"),
         (dict(method="ppo", value_fit_steps=10, value_fit_lr=0.0), "value_fit_lr"),
+        (dict(method="ppo", value_crossfit=True), "value_crossfit"),
+        (dict(method="ppo", value_fit_steps=10, value_crossfit=True, rollouts_per_state=1), "value_crossfit"),
     ],
 )
 def test_bad_fits_are_refused(fields, msg):
     with pytest.raises(ValueError, match=msg):
         replace(SMOKE_TRAIN, **fields)
+
+
+def test_crossfit_values_come_from_the_other_half_of_the_groups(tmp_path, monkeypatch):
+    """value_crossfit: with the returns 0.5 in the even groups and 0 in the odd ones, each half's values come from the
+    fit on the other: the even groups are valued near 0 and the odd ones near 0.5 (a fit on its own half would give
+    the reverse); the value head is left as it was."""
+    scores = lambda self, raw: np.where((np.arange(len(raw.success)) // 2) % 2 == 0, 0.5, 0.0)  # noqa: E731
+    monkeypatch.setattr(Trainer, "episode_scores", scores)
+    cfg = replace(
+        SMOKE_TRAIN,
+        method="ppo",
+        tasks=("LargerObjectRaisinBoxInBin",),
+        envs_per_task=8,
+        rollouts_per_state=2,
+        value_fit_steps=300,
+        value_crossfit=True,
+        iterations=1,
+        out=str(tmp_path / "run"),
+    )
+    trainer = Trainer(cfg, progress=False)
+    try:
+        head = [p.detach().clone() for p in trainer.policy.parameter_groups()["value"]]
+        plans, _, raw, _, batch = trainer.collect()
+        values = trainer.crossfit_values(raw, plans, scores(trainer, raw))
+        v = torch.from_numpy(values[raw.chunk.numpy(), raw.env.numpy()])
+        odd = (raw.env // 2) % 2 == 1
+        assert float(v[~odd].abs().mean()) < 0.15 and float(v[odd].mean()) > 0.3, (v[~odd], v[odd])
+        assert all(torch.equal(p, q) for p, q in zip(trainer.policy.parameter_groups()["value"], head))
+    finally:
+        trainer.close()

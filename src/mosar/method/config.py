@@ -161,6 +161,11 @@ class TrainConfig:
     fit to each batch's returns before it saw it (not in the paper)"""
     value_fit_lr: float = 1e-3
     """value_fit_steps' Adam rate"""
+    value_crossfit: bool = False
+    """GAE's values from the value head fitted (value_fit_steps, from its current weights) on this batch's own
+    Monte-Carlo returns, each half of the batch's groups of rollouts valued by the fit on the other half (cross-fitting:
+    no episode's value has seen its return), instead of the rollouts' critic, which has not seen this batch's prompts;
+    the head itself is left as it was (needs value_fit_steps and rollouts_per_state >= 2; not in the paper)"""
     rollout_waves: int = 1
     """rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)"""
     logp_steps: Literal["all", "executed"] = "all"
@@ -351,6 +356,11 @@ class TrainConfig:
         if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
             raise ValueError(
                 f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0"
+            )
+        if self.value_crossfit and (not self.value_fit_steps or self.group_size < 2):
+            raise ValueError(
+                f"value_crossfit needs value_fit_steps > 0 (got {self.value_fit_steps}) and groups of rollouts of one"
+                f" initial state to split (rollouts_per_state >= 2, got {self.group_size})"
             )
         if self.drift_cap < 0 or (self.drift_cap and not self.probe_per_cell):
             raise ValueError(f"drift_cap {self.drift_cap} must be >= 0 and needs the probe (probe_per_cell > 0)")

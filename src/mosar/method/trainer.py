@@ -346,11 +346,12 @@ class Trainer:
             adv = adv_env[raw.env]
             returns = torch.from_numpy(ret_env[env])
         else:
-            values = raw.values
+            values = self.crossfit_values(raw, plans, score) if cfg.value_crossfit else raw.values
             next_values = np.zeros_like(values)
             next_values[:-1] = values[1:]
             trunc = raw.trunc
-            next_values[trunc] = np.broadcast_to(raw.final_value, values.shape)[trunc]
+            final = 0.0 if cfg.value_crossfit else raw.final_value  # the cross-fit returns end at the time limit
+            next_values[trunc] = np.broadcast_to(final, values.shape)[trunc]
             rewards = torch.from_numpy(self.chunk_rewards(raw, score))
             a, r = gae(
                 rewards,
@@ -427,36 +428,71 @@ class Trainer:
             drift = mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
         return out | {"drift_cap_factor": factor}
 
+    def pooled_features(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Tensor:
+        """The value head's input, the prefix's pooled features, of every sample (no graph), in minibatch-sized
+        chunks."""
+        size = max(1, -(-len(prompts) // self.cfg.num_minibatches))
+        with torch.no_grad(), autocast(self.device):
+            return torch.cat(
+                [
+                    self.policy.encode_prefix(vision[mb], state[mb], [prompts[i] for i in mb.tolist()]).pooled
+                    for mb in torch.arange(len(prompts)).split(size)
+                ]
+            ).float()
+
+    def _value_of_features(self, f: Tensor) -> Tensor:
+        mask = torch.ones(len(f), 1, dtype=torch.bool, device=f.device)
+        return self.policy.value(Prefix(f[:, None], mask, f))  # the value head reads the pooled features alone
+
+    def _fit_value(self, feats: Tensor, target: Tensor) -> float:
+        cfg = self.cfg
+        head = self.policy.parameter_groups()["value"]
+        return fit_value_head(
+            self._value_of_features,
+            head,
+            feats,
+            target,
+            cfg.value_fit_steps,
+            cfg.value_fit_lr,
+            self.gen,
+            average_gradients,
+        )
+
     def fit_critic(self, b: Batch) -> dict:
         """value_fit_steps: the value head fitted alone to the batch's Monte-Carlo returns on its prefix features
         (mosar.rl.critic), after the update; logs the critic's explained variance of these returns before (the
-        rollouts' values: a critic that had not seen this batch) and after."""
-        cfg = self.cfg
-        size = max(1, -(-len(b) // cfg.num_minibatches))
-        with torch.no_grad(), autocast(self.device):
-            feats = torch.cat(
-                [
-                    self.policy.encode_prefix(b.vision[mb], b.state[mb], [b.prompts[i] for i in mb.tolist()]).pooled
-                    for mb in torch.arange(len(b)).split(size)
-                ]
-            ).float()
-        ones = torch.ones(len(b), 1, dtype=torch.bool, device=feats.device)
-
-        def value(f: Tensor) -> Tensor:
-            return self.policy.value(Prefix(f[:, None], ones[: len(f)], f))  # the value head reads the pooled features
-
-        target = b.mc_returns.to(feats.device)
-        head = self.policy.parameter_groups()["value"]
-        loss = fit_value_head(
-            value, head, feats, target, cfg.value_fit_steps, cfg.value_fit_lr, self.gen, average_gradients
-        )
+        rollouts' values: a critic that had not seen this batch) and after (this rank's samples)."""
+        feats = self.pooled_features(b.vision, b.state, b.prompts)
+        loss = self._fit_value(feats, b.mc_returns.to(feats.device))
         with torch.no_grad():
-            after = value(feats)
+            after = self._value_of_features(feats)
         return {
             "value_mc_explained_variance": explained_variance(b.value.cpu(), b.mc_returns),
             "value_fit_explained_variance": explained_variance(after.cpu(), b.mc_returns),
             "value_fit_loss": loss,
         }
+
+    def crossfit_values(self, raw: Rollout, plans: list[EnvPlan], score: np.ndarray) -> np.ndarray:
+        """value_crossfit: V(s) per chunk x env, (L, n_env), from the value head fitted on the other half of the
+        batch's groups to their Monte-Carlo returns (from the head's current weights, restored after;
+        mosar.rl.critic)."""
+        cfg = self.cfg
+        rewards = torch.from_numpy(self.chunk_rewards(raw, score))
+        mc = discounted_returns(rewards, torch.from_numpy(raw.term), torch.from_numpy(raw.trunc), cfg.gamma)
+        target = mc[raw.chunk, raw.env]
+        feats = self.pooled_features(raw.vision, raw.state, [plans[e].prompt for e in raw.env.tolist()])
+        fold = (raw.env // self.group_size) % 2 == 1
+        head = self.policy.parameter_groups()["value"]
+        start = [p.detach().clone() for p in head]
+        values = raw.values.copy()
+        for f in (False, True):
+            self._fit_value(feats[fold != f], target[fold != f].to(feats.device))
+            with torch.no_grad():
+                v = self._value_of_features(feats[fold == f]).float().cpu().numpy()
+                for p, p0 in zip(head, start):
+                    p.copy_(p0)
+            values[raw.chunk[fold == f].numpy(), raw.env[fold == f].numpy()] = v
+        return values
 
     @torch.no_grad()
     def flow_old_losses(self, b: Batch) -> None:
