@@ -79,6 +79,11 @@ def main() -> None:
         help="an update moving the probe's Euler chunk by more than this is scaled back (0: none)",
     )
     ap.add_argument(
+        "--value-crossfit",
+        action="store_true",
+        help="ppo: GAE's values from the value head fitted on the other half of the batch's groups (needs --value-fit-steps)",
+    )
+    ap.add_argument(
         "--value-fit-steps",
         type=int,
         default=0,
@@ -187,6 +192,7 @@ def main() -> None:
             drop_uniform_groups=a.drop_uniform_groups,
             value_warmup=a.value_warmup,
             value_fit_steps=a.value_fit_steps,
+            value_crossfit=a.value_crossfit,
             drift_cap=a.drift_cap,
             rollout_waves=a.rollout_waves,
             logp_steps=a.logp_steps,
@@ -233,6 +239,7 @@ def main() -> None:
         f"\n{a.method.upper()} on {a.task}, {a.prompts} prompts, {a.iterations} iterations x {a.envs} envs (k={a.rollouts_per_state}"
         f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}"
         f"{f', critic fit {a.value_fit_steps} steps' if a.value_fit_steps else ''}"
+        f"{' (cross-fitted in the batch)' if a.value_crossfit else ''}"
         f"{f', drift cap {a.drift_cap:g}' if a.drift_cap else ''}, "
         f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}{', x_1 shared in a group' if a.shared_noise else ''}, nu {a.noise_level:g}), "
         f"ratio {a.rl_objective}{f' ({a.flow_draws} draws, {a.flow_loss})' if a.rl_objective == 'flow' else ''} over {a.logp_steps} steps, "
