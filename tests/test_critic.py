@@ -119,6 +119,7 @@ def test_crossfit_values_come_from_the_other_half_of_the_groups(tmp_path, monkey
     try:
         head = [p.detach().clone() for p in trainer.policy.parameter_groups()["value"]]
         plans, _, raw, _, batch = trainer.collect()
+        assert np.isfinite(trainer.crossfit_ev)  # build_batch's cross-fitted values against the returns, logged
         values = trainer.crossfit_values(raw, plans, scores(trainer, raw))
         v = torch.from_numpy(values[raw.chunk.numpy(), raw.env.numpy()])
         odd = (raw.env // 2) % 2 == 1

@@ -44,7 +44,9 @@ def test_an_update_above_the_cap_is_scaled_back_and_the_value_head_is_not(tmp_pa
     # the same update before the cap (one seed, one machine), then scaled back to the cap
     assert capped["drift_uncapped"] == pytest.approx(free["drift"], rel=1e-3)
     assert capped["drift"] <= cap * 1.05 and capped["drift_cap_factor"] < 0.5
-    assert capped["update_norm/expert"] == pytest.approx(capped["drift_cap_factor"] * free["update_norm/expert"], rel=0.02)
+    assert capped["update_norm/expert"] == pytest.approx(
+        capped["drift_cap_factor"] * free["update_norm/expert"], rel=0.02
+    )
     assert capped["update_norm/value"] == pytest.approx(free["update_norm/value"], rel=1e-3)
     loose = _one_iteration(tmp_path, "loose", drift_cap=free["drift"] * 2)
     assert loose["drift_cap_factor"] == 1.0 and loose["drift"] == pytest.approx(free["drift"], rel=1e-3)

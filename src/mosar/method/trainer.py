@@ -363,6 +363,8 @@ class Trainer:
             returns = r[chunk, env]
             if cfg.value_fit_steps:
                 mc = discounted_returns(rewards, *(torch.from_numpy(x) for x in (raw.term, trunc)), cfg.gamma)
+                if cfg.value_crossfit:  # the cross-fitted values' fit to the returns they were not fitted on
+                    self.crossfit_ev = explained_variance(torch.from_numpy(values)[chunk, env], mc[chunk, env])
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
@@ -776,6 +778,8 @@ class Trainer:
             )  # every rank's samples
             metrics["value_explained_variance"] = explained_variance_from_moments(moments)
         metrics.update(fit | capped)
+        if cfg.value_crossfit:
+            metrics["value_crossfit_explained_variance"] = self.crossfit_ev
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
         if "ratio_dev" in logs:
