@@ -43,6 +43,17 @@ EXTRA = {
         dict(rl_objective="flow", rollout_sampler="euler", logp_steps="executed", actor_weighting="episode"),
     ),
     "ppo-fpo-positive": ("ppo", dict(rl_objective="flow", flow_loss="mean", actor_advantages="positive")),
+    "ppo-critic-crossfit-cap": (
+        "ppo",
+        dict(
+            value_fit_steps=20,
+            value_crossfit=True,
+            rollouts_per_state=2,
+            drift_cap=1e-7,
+            baseline_controller=True,
+            value_warmup=1,
+        ),
+    ),
 }
 
 
