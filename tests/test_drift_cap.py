@@ -37,6 +37,7 @@ def test_shrink_update_interpolates_toward_the_snapshot():
     assert torch.allclose(p.detach(), torch.tensor([0.25, 1.5]))
 
 
+@pytest.mark.slow
 def test_an_update_above_the_cap_is_scaled_back_and_the_value_head_is_not(tmp_path):
     free = _one_iteration(tmp_path, "free")
     cap = free["drift"] / 20
