@@ -75,7 +75,7 @@ def main() -> None:
     ap.add_argument(
         "--drift-cap",
         type=float,
-        default=0.0,
+        default=CPU_TRAIN.drift_cap,
         help="an update moving the probe's Euler chunk by more than this is scaled back (0: none)",
     )
     ap.add_argument(
@@ -86,7 +86,7 @@ def main() -> None:
     ap.add_argument(
         "--value-fit-steps",
         type=int,
-        default=0,
+        default=CPU_TRAIN.value_fit_steps,
         help="ppo: Adam steps fitting the value head to each batch's Monte-Carlo returns after its update (0: none)",
     )
     ap.add_argument(

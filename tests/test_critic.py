@@ -9,7 +9,17 @@ import torch
 
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.trainer import Trainer
-from mosar.rl.critic import discounted_returns, explained_variance, fit_value_head
+from mosar.rl.advantages import explained_variance_from_moments, explained_variance_moments
+from mosar.rl.critic import discounted_returns, fit_value_head
+
+#: PPO at smoke size on one task, its value head fitted to the returns
+PPO_FIT = replace(
+    SMOKE_TRAIN, method="ppo", tasks=("LargerObjectRaisinBoxInBin",), envs_per_task=8, value_fit_steps=300, iterations=1
+)
+
+
+def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    return explained_variance_from_moments(explained_variance_moments(pred, target))
 
 
 def test_discounted_returns_match_a_plain_loop():
@@ -49,6 +59,7 @@ def test_the_fit_reaches_a_target_a_head_can_represent():
 
 
 def test_explained_variance():
+    """The existing moments form (mosar.rl.advantages) the critic fit logs with."""
     y = torch.tensor([0.0, 1.0, 2.0, 3.0])
     assert explained_variance(y, y) == pytest.approx(1.0)
     assert explained_variance(torch.full((4,), 1.5), y) == pytest.approx(0.0, abs=1e-6)
@@ -61,15 +72,7 @@ def test_the_trainer_fits_the_value_head_to_the_batchs_returns(tmp_path, monkeyp
     rollouts' critic did not)."""
     scores = lambda self, raw: np.where(np.arange(len(raw.success)) % 2 == 1, 0.5, 0.0)  # noqa: E731
     monkeypatch.setattr(Trainer, "episode_scores", scores)
-    cfg = replace(
-        SMOKE_TRAIN,
-        method="ppo",
-        tasks=("LargerObjectRaisinBoxInBin",),
-        envs_per_task=8,
-        value_fit_steps=300,
-        iterations=1,
-        out=str(tmp_path / "run"),
-    )
+    cfg = replace(PPO_FIT, out=str(tmp_path / "run"))
     trainer = Trainer(cfg, progress=False)
     try:
         _, _, raw, _, batch = trainer.collect()
@@ -104,23 +107,13 @@ def test_crossfit_values_come_from_the_other_half_of_the_groups(tmp_path, monkey
     the reverse); the value head is left as it was."""
     scores = lambda self, raw: np.where((np.arange(len(raw.success)) // 2) % 2 == 0, 0.5, 0.0)  # noqa: E731
     monkeypatch.setattr(Trainer, "episode_scores", scores)
-    cfg = replace(
-        SMOKE_TRAIN,
-        method="ppo",
-        tasks=("LargerObjectRaisinBoxInBin",),
-        envs_per_task=8,
-        rollouts_per_state=2,
-        value_fit_steps=300,
-        value_crossfit=True,
-        iterations=1,
-        out=str(tmp_path / "run"),
-    )
+    cfg = replace(PPO_FIT, rollouts_per_state=2, value_crossfit=True, out=str(tmp_path / "run"))
     trainer = Trainer(cfg, progress=False)
     try:
         head = [p.detach().clone() for p in trainer.policy.parameter_groups()["value"]]
         plans, _, raw, _, batch = trainer.collect()
         assert np.isfinite(trainer.crossfit_ev)  # build_batch's cross-fitted values against the returns, logged
-        values = trainer.crossfit_values(raw, plans, scores(trainer, raw))
+        values = trainer.crossfit_values(raw, plans, batch.mc_returns)
         v = torch.from_numpy(values[raw.chunk.numpy(), raw.env.numpy()])
         odd = (raw.env // 2) % 2 == 1
         assert float(v[~odd].abs().mean()) < 0.15 and float(v[odd].mean()) > 0.3, (v[~odd], v[odd])

@@ -58,7 +58,7 @@ from mosar.rl.advantages import (
     mixed_group_mask,
     shuffle_within_groups,
 )
-from mosar.rl.critic import discounted_returns, explained_variance, fit_value_head
+from mosar.rl.critic import discounted_returns, fit_value_head
 from mosar.rl.ppo import clipped_value_loss, dual_clip_actor_loss
 from mosar.rl.rewards import episode_scores
 from mosar.rl.schedule import controller_update
@@ -346,13 +346,20 @@ class Trainer:
             adv = adv_env[raw.env]
             returns = torch.from_numpy(ret_env[env])
         else:
-            values = self.crossfit_values(raw, plans, score) if cfg.value_crossfit else raw.values
+            rewards = torch.from_numpy(self.chunk_rewards(raw, score))
+            trunc = raw.trunc
+            if cfg.value_fit_steps:  # each sample's Monte-Carlo return: the critic fit's target
+                mc = discounted_returns(rewards, torch.from_numpy(raw.term), torch.from_numpy(trunc), cfg.gamma)
+                mc = mc[chunk, env]
+            values = raw.values
+            if cfg.value_crossfit:
+                values = self.crossfit_values(raw, plans, mc)
+                # the cross-fitted values' fit to the returns they were not fitted on
+                self.crossfit_ev = self.explained_variance(torch.from_numpy(values)[chunk, env], mc)
             next_values = np.zeros_like(values)
             next_values[:-1] = values[1:]
-            trunc = raw.trunc
             final = 0.0 if cfg.value_crossfit else raw.final_value  # the cross-fit returns end at the time limit
             next_values[trunc] = np.broadcast_to(final, values.shape)[trunc]
-            rewards = torch.from_numpy(self.chunk_rewards(raw, score))
             a, r = gae(
                 rewards,
                 *(torch.from_numpy(x) for x in (values, next_values, raw.term, trunc)),
@@ -361,10 +368,6 @@ class Trainer:
             )
             adv = a[chunk, env]
             returns = r[chunk, env]
-            if cfg.value_fit_steps:
-                mc = discounted_returns(rewards, *(torch.from_numpy(x) for x in (raw.term, trunc)), cfg.gamma)
-                if cfg.value_crossfit:  # the cross-fitted values' fit to the returns they were not fitted on
-                    self.crossfit_ev = explained_variance(torch.from_numpy(values)[chunk, env], mc[chunk, env])
         is_student = torch.tensor([plans[e].is_student for e in env])
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
@@ -408,7 +411,7 @@ class Trainer:
                 keep
             )  # a sample outside keep adds nothing to the actor-only loss: neither kept nor run
         if cfg.value_fit_steps:
-            batch.mc_returns = mc[chunk, env]
+            batch.mc_returns = mc
         if cfg.rl_objective == "flow":
             self.flow_old_losses(batch)
         return batch
@@ -419,16 +422,25 @@ class Trainer:
         square) up to 3 times; logs the drift before the cap and the factor the update was scaled by."""
         cfg = self.cfg
         actor = {k: v for k, v in groups.items() if k != "value"}
-        drift = mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
-        out, factor = {"drift_uncapped": drift}, 1.0
+
+        def drift() -> float:  # since the last iteration, the mean over ranks
+            return mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
+
+        d = drift()
+        out, factor = {"drift_uncapped": d}, 1.0
         for _ in range(3):
-            if drift <= cfg.drift_cap:
+            if d <= cfg.drift_cap:
                 break
-            alpha = (cfg.drift_cap / drift) ** 0.5
+            alpha = (cfg.drift_cap / d) ** 0.5
             shrink_update(before, actor, alpha)
             factor *= alpha
-            drift = mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
+            d = drift()
         return out | {"drift_cap_factor": factor}
+
+    @staticmethod
+    def explained_variance(values: Tensor, returns: Tensor) -> float:
+        """The critic's explained variance of ``returns`` over every rank's samples (mosar.rl.advantages)."""
+        return explained_variance_from_moments(all_reduce_sum(explained_variance_moments(values.cpu(), returns.cpu())))
 
     def pooled_features(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Tensor:
         """The value head's input, the prefix's pooled features, of every sample (no graph), in minibatch-sized
@@ -463,25 +475,21 @@ class Trainer:
     def fit_critic(self, b: Batch) -> dict:
         """value_fit_steps: the value head fitted alone to the batch's Monte-Carlo returns on its prefix features
         (mosar.rl.critic), after the update; logs the critic's explained variance of these returns before (the
-        rollouts' values: a critic that had not seen this batch) and after (this rank's samples)."""
+        rollouts' values: a critic that had not seen this batch) and after."""
         feats = self.pooled_features(b.vision, b.state, b.prompts)
         loss = self._fit_value(feats, b.mc_returns.to(feats.device))
         with torch.no_grad():
             after = self._value_of_features(feats)
         return {
-            "value_mc_explained_variance": explained_variance(b.value.cpu(), b.mc_returns),
-            "value_fit_explained_variance": explained_variance(after.cpu(), b.mc_returns),
+            "value_mc_explained_variance": self.explained_variance(b.value, b.mc_returns),
+            "value_fit_explained_variance": self.explained_variance(after, b.mc_returns),
             "value_fit_loss": loss,
         }
 
-    def crossfit_values(self, raw: Rollout, plans: list[EnvPlan], score: np.ndarray) -> np.ndarray:
+    def crossfit_values(self, raw: Rollout, plans: list[EnvPlan], target: Tensor) -> np.ndarray:
         """value_crossfit: V(s) per chunk x env, (L, n_env), from the value head fitted on the other half of the
-        batch's groups to their Monte-Carlo returns (from the head's current weights, restored after;
-        mosar.rl.critic)."""
-        cfg = self.cfg
-        rewards = torch.from_numpy(self.chunk_rewards(raw, score))
-        mc = discounted_returns(rewards, torch.from_numpy(raw.term), torch.from_numpy(raw.trunc), cfg.gamma)
-        target = mc[raw.chunk, raw.env]
+        batch's groups to their Monte-Carlo returns ``target`` (per sample; from the head's current weights, restored
+        after; mosar.rl.critic)."""
         feats = self.pooled_features(raw.vision, raw.state, [plans[e].prompt for e in raw.env.tolist()])
         fold = (raw.env // self.group_size) % 2 == 1
         head = self.policy.parameter_groups()["value"]
@@ -773,10 +781,7 @@ class Trainer:
             self.held_teacher.after_iteration(self.policy)  # ema: one average step toward the updated policy
             metrics.update(self.held_teacher.log())
         if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
-            moments = all_reduce_sum(
-                explained_variance_moments(batch.value.cpu(), batch.returns.cpu())
-            )  # every rank's samples
-            metrics["value_explained_variance"] = explained_variance_from_moments(moments)
+            metrics["value_explained_variance"] = self.explained_variance(batch.value, batch.returns)
         metrics.update(fit | capped)
         if cfg.value_crossfit:
             metrics["value_crossfit_explained_variance"] = self.crossfit_ev

@@ -9,26 +9,15 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from mosar.rl.advantages import gae
+
 
 def discounted_returns(rewards: Tensor, terminated: Tensor, truncated: Tensor, gamma: float) -> Tensor:
     """The Monte-Carlo return of every chunk, ``G_t = r_t + gamma (1 - done_t) G_{t+1}`` over ``(T, B)`` arrays
-    (``done`` = terminated or truncated: nothing is bootstrapped, the time limit ends the task), float32.
-    GAE(gamma, lambda = 1) with every value 0."""
-    if not (rewards.shape == terminated.shape == truncated.shape):
-        raise ValueError("discounted_returns: rewards, terminated, truncated must share one (T, B) shape")
-    out = torch.zeros(rewards.shape, dtype=torch.float32)
-    nxt = torch.zeros(rewards.shape[1:], dtype=torch.float32)
-    done = (terminated | truncated).float()
-    for t in range(rewards.shape[0] - 1, -1, -1):
-        nxt = rewards[t].float() + gamma * (1.0 - done[t]) * nxt
-        out[t] = nxt
-    return out
-
-
-def explained_variance(pred: Tensor, target: Tensor) -> float:
-    """``1 - Var(target - pred) / Var(target)`` (nan where the target is constant)."""
-    var = float(target.float().var())
-    return float("nan") if var == 0.0 else 1.0 - float((target.float() - pred.float()).var()) / var
+    (``done`` = terminated or truncated: nothing is bootstrapped, the time limit ends the task), float32:
+    GAE(gamma, lambda = 1) with every value 0 (App. B.3's ``gae``)."""
+    zeros = torch.zeros(rewards.shape, dtype=torch.float32)
+    return gae(rewards.float(), zeros, zeros, terminated, truncated, gamma, 1.0)[0]
 
 
 def fit_value_head(
