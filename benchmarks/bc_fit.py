@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +59,7 @@ def main() -> None:
     num_steps, _ = eval_settings(a.checkpoint, policy)
     tasks = list(TASKS)
     with tempfile.TemporaryDirectory() as tmp:
-        run = PretrainConfig(
+        run = PretrainConfig().override(
             out=tmp,
             suite=policy.cfg.suite,
             image_size=policy.cfg.image_size,
@@ -70,7 +69,7 @@ def main() -> None:
             noise_fraction=0.0,
         )
         clean = lambda seed: collect_demos(
-            replace(run, demo_seed=seed), Path(tmp) / f"clean_{seed}.npz", progress=False
+            run.override(demo_seed=seed), Path(tmp) / f"clean_{seed}.npz", progress=False
         )  # noqa: E731
         if a.demos:
             with np.load(a.demos) as z:
@@ -80,11 +79,11 @@ def main() -> None:
                     f"{a.demos} holds {train['external'].shape[1]}-px frames; {a.checkpoint} sees {policy.cfg.image_size} px"
                 )
         else:
-            train = clean(PretrainConfig().demo_seed)
+            train = clean(PretrainConfig().demos.demo_seed)
         held = clean(a.heldout_seed)
         # the policy acts; at each re-plan the expert, resumed there, labels its chunk
         own = collect_demos(
-            replace(run, dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed),
+            run.override(dagger_policy=a.checkpoint, dagger_seed=a.heldout_seed),
             Path(tmp) / "own.npz",
             False,
             collect_dagger_job,

@@ -32,7 +32,6 @@ import copy
 from collections import Counter
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -191,7 +190,7 @@ def episode_gradients(
         with torch.set_grad_enabled(with_lora):
             prefix = policy.encode_prefix(pool["vision"][rows], pool["state"][rows], prompts)
         if scope == "flow":
-            m = cfg.flow_draws
+            m = cfg.rl.flow_draws
             eps, t = flow_draws(len(rows), m, *pool["actions"].shape[1:], torch.Generator().manual_seed(e))
             logp = -flow_matching_losses(
                 lambda x, t: policy.velocity(prefix, x, t), pool["actions"][rows], eps, t, steps
@@ -202,8 +201,8 @@ def episode_gradients(
                 pool["x_t"][rows],
                 pool["x_next"][rows],
                 pool["t"][rows],
-                cfg.num_denoise_steps,
-                cfg.noise_level,
+                cfg.rollout.num_denoise_steps,
+                cfg.rollout.noise_level,
                 steps,
             )
         w = torch.ones(len(rows)) if weights is None else weights[rows]
@@ -246,7 +245,7 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=128, help="envs per wave")
     ap.add_argument("--rollouts-per-state", type=int, default=8)
     ap.add_argument(
-        "--window", type=int, default=CPU_TRAIN.stochastic_window, help="stochastic window J of the rollouts"
+        "--window", type=int, default=CPU_TRAIN.rollout.stochastic_window, help="stochastic window J of the rollouts"
     )
     ap.add_argument("--episodes", type=int, nargs="+", default=[128, 256, 512, 1024], help="batch sizes to score")
     ap.add_argument("--ks", type=int, nargs="+", default=[2, 4, 8], help="rollouts per state for group advantages")
@@ -285,8 +284,7 @@ def main() -> None:
         ap.error("an Euler pool takes no stochastic denoising step: only --logp flow has a density to score")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = replace(
-        CPU_TRAIN,
+    cfg = CPU_TRAIN.override(
         method="grpo",
         tasks=(a.task,),
         envs_per_task=a.envs,
@@ -307,7 +305,7 @@ def main() -> None:
     t0 = time.perf_counter()
     with Progress() as progress:
         quiet = (f"_m{a.noisy_chunks}" if a.noisy_chunks else "") + ("_crn" if a.shared_noise else "")
-        quiet += f"_nu{a.noise_level:g}" if a.noise_level != CPU_TRAIN.noise_level else ""
+        quiet += f"_nu{a.noise_level:g}" if a.noise_level != CPU_TRAIN.rollout.noise_level else ""
         quiet += "_euler" if a.rollout_sampler == "euler" else ""
         pool_path = out / f"pool_J{a.window}{quiet}_k{a.rollouts_per_state}_w{a.waves}x{a.envs}.pt"
         if pool_path.exists():
@@ -339,7 +337,7 @@ def main() -> None:
         rows, tests = [], []
         critic = {}
         if "critic" in a.advs:
-            adv_c, ev = critic_advantages(policy, pool, cfg.gamma, cfg.gae_lambda, a.critic_steps, a.seed)
+            adv_c, ev = critic_advantages(policy, pool, cfg.rl.gamma, cfg.rl.gae_lambda, a.critic_steps, a.seed)
             critic = {"adv": adv_c, "explained_variance": ev}
             print(f"critic (cross-fitted value head): explained variance {ev:.3f} of the discounted returns")
         sketch = None

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import tempfile
-from dataclasses import replace
 
 
 def main() -> None:
@@ -29,8 +28,7 @@ def main() -> None:
     rows = {}
     for method in ("ppo", "mosar"):
         out = tempfile.mkdtemp(prefix=f"iter_cost_{method}_")
-        cfg = replace(
-            base,
+        cfg = base.override(
             method=method,
             checkpoint=args.checkpoint,
             out=out,
@@ -46,8 +44,8 @@ def main() -> None:
             shutil.rmtree(out, ignore_errors=True)
     keys = ("time/rollout", "time/rl", "time/teacher_targets", "time/distill", "time/total")
     print(
-        f"preset {args.preset}: {base.envs_per_task * len(base.tasks)} envs, {base.episode_chunks} chunks, "
-        f"{base.epochs} epochs x {base.num_minibatches} minibatches"
+        f"preset {args.preset}: {base.rollout.envs_per_task * len(base.tasks)} envs, {base.rollout.episode_chunks} chunks, "
+        f"{base.rl.epochs} epochs x {base.rl.num_minibatches} minibatches"
     )
     print(f"{'method':8s} {'samples':>8s} " + " ".join(f"{k.split('/')[1]:>16s}" for k in keys))
     for m, r in rows.items():

@@ -61,10 +61,10 @@ def configs():
     """(name, config): the smoke preset at 6 iterations (the auto teacher explores for 3) with each label's method,
     ablation and overrides, then ``EXTRA``'s."""
     for label, (method, ablation, over) in RUN_LABELS.items():
-        yield label, replace(SMOKE_TRAIN, iterations=6, method=method, ablation=ablation, **over)
+        yield label, SMOKE_TRAIN.override(iterations=6, method=method, ablation=ablation, **over)
     for name, (label, over) in EXTRA.items():
         method, ablation, base = RUN_LABELS[label]
-        yield name, replace(SMOKE_TRAIN, iterations=6, method=method, ablation=ablation, **base, **over)
+        yield name, SMOKE_TRAIN.override(iterations=6, method=method, ablation=ablation, **base, **over)
 
 
 def clean(m: dict) -> dict:

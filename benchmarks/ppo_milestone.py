@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -75,7 +74,7 @@ def main() -> None:
     ap.add_argument(
         "--drift-cap",
         type=float,
-        default=CPU_TRAIN.drift_cap,
+        default=CPU_TRAIN.step.drift_cap,
         help="an update moving the probe's Euler chunk by more than this is scaled back (0: none)",
     )
     ap.add_argument(
@@ -86,7 +85,7 @@ def main() -> None:
     ap.add_argument(
         "--value-fit-steps",
         type=int,
-        default=CPU_TRAIN.value_fit_steps,
+        default=CPU_TRAIN.critic.value_fit_steps,
         help="ppo: Adam steps fitting the value head to each batch's Monte-Carlo returns after its update (0: none)",
     )
     ap.add_argument(
@@ -108,7 +107,7 @@ def main() -> None:
         "rl_objective",
         "the ratio's likelihood: the stochastic denoising step's density (chain) or FPO's flow-matching loss of the executed chunk (flow)",
     )
-    ap.add_argument("--flow-draws", type=int, default=CPU_TRAIN.flow_draws, help="flow: (t, eps) draws per sample")
+    ap.add_argument("--flow-draws", type=int, default=CPU_TRAIN.rl.flow_draws, help="flow: (t, eps) draws per sample")
     add_choice_arg(
         ap,
         "flow_loss",
@@ -125,17 +124,20 @@ def main() -> None:
         "rollout_sampler",
         "the rollouts' sampler (euler: the evaluation's deterministic chunk, x_1 the only randomness; needs flow)",
     )
-    ap.add_argument("--epochs", type=int, default=CPU_TRAIN.epochs)
-    ap.add_argument("--num-minibatches", type=int, default=CPU_TRAIN.num_minibatches)
+    ap.add_argument("--epochs", type=int, default=CPU_TRAIN.rl.epochs)
+    ap.add_argument("--num-minibatches", type=int, default=CPU_TRAIN.rl.num_minibatches)
     ap.add_argument(
         "--baseline-controller",
         action="store_true",
         help="the step size s x --lr, s set by the drift controller (a trust region; no cosine under it)",
     )
     ap.add_argument(
-        "--drift-target", type=float, default=CPU_TRAIN.drift_target, help="the controller's target drift per iteration"
+        "--drift-target",
+        type=float,
+        default=CPU_TRAIN.step.drift_target,
+        help="the controller's target drift per iteration",
     )
-    ap.add_argument("--scale-max", type=float, default=CPU_TRAIN.scale_max, help="the controller's largest s")
+    ap.add_argument("--scale-max", type=float, default=CPU_TRAIN.step.scale_max, help="the controller's largest s")
     ap.add_argument("--lr", type=float, default=4e-6, help="PPO's AdamW rate (cosine over the run)")
     ap.add_argument(
         "--controls",
@@ -176,8 +178,7 @@ def main() -> None:
         else dict(rollouts_per_state=1, grpo_group_size=a.rollouts_per_state)
     )  # GRPO's groups: k rollouts of one initial state
     cfgs = {
-        (s, c): replace(
-            CPU_TRAIN,
+        (s, c): CPU_TRAIN.override(
             method=a.method,
             tasks=(a.task,),
             envs_per_task=a.envs,
@@ -219,12 +220,16 @@ def main() -> None:
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
     samplers = {
         "eval": dict(sampler="euler"),
-        "eval_hybrid": dict(sampler="hybrid", stochastic_window=CPU_TRAIN.stochastic_window, noise_level=a.noise_level),
+        "eval_hybrid": dict(
+            sampler="hybrid", stochastic_window=CPU_TRAIN.rollout.stochastic_window, noise_level=a.noise_level
+        ),
     }
     samplers = {k: v for k, v in samplers.items() if k == "eval" or a.hybrid_eval}
     if not a.report_only:
         for name, smp in samplers.items():
-            evaluate(base, [protocol], str(root / name / "base"), num_steps=CPU_TRAIN.num_denoise_steps, **kw, **smp)
+            evaluate(
+                base, [protocol], str(root / name / "base"), num_steps=CPU_TRAIN.rollout.num_denoise_steps, **kw, **smp
+            )
         for (s, c), cfg in cfgs.items():
             if all(evaluated_run(root / name / f"s{s}" / c, a.iterations) for name in samplers):
                 print(f"s{s}/{c}: trained and evaluated before ({root / 'eval' / f's{s}' / c}): kept")

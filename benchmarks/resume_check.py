@@ -46,8 +46,7 @@ def main() -> int:
     full_dir, resumed_dir = root / "uninterrupted", root / "resumed"
     for d in (full_dir, resumed_dir):
         shutil.rmtree(d, ignore_errors=True)
-    cfg = replace(
-        train_preset(a.preset),
+    cfg = train_preset(a.preset).override(
         checkpoint=str(packaged_base()),
         method=a.method,
         seed=a.seed,

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import replace
 
 import torch
 
@@ -46,8 +45,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="src/mosar/data/base")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    cfg = replace(
-        CPU_TRAIN,
+    cfg = CPU_TRAIN.override(
         method="ppo",
         tasks=(args.task,),
         envs_per_task=args.envs,
@@ -73,7 +71,7 @@ def main() -> None:
     start = {k: v.detach().clone() for k, v in pol.state_dict().items()}
     groups = pol.parameter_groups()
     x1 = torch.randn((len(batch), tr.H, tr.D), generator=torch.Generator().manual_seed(1))
-    N, nu = cfg.num_denoise_steps, cfg.noise_level
+    N, nu = cfg.rollout.num_denoise_steps, cfg.rollout.noise_level
 
     @torch.no_grad()
     def views():
@@ -100,7 +98,7 @@ def main() -> None:
             batch.actor_adv = adv
             gen = torch.Generator().manual_seed(3)
             for step in range(args.steps):
-                mb = torch.randperm(len(batch), generator=gen)[: len(batch) // cfg.num_minibatches]
+                mb = torch.randperm(len(batch), generator=gen)[: len(batch) // cfg.rl.num_minibatches]
                 tr.rl_step(batch, mb, first=False)
             a1, mu1 = views()
             with torch.no_grad():
@@ -112,7 +110,7 @@ def main() -> None:
             d = action_drift(a1, a0)
             print(
                 f"{name:30s} {adv_name:9s} {d:17.2e} {d**0.5:6.3f} {action_drift(mu1, mu0):16.2e} "
-                f"{float((lr_.exp() - 1).abs().gt(cfg.clip_eps).float().mean()):9.3f} {float(lr_.abs().mean()):11.3f}"
+                f"{float((lr_.exp() - 1).abs().gt(cfg.rl.clip_eps).float().mean()):9.3f} {float(lr_.abs().mean()):11.3f}"
             )
     print(
         "\nEuler-chunk drift: mean squared change of pi(o, p; x_1) with fixed x_1 (normalised action units); "

@@ -17,7 +17,6 @@ import argparse
 import itertools
 import os
 import time
-from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -51,8 +50,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for method, objective, control in itertools.product(a.methods, a.objectives, a.controls):
         groups = dict(grpo_group_size=8) if method == "grpo" else dict(rollouts_per_state=8)
-        cfg = replace(
-            CPU_TRAIN,
+        cfg = CPU_TRAIN.override(
             method=method,
             tasks=(a.task,),
             envs_per_task=a.envs,

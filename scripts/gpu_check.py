@@ -14,7 +14,6 @@ import argparse
 import tempfile
 import time
 import warnings
-from dataclasses import replace
 
 import torch
 
@@ -83,7 +82,7 @@ def main() -> int:
 
     # 2 + 3. a smoke training on the device, counting synchronisations in its rollout
     out = tempfile.mkdtemp()
-    tr = Trainer(replace(SMOKE_TRAIN, checkpoint=base, out=f"{out}/run", device=str(dev), iterations=2), progress=False)
+    tr = Trainer(SMOKE_TRAIN.override(checkpoint=base, out=f"{out}/run", device=str(dev), iterations=2), progress=False)
     try:
         plans = tr.plan()[0]
         if dev.type == "cuda":

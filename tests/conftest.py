@@ -1,7 +1,5 @@
 """Shared fixtures."""
 
-from dataclasses import replace
-
 import pytest
 import torch
 
@@ -26,7 +24,7 @@ def make(tiny_base, tmp_path):
 
     def _make(**kw):
         kw = {"checkpoint": tiny_base, **kw}
-        tr = Trainer(replace(SMOKE_TRAIN, out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
+        tr = Trainer(SMOKE_TRAIN.override(out=str(tmp_path / f"run{len(made)}"), threads=1, **kw), progress=False)
         made.append(tr)
         return tr
 

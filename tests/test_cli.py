@@ -15,7 +15,9 @@ import pytest
 from mosar.cli import EvalCommand, Protocol, main, parse_train_args
 from mosar.eval.protocols import PROTOCOLS
 from mosar.eval.run import evaluate
-from mosar.method.config import TrainConfig, literal_choices, train_preset
+from mosar.configs import literal_choices
+from mosar.pretrain.bc import PRETRAIN_GROUPS
+from mosar.method.config import GROUPS, TrainConfig, train_preset
 from mosar.pretrain import PretrainConfig
 
 
@@ -212,20 +214,31 @@ def fields_without_help(cls: type) -> list[str]:
 
 def test_every_train_option_has_a_help_line_and_the_string_choices_are_literals(capsys):
     """tyro reads a field's docstring (the string after it) as its --help line; a comment inside a wrapped default
-    is lost (ruff's wrapping did that once), so every TrainConfig field carries a docstring."""
-    missing = fields_without_help(TrainConfig)
+    is lost (ruff's wrapping did that once), so every TrainConfig field carries a docstring; a group's help is its
+    class docstring, and --help lists the fields by group under their own flat flags."""
+    missing = [f for f in fields_without_help(TrainConfig) if f not in GROUPS]
+    for group in GROUPS.values():
+        missing += fields_without_help(group)
+        assert group.__doc__.strip()
     assert not missing, f"TrainConfig fields without a help line: {missing}"
-    assert {"method", "teacher", "logp_steps", "env_backend"} <= set(literal_choices(TrainConfig))
+    literals = {name for cls in (TrainConfig, *GROUPS.values()) for name in literal_choices(cls)}
+    assert {"method", "teacher", "logp_steps", "env_backend"} <= literals
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "{mosar,ppo,grpo,opsd-s,opsd-m}" in out and "m: chunks of each episode" in out
+    for group in GROUPS:
+        assert f"{group} options" in out
+    assert "--rl.clip-eps" not in out and "--clip-eps FLOAT" in out
     with pytest.raises(ValueError, match="unknown logp_steps 'some'; choices: all, executed"):
-        replace(TrainConfig(), logp_steps="some")
+        TrainConfig().override(logp_steps="some")
 
 
 def test_every_pretrain_option_has_a_help_line():
-    missing = fields_without_help(PretrainConfig)
+    missing = [f for f in fields_without_help(PretrainConfig) if f not in PRETRAIN_GROUPS]
+    for group in PRETRAIN_GROUPS.values():
+        missing += fields_without_help(group)
+        assert group.__doc__.strip()
     assert not missing, f"PretrainConfig fields without a help line: {missing}"
 
 
@@ -237,7 +250,7 @@ def test_train_configurations_are_named_first_and_fields_override_them():
     assert smoke_ppo == replace(train_preset("smoke:ppo"), iterations=3) and smoke_ppo.method == "ppo"
     assert parse_train_args(["--method", "grpo"]).config == replace(train_preset("cpu"), method="grpo")
     anchored = parse_train_args(["cpu:mosar-anchor", "--rl-anchor", "0.5"]).config
-    assert (anchored.rl_anchor, anchored.anchor_prompt) == (0.5, "teacher")  # the label's other override stays
+    assert (anchored.rl.rl_anchor, anchored.rl.anchor_prompt) == (0.5, "teacher")  # the label's other override stays
     with pytest.raises(ValueError, match="name the configuration first, as in 'mosar train smoke"):
         parse_train_args(["--preset", "smoke"])
 

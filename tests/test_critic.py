@@ -13,8 +13,8 @@ from mosar.rl.advantages import explained_variance_from_moments, explained_varia
 from mosar.rl.critic import discounted_returns, fit_value_head
 
 #: PPO at smoke size on one task, its value head fitted to the returns
-PPO_FIT = replace(
-    SMOKE_TRAIN, method="ppo", tasks=("LargerObjectRaisinBoxInBin",), envs_per_task=8, value_fit_steps=300, iterations=1
+PPO_FIT = SMOKE_TRAIN.override(
+    method="ppo", tasks=("LargerObjectRaisinBoxInBin",), envs_per_task=8, value_fit_steps=300, iterations=1
 )
 
 
@@ -77,7 +77,7 @@ def test_the_trainer_fits_the_value_head_to_the_batchs_returns(tmp_path, monkeyp
     try:
         _, _, raw, _, batch = trainer.collect()
         rewards = trainer.chunk_rewards(raw, scores(trainer, raw))
-        want = discounted_returns(*(torch.from_numpy(x) for x in (rewards, raw.term, raw.trunc)), cfg.gamma)
+        want = discounted_returns(*(torch.from_numpy(x) for x in (rewards, raw.term, raw.trunc)), cfg.rl.gamma)
         np.testing.assert_allclose(batch.mc_returns.numpy(), want[raw.chunk, raw.env].numpy(), atol=1e-6)
         assert float(batch.mc_returns.max()) > 0.4 and float(batch.mc_returns.min()) == 0.0
         m = trainer.fit_critic(batch)
@@ -98,7 +98,7 @@ def test_the_trainer_fits_the_value_head_to_the_batchs_returns(tmp_path, monkeyp
 )
 def test_bad_fits_are_refused(fields, msg):
     with pytest.raises(ValueError, match=msg):
-        replace(SMOKE_TRAIN, **fields)
+        SMOKE_TRAIN.override(**fields)
 
 
 def test_crossfit_values_come_from_the_other_half_of_the_groups(tmp_path, monkeypatch):
@@ -107,7 +107,7 @@ def test_crossfit_values_come_from_the_other_half_of_the_groups(tmp_path, monkey
     the reverse); the value head is left as it was."""
     scores = lambda self, raw: np.where((np.arange(len(raw.success)) // 2) % 2 == 0, 0.5, 0.0)  # noqa: E731
     monkeypatch.setattr(Trainer, "episode_scores", scores)
-    cfg = replace(PPO_FIT, rollouts_per_state=2, value_crossfit=True, out=str(tmp_path / "run"))
+    cfg = PPO_FIT.override(rollouts_per_state=2, value_crossfit=True, out=str(tmp_path / "run"))
     trainer = Trainer(cfg, progress=False)
     try:
         head = [p.detach().clone() for p in trainer.policy.parameter_groups()["value"]]

@@ -101,7 +101,7 @@ def test_dagger_frames_keep_their_own_chunks_and_the_specific_instruction(tmp_pa
     )
 
     init = save_policy(tmp_path / "init", policy)
-    cfg = PretrainConfig(
+    cfg = PretrainConfig().override(
         out=str(tmp_path / "run"),
         tasks=(TASK,),
         episodes_per_task=1,
@@ -181,7 +181,9 @@ def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_roun
         recovery_num_steps=2,
     )
     first = json.loads(
-        (pretrain(PretrainConfig(out=str(tmp_path / "r1"), **base), progress=False) / "meta.json").read_text()
+        (
+            pretrain(PretrainConfig().override(out=str(tmp_path / "r1"), **base), progress=False) / "meta.json"
+        ).read_text()
     )
     with np.load(tmp_path / "r1" / "dagger.npz") as z:
         assert z["episode_success"].shape == z["lengths"].shape == (1,)
@@ -191,7 +193,7 @@ def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_roun
             and [str(t) for t in z["tasks"]] == [TASK]
             and str(z["suite"]) == PretrainConfig().suite
         )
-    again = PretrainConfig(
+    again = PretrainConfig().override(
         out=str(tmp_path / "r2"),
         dagger_seed=4001,
         dagger_share=0.5,
@@ -216,15 +218,15 @@ def test_a_dagger_round_records_its_rollouts_success_and_aggregates_earlier_roun
         (dict(dagger_data=(r1,), out=str(tmp_path / "r1")), "own dagger.npz"),
     ]
     for change, message in refusals:  # each before any collection (the run dir stays empty of new files)
-        cfg = PretrainConfig(
+        cfg = PretrainConfig().override(
             **{**base, "out": str(tmp_path / "bad"), "init": "", "dagger_episodes_per_task": 0, **change}
         )
         with pytest.raises(ValueError, match=message):
             check_dagger_data(cfg)
     with pytest.raises(FileNotFoundError, match="nowhere.npz"):
-        PretrainConfig(dagger_data=("nowhere.npz",))
+        PretrainConfig().override(dagger_data=("nowhere.npz",))
     with pytest.raises(ValueError, match="dagger_share 0.5 needs DAgger frames"):
-        PretrainConfig(dagger_share=0.5)
+        PretrainConfig().override(dagger_share=0.5)
 
 
 def test_frames_of_several_dagger_files_keep_each_files_own_chunk_labels():

@@ -52,13 +52,12 @@ def test_train_refuses_a_missing_gpu_before_any_rollout(tiny_base, tmp_path, cap
 
 def test_trainer_runs_on_the_resolved_device(tiny_base, tmp_path):
     """``--device auto`` on this machine: every tensor of the batch and the policy on one device."""
-    from dataclasses import replace
 
     from mosar.method.config import SMOKE_TRAIN
     from mosar.method.trainer import Trainer
 
     tr = Trainer(
-        replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, device="auto")
+        SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, device="auto")
     )
     try:
         plans, _, raw, _, batch = tr.collect()

@@ -85,11 +85,11 @@ def _run(world, cfg, tmp_path, tag):
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["mosar", "grpo"])
 def test_two_gloo_ranks_keep_identical_parameters_and_aggregate_metrics(tiny_base, tmp_path, method):
-    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, method=method, iterations=2)
+    cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, method=method, iterations=2)
     r0, r1 = _run(2, cfg, tmp_path, "a")
-    assert sorted(r0["own"] + r1["own"]) == list(range(len(cfg.tasks) * cfg.envs_per_task))
+    assert sorted(r0["own"] + r1["own"]) == list(range(len(cfg.tasks) * cfg.rollout.envs_per_task))
     assert not set(r0["own"]) & set(r1["own"])
-    assert len(r0["hashes"]) >= 2 * cfg.epochs and r0["hashes"] == r1["hashes"]  # after every optimizer step
+    assert len(r0["hashes"]) >= 2 * cfg.rl.epochs and r0["hashes"] == r1["hashes"]  # after every optimizer step
     for m0, m1, n0, n1 in zip(r0["history"], r1["history"], r0["samples"], r1["samples"]):
         assert m0["samples"] == n0 + n1  # both ranks' envs
         same = {k for k in m0 if not k.startswith(("time/", "drift/"))}

@@ -1,8 +1,6 @@
 """The per-update trust region (``drift_cap``): an update that moves the probe's Euler chunk by more than the cap is
 scaled back until it does not, the value head left alone; below the cap nothing changes."""
 
-from dataclasses import replace
-
 import pytest
 import torch
 
@@ -10,8 +8,7 @@ from mosar.method.config import SMOKE_TRAIN
 from mosar.method.drift import shrink_update
 from mosar.method.trainer import Trainer
 
-PPO_SMOKE = replace(
-    SMOKE_TRAIN,
+PPO_SMOKE = SMOKE_TRAIN.override(
     method="ppo",
     tasks=("LargerObjectRaisinBoxInBin",),
     envs_per_task=8,
@@ -23,7 +20,7 @@ PPO_SMOKE = replace(
 
 
 def _one_iteration(tmp_path, name: str, **fields) -> dict:
-    trainer = Trainer(replace(PPO_SMOKE, out=str(tmp_path / name), **fields), progress=False)
+    trainer = Trainer(PPO_SMOKE.override(out=str(tmp_path / name), **fields), progress=False)
     try:
         return trainer.iteration_step()
     finally:
@@ -55,6 +52,6 @@ def test_an_update_above_the_cap_is_scaled_back_and_the_value_head_is_not(tmp_pa
 
 def test_a_cap_without_the_probe_is_refused():
     with pytest.raises(ValueError, match="drift_cap"):
-        replace(PPO_SMOKE, drift_cap=1e-4, probe_per_cell=0)
+        PPO_SMOKE.override(drift_cap=1e-4, probe_per_cell=0)
     with pytest.raises(ValueError, match="drift_cap"):
-        replace(PPO_SMOKE, drift_cap=-1.0)
+        PPO_SMOKE.override(drift_cap=-1.0)

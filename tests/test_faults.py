@@ -54,7 +54,7 @@ def test_a_corrupted_or_truncated_checkpoint_is_refused_by_name(tiny_base, tmp_p
 
 
 def test_resume_skips_a_corrupted_latest_iteration_for_the_one_before(tiny_base, tmp_path, capsys):
-    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=2)
+    cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=2)
     tr = Trainer(cfg, progress=False)
     try:
         tr.run()
@@ -99,7 +99,7 @@ def test_resume_repairs_a_torn_log_line_an_unverified_truncated_checkpoint_and_a
     from mosar.policy.checkpoint import resolve_checkpoint
 
     run = tmp_path / "run"
-    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=2)
+    cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(run), threads=1, iterations=2)
     tr = Trainer(cfg, progress=False)
     try:
         tr.run()
@@ -137,7 +137,7 @@ def test_a_torn_last_log_line_of_a_checkpointed_iteration_is_restored_from_its_c
     """The log line is written after the checkpoint: a torn last line is a finished iteration's record, which
     resume puts back from the checkpoint instead of deleting it (issue 45, case 7)."""
     run = tmp_path / "run"
-    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=3)
+    cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(run), threads=1, iterations=3)
     tr = Trainer(cfg, progress=False)
     try:
         tr.run()
@@ -162,7 +162,7 @@ def test_resume_refuses_weights_that_do_not_match_the_policy(tiny_base, tmp_path
     from safetensors.torch import load_file, save_file
 
     run = tmp_path / "run"
-    cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
+    cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
     tr = Trainer(cfg, progress=False)
     try:
         tr.run()
@@ -249,7 +249,7 @@ def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
     )
     try:
         assert holder.stdout.readline().strip() == "held"
-        cfg = replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
+        cfg = SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(run), threads=1, iterations=1)
         tr = Trainer(cfg, progress=False)
         try:
             with pytest.raises(ValueError, match=f"in use by another training run \\(pid {holder.pid}\\)"):
@@ -258,7 +258,10 @@ def test_a_run_directory_takes_one_writer_at_a_time(tiny_base, tmp_path):
         finally:
             tr.close()
         with pytest.raises(ValueError, match=f"in use by another pretraining run \\(pid {holder.pid}\\)"):
-            pretrain(PretrainConfig(out=str(run), tasks=("MustardInRightBin",), episodes_per_task=1), progress=False)
+            pretrain(
+                PretrainConfig().override(out=str(run), tasks=("MustardInRightBin",), episodes_per_task=1),
+                progress=False,
+            )
         assert not (run / "demos.npz").exists()
     finally:
         holder.kill()

@@ -35,8 +35,7 @@ def _reference(w, actions, eps, t, steps, reduction="sum"):
     return out
 
 
-GRPO_SMOKE = replace(
-    SMOKE_TRAIN,
+GRPO_SMOKE = SMOKE_TRAIN.override(
     method="grpo",
     tasks=("LargerObjectRaisinBoxInBin",),
     envs_per_task=8,
@@ -124,15 +123,14 @@ def test_shapes_are_checked():
 )
 def test_bad_combinations_are_refused(fields, msg):
     with pytest.raises(ValueError, match=msg):
-        replace(SMOKE_TRAIN, **fields)
+        SMOKE_TRAIN.override(**fields)
 
 
 @pytest.mark.slow
 def test_an_iteration_with_euler_rollouts_and_the_flow_ratio(tmp_path):
     """The trainer's own iteration: Euler rollouts take no stochastic step, the batch carries each sample's draws and
     its old loss, and the on-policy check of the first minibatch (|rho - 1| at the rollout policy) passes."""
-    cfg = replace(
-        GRPO_SMOKE,
+    cfg = GRPO_SMOKE.override(
         rl_objective="flow",
         rollout_sampler="euler",
         logp_steps="executed",
@@ -143,10 +141,10 @@ def test_an_iteration_with_euler_rollouts_and_the_flow_ratio(tmp_path):
     try:
         plans, _, raw, _, batch = trainer.collect()
         assert bool(raw.noisy.all()) and float(raw.x_next.abs().sum()) == 0.0  # no stochastic step was taken
-        assert batch.flow_eps.shape == (len(batch), cfg.flow_draws, trainer.H, trainer.D)
+        assert batch.flow_eps.shape == (len(batch), cfg.rl.flow_draws, trainer.H, trainer.D)
         assert bool((batch.logp < 0).all())  # minus a squared error
         m = trainer.iteration_step()
-        assert m["ratio_dev"] < cfg.ratio_tolerance and np.isfinite(m["actor_loss"])
+        assert m["ratio_dev"] < cfg.diagnostics.ratio_tolerance and np.isfinite(m["actor_loss"])
     finally:
         trainer.close()
 
@@ -155,14 +153,13 @@ def test_an_iteration_with_euler_rollouts_and_the_flow_ratio(tmp_path):
 def test_positive_advantages_and_episode_weighting_reshape_the_signed_ones(tmp_path, option):
     """actor_advantages positive: the batch's actor advantages are max(A, 0) of the signed ones, sample by sample;
     actor_weighting episode: the signed ones times each sample's episode weight (mosar.rl.advantages)."""
-    cfg = replace(
-        GRPO_SMOKE,
+    cfg = GRPO_SMOKE.override(
         episode_chunks=3,
         advantage_control="random",  # signed values without waiting for a success (same seed: the same draws)
     )
     changed = dict(actor_advantages="positive") if option == "positive" else dict(actor_weighting="episode")
     batches = [
-        _batch(replace(cfg, out=str(tmp_path / name), **fields)) for name, fields in (("signed", {}), (option, changed))
+        _batch(cfg.override(out=str(tmp_path / name), **fields)) for name, fields in (("signed", {}), (option, changed))
     ]
     signed, other = (b.actor_adv for b in batches)
     assert bool((signed < 0).any()) and bool((signed > 0).any()), signed
@@ -181,10 +178,10 @@ def test_episode_weighting_multiplies_the_advantages_by_the_episode_weights(tmp_
         seen["args"] = (env.clone(), keep.clone())
         return 1.0 + env.to(torch.float32)  # 1, 2, ...: distinct per episode
 
-    cfg = replace(GRPO_SMOKE, episode_chunks=2, advantage_control="random")
+    cfg = GRPO_SMOKE.override(episode_chunks=2, advantage_control="random")
     out = [_batch(replace(cfg, out=str(tmp_path / "sample")))]
     monkeypatch.setattr(trainer_module, "episode_weights", fake)
-    out.append(_batch(replace(cfg, actor_weighting="episode", out=str(tmp_path / "episode"))))
+    out.append(_batch(cfg.override(actor_weighting="episode", out=str(tmp_path / "episode"))))
     env, keep = seen["args"]
     assert torch.equal(env, out[0].env) and bool(keep.all())
     assert torch.allclose(out[1].actor_adv, out[0].actor_adv * (1.0 + env.to(torch.float32)))

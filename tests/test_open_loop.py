@@ -1,8 +1,6 @@
 """The open-loop horizon: how many steps of each chunk run before the policy re-plans, in evaluation
 and in training rollouts, taken from the policy's config (the packaged base: 4 of H = 8)."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
@@ -70,7 +68,7 @@ def test_evaluation_executes_k_steps_then_replans(k, expected_calls):
 
 def test_training_rollouts_execute_the_policys_open_loop_steps(tmp_path):
     base = str(save_policy(tmp_path / "base", _tiny(2)))
-    cfg = replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / "run"), threads=1, iterations=1, episode_chunks=3)
+    cfg = SMOKE_TRAIN.override(checkpoint=base, out=str(tmp_path / "run"), threads=1, iterations=1, episode_chunks=3)
     tr = Trainer(cfg)
     lengths = []
     step = tr.envs.step_chunk

@@ -191,7 +191,7 @@ def test_one_mosar_iteration_of_a_tiny_pi05_on_the_embedded_suite(tokenizer_dir,
     from mosar.method.trainer import Trainer
 
     base = str(save_policy(tmp_path / "base", _randomised(tokenizer_dir)))
-    cfg = replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / "run"), threads=1, iterations=1)
+    cfg = SMOKE_TRAIN.override(checkpoint=base, out=str(tmp_path / "run"), threads=1, iterations=1)
     tr = Trainer(cfg)
     before = {n: p.detach().clone() for n, p in tr.policy.named_parameters()}
     try:

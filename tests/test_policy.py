@@ -111,7 +111,7 @@ def test_posttrain_gradients_reach_exactly_lora_prefix_expert_value(policy):
 def test_short_pretraining_on_demonstrations_lowers_the_loss(tmp_path):
     from mosar.pretrain import ChunkDataset, PretrainConfig, collect_demos
 
-    cfg = PretrainConfig(
+    cfg = PretrainConfig().override(
         out=str(tmp_path), tasks=("SauceBottlesCrate",), episodes_per_task=2, image_size=32, chunk_horizon=4, workers=1
     )
     demos = collect_demos(cfg, tmp_path / "demos.npz", progress=False)
@@ -244,6 +244,7 @@ def test_prefix_repeat_matches_repeated_inputs(policy):
 
 def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     from mosar.pretrain import PretrainConfig, pretrain
+    from mosar.pretrain.bc import flat_pretrain_config
 
     init = save_policy(tmp_path / "init", policy)
     common = dict(
@@ -259,7 +260,7 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
         specific_share=1.0,
         flow_samples=2,
     )
-    base = pretrain(PretrainConfig(steps=2, **common), progress=False)
+    base = pretrain(PretrainConfig().override(steps=2, **common), progress=False)
     first = load_policy(base)
     before = dict(load_policy(init).named_parameters())
     changed = [n for n, p in first.named_parameters() if n in before and not torch.equal(p, before[n])]
@@ -267,16 +268,17 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
     meta = json.loads((base / "meta.json").read_text())
     assert meta["pretrain_config"]["init"] == str(init) and len(meta["loss_history"]) >= 1
     assert "mosar_version" in meta["init_meta"]  # lineage of the base it started from
-    resumed = pretrain(PretrainConfig(steps=3, **common), progress=False)  # extends the run from step 2
+    resumed = pretrain(PretrainConfig().override(steps=3, **common), progress=False)  # extends the run from step 2
     assert json.loads((resumed / "meta.json").read_text())["loss_history"][-1][0] == 3
     with pytest.raises(ValueError, match="another configuration"):
-        pretrain(PretrainConfig(steps=4, **dict(common, specific_share=0.5)), progress=False)
+        pretrain(PretrainConfig().override(steps=4, **dict(common, specific_share=0.5)), progress=False)
     state = torch.load(tmp_path / "run" / "pretrain_state.pt", weights_only=False)
-    del state["config"]["train_language_lora"]  # a state written before the field existed resumes with its default
+    state["config"] = flat_pretrain_config(state["config"])  # a state written before the groups (flat) resumes, and
+    del state["config"]["train_language_lora"]  # one written before the field existed resumes with its default
     del state["init_sha256"]  # and one written before the init's hash was kept resumes (and records it from now on)
     torch.save(state, tmp_path / "run" / "pretrain_state.pt")
     assert (
-        json.loads((pretrain(PretrainConfig(steps=4, **common), progress=False) / "meta.json").read_text())[
+        json.loads((pretrain(PretrainConfig().override(steps=4, **common), progress=False) / "meta.json").read_text())[
             "loss_history"
         ][-1][0]
         == 4
@@ -286,23 +288,27 @@ def test_pretrain_from_a_base_with_specific_share_and_resume(policy, tmp_path):
         next(other.expert.parameters()).add_(1e-3)
     save_policy(init, other)
     with pytest.raises(ValueError, match="other weights than those now at --init"):
-        pretrain(PretrainConfig(steps=5, **common), progress=False)
+        pretrain(PretrainConfig().override(steps=5, **common), progress=False)
     lora = lambda pol: {n: p for n, p in pol.named_parameters() if "lora_" in n}  # noqa: E731
     assert all(torch.equal(p, before[n]) for n, p in lora(first).items()), (
         "plain pretraining leaves the text encoder's LoRA as it was"
     )
     tuned = pretrain(
-        PretrainConfig(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)), progress=False
+        PretrainConfig().override(steps=2, **dict(common, out=str(tmp_path / "run3"), train_language_lora=True)),
+        progress=False,
     )
     assert not all(torch.equal(p, before[n]) for n, p in lora(load_policy(tuned)).items()), (
         "--train-language-lora must train the LoRA"
     )
     with pytest.raises(ValueError, match="specific_share"):
-        PretrainConfig(specific_share=1.5)
+        PretrainConfig().override(specific_share=1.5)
     with pytest.raises(FileNotFoundError, match="init checkpoint"):
         PretrainConfig(init=str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="init checkpoint .* chunk_horizon"):
-        pretrain(PretrainConfig(**dict(common, out=str(tmp_path / "run2"), chunk_horizon=8, steps=1)), progress=False)
+        pretrain(
+            PretrainConfig().override(**dict(common, out=str(tmp_path / "run2"), chunk_horizon=8, steps=1)),
+            progress=False,
+        )
 
 
 def test_a_training_run_directory_loads_its_latest_iteration(policy, tmp_path):

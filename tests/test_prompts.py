@@ -51,4 +51,4 @@ def test_table_a4_pool_holds_the_three_built_in_instructions_only():
     with pytest.raises(ValueError, match="unknown instruction pool 'own'"):
         pretrain_instructions("SauceBottlesCrate", "own")
     with pytest.raises(ValueError, match="unknown instruction_pool 'own'"):
-        PretrainConfig(instruction_pool="own")
+        PretrainConfig().override(instruction_pool="own")

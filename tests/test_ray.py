@@ -1,8 +1,6 @@
 """RayEnvs on a private local Ray: the same seeds give the same layouts, observations and training
 metrics as SubprocEnvs."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
@@ -62,8 +60,8 @@ def test_training_on_ray_gives_the_subproc_metrics(tmp_path):
     runs = []
     for backend in ("subproc", "ray"):
         tr = Trainer(
-            replace(
-                SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / backend), threads=1, workers=2, env_backend=backend
+            SMOKE_TRAIN.override(
+                checkpoint=base, out=str(tmp_path / backend), threads=1, workers=2, env_backend=backend
             ),
             progress=False,
         )
@@ -73,7 +71,7 @@ def test_training_on_ray_gives_the_subproc_metrics(tmp_path):
             tr.close()
     assert repr(runs[0]) == repr(runs[1])
     with pytest.raises(ValueError, match="unknown env_backend 'slurm'"):
-        replace(SMOKE_TRAIN, env_backend="slurm")
+        SMOKE_TRAIN.override(env_backend="slurm")
 
 
 def test_a_killed_actor_is_replaced_and_replayed():

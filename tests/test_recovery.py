@@ -95,7 +95,7 @@ def test_recovery_frames_get_the_specific_instruction_and_pretraining_uses_them(
     assert prompts == ["pool"] * 5 + ["specific"] * 2
 
     init = save_policy(tmp_path / "init", _policy())
-    cfg = PretrainConfig(
+    cfg = PretrainConfig().override(
         out=str(tmp_path / "run"),
         tasks=(TASK,),
         episodes_per_task=1,

@@ -1,7 +1,6 @@
 """The grasp bonus (issue 43, a lever for a denser RL signal): the episode score, its use in GRPO's group
 advantages, GAE's per-chunk rewards and the uniform-group filter, and its validation."""
 
-from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -60,6 +59,6 @@ def test_gae_pays_a_failed_episodes_bonus_at_its_last_chunk():
 
 def test_a_bad_grasp_bonus_is_named_before_any_work(tiny_base):
     with pytest.raises(ValueError, match="grasp_bonus must be in"):
-        replace(SMOKE_TRAIN, checkpoint=tiny_base, method="grpo", grasp_bonus=-0.1)
+        SMOKE_TRAIN.override(checkpoint=tiny_base, method="grpo", grasp_bonus=-0.1)
     with pytest.raises(ValueError, match="grasp_bonus shapes the RL step's reward, which 'opsd-s' does not take"):
-        replace(SMOKE_TRAIN, checkpoint=tiny_base, method="opsd-s", grasp_bonus=0.3)
+        SMOKE_TRAIN.override(checkpoint=tiny_base, method="opsd-s", grasp_bonus=0.3)

@@ -26,7 +26,7 @@ from mosar.method.config import TrainConfig
 )
 def test_bad_anchor_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
-        TrainConfig(**kw)
+        TrainConfig().override(**kw)
 
 
 def _independent_anchor(tr, batch, mb, eps, t, prompts):

@@ -1,8 +1,6 @@
 """RL batches that carry a signal: k rollouts of one initial state, groups whose episodes all succeeded or
 all failed dropped from the actor loss, and a value-head warm-up before the first policy step."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
@@ -52,8 +50,8 @@ def test_uniform_groups_get_no_actor_advantage_and_mixed_ones_are_normalised_alo
 def test_a_grpo_group_of_one_is_refused_before_any_work():
     """Groups of one standardise every advantage to 0: a GRPO run would train on no signal, silently."""
     with pytest.raises(ValueError, match="grpo_group_size 1 must be >= 2"):
-        replace(SMOKE_TRAIN, method="grpo", grpo_group_size=1)
-    assert replace(SMOKE_TRAIN, method="grpo", grpo_group_size=2).grpo_group_size == 2
+        SMOKE_TRAIN.override(method="grpo", grpo_group_size=1)
+    assert SMOKE_TRAIN.override(method="grpo", grpo_group_size=2).rl.grpo_group_size == 2
 
 
 def test_shuffle_within_groups_keeps_each_groups_values_and_severs_their_link_to_the_episodes():
@@ -129,9 +127,9 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
     one initial state holds one condition, so the teacher's group is standardised among teacher episodes; the
     students' advantages are then scaled by alpha_S (App. B.3) as with GAE, and no value head is trained."""
     tr = make(rl_advantage="group", iterations=1)
-    assert tr.group_size == tr.cfg.grpo_group_size == 2 and not tr.cfg.uses_value
+    assert tr.group_size == tr.cfg.rl.grpo_group_size == 2 and not tr.cfg.uses_value
     assert [s.env_index for s in tr.envs.specs][:4] == [0, 0, 1, 1], "a group shares its initial state"
-    n, g = tr.cfg.envs_per_task, tr.group_size
+    n, g = tr.cfg.rollout.envs_per_task, tr.group_size
     teacher_groups = set()
     for i in range(6):
         tr.iteration = i
@@ -148,7 +146,7 @@ def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_th
     raw.success = np.array([True, False, True, True, False, True, False, False])  # groups: mixed, all, mixed, none
     b = tr.build_batch(raw, plans)
     by_hand = {0: 1.0, 1: -1.0, 2: 0.0, 3: 0.0, 4: -1.0, 5: 1.0, 6: 0.0, 7: 0.0}  # (R - mean) / std of groups of two
-    want = torch.tensor([by_hand[int(e)] * (tr.cfg.alpha_s if plans[int(e)].is_student else 1.0) for e in b.env])
+    want = torch.tensor([by_hand[int(e)] * (tr.cfg.rl.alpha_s if plans[int(e)].is_student else 1.0) for e in b.env])
     assert (want[b.is_student] != 0).any() and (want[~b.is_student] != 0).any()  # both scalings are checked, not zeros
     torch.testing.assert_close(b.actor_adv, want, atol=1e-5, rtol=0)
     value = [p.detach().clone() for p in tr.policy.value_head.parameters()]
@@ -172,4 +170,4 @@ def test_group_advantages_are_refused_where_they_cannot_apply():
         (dict(rl_advantage="group", value_warmup=1), "mosar with rl_advantage gae"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            replace(SMOKE_TRAIN, **kw)
+            SMOKE_TRAIN.override(**kw)

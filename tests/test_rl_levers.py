@@ -2,7 +2,6 @@
 chunk steps, PPO / GRPO under the step-size controller; and the split-half gradient-signal statistics."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -93,12 +92,12 @@ def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
             **({"grpo_group_size": 2} if method == "grpo" else {}),
         )
         tr.iteration_step()  # drift << target: s grows by the cap
-        assert tr.scale == pytest.approx(tr.cfg.controller_max_factor)
+        assert tr.scale == pytest.approx(tr.cfg.step.controller_max_factor)
         rates = tr.optim.set_rates(tr.iteration, tr.scale)
-        assert rates["eta_R"] == pytest.approx(tr.cfg.baseline_lr * tr.scale)  # the controller, no cosine under it
+        assert rates["eta_R"] == pytest.approx(tr.cfg.step.baseline_lr * tr.scale)  # the controller, no cosine under it
         tr.iteration_step()
         assert tr.optim.set_rates(tr.iteration, tr.scale)["eta_R"] == pytest.approx(
-            tr.cfg.baseline_lr * tr.cfg.controller_max_factor**2
+            tr.cfg.step.baseline_lr * tr.cfg.step.controller_max_factor**2
         )
         off = make(method=method, iterations=3, **({"grpo_group_size": 2} if method == "grpo" else {}))
         off.iteration_step()
@@ -110,7 +109,7 @@ def test_baseline_controller_scales_ppo_and_grpo_by_s(make):
         (dict(rollout_waves=0), "rollout_waves must be >= 1"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            replace(SMOKE_TRAIN, **kw)
+            SMOKE_TRAIN.override(**kw)
 
 
 def test_count_sketch_keeps_cosines():
@@ -274,9 +273,9 @@ def test_ppo_with_noisy_chunks_trains_its_critic_on_every_chunk_and_its_actor_on
 
 def test_noisy_chunks_is_checked_against_the_episode_and_the_method():
     with pytest.raises(ValueError, match="noisy_chunks must be in \\[0, episode_chunks=2\\], got 3"):
-        replace(SMOKE_TRAIN, method="grpo", noisy_chunks=3)
+        SMOKE_TRAIN.override(method="grpo", noisy_chunks=3)
     with pytest.raises(ValueError, match="noisy_chunks shapes the RL step's exploration, which 'opsd-s'"):
-        replace(SMOKE_TRAIN, method="opsd-s", noisy_chunks=1)
+        SMOKE_TRAIN.override(method="opsd-s", noisy_chunks=1)
 
 
 def test_shared_noise_gives_a_group_one_x1_so_its_rollouts_part_only_at_the_stochastic_steps(make):
@@ -294,8 +293,8 @@ def test_shared_noise_gives_a_group_one_x1_so_its_rollouts_part_only_at_the_stoc
 
 def test_shared_noise_needs_groups():
     with pytest.raises(ValueError, match="shared_noise shares x_1 within a group.*groups of 1"):
-        replace(SMOKE_TRAIN, method="ppo", shared_noise=True)
-    assert replace(SMOKE_TRAIN, method="ppo", rollouts_per_state=2, shared_noise=True).shared_noise
+        SMOKE_TRAIN.override(method="ppo", shared_noise=True)
+    assert SMOKE_TRAIN.override(method="ppo", rollouts_per_state=2, shared_noise=True).rollout.shared_noise
 
 
 def test_group_outcome_spread_against_a_hand_count():

@@ -3,8 +3,6 @@ real benchmark observations, the packaged base at the cpu preset's step size. Tr
 to >= 85 % (deterministic sampler) in 6 iterations, for GRPO and for PPO, and with FPO's flow ratio from Euler
 rollouts; negated ones fall."""
 
-from dataclasses import replace
-
 import pytest
 
 from mosar.method.config import CPU_TRAIN
@@ -16,8 +14,7 @@ TASK = "LargerObjectRaisinBoxInBin"
 
 def _climb(tmp_path, method: str, control: str = "none", iterations: int = 6, **fields) -> list[float]:
     groups = dict(grpo_group_size=8) if method == "grpo" else dict(rollouts_per_state=8)
-    cfg = replace(
-        CPU_TRAIN,
+    cfg = CPU_TRAIN.override(
         method=method,
         tasks=(TASK,),
         envs_per_task=64,

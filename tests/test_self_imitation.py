@@ -51,7 +51,7 @@ def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorde
     # the packaged base succeeds on some mustard layouts (and fails on others) under exploration, in its own suite
     policy = load_policy(packaged_base()).eval()
     suite, size = policy.cfg.suite, policy.cfg.image_size
-    cfg = PretrainConfig(
+    cfg = PretrainConfig().override(
         tasks=(TASK,),
         suite=suite,
         image_size=size,
@@ -67,9 +67,19 @@ def test_only_successful_episodes_are_kept_and_every_rollouts_success_is_recorde
     assert 0 < ok.sum() < len(ok), "the packaged base succeeds on some of these mustard layouts, not all"
     assert len(part["lengths"]) == ok.sum() and part["action"].shape[0] == part["lengths"].sum()
     first = int(np.flatnonzero(ok)[0])  # the first kept episode is that env index's own rollout, re-run here
-    gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.self_seed, first, 17]).integers(0, 2**31)))
-    env = TabletopEnv(TASK, EnvConfig(image_size=size, suite=suite), seed=cfg.self_seed, env_index=first)
-    again = self_episode(env, policy, PROMPT, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
+    gen = torch.Generator().manual_seed(
+        int(np.random.default_rng([cfg.self_imitation.self_seed, first, 17]).integers(0, 2**31))
+    )
+    env = TabletopEnv(TASK, EnvConfig(image_size=size, suite=suite), seed=cfg.self_imitation.self_seed, env_index=first)
+    again = self_episode(
+        env,
+        policy,
+        PROMPT,
+        gen,
+        cfg.recovery.recovery_num_steps,
+        cfg.self_imitation.self_window,
+        cfg.self_imitation.self_noise,
+    )
     assert again["success"] and len(again["action"]) == part["lengths"][0]
     np.testing.assert_allclose(again["action"], part["action"][: part["lengths"][0]], atol=1e-5)
 
@@ -93,7 +103,7 @@ def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_ro
     np.testing.assert_array_equal(ds.chunk(np.array([5]))[0], own["action"][:2])  # chunks from its own actions
 
     init = save_policy(tmp_path / "init", _policy())
-    cfg = PretrainConfig(
+    cfg = PretrainConfig().override(
         out=str(tmp_path / "run"),
         tasks=(TASK,),
         episodes_per_task=1,
@@ -108,12 +118,12 @@ def test_self_frames_get_the_specific_instruction_and_pretraining_records_the_ro
     meta = json.loads((pretrain(cfg, progress=False) / "meta.json").read_text())
     assert meta["self_frames"] == 0 and meta["self_policy"] == ""
     with pytest.raises(ValueError, match="self-imitation needs"):
-        PretrainConfig(self_episodes_per_task=2)
+        PretrainConfig().override(self_episodes_per_task=2)
     with pytest.raises(ValueError, match="self_window must be in .*got 11"):
-        PretrainConfig(init=str(init), self_episodes_per_task=2, self_window=11)
+        PretrainConfig().override(init=str(init), self_episodes_per_task=2, self_window=11)
     with pytest.raises(ValueError, match="self_noise must be .*got nan"):
-        PretrainConfig(init=str(init), self_episodes_per_task=2, self_noise=float("nan"))
+        PretrainConfig().override(init=str(init), self_episodes_per_task=2, self_noise=float("nan"))
     with pytest.raises(ValueError, match="self_episodes_per_task must be >= 0, got -1"):
-        PretrainConfig(self_episodes_per_task=-1)
+        PretrainConfig().override(self_episodes_per_task=-1)
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        PretrainConfig(self_policy="nowhere")
+        PretrainConfig().override(self_policy="nowhere")

@@ -100,7 +100,11 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     assert (c.method, c.ablation, c.seed, c.checkpoint) == ("mosar", "no-rl", 0, "base") and c.out.endswith(
         "mosar-no-rl_s0"
     )
-    assert configs[("ppo", 1)].method == "ppo" and configs[("ppo", 1)].seed == 1 and not configs[("ppo", 1)].tensorboard
+    assert (
+        configs[("ppo", 1)].method == "ppo"
+        and configs[("ppo", 1)].seed == 1
+        and not configs[("ppo", 1)].infra.tensorboard
+    )
     more = plan_runs(
         replace(SIZES["cpu"], extra_seeds=(0, 1)), resolve_methods(["mosar-no-rl"])
     )  # mosar study --extra-seeds 0 1
@@ -112,18 +116,23 @@ def test_run_configs_carry_method_ablation_and_seed(tmp_path):
     )
     assert two[("mosar", 0)].tasks == ("SauceBottlesCrate", "MustardInRightBin")  # mosar study --tasks A B
     v = run_configs(SIZES["cpu"], [("mosar-velocity", 0), ("opsd-s-current", 0)], "base", tmp_path)
-    assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill_loss) == ("mosar", "velocity")
-    assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].teacher) == ("opsd-s", "current")
+    assert (v[("mosar-velocity", 0)].method, v[("mosar-velocity", 0)].distill.distill_loss) == ("mosar", "velocity")
+    assert (v[("opsd-s-current", 0)].method, v[("opsd-s-current", 0)].distill.teacher) == ("opsd-s", "current")
     a = run_configs(
         SIZES["cpu"], [("mosar-anchor", 0), ("ppo-anchor", 0), ("mosar-anchor-expert", 0)], "base", tmp_path
     )
-    assert {(c.method, c.rl_anchor, c.anchor_prompt, c.anchor_scope) for c in a.values()} == {
+    assert {(c.method, c.rl.rl_anchor, c.rl.anchor_prompt, c.rl.anchor_scope) for c in a.values()} == {
         ("mosar", 1.0, "teacher", "all"),
         ("ppo", 1.0, "teacher", "all"),
         ("mosar", 1.0, "teacher", "expert"),
     }
     e = run_configs(SIZES["cpu"], [("mosar-rl-expert-anchor", 0)], "base", tmp_path)[("mosar-rl-expert-anchor", 0)]
-    assert (e.rl_freeze, e.freeze, e.anchor_scope, e.rl_anchor) == (("language_lora",), ("prefix",), "expert", 1.0)
+    assert (e.rl.rl_freeze, e.freeze, e.rl.anchor_scope, e.rl.rl_anchor) == (
+        ("language_lora",),
+        ("prefix",),
+        "expert",
+        1.0,
+    )
     assert "mosar-velocity" in resolve_methods(["mosar-velocity"]) and "mosar-velocity" not in resolve_methods("all")
 
 

@@ -2,7 +2,6 @@
 the trainable parameters), their rules against independent computations, and resume."""
 
 import math
-from dataclasses import replace
 
 import pytest
 import torch
@@ -102,8 +101,7 @@ def test_ema_teacher_follows_the_policy_by_tau_each_iteration(make):
 @pytest.mark.parametrize("teacher", ["ratchet", "ema"])
 def test_resume_with_a_held_teacher_is_the_uninterrupted_run(tiny_base, tmp_path, teacher):
     def run(out, iterations, resume=False):
-        cfg = replace(
-            SMOKE_TRAIN,
+        cfg = SMOKE_TRAIN.override(
             checkpoint=tiny_base,
             out=str(out),
             threads=1,
@@ -129,11 +127,11 @@ def test_resume_with_a_held_teacher_is_the_uninterrupted_run(tiny_base, tmp_path
 
 def test_held_teacher_configs_are_refused_where_they_cannot_work():
     with pytest.raises(ValueError, match="ratchet"):
-        replace(SMOKE_TRAIN, method="opsd-s", teacher="ratchet")
+        SMOKE_TRAIN.override(method="opsd-s", teacher="ratchet")
     with pytest.raises(ValueError, match="teacher_selection"):
-        replace(SMOKE_TRAIN, method="mosar", teacher="ratchet", teacher_selection="auto")
+        SMOKE_TRAIN.override(method="mosar", teacher="ratchet", teacher_selection="auto")
     with pytest.raises(ValueError, match="teacher_ema_tau"):
-        replace(SMOKE_TRAIN, method="mosar", teacher="ema", teacher_ema_tau=1.5)
+        SMOKE_TRAIN.override(method="mosar", teacher="ema", teacher_ema_tau=1.5)
     with pytest.raises(ValueError, match="unknown held-teacher"):
         HeldTeacher.of(torch.nn.Linear(2, 2), "current", 0.9)
 

@@ -11,7 +11,7 @@ from mosar.method.trainer import NonFiniteLoss, Trainer
 
 
 def _cfg(base, tmp_path, **kw):
-    return replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / "run"), threads=1, **kw)
+    return SMOKE_TRAIN.override(checkpoint=base, out=str(tmp_path / "run"), threads=1, **kw)
 
 
 @pytest.mark.parametrize(
@@ -88,7 +88,7 @@ def test_two_optimizer_states_each_step_once_per_minibatch(tiny_base, tmp_path):
         assert tr.opt_r is not tr.opt_d
         p = next(q for q in tr.policy.expert.parameters())
         sr, sd = tr.opt_r.state[p], tr.opt_d.state[p]
-        n_mb = SMOKE_TRAIN.epochs * SMOKE_TRAIN.num_minibatches
+        n_mb = SMOKE_TRAIN.rl.epochs * SMOKE_TRAIN.rl.num_minibatches
         assert int(sr["step"]) == n_mb and int(sd["step"]) == n_mb
         assert sr["exp_avg"] is not sd["exp_avg"] and not torch.equal(sr["exp_avg_sq"], sd["exp_avg_sq"])
         v = next(iter(tr.policy.value_head.parameters()))
@@ -133,8 +133,7 @@ def test_zero_weight_task_gives_no_distillation_gradient(tiny_base, tmp_path):
 
 def test_resume_reproduces_the_next_iteration(tiny_base, tmp_path):
     def run(out, iterations, resume=False):
-        cfg = replace(
-            SMOKE_TRAIN,
+        cfg = SMOKE_TRAIN.override(
             checkpoint=tiny_base,
             out=str(out),
             threads=1,
@@ -157,14 +156,14 @@ def test_resume_reproduces_the_next_iteration(tiny_base, tmp_path):
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == [0, 1, 2]
     with pytest.raises(ValueError, match="--resume"):
-        Trainer(replace(SMOKE_TRAIN, checkpoint=tiny_base, out=str(tmp_path / "a"), threads=1)).run()
+        Trainer(SMOKE_TRAIN.override(checkpoint=tiny_base, out=str(tmp_path / "a"), threads=1)).run()
 
 
 def test_bad_config_is_refused_before_any_rollout(tiny_base, tmp_path):
     with pytest.raises(ValueError, match="unknown method"):
         TrainConfig(method="dpo")
     with pytest.raises(ValueError, match="student split"):
-        replace(SMOKE_TRAIN, student_env_split=(1, 2))
+        SMOKE_TRAIN.override(student_env_split=(1, 2))
     with pytest.raises(ValueError, match="unknown task"):
         replace(SMOKE_TRAIN, tasks=("Nope",))
     with pytest.raises(ValueError, match="ablation"):

@@ -2,7 +2,6 @@
 broken on purpose (teacher prompt, Eq. 9's normalisation, the controller, the shared-optimizer
 rate, GRPO's advantage, OPSD-M's ties, the env roles)."""
 
-from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,7 +12,8 @@ import mosar.method.trainer as trainer_mod
 from mosar.envs.scenes import TASKS
 from mosar.flow.distill import distillation_loss, sample_distill_time
 from mosar.flow.sampling import euler_sample
-from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, legacy_config
+from mosar.method.checkpointing import check_same_config
+from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, flat_config
 from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
 
@@ -36,7 +36,7 @@ def _manual_euler(tr, batch, idx, prompts, x1):
     pol = tr.policy
     with torch.no_grad():
         prefix = pol.encode_prefix(batch.vision[idx], batch.state[idx], prompts)
-        return euler_sample(lambda x, t: pol.velocity(prefix, x, t), x1, tr.cfg.num_denoise_steps)
+        return euler_sample(lambda x, t: pol.velocity(prefix, x, t), x1, tr.cfg.rollout.num_denoise_steps)
 
 
 def test_teacher_targets_are_the_teacher_prompts_deterministic_chunk(make):
@@ -122,19 +122,19 @@ def test_controller_sets_the_next_iterations_rl_rate(make, step_rates):
     s1 = controller_update(
         1.0,
         m0["clip_fraction"],
-        tr.cfg.clip_fraction_target,
-        tr.cfg.controller_max_factor,
-        tr.cfg.scale_min,
-        tr.cfg.scale_max,
+        tr.cfg.step.clip_fraction_target,
+        tr.cfg.step.controller_max_factor,
+        tr.cfg.step.scale_min,
+        tr.cfg.step.scale_max,
     )
     assert s1 != 1.0 and tr.scale == pytest.approx(s1)
     step_rates.clear()
     m1 = tr.iteration_step()
     rl_lrs = [lrs[0] for opt, lrs in step_rates if opt == id(tr.opt_r)]
-    assert rl_lrs and all(lr == pytest.approx(s1 * tr.cfg.eta_0) for lr in rl_lrs)
-    assert m1["eta_R"] == pytest.approx(s1 * tr.cfg.eta_0)
+    assert rl_lrs and all(lr == pytest.approx(s1 * tr.cfg.step.eta_0) for lr in rl_lrs)
+    assert m1["eta_R"] == pytest.approx(s1 * tr.cfg.step.eta_0)
     # the value head moves at its own rate, scaled by s as well (App. A.3)
-    assert step_rates[0][1][1] == pytest.approx(s1 * tr.cfg.value_lr)
+    assert step_rates[0][1][1] == pytest.approx(s1 * tr.cfg.critic.value_lr)
 
 
 def test_shared_optimizer_distills_at_055_eta0_on_the_one_state(make, step_rates):
@@ -147,17 +147,17 @@ def test_shared_optimizer_distills_at_055_eta0_on_the_one_state(make, step_rates
     tr.distill_step(batch, stud, tr.teacher_targets(batch, stud, teachers), {0: 1.0, 1: 1.0})
     (o1, rl), (o2, dist) = step_rates
     assert o1 == o2 == id(tr.opt_r)
-    assert rl[0] == pytest.approx(tr.cfg.eta_0)
-    assert dist[0] == pytest.approx(tr.cfg.distill_lr_scale * tr.cfg.eta_0)
+    assert rl[0] == pytest.approx(tr.cfg.step.eta_0)
+    assert dist[0] == pytest.approx(tr.cfg.distill.distill_lr_scale * tr.cfg.step.eta_0)
 
 
 def test_mosar_distillation_rate_is_cosine_scaled_and_baselines_cosine_over_their_run(make):
     tr = make(iterations=2)
-    assert tr.step_sizes["eta_D"] == pytest.approx(0.55 * tr.cfg.eta_0)
+    assert tr.step_sizes["eta_D"] == pytest.approx(0.55 * tr.cfg.step.eta_0)
     ppo = make(method="ppo", iterations=4)
     ppo.iteration = 3
     assert ppo.optim.set_rates(ppo.iteration, ppo.scale)["eta_R"] == pytest.approx(
-        ppo.cfg.baseline_lr * cosine_factor(3, 4, ppo.cfg.cosine_floor)
+        ppo.cfg.step.baseline_lr * cosine_factor(3, 4, ppo.cfg.step.cosine_floor)
     )
 
 
@@ -167,7 +167,7 @@ def test_grpo_uses_its_group_advantages_without_a_second_normalisation(make):
     raw = tr.rollout(plans)
     raw.success = np.array([True, False, False, False, True, True, True, False])[: tr.num_envs]
     batch = tr.build_batch(raw, plans)
-    expected = grpo_advantages(torch.from_numpy(raw.success.astype(np.float32)), tr.cfg.grpo_group_size)[batch.env]
+    expected = grpo_advantages(torch.from_numpy(raw.success.astype(np.float32)), tr.cfg.rl.grpo_group_size)[batch.env]
     torch.testing.assert_close(batch.actor_adv, expected)
 
 
@@ -190,8 +190,8 @@ def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
         tr.iteration = i
         plans, _ = tr.plan()
         for k in range(len(tr.cfg.tasks)):
-            mine = plans[k * tr.cfg.envs_per_task : (k + 1) * tr.cfg.envs_per_task]
-            assert sum(not p.is_student for p in mine) == tr.cfg.teacher_envs_per_task
+            mine = plans[k * tr.cfg.rollout.envs_per_task : (k + 1) * tr.cfg.rollout.envs_per_task]
+            assert sum(not p.is_student for p in mine) == tr.cfg.rollout.teacher_envs_per_task
         sets.append(tuple(i for i, p in enumerate(plans) if not p.is_student))
     assert len(set(sets)) > 1
     # the order is a function of (seed, iteration, task): another method deals the same one
@@ -199,7 +199,7 @@ def test_env_roles_rotate_over_iterations_the_same_for_every_method(make):
     markers = [
         trainer_mod.EnvPlan(k, str(j), False, "x")
         for k in range(len(tr.cfg.tasks))
-        for j in range(tr.cfg.envs_per_task)
+        for j in range(tr.cfg.rollout.envs_per_task)
     ]
     for i in range(3):
         tr.iteration = other.iteration = i
@@ -210,13 +210,13 @@ def test_scaled_presets_keep_the_papers_rate_ratio_and_the_gate_rule():
     from mosar.constants import PAPER_ROBOLAB
     from mosar.method.gate import tau_lo_from_budget
 
-    per_condition = CPU_TRAIN.teacher_envs_per_task
-    assert sum(CPU_TRAIN.student_env_split) == per_condition
+    per_condition = CPU_TRAIN.rollout.teacher_envs_per_task
+    assert sum(CPU_TRAIN.rollout.student_env_split) == per_condition
     assert CPU_TRAIN.gate.tau_lo == pytest.approx(tau_lo_from_budget(per_condition)) and CPU_TRAIN.gate.tau_lo <= 0.15
 
     assert PAPER_ROBOLAB.baseline_lr / PAPER_ROBOLAB.eta_0 == pytest.approx(2.0)
     for cfg in (CPU_TRAIN, SMOKE_TRAIN):
-        assert cfg.baseline_lr / cfg.eta_0 == pytest.approx(2.0)
+        assert cfg.step.baseline_lr / cfg.step.eta_0 == pytest.approx(2.0)
 
 
 def test_frozen_group_stays_put_and_drift_is_logged(make):
@@ -235,7 +235,7 @@ def test_drift_controller_steers_s_by_the_measured_drift(make):
     tr = make(controller="drift", drift_target=1e-3, iterations=1)
     m = tr.iteration_step()
     expected = controller_update(
-        1.0, m["drift"], 1e-3, tr.cfg.controller_max_factor, tr.cfg.scale_min, tr.cfg.scale_max
+        1.0, m["drift"], 1e-3, tr.cfg.step.controller_max_factor, tr.cfg.step.scale_min, tr.cfg.step.scale_max
     )
     assert tr.scale == pytest.approx(expected) and tr.scale != 1.0
 
@@ -269,11 +269,11 @@ def test_rl_freeze_keeps_the_expert_out_of_the_rl_step_only(make):
 
 def test_rl_freeze_is_validated():
     with pytest.raises(ValueError, match="'vision'"):
-        replace(SMOKE_TRAIN, rl_freeze=("vision",))
+        SMOKE_TRAIN.override(rl_freeze=("vision",))
     with pytest.raises(ValueError, match="no policy parameter"):
-        replace(SMOKE_TRAIN, freeze=("prefix",), rl_freeze=("expert", "language_lora"))
+        SMOKE_TRAIN.override(freeze=("prefix",), rl_freeze=("expert", "language_lora"))
     with pytest.raises(ValueError, match="shared-optimizer"):
-        replace(SMOKE_TRAIN, ablation="shared-optimizer", rl_freeze=("expert",))
+        SMOKE_TRAIN.override(ablation="shared-optimizer", rl_freeze=("expert",))
 
 
 @pytest.mark.parametrize(
@@ -300,18 +300,24 @@ def test_the_teacher_is_the_frozen_base_or_the_current_policy(make, method, teac
     moved = (targets() - before).abs().max().item()
     assert (moved == 0.0) if frozen else (moved > 1e-4)
     with pytest.raises(ValueError, match="teacher 'frozen' applies to the distilling methods"):
-        replace(SMOKE_TRAIN, method="ppo", teacher="frozen")
+        SMOKE_TRAIN.override(method="ppo", teacher="frozen")
     with pytest.raises(ValueError, match="unknown teacher 'median'"):
-        replace(SMOKE_TRAIN, method="opsd-s", teacher="median")
+        SMOKE_TRAIN.override(method="opsd-s", teacher="median")
 
 
-def test_a_checkpoint_written_with_opsd_teacher_resumes_under_teacher():
-    """Checkpoints from before the rename carry ``opsd_teacher``; frozen meant what ``auto`` means for OPSD."""
-    old = {**SMOKE_TRAIN.to_dict(), "method": "opsd-s"}
+def test_a_checkpoint_written_before_the_groups_or_with_opsd_teacher_resumes(tmp_path):
+    """Checkpoints from before the config groups are flat, those from before the rename carry ``opsd_teacher``
+    (frozen meant what ``auto`` means for OPSD): both read as today's configuration, and a changed field is named."""
+    flat = flat_config(SMOKE_TRAIN.to_dict())
+    assert "rl" not in flat and flat["clip_eps"] == SMOKE_TRAIN.rl.clip_eps and flat["workers"] == 0
+    assert flat_config(flat) == flat  # a flat (pre-group) configuration reads as itself
+    old = {**flat, "method": "opsd-s"}
     del old["teacher"]
     frozen, current = (
-        legacy_config({**old, "opsd_teacher": "frozen"}),
-        legacy_config({**old, "opsd_teacher": "current"}),
+        flat_config({**old, "opsd_teacher": "frozen"}),
+        flat_config({**old, "opsd_teacher": "current"}),
     )
     assert frozen == {**old, "teacher": "auto"} and current["teacher"] == "current" and "opsd_teacher" not in current
-    assert legacy_config(SMOKE_TRAIN.to_dict()) == SMOKE_TRAIN.to_dict()
+    check_same_config(tmp_path, SMOKE_TRAIN, flat)  # the same settings, saved flat: resumes
+    with pytest.raises(ValueError, match=r"differs in \['clip_eps'\]"):
+        check_same_config(tmp_path, SMOKE_TRAIN, {**flat, "clip_eps": 0.3})

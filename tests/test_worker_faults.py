@@ -2,7 +2,6 @@
 
 import os
 import signal
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -69,7 +68,7 @@ def test_training_survives_a_killed_worker_with_the_same_metrics(tmp_path):
 
     def run(out, kill):
         tr = Trainer(
-            replace(SMOKE_TRAIN, checkpoint=base, out=str(tmp_path / out), threads=1, workers=2), progress=False
+            SMOKE_TRAIN.override(checkpoint=base, out=str(tmp_path / out), threads=1, workers=2), progress=False
         )
         calls = {"n": 0}
         step = tr.envs.step_chunk

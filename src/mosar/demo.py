@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from mosar.eval.report import report
@@ -43,11 +42,10 @@ def demo(
             )
         else:
             console.print("[bold]1/4 base[/]: pretraining the built-in VLA on scripted-expert demonstrations")
-            base = str(pretrain(PretrainConfig(out=str(root / "pretrain"), workers=workers or 0)))
+            base = str(pretrain(PretrainConfig().override(out=str(root / "pretrain"), workers=workers or 0)))
     load_policy(base)  # a bad base fails here, before any long work
     stamps["base"] = time.perf_counter() - t0
-    cfg = replace(
-        CPU_TRAIN,
+    cfg = CPU_TRAIN.override(
         checkpoint=base,
         out=str(root / "mosar"),
         iterations=iterations or CPU_TRAIN.iterations,

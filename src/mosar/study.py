@@ -159,8 +159,7 @@ def run_configs(
     for m, s in runs:
         preset = train_preset(f"{sz.preset}:{m}")  # the one registry: the same name gives the same run everywhere
         kw = {"iterations": sz.iterations} if sz.iterations else {}
-        configs[(m, s)] = replace(
-            preset,
+        configs[(m, s)] = preset.override(
             seed=s,
             checkpoint=base,
             tasks=sz.tasks or preset.tasks,
@@ -237,7 +236,7 @@ def _run(
     console.print(
         f"[bold]study[/]: {len(runs)} training runs ({', '.join(f'{m} s{s}' for m, s in runs)}) + evaluations"
     )
-    evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.num_denoise_steps, **eval_kw)
+    evaluate(base, protocols, str(root / "eval" / "base"), num_steps=preset.rollout.num_denoise_steps, **eval_kw)
     for (m, s), cfg in configs.items():
         run_dir, eval_dir = Path(cfg.out), root / "eval" / f"{m}_s{s}"
         if evaluated(eval_dir, protocols, tasks):  # e.g. a fresh clone of committed results: runs/ is not in git

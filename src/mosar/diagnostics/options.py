@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-from mosar.method.config import CPU_TRAIN, TrainConfig, literal_choices
+from mosar.configs import literal_choices
+from mosar.method.config import CPU_TRAIN, FIELD_GROUP, GROUPS
 
 
 def add_exploration_args(ap: argparse.ArgumentParser) -> None:
@@ -17,7 +18,10 @@ def add_exploration_args(ap: argparse.ArgumentParser) -> None:
         help="chunks per episode that take the stochastic step (0: every chunk; the rest deterministic)",
     )
     ap.add_argument(
-        "--noise-level", type=float, default=CPU_TRAIN.noise_level, help="the rollouts' stochastic step nu (Eq. A2)"
+        "--noise-level",
+        type=float,
+        default=CPU_TRAIN.rollout.noise_level,
+        help="the rollouts' stochastic step nu (Eq. A2)",
     )
     ap.add_argument(
         "--shared-noise",
@@ -36,7 +40,7 @@ def add_choice_arg(ap: argparse.ArgumentParser, field: str, help: str) -> None:
     so a script's flag cannot offer a value the config refuses or start from another default."""
     ap.add_argument(
         "--" + field.replace("_", "-"),
-        default=getattr(CPU_TRAIN, field),
-        choices=literal_choices(TrainConfig)[field],
+        default=getattr(getattr(CPU_TRAIN, FIELD_GROUP[field]), field),
+        choices=literal_choices(GROUPS[FIELD_GROUP[field]])[field],
         help=help,
     )

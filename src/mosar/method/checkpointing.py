@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mosar.io import metrics_line, read_metrics_lines, write_text_atomic
-from mosar.method.config import TrainConfig, legacy_config
+from mosar.method.config import TrainConfig, flat_config
 from mosar.method.dist import barrier
 from mosar.policy.checkpoint import (
     CorruptCheckpoint,
@@ -85,8 +85,8 @@ FREE_ON_RESUME = ("resume", "workers", "threads", "iterations", "env_backend", "
 def check_same_config(out: Path, cfg: TrainConfig, saved: dict) -> None:
     """Refuse to resume a run written with another configuration (a field added later had its default then)."""
     free = dict.fromkeys(FREE_ON_RESUME)
-    mine = cfg.to_dict() | free
-    theirs = TrainConfig().to_dict() | legacy_config(saved) | free
+    mine = flat_config(cfg.to_dict()) | free
+    theirs = flat_config(TrainConfig().to_dict()) | flat_config(saved) | free
     if mine != theirs:
         diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
         raise ValueError(

@@ -1,12 +1,16 @@
-"""Trainer configuration: one frozen dataclass, named presets, any field overridable from the CLI."""
+"""Trainer configuration: one frozen dataclass of frozen, typed groups (rollouts, the RL step, the critic, distillation,
+the step size, infrastructure, diagnostics), named presets, any field overridable from the CLI."""
 
 from __future__ import annotations
 
 import math
-from functools import cache, cached_property
-from typing import Literal, get_args, get_origin, get_type_hints
+from functools import cached_property
+from typing import Annotated, Literal, get_args
+
+import tyro
 from dataclasses import asdict, dataclass, replace
 
+from mosar.configs import check_at_least, check_choices, check_positive, field_groups, flatten, override
 from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TRAINING_TASKS
 from mosar.envs.suite import check_tasks, get_suite, train_prompts
@@ -22,16 +26,289 @@ POSTTRAINED_GROUPS = ("language_lora", "prefix", "expert")  # policy groups that
 _P = PAPER_ROBOLAB
 
 
-@cache
-def literal_choices(cls: type) -> dict[str, tuple]:
-    """The dataclass ``cls``'s fields typed ``Literal[...]``, each with its values (what ``__post_init__`` checks and
-    tyro offers as choices)."""
-    return {f: get_args(t) for f, t in get_type_hints(cls).items() if get_origin(t) is Literal}
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Rollouts: how many envs run which prompts, for how long, under which sampler."""
+
+    envs_per_task: int = 32
+    """envs per training task, one episode each per rollout wave"""
+    teacher_envs_per_task: int = 16
+    """MOSAR: envs per task under the teacher prompt (the rest split among the students by student_env_split)"""
+    student_env_split: tuple[int, ...] = (6, 5, 5)
+    """envs per student prompt (M entries; teacher envs + these = envs_per_task)"""
+    num_student_prompts: int = 3
+    """M: student prompts per task"""
+    rollouts_per_state: int = 1
+    """k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size"""
+    rollout_waves: int = 1
+    """rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)"""
+    episode_chunks: int = 30
+    """L: chunks per episode (time limit = L x H control steps)"""
+    num_denoise_steps: int = _P.num_denoise_steps
+    """N: Euler / SDE denoising steps per chunk"""
+    stochastic_window: int = _P.stochastic_window
+    """J: the stochastic step is drawn among the first J of the N steps (App. B.3)"""
+    noise_level: float = _P.noise_level
+    """nu: noise level of the SDE step (Eq. A2)"""
+    rollout_sampler: Literal["hybrid", "euler"] = "hybrid"
+    """the rollouts' sampler: hybrid (ODE-SDE, App. B.3) | euler (the deterministic chunk the evaluation runs, x_1
+    the only randomness; needs rl_objective flow, whose ratio needs no denoising-step density)"""
+    noisy_chunks: int = 0
+    """m: chunks of each episode, drawn per episode, that take the sampler's stochastic step; the rest are the
+    deterministic Euler chunk (Eq. A1) and the RL step credits only the m (not in the paper); 0: every chunk, the
+    paper's"""
+    shared_noise: bool = False
+    """a group's rollouts of one initial state (grpo_group_size with group advantages, else rollouts_per_state >= 2)
+    draw the same x_1 at every chunk (common random numbers: their outcomes part by the sampler's stochastic steps
+    alone, which the RL step credits; not in the paper)"""
+    rl_prompts: Literal["train", "teacher"] = "train"
+    """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        check_at_least(self, ("envs_per_task", "episode_chunks", "num_denoise_steps", "rollout_waves"))
+        check_positive(self, ("noise_level",))
+        if not 1 <= self.stochastic_window <= self.num_denoise_steps:
+            raise ValueError(
+                f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}"
+            )
+        if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
+            raise ValueError(
+                f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}"
+            )
+        if not 0 <= self.noisy_chunks <= self.episode_chunks:
+            raise ValueError(
+                f"noisy_chunks must be in [0, episode_chunks={self.episode_chunks}], got {self.noisy_chunks}"
+            )
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """The RL step (App. B.3; GRPO's App. A.5): epochs, the clipped ratio and its likelihood, advantages, reward."""
+
+    epochs: int = 16
+    """E: epochs over the batch per iteration"""
+    num_minibatches: int = 2
+    """per epoch (|B~| = |B| / 2 in Table A1)"""
+    clip_eps: float = _P.clip_eps
+    """PPO ratio clip epsilon (Eq. A4)"""
+    dual_clip: float = _P.dual_clip
+    """dual-clip constant c_d for negative advantages (Eq. A4)"""
+    gamma: float = _P.gamma
+    """discount (GAE)"""
+    gae_lambda: float = _P.gae_lambda
+    """GAE lambda"""
+    alpha_s: float = _P.alpha_s
+    """alpha_S: scale of the student samples' RL advantages (Eq. 10)"""
+    rl_freeze: tuple[str, ...] = ()
+    """groups the RL step leaves alone (its AdamW omits them); distillation still trains them"""
+    rl_anchor: float = 0.0
+    """beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)"""
+    anchor_prompt: Literal["own", "teacher"] = "own"
+    """rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)"""
+    anchor_scope: Literal["all", "expert"] = "all"
+    """what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)"""
+    grpo_group_size: int = _P.grpo_group_size
+    """GRPO: rollouts per initial state whose successes are standardised together (App. A.5)"""
+    rl_advantage: Literal["gae", "group"] = "gae"
+    """MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)"""
+    drop_uniform_groups: bool = False
+    """the actor loss skips groups of k whose episodes all succeeded or all failed"""
+    grasp_bonus: float = 0.0
+    """RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)"""
+    logp_steps: Literal["all", "executed"] = "all"
+    """the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)"""
+    rl_objective: Literal["chain", "flow"] = "chain"
+    """the RL ratio's likelihood: chain (the stochastic denoising step's Gaussian density, Eq. A3, the paper's) |
+    flow (FPO: the flow-matching loss of the executed chunk at fixed draws, log rho = l_old - l_theta; McAllister et
+    al. 2025, not in the paper; mosar.rl.fpo)"""
+    flow_draws: int = 4
+    """rl_objective flow: (t, eps) draws of each sample's flow-matching loss estimate"""
+    flow_loss: Literal["sum", "mean"] = "sum"
+    """rl_objective flow: the loss over the chunk's entries: sum (FPO's squared norm; the PPO clip bounds the ratio) |
+    mean (Eq. 2's scale: the log ratio hD times smaller, the clip all but inert)"""
+    actor_weighting: Literal["sample", "episode"] = "sample"
+    """the actor loss's mean: sample (over every sample of the batch, the paper's) | episode (GRPO's per-episode mean:
+    each episode the same total weight, a failure that runs to the time limit no heavier than a short success)"""
+    actor_advantages: Literal["signed", "positive"] = "signed"
+    """the actor's advantages: signed (the paper's) | positive (max(A, 0): better-than-baseline samples pull, the
+    others are not pushed away; not in the paper)"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        check_at_least(self, ("epochs", "num_minibatches", "flow_draws"))
+        for g in self.rl_freeze:
+            if g not in POSTTRAINED_GROUPS:
+                raise ValueError(
+                    f"cannot keep out of the RL step {g!r}; post-trained groups: {', '.join(POSTTRAINED_GROUPS)}"
+                )
+        if not (self.rl_anchor >= 0 and math.isfinite(self.rl_anchor)):
+            raise ValueError(f"rl_anchor must be a finite number >= 0, got {self.rl_anchor}")
+        if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
+            raise ValueError(
+                f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
+                " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them"
+            )
+        check_grasp_bonus(self.grasp_bonus)
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """The value head: its loss in the RL step, its warm-up, and its fit to each batch's returns (mosar.rl.critic)."""
+
+    value_clip: float = _P.value_clip
+    """value-loss clip (App. B.3)"""
+    value_lr: float = _P.value_lr
+    """AdamW rate of the value head"""
+    value_loss_coef: float = _P.value_loss_coef
+    """weight of the value loss in the RL step"""
+    value_detach: bool = False
+    """the value loss trains the value head only, not the shared prefix / LoRA"""
+    value_warmup: int = 0
+    """first iterations in which the RL step trains the value loss only (no actor term)"""
+    value_fit_steps: int = 0
+    """after each update, this many Adam steps (a fresh state, rate value_fit_lr) fit the value head alone to the batch's
+    Monte-Carlo discounted returns on its prefix features (mosar.rl.critic): the next iteration's GAE uses a critic fitted
+    to every batch so far; 0: the PPO value loss alone (the paper's). Logs value_mc_explained_variance, the critic's
+    fit to each batch's returns before it saw it (not in the paper)"""
+    value_fit_lr: float = 1e-3
+    """value_fit_steps' Adam rate"""
+    value_crossfit: bool = False
+    """GAE's values from the value head fitted (value_fit_steps, from its current weights) on this batch's own
+    Monte-Carlo returns, each half of the batch's groups of rollouts valued by the fit on the other half (cross-fitting:
+    no episode's value has seen its return), instead of the rollouts' critic, which has not seen this batch's prompts;
+    the head itself is left as it was (needs value_fit_steps and rollouts_per_state >= 2; not in the paper)"""
+
+    def __post_init__(self) -> None:
+        check_positive(self, ("value_lr", "value_fit_lr"))
+        check_at_least(self, ("value_warmup", "value_fit_steps"), low=0)
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """On-policy self-distillation (Eq. 1-2): the loss, its rate, and who relabels under which teacher prompt."""
+
+    distill_loss: Literal["flow", "velocity"] = "flow"
+    """flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)"""
+    distill_lr_scale: float = _P.distill_lr_scale
+    """eta_D = 0.55 c_i eta_0"""
+    teacher: Literal["auto", "frozen", "current", "ratchet", "ema"] = "auto"
+    """who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)"""
+    teacher_ema_tau: float = 0.9
+    """teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration"""
+    teacher_selection: Literal["fixed", "auto"] = "fixed"
+    """MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)"""
+    teacher_candidates: str = "training"
+    """auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml"""
+    teacher_explore_iterations: int = 3
+    """auto: iterations in which every env rolls out a candidate, before the first choice"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        if not 0.0 <= self.teacher_ema_tau < 1.0:
+            raise ValueError(f"teacher_ema_tau must be in [0, 1), got {self.teacher_ema_tau}")
+
+
+@dataclass(frozen=True)
+class StepSizeConfig:
+    """Step sizes: the rates, the cosine schedule, the step-size controller (App. A.3) and the per-update drift cap."""
+
+    eta_0: float = _P.eta_0
+    """base RL step size"""
+    baseline_lr: float = _P.baseline_lr
+    """PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations"""
+    cosine_iterations: int = _P.cosine_iterations
+    """iterations of the cosine step-size schedule c_i (App. A.3)"""
+    cosine_floor: float = _P.cosine_floor
+    """floor of the cosine schedule c_i"""
+    controller: Literal["clip", "drift"] = "clip"
+    """step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)"""
+    clip_fraction_target: float = _P.clip_fraction_target
+    """f*: the clip fraction the step-size controller aims at (App. A.3)"""
+    drift_target: float = 1e-4
+    """controller == drift: target mean squared change of the Euler chunk per iteration"""
+    controller_max_factor: float = _P.controller_max_factor
+    """largest factor the controller changes s by in one iteration"""
+    scale_min: float = _P.scale_min
+    """lower bound of the controller's scale s"""
+    scale_max: float = _P.scale_max
+    """upper bound of the controller's scale s"""
+    baseline_controller: bool = False
+    """PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)"""
+    drift_cap: float = 0.0
+    """a trust region on each update (not in the paper): where the probe's drift of the Euler chunk after the
+    iteration's update exceeds drift_cap, the update of every trained group but the value head is scaled back, by
+    sqrt(cap / drift) up to 3 times, before the next rollouts; the controller bounds the drift's mean, this each
+    step (0: none; needs probe_per_cell)"""
+    max_grad_norm: float = _P.adamw.max_grad_norm
+    """gradient clipping (total L2 norm) of every step (App. A.3)"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        check_positive(self, ("eta_0", "baseline_lr", "drift_target"))
+        if self.drift_cap < 0:
+            raise ValueError(f"drift_cap must be >= 0 (0: none), got {self.drift_cap}")
+
+
+@dataclass(frozen=True)
+class InfraConfig:
+    """Where it runs: env workers and backend, torch threads and device, TensorBoard."""
+
+    workers: int = 0
+    """env worker processes (0: one per core)"""
+    device: str = "cpu"
+    """auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)"""
+    threads: int = 0
+    """torch threads (0: default)"""
+    env_backend: Literal["subproc", "ray"] = "subproc"
+    """subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)"""
+    ray_address: str = "local"
+    """env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT"""
+    tensorboard: bool = True
+    """write TensorBoard event files beside metrics.jsonl"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        for name in ("workers", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class DiagnosticsConfig:
+    """Checks that run beside training: advantage controls, the drift probe, the on-policy ratio check."""
+
+    advantage_control: Literal["none", "negate", "random", "shuffle"] = "none"
+    """diagnostics, the actor advantages replaced (must not help): none | negate | random | shuffle (GRPO: each
+    group's advantages permuted among its episodes)"""
+    probe_per_cell: int = 8
+    """drift probe: stored observations per task x condition (0: off)"""
+    ratio_tolerance: float = 1e-3
+    """first-minibatch check |rho - 1|"""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+
+
+#: TrainConfig's groups by attribute name; every field name is unique across them (``TrainConfig.override`` and
+#: ``flat_config`` route a field by its name alone; ``field_groups`` refuses a shared one).
+GROUPS: dict[str, type] = {
+    "rollout": RolloutConfig,
+    "rl": RLConfig,
+    "critic": CriticConfig,
+    "distill": DistillConfig,
+    "step": StepSizeConfig,
+    "infra": InfraConfig,
+    "diagnostics": DiagnosticsConfig,
+}
+FIELD_GROUP: dict[str, str] = field_groups(GROUPS)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of ``mosar train``; Table A1 names in the comments."""
+    """Settings of ``mosar train``; Table A1 names in the comments. The run's own fields, then its groups (``cfg.rl.
+    clip_eps``); on the command line every field keeps its own flag (``--clip-eps``) and ``--help`` lists them by
+    group."""
 
     method: Method = "mosar"
     """mosar | ppo | grpo | opsd-s | opsd-m"""
@@ -52,342 +329,165 @@ class TrainConfig:
     """the benchmark: tabletop (the built-in MuJoCo suite) | package.module:factory (docs/envs.md)"""
     tasks: tuple[str, ...] = TRAINING_TASKS
     """K training tasks"""
-    envs_per_task: int = 32
-    """envs per training task, one episode each per rollout wave"""
-    teacher_envs_per_task: int = 16
-    """MOSAR: envs per task under the teacher prompt (the rest split among the students by student_env_split)"""
-    student_env_split: tuple[int, ...] = (6, 5, 5)
-    """envs per student prompt (M entries; teacher envs + these = envs_per_task)"""
-    num_student_prompts: int = 3
-    """M: student prompts per task"""
-    episode_chunks: int = 30
-    """L: chunks per episode (time limit = L x H control steps)"""
-    epochs: int = 16
-    """E: epochs over the batch per iteration"""
-    num_minibatches: int = 2
-    """per epoch (|B~| = |B| / 2 in Table A1)"""
-    num_denoise_steps: int = _P.num_denoise_steps
-    """N: Euler / SDE denoising steps per chunk"""
-    stochastic_window: int = _P.stochastic_window
-    """J: the stochastic step is drawn among the first J of the N steps (App. B.3)"""
-    noise_level: float = _P.noise_level
-    """nu: noise level of the SDE step (Eq. A2)"""
     gate: GateConfig = _P.gate
     """the task-weight gate (Eq. 6-8: EMA of the success rates, tau_lo / tau_hi, the brake)"""
-    clip_eps: float = _P.clip_eps
-    """PPO ratio clip epsilon (Eq. A4)"""
-    dual_clip: float = _P.dual_clip
-    """dual-clip constant c_d for negative advantages (Eq. A4)"""
-    value_clip: float = _P.value_clip
-    """value-loss clip (App. B.3)"""
-    gamma: float = _P.gamma
-    """discount (GAE)"""
-    gae_lambda: float = _P.gae_lambda
-    """GAE lambda"""
-    alpha_s: float = _P.alpha_s
-    """alpha_S: scale of the student samples' RL advantages (Eq. 10)"""
-    eta_0: float = _P.eta_0
-    """base RL step size"""
-    distill_lr_scale: float = _P.distill_lr_scale
-    """eta_D = 0.55 c_i eta_0"""
-    cosine_iterations: int = _P.cosine_iterations
-    """iterations of the cosine step-size schedule c_i (App. A.3)"""
-    cosine_floor: float = _P.cosine_floor
-    """floor of the cosine schedule c_i"""
-    clip_fraction_target: float = _P.clip_fraction_target
-    """f*: the clip fraction the step-size controller aims at (App. A.3)"""
-    controller_max_factor: float = _P.controller_max_factor
-    """largest factor the controller changes s by in one iteration"""
-    scale_min: float = _P.scale_min
-    """lower bound of the controller's scale s"""
-    scale_max: float = _P.scale_max
-    """upper bound of the controller's scale s"""
-    value_lr: float = _P.value_lr
-    """AdamW rate of the value head"""
-    value_loss_coef: float = _P.value_loss_coef
-    """weight of the value loss in the RL step"""
     freeze: tuple[str, ...] = ()
     """policy parameter groups kept frozen in post-training (e.g. prefix: the VLM body, LoRA only)"""
-    rl_freeze: tuple[str, ...] = ()
-    """groups the RL step leaves alone (its AdamW omits them); distillation still trains them"""
-    value_detach: bool = False
-    """the value loss trains the value head only, not the shared prefix / LoRA"""
-    baseline_lr: float = _P.baseline_lr
-    """PPO / GRPO / OPSD: one AdamW, cosine from this rate over the run's iterations"""
-    distill_loss: Literal["flow", "velocity"] = "flow"
-    """flow (Eq. 2: flow matching toward the teacher's chunk) | velocity (the per-step KL it stands in for)"""
-    teacher: Literal["auto", "frozen", "current", "ratchet", "ema"] = "auto"
-    """who relabels: auto (the paper's: the frozen base for OPSD-S / OPSD-M, the current policy for MOSAR) | frozen | current | ratchet (a snapshot replaced only by a policy confirmed better under the teacher prompt; MOSAR) | ema (an average of the policy)"""
-    teacher_ema_tau: float = 0.9
-    """teacher ema: theta_T <- tau theta_T + (1 - tau) theta after every iteration"""
-    rl_anchor: float = 0.0
-    """beta of a KL term to the frozen base in the RL step (0: the paper's RL step, none; not in Table A1)"""
-    anchor_prompt: Literal["own", "teacher"] = "own"
-    """rl_anchor's prompt: own (each sample's) | teacher (the task's specific instruction)"""
-    anchor_scope: Literal["all", "expert"] = "all"
-    """what rl_anchor's gradient reaches: all (every RL-trained group) | expert (the action expert only; the language pathway stays free)"""
-    rl_prompts: Literal["train", "teacher"] = "train"
-    """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher"""
-    grpo_group_size: int = _P.grpo_group_size
-    """GRPO: rollouts per initial state whose successes are standardised together (App. A.5)"""
-    rl_advantage: Literal["gae", "group"] = "gae"
-    """MOSAR's RL step on gae (App. B.3, value head) | group (GRPO's group advantages, App. A.5; not in the paper)"""
-    teacher_selection: Literal["fixed", "auto"] = "fixed"
-    """MOSAR's teacher prompt: fixed (the task's specific instruction) | auto (chosen from rollouts)"""
-    teacher_candidates: str = "training"
-    """auto: training (the task's 10 training prompts) | training+table-a4 | FILE.yaml"""
-    teacher_explore_iterations: int = 3
-    """auto: iterations in which every env rolls out a candidate, before the first choice"""
-    rollouts_per_state: int = 1
-    """k envs of a task share one initial state (layout and reset); group advantages use grpo_group_size"""
-    drop_uniform_groups: bool = False
-    """the actor loss skips groups of k whose episodes all succeeded or all failed"""
-    grasp_bonus: float = 0.0
-    """RL score of a failure that held a picked object (0: the paper's binary success; mosar.rl.rewards)"""
-    noisy_chunks: int = 0
-    """m: chunks of each episode, drawn per episode, that take the sampler's stochastic step; the rest are the
-    deterministic Euler chunk (Eq. A1) and the RL step credits only the m (not in the paper); 0: every chunk, the
-    paper's"""
-    shared_noise: bool = False
-    """a group's rollouts of one initial state (grpo_group_size with group advantages, else rollouts_per_state >= 2)
-    draw the same x_1 at every chunk (common random numbers: their outcomes part by the sampler's stochastic steps
-    alone, which the RL step credits; not in the paper)"""
-    value_warmup: int = 0
-    """first iterations in which the RL step trains the value loss only (no actor term)"""
-    value_fit_steps: int = 0
-    """after each update, this many Adam steps (a fresh state, rate value_fit_lr) fit the value head alone to the batch's
-    Monte-Carlo discounted returns on its prefix features (mosar.rl.critic): the next iteration's GAE uses a critic fitted
-    to every batch so far; 0: the PPO value loss alone (the paper's). Logs value_mc_explained_variance, the critic's
-    fit to each batch's returns before it saw it (not in the paper)"""
-    value_fit_lr: float = 1e-3
-    """value_fit_steps' Adam rate"""
-    value_crossfit: bool = False
-    """GAE's values from the value head fitted (value_fit_steps, from its current weights) on this batch's own
-    Monte-Carlo returns, each half of the batch's groups of rollouts valued by the fit on the other half (cross-fitting:
-    no episode's value has seen its return), instead of the rollouts' critic, which has not seen this batch's prompts;
-    the head itself is left as it was (needs value_fit_steps and rollouts_per_state >= 2; not in the paper)"""
-    rollout_waves: int = 1
-    """rollout waves per iteration: the update sees rollout_waves x envs episodes (each wave its own prompt plan)"""
-    logp_steps: Literal["all", "executed"] = "all"
-    """the RL ratio's log-prob over all H chunk steps (Eq. A3) | executed (the steps run before re-planning)"""
-    rl_objective: Literal["chain", "flow"] = "chain"
-    """the RL ratio's likelihood: chain (the stochastic denoising step's Gaussian density, Eq. A3, the paper's) |
-    flow (FPO: the flow-matching loss of the executed chunk at fixed draws, log rho = l_old - l_theta; McAllister et
-    al. 2025, not in the paper; mosar.rl.fpo)"""
-    flow_draws: int = 4
-    """rl_objective flow: (t, eps) draws of each sample's flow-matching loss estimate"""
-    flow_loss: Literal["sum", "mean"] = "sum"
-    """rl_objective flow: the loss over the chunk's entries: sum (FPO's squared norm; the PPO clip bounds the ratio) |
-    mean (Eq. 2's scale: the log ratio hD times smaller, the clip all but inert)"""
-    actor_weighting: Literal["sample", "episode"] = "sample"
-    """the actor loss's mean: sample (over every sample of the batch, the paper's) | episode (GRPO's per-episode mean:
-    each episode the same total weight, a failure that runs to the time limit no heavier than a short success)"""
-    actor_advantages: Literal["signed", "positive"] = "signed"
-    """the actor's advantages: signed (the paper's) | positive (max(A, 0): better-than-baseline samples pull, the
-    others are not pushed away; not in the paper)"""
-    rollout_sampler: Literal["hybrid", "euler"] = "hybrid"
-    """the rollouts' sampler: hybrid (ODE-SDE, App. B.3) | euler (the deterministic chunk the evaluation runs, x_1
-    the only randomness; needs rl_objective flow, whose ratio needs no denoising-step density)"""
-    baseline_controller: bool = False
-    """PPO / GRPO: their step size scaled by the step-size controller (controller, drift_target)"""
-    max_grad_norm: float = _P.adamw.max_grad_norm
-    """gradient clipping (total L2 norm) of every step (App. A.3)"""
-    workers: int = 0
-    """env worker processes (0: one per core)"""
-    env_backend: Literal["subproc", "ray"] = "subproc"
-    """subproc (worker processes on this machine) | ray (Ray actors, [ray] extra)"""
-    ray_address: str = "local"
-    """env_backend == ray: local (a private Ray here) | auto (a running cluster) | HOST:PORT"""
-    threads: int = 0
-    """torch threads (0: default)"""
-    device: str = "cpu"
-    """auto | cpu | cuda[:i] for the policy (bf16 autocast on CUDA; log-probs and losses in fp32)"""
-    advantage_control: Literal["none", "negate", "random", "shuffle"] = "none"
-    """diagnostics, the actor advantages replaced (must not help): none | negate | random | shuffle (GRPO: each
-    group's advantages permuted among its episodes)"""
-    controller: Literal["clip", "drift"] = "clip"
-    """step-size controller signal: clip (App. A.3, f* below) | drift (action drift, drift_target)"""
-    drift_target: float = 1e-4
-    """controller == drift: target mean squared change of the Euler chunk per iteration"""
-    drift_cap: float = 0.0
-    """a trust region on each update (not in the paper): where the probe's drift of the Euler chunk after the
-    iteration's update exceeds drift_cap, the update of every trained group but the value head is scaled back, by
-    sqrt(cap / drift) up to 3 times, before the next rollouts; the controller bounds the drift's mean, this each
-    step (0: none; needs probe_per_cell)"""
-    probe_per_cell: int = 8
-    """drift probe: stored observations per task x condition (0: off)"""
-    ratio_tolerance: float = 1e-3
-    """first-minibatch check |rho - 1|"""
-    tensorboard: bool = True
-    """write TensorBoard event files beside metrics.jsonl"""
+    rollout: Annotated[RolloutConfig, tyro.conf.OmitArgPrefixes] = RolloutConfig()
+    rl: Annotated[RLConfig, tyro.conf.OmitArgPrefixes] = RLConfig()
+    critic: Annotated[CriticConfig, tyro.conf.OmitArgPrefixes] = CriticConfig()
+    distill: Annotated[DistillConfig, tyro.conf.OmitArgPrefixes] = DistillConfig()
+    step: Annotated[StepSizeConfig, tyro.conf.OmitArgPrefixes] = StepSizeConfig()
+    infra: Annotated[InfraConfig, tyro.conf.OmitArgPrefixes] = InfraConfig()
+    diagnostics: Annotated[DiagnosticsConfig, tyro.conf.OmitArgPrefixes] = DiagnosticsConfig()
+
+    def override(self, **changes) -> TrainConfig:
+        """This configuration with ``changes`` made, each named by its field alone wherever it lives
+        (``cfg.override(iterations=3, clip_eps=0.1, drift_cap=3e-4)``); every check runs once, on the result."""
+        return override(self, GROUPS, **changes)
 
     def check_rl_objective(self) -> None:
         """rl_objective / flow_draws / rollout_sampler: the combinations that make sense."""
-        if self.rl_objective == "flow" and not self.uses_rl:
+        rl, ro = self.rl, self.rollout
+        if rl.rl_objective == "flow" and not self.uses_rl:
             raise ValueError(f"rl_objective 'flow' is the RL step's ratio, which {self.method!r} does not take")
-        if self.flow_loss != "sum" and self.rl_objective != "flow":
-            raise ValueError(f"flow_loss {self.flow_loss!r} shapes rl_objective 'flow', not {self.rl_objective!r}")
-        if self.actor_weighting != "sample" and not self.uses_rl:
+        if rl.flow_loss != "sum" and rl.rl_objective != "flow":
+            raise ValueError(f"flow_loss {rl.flow_loss!r} shapes rl_objective 'flow', not {rl.rl_objective!r}")
+        if rl.actor_weighting != "sample" and not self.uses_rl:
             raise ValueError(
-                f"actor_weighting {self.actor_weighting!r} shapes the RL step, which {self.method!r} does not take"
+                f"actor_weighting {rl.actor_weighting!r} shapes the RL step, which {self.method!r} does not take"
             )
-        if self.actor_advantages != "signed" and not self.uses_rl:
+        if rl.actor_advantages != "signed" and not self.uses_rl:
             raise ValueError(
-                f"actor_advantages {self.actor_advantages!r} shapes the RL step, which {self.method!r} does not take"
+                f"actor_advantages {rl.actor_advantages!r} shapes the RL step, which {self.method!r} does not take"
             )
-        if self.flow_draws < 1:
-            raise ValueError(f"flow_draws must be >= 1, got {self.flow_draws}")
-        if self.flow_draws != TrainConfig.flow_draws and self.rl_objective != "flow":
-            raise ValueError(f"flow_draws {self.flow_draws} shapes rl_objective 'flow', not {self.rl_objective!r}")
+        if rl.flow_draws != RLConfig.flow_draws and rl.rl_objective != "flow":
+            raise ValueError(f"flow_draws {rl.flow_draws} shapes rl_objective 'flow', not {rl.rl_objective!r}")
         if (
-            self.rl_objective == "flow"
-            and self.flow_loss == "mean"
+            rl.rl_objective == "flow"
+            and rl.flow_loss == "mean"
             and self.uses_controller
-            and self.controller == "clip"
+            and self.step.controller == "clip"
         ):
             raise ValueError(
                 "flow_loss 'mean' makes the log ratio hD times smaller, so the clip fraction the step-size controller"
                 " 'clip' reads stays ~0 and s climbs to scale_max: use controller 'drift' or flow_loss 'sum'"
             )
-        if self.rollout_sampler == "euler":
-            if self.rl_objective != "flow":
+        if ro.rollout_sampler == "euler":
+            if rl.rl_objective != "flow":
                 raise ValueError(
                     "rollout_sampler 'euler' takes no stochastic denoising step, whose density rl_objective"
-                    f" {self.rl_objective!r} needs: use rl_objective 'flow'"
+                    f" {rl.rl_objective!r} needs: use rl_objective 'flow'"
                 )
-            if self.shared_noise or self.noisy_chunks:
+            if ro.shared_noise or ro.noisy_chunks:
                 raise ValueError(
                     "rollout_sampler 'euler' makes x_1 the rollouts' only randomness: shared_noise would make a"
                     " group's rollouts identical and noisy_chunks has no stochastic step to place; drop them"
                 )
 
-    def __post_init__(self) -> None:
-        for name, choices in literal_choices(type(self)).items():  # every Literal field: a known value
-            value = getattr(self, name)
-            if value not in choices:
-                raise ValueError(f"unknown {name} {value!r}; choices: {', '.join(choices)}")
-        for field, what in (("freeze", "freeze"), ("rl_freeze", "keep out of the RL step")):
-            for g in getattr(self, field):
-                if g not in POSTTRAINED_GROUPS:
-                    raise ValueError(f"cannot {what} {g!r}; post-trained groups: {', '.join(POSTTRAINED_GROUPS)}")
-        if self.uses_rl and set(POSTTRAINED_GROUPS) <= set(self.freeze) | set(self.rl_freeze):
+    def check_policy_groups(self) -> None:
+        """freeze / rl_freeze name post-trained groups and leave the RL step something to train."""
+        for g in self.freeze:
+            if g not in POSTTRAINED_GROUPS:
+                raise ValueError(f"cannot freeze {g!r}; post-trained groups: {', '.join(POSTTRAINED_GROUPS)}")
+        if self.uses_rl and set(POSTTRAINED_GROUPS) <= set(self.freeze) | set(self.rl.rl_freeze):
             raise ValueError(
-                f"freeze {self.freeze} + rl_freeze {self.rl_freeze} leave the RL step no policy parameter to train"
+                f"freeze {self.freeze} + rl_freeze {self.rl.rl_freeze} leave the RL step no policy parameter to train"
             )
-        if self.advantage_control == "shuffle" and not self.group_advantages:
+
+    def check_teacher(self) -> None:
+        """The distillation teacher's options against the method, the run's length and its tasks."""
+        d = self.distill
+        if d.teacher != "auto" and not self.uses_distillation:
             raise ValueError(
-                f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
-                f"(use 'random'{self.training_method.shuffle_hint})"
+                f"teacher {d.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}"
             )
-        self.training_method.validate()  # the options this method does not take (mosar.method.methods)
-        if not self.drift_target > 0:
-            raise ValueError(f"drift_target must be > 0, got {self.drift_target}")
-        if not 0.0 <= self.teacher_ema_tau < 1.0:
-            raise ValueError(f"teacher_ema_tau must be in [0, 1), got {self.teacher_ema_tau}")
-        if self.teacher != "auto" and not self.uses_distillation:
-            raise ValueError(
-                f"teacher {self.teacher!r} applies to the distilling methods (opsd-s, opsd-m, mosar), not {self.method!r}"
-            )
-        if not (self.rl_anchor >= 0 and math.isfinite(self.rl_anchor)):
-            raise ValueError(f"rl_anchor must be a finite number >= 0, got {self.rl_anchor}")
-        if self.rl_anchor > 0 and not self.uses_rl:
-            raise ValueError(
-                f"rl_anchor {self.rl_anchor} weighs a term of the RL step, which {self.training_method.label} does not take"
-            )
-        if self.rl_anchor == 0 and (self.anchor_prompt, self.anchor_scope) != ("own", "all"):
-            raise ValueError(
-                f"anchor_prompt {self.anchor_prompt!r} / anchor_scope {self.anchor_scope!r} shape the RL anchor,"
-                " which rl_anchor 0 turns off: set rl_anchor > 0 or drop them"
-            )
-        if not self.tasks:
-            raise ValueError("tasks is empty: train on at least one task")
-        suite = get_suite(self.env_suite)  # its catalogue only: no env starts here
-        check_tasks(suite, self.tasks)
-        for name in ("workers", "threads"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0 (0: one per core / torch's default), got {getattr(self, name)}")
-        if self.training_method.needs_prompt_pool:
-            for t in self.tasks:
-                train_prompts(suite, t)  # a training task needs its prompt pool
-        if self.teacher_selection == "auto" and self.rl_advantage == "group":  # exploration deals prompts env by env
+        if d.teacher_selection == "auto" and self.rl.rl_advantage == "group":  # exploration deals prompts env by env
             raise ValueError(
                 "teacher_selection 'auto' explores one candidate per env, which would mix prompts within a group of "
                 "rl_advantage 'group': use one of them"
             )
-        if self.teacher_selection == "auto":
-            if self.teacher_explore_iterations < 1 or self.teacher_explore_iterations >= self.iterations:
+        if d.teacher_selection == "auto":
+            if d.teacher_explore_iterations < 1 or d.teacher_explore_iterations >= self.iterations:
                 raise ValueError(
-                    f"teacher_explore_iterations must be in [1, iterations - 1], got {self.teacher_explore_iterations}"
+                    f"teacher_explore_iterations must be in [1, iterations - 1], got {d.teacher_explore_iterations}"
                 )
-            if self.teacher_candidates not in ("training", "training+table-a4"):
+            if d.teacher_candidates not in ("training", "training+table-a4"):
                 # startup: protocols load MuJoCo; a candidates file is rare
                 from mosar.eval.protocols import load_prompt_file  # startup
 
-                missing = set(self.tasks) - set(load_prompt_file(self.teacher_candidates))
+                missing = set(self.tasks) - set(load_prompt_file(d.teacher_candidates))
                 if missing:
                     raise ValueError(
-                        f"teacher candidates file {self.teacher_candidates!r} has no prompts for {sorted(missing)}"
+                        f"teacher candidates file {d.teacher_candidates!r} has no prompts for {sorted(missing)}"
                     )
-        if self.rollouts_per_state < 1 or self.envs_per_task % self.rollouts_per_state:
+
+    def check_rl_step(self) -> None:
+        """The RL step's options (groups, reward, exploration, anchor, controls) against the method."""
+        rl, ro, cr = self.rl, self.rollout, self.critic
+        if rl.rl_anchor > 0 and not self.uses_rl:
             raise ValueError(
-                f"rollouts_per_state {self.rollouts_per_state} must be >= 1 and divide envs_per_task {self.envs_per_task}"
+                f"rl_anchor {rl.rl_anchor} weighs a term of the RL step, which {self.training_method.label} does not take"
             )
-        if self.group_advantages and self.rollouts_per_state != 1:
+        if self.diagnostics.advantage_control == "shuffle" and not self.group_advantages:
+            raise ValueError(
+                f"advantage_control 'shuffle' permutes GRPO's group advantages; method {self.method!r} has none "
+                f"(use 'random'{self.training_method.shuffle_hint})"
+            )
+        if self.group_advantages and ro.rollouts_per_state != 1:
             raise ValueError("group advantages group the rollouts by grpo_group_size; leave rollouts_per_state at 1")
-        if self.drop_uniform_groups and not self.group_advantages and self.rollouts_per_state < 2:
+        if rl.drop_uniform_groups and not self.group_advantages and ro.rollouts_per_state < 2:
             raise ValueError("drop_uniform_groups needs groups: set rollouts_per_state >= 2")
-        if self.drop_uniform_groups and not self.uses_rl:
+        if rl.drop_uniform_groups and not self.uses_rl:
             raise ValueError(f"drop_uniform_groups shapes the RL step, which {self.method!r} does not take")
-        check_grasp_bonus(self.grasp_bonus)
-        if not 0 <= self.noisy_chunks <= self.episode_chunks:
-            raise ValueError(
-                f"noisy_chunks must be in [0, episode_chunks={self.episode_chunks}], got {self.noisy_chunks}"
-            )
-        if self.noisy_chunks and not self.uses_rl:
+        if ro.noisy_chunks and not self.uses_rl:
             raise ValueError(f"noisy_chunks shapes the RL step's exploration, which {self.method!r} does not take")
-        if self.shared_noise and (not self.uses_rl or self.group_size < 2):
+        if ro.shared_noise and (not self.uses_rl or self.group_size < 2):
             raise ValueError(
                 "shared_noise shares x_1 within a group of rollouts of one initial state: it needs an RL method with"
                 f" groups (grpo_group_size, or rollouts_per_state >= 2); got method {self.method!r}, groups of {self.group_size}"
             )
         self.check_rl_objective()
-        if self.grasp_bonus and not self.uses_rl:
+        if rl.grasp_bonus and not self.uses_rl:
             raise ValueError(f"grasp_bonus shapes the RL step's reward, which {self.method!r} does not take")
-        if self.value_warmup < 0 or (self.value_warmup and not self.uses_value):
+        if cr.value_warmup and not self.uses_value:
             raise ValueError(
-                f"value_warmup {self.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae) and >= 0"
+                f"value_warmup {cr.value_warmup} needs a method with a value head (ppo, mosar with rl_advantage gae)"
             )
-        if self.value_crossfit and (not self.value_fit_steps or self.group_size < 2):
+        if cr.value_crossfit and (not cr.value_fit_steps or self.group_size < 2):
             raise ValueError(
-                f"value_crossfit needs value_fit_steps > 0 (got {self.value_fit_steps}) and groups of rollouts of one"
+                f"value_crossfit needs value_fit_steps > 0 (got {cr.value_fit_steps}) and groups of rollouts of one"
                 f" initial state to split (rollouts_per_state >= 2, got {self.group_size})"
             )
-        if self.drift_cap < 0 or (self.drift_cap and not self.probe_per_cell):
-            raise ValueError(f"drift_cap {self.drift_cap} must be >= 0 and needs the probe (probe_per_cell > 0)")
-        if self.value_fit_steps < 0 or (self.value_fit_steps and not self.uses_value) or self.value_fit_lr <= 0:
+        if self.step.drift_cap and not self.diagnostics.probe_per_cell:
+            raise ValueError(f"drift_cap {self.step.drift_cap} needs the probe (probe_per_cell > 0)")
+        if cr.value_fit_steps and not self.uses_value:
             raise ValueError(
-                f"value_fit_steps {self.value_fit_steps} (value_fit_lr {self.value_fit_lr}) needs a method with a value"
-                " head (ppo, mosar with rl_advantage gae), >= 0 steps and a rate > 0"
+                f"value_fit_steps {cr.value_fit_steps} needs a method with a value head (ppo, mosar with rl_advantage"
+                " gae)"
             )
-        if self.group_advantages and self.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
+        if self.group_advantages and rl.grpo_group_size < 2:  # a group of one has advantage 0: no actor signal at all
             raise ValueError(
-                f"grpo_group_size {self.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)"
+                f"grpo_group_size {rl.grpo_group_size} must be >= 2 (a group's advantages are standardised within it)"
             )
-        if self.group_advantages and self.envs_per_task % self.grpo_group_size:
-            raise ValueError(f"grpo groups of {self.grpo_group_size} must divide envs_per_task {self.envs_per_task}")
-        if self.rollout_waves < 1:
-            raise ValueError(f"rollout_waves must be >= 1, got {self.rollout_waves}")
-        for name in ("iterations", "envs_per_task", "episode_chunks", "epochs", "num_minibatches", "num_denoise_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 1 <= self.stochastic_window <= self.num_denoise_steps:
-            raise ValueError(
-                f"stochastic_window must be in [1, N={self.num_denoise_steps}], got {self.stochastic_window}"
-            )
-        for name in ("eta_0", "value_lr", "baseline_lr", "noise_level"):
-            v = getattr(self, name)
-            if not v > 0:
-                raise ValueError(f"{name} must be > 0, got {v}")
+        if self.group_advantages and ro.envs_per_task % rl.grpo_group_size:
+            raise ValueError(f"grpo groups of {rl.grpo_group_size} must divide envs_per_task {ro.envs_per_task}")
+
+    def __post_init__(self) -> None:
+        """Each group checked its own fields when it was made; here, what spans groups and the method."""
+        check_choices(self)
+        check_at_least(self, ("iterations",))
+        self.check_policy_groups()
+        self.training_method.validate()  # the options this method does not take (mosar.method.methods)
+        if not self.tasks:
+            raise ValueError("tasks is empty: train on at least one task")
+        suite = get_suite(self.env_suite)  # its catalogue only: no env starts here
+        check_tasks(suite, self.tasks)
+        if self.training_method.needs_prompt_pool:
+            for t in self.tasks:
+                train_prompts(suite, t)  # a training task needs its prompt pool
+        self.check_teacher()
+        self.check_rl_step()
 
     @cached_property
     def training_method(self) -> TrainingMethod:
@@ -408,7 +508,8 @@ class TrainConfig:
         """Whether the teacher targets come from the frozen base rather than the current policy (sg[pi_theta],
         Eq. 1). The paper's OPSD baselines distill the frozen base; MOSAR, the current policy."""
         return self.uses_distillation and (
-            self.teacher == "frozen" or (self.teacher == "auto" and self.training_method.auto_teacher_frozen)
+            self.distill.teacher == "frozen"
+            or (self.distill.teacher == "auto" and self.training_method.auto_teacher_frozen)
         )
 
     @property
@@ -419,7 +520,7 @@ class TrainConfig:
     @property
     def group_size(self) -> int:
         """Envs of a task that share one initial state: GRPO's groups with group advantages, else rollouts_per_state."""
-        return self.grpo_group_size if self.group_advantages else self.rollouts_per_state
+        return self.rl.grpo_group_size if self.group_advantages else self.rollout.rollouts_per_state
 
     @property
     def uses_controller(self) -> bool:
@@ -457,8 +558,7 @@ PAPER_ROBOLAB_TRAIN = TrainConfig()
 #:   an RMS change of 0.01 per iteration) keeps s inside (0.15, 2). controller = "clip" restores App. A.3.
 #: - value_detach: the value loss trains the value head only (through the shared prefix it cost the base 6
 #:   points on unseen prompts in 6 iterations, README).
-CPU_TRAIN = replace(
-    TrainConfig(),
+CPU_TRAIN = TrainConfig().override(
     envs_per_task=16,
     teacher_envs_per_task=8,
     student_env_split=(3, 3, 2),
@@ -476,8 +576,7 @@ CPU_TRAIN = replace(
 )
 
 #: Seconds per iteration, for tests.
-SMOKE_TRAIN = replace(
-    CPU_TRAIN,
+SMOKE_TRAIN = CPU_TRAIN.override(
     tasks=("SauceBottlesCrate", "BowlStackingLeftOnRight"),
     envs_per_task=4,
     teacher_envs_per_task=2,
@@ -497,14 +596,16 @@ SMOKE_TRAIN = replace(
 PRESETS = {"paper-robolab": PAPER_ROBOLAB_TRAIN, "cpu": CPU_TRAIN, "smoke": SMOKE_TRAIN}
 
 
-def legacy_config(saved: dict) -> dict:
-    """A checkpoint's configuration in today's field names: ``opsd_teacher`` (frozen | current, OPSD only)
-    became ``teacher`` (auto | frozen | current), its default ``frozen`` being what ``auto`` means for OPSD."""
-    saved = dict(saved)
-    if "opsd_teacher" in saved:
-        old = saved.pop("opsd_teacher")
-        saved.setdefault("teacher", "auto" if old == "frozen" else old)
-    return saved
+def flat_config(saved: dict) -> dict:
+    """A saved configuration (a run's config.json, a checkpoint's train_config) as one flat dict of today's field
+    names: the groups' fields lifted to the top (runs written before the groups were flat already), and
+    ``opsd_teacher`` (frozen | current, OPSD only) read as ``teacher`` (auto | frozen | current), its default
+    ``frozen`` being what ``auto`` means for OPSD."""
+    flat = flatten(saved, GROUPS)
+    if "opsd_teacher" in flat:
+        old = flat.pop("opsd_teacher")
+        flat.setdefault("teacher", "auto" if old == "frozen" else old)
+    return flat
 
 
 #: every runnable configuration by name: label -> (TrainConfig.method, ablation, overrides). `mosar train
@@ -562,4 +663,4 @@ def train_preset(name: str) -> TrainConfig:
     if label not in RUN_LABELS:
         raise ValueError(f"unknown run label {label!r}; labels: {', '.join(RUN_LABELS)}")
     method, ablation, overrides = RUN_LABELS[label]
-    return replace(PRESETS[size], method=method, ablation=ablation, **overrides)
+    return PRESETS[size].override(method=method, ablation=ablation, **overrides)

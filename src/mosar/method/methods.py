@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # annotations only: the config's properties ask the method, t
 def _ratchet_refusal(cfg: TrainConfig) -> str:
     return (
         "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR with "
-        f"teacher_selection fixed only (got method {cfg.method!r}, teacher_selection {cfg.teacher_selection!r})"
+        f"teacher_selection fixed only (got method {cfg.method!r}, teacher_selection {cfg.distill.teacher_selection!r})"
     )
 
 
@@ -80,24 +80,24 @@ class TrainingMethod:
     @property
     def rl_rate(self) -> float:
         """The RL step's base rate (the value head's rate is a multiple of it)."""
-        return self.cfg.baseline_lr
+        return self.cfg.step.baseline_lr
 
     # ---------------------------------------------------------------- checks
     def validate(self) -> None:
         """Refuse the options this method does not take (the generic checks are ``TrainConfig``'s)."""
         cfg = self.cfg
-        if cfg.rl_advantage == "group":
+        if cfg.rl.rl_advantage == "group":
             raise ValueError(
                 f"rl_advantage 'group' gives MOSAR's RL step GRPO's advantages; method {cfg.method!r} "
                 f"{self.group_advantage_note}"
             )
         if cfg.ablation != "none":
             raise ValueError(f"ablation {cfg.ablation!r} applies to method 'mosar', not {cfg.method!r}")
-        if cfg.teacher == "ratchet":
+        if cfg.distill.teacher == "ratchet":
             raise ValueError(_ratchet_refusal(cfg))
-        if cfg.teacher_selection == "auto":
+        if cfg.distill.teacher_selection == "auto":
             raise ValueError(f"teacher_selection 'auto' chooses MOSAR's teacher prompt; method {cfg.method!r} has none")
-        if cfg.baseline_controller and not self.takes_baseline_controller:
+        if cfg.step.baseline_controller and not self.takes_baseline_controller:
             raise ValueError(
                 f"baseline_controller scales PPO's / GRPO's step size; method {cfg.method!r} takes no RL step"
             )
@@ -125,16 +125,20 @@ class TrainingMethod:
         self, rl_groups: list[dict], distill_params: list, adam
     ) -> tuple[torch.optim.AdamW | None, torch.optim.AdamW | None]:
         """``(psi_R, psi_D)``: the AdamW states of the steps that run (None where a step does not)."""
-        opt_r = make_adamw(rl_groups, self.cfg.baseline_lr, adam) if self.uses_rl else None
-        opt_d = make_adamw([{"params": distill_params}], self.cfg.baseline_lr, adam) if self.uses_distillation else None
+        opt_r = make_adamw(rl_groups, self.cfg.step.baseline_lr, adam) if self.uses_rl else None
+        opt_d = (
+            make_adamw([{"params": distill_params}], self.cfg.step.baseline_lr, adam)
+            if self.uses_distillation
+            else None
+        )
         return opt_r, opt_d
 
     def rates(self, iteration: int, scale: float) -> tuple[float, float, float]:
         """``(eta_R, eta_D, c)`` of this iteration. Baselines: one rate, a cosine from ``baseline_lr`` over the run's
         own ``iterations`` (App. A.5: "a cosine learning rate starting from 5e-6" for the 20 iterations they train)."""
         cfg = self.cfg
-        c = cosine_factor(iteration, cfg.iterations, cfg.cosine_floor)
-        return cfg.baseline_lr * c, cfg.baseline_lr * c, c
+        c = cosine_factor(iteration, cfg.iterations, cfg.step.cosine_floor)
+        return cfg.step.baseline_lr * c, cfg.step.baseline_lr * c, c
 
 
 class PPO(TrainingMethod):
@@ -148,24 +152,24 @@ class PPO(TrainingMethod):
 
     @property
     def uses_controller(self) -> bool:
-        return self.cfg.baseline_controller  # a trust region on the measured drift (not in the paper)
+        return self.cfg.step.baseline_controller  # a trust region on the measured drift (not in the paper)
 
     @property
     def needs_prompt_pool(self) -> bool:
-        return self.cfg.rl_prompts == "train"
+        return self.cfg.rollout.rl_prompts == "train"
 
     def plan_task(self, sched, k, task, iteration):
         cfg = self.cfg
-        if cfg.rl_prompts == "teacher":
+        if cfg.rollout.rl_prompts == "teacher":
             prompt = sched.teacher_prompts[k]
         else:
             pool = [p.text for p in sched.prompt_sets[task].train]
             prompt = pool[int(sched.np_rng.integers(len(pool)))]
-        return [EnvPlan(k, prompt, False, "rl")] * cfg.envs_per_task, None
+        return [EnvPlan(k, prompt, False, "rl")] * cfg.rollout.envs_per_task, None
 
     def rates(self, iteration, scale):
         if self.uses_controller:  # s baseline_lr: the controller in place of the cosine (as MOSAR's eta_R)
-            return self.cfg.baseline_lr * scale, self.cfg.baseline_lr * scale, 1.0
+            return self.cfg.step.baseline_lr * scale, self.cfg.step.baseline_lr * scale, 1.0
         return super().rates(iteration, scale)
 
 
@@ -189,7 +193,9 @@ class OPSDS(TrainingMethod):
 
     def plan_task(self, sched, k, task, iteration):
         teacher = sched.teacher_prompts[k]
-        return [EnvPlan(k, sched.instructions[task]["vague"], True, "student")] * self.cfg.envs_per_task, teacher
+        return [
+            EnvPlan(k, sched.instructions[task]["vague"], True, "student")
+        ] * self.cfg.rollout.envs_per_task, teacher
 
 
 class OPSDM(OPSDS):
@@ -200,15 +206,15 @@ class OPSDM(OPSDS):
 
     def validate(self) -> None:
         super().validate()
-        if self.cfg.envs_per_task % 2:
+        if self.cfg.rollout.envs_per_task % 2:
             raise ValueError(
-                f"opsd-m splits a task's envs in halves; envs_per_task {self.cfg.envs_per_task} must be even"
+                f"opsd-m splits a task's envs in halves; envs_per_task {self.cfg.rollout.envs_per_task} must be even"
             )
 
     def plan_task(self, sched, k, task, iteration):
         ptype = PERTURBATION_TYPES[int(sched.np_rng.integers(len(PERTURBATION_TYPES)))]
         a, b = [p.text for p in sched.prompt_sets[task].train if p.type == ptype][:2]
-        half = self.cfg.envs_per_task // 2
+        half = self.cfg.rollout.envs_per_task // 2
         return [EnvPlan(k, a, True, "opsd-a")] * half + [EnvPlan(k, b, True, "opsd-b")] * half, None
 
     def choose_teachers(self, sched, raw, plans, teachers):
@@ -251,7 +257,7 @@ class MOSAR(TrainingMethod):
 
     @property
     def group_advantages(self) -> bool:
-        return self.uses_rl and self.cfg.rl_advantage == "group"
+        return self.uses_rl and self.cfg.rl.rl_advantage == "group"
 
     @property
     def uses_controller(self) -> bool:
@@ -259,25 +265,34 @@ class MOSAR(TrainingMethod):
 
     @property
     def rl_rate(self) -> float:
-        return self.cfg.eta_0
+        return self.cfg.step.eta_0
 
     def validate(self) -> None:
         cfg = self.cfg
-        if cfg.ablation == "shared-optimizer" and cfg.rl_freeze:
+        if cfg.ablation == "shared-optimizer" and cfg.rl.rl_freeze:
             raise ValueError("the shared-optimizer ablation feeds one AdamW from both steps; it cannot take rl_freeze")
-        if cfg.rl_advantage == "group" and cfg.ablation == "no-rl":
+        if cfg.rl.rl_advantage == "group" and cfg.ablation == "no-rl":
             raise ValueError("rl_advantage 'group' shapes the RL step, which the no-rl ablation does not take")
-        if cfg.teacher == "ratchet" and cfg.teacher_selection == "auto":
+        if cfg.distill.teacher == "ratchet" and cfg.distill.teacher_selection == "auto":
             raise ValueError(_ratchet_refusal(cfg))
-        check_env_split(cfg.teacher_envs_per_task, cfg.student_env_split, cfg.envs_per_task, cfg.num_student_prompts)
-        if min(cfg.student_env_split) < 1 or cfg.teacher_envs_per_task < 1:
+        check_env_split(
+            cfg.rollout.teacher_envs_per_task,
+            cfg.rollout.student_env_split,
+            cfg.rollout.envs_per_task,
+            cfg.rollout.num_student_prompts,
+        )
+        if min(cfg.rollout.student_env_split) < 1 or cfg.rollout.teacher_envs_per_task < 1:
             raise ValueError("every prompt condition needs at least one env")
-        if self.group_advantages and cfg.grpo_group_size >= 1 and cfg.teacher_envs_per_task % cfg.grpo_group_size:
+        if (
+            self.group_advantages
+            and cfg.rl.grpo_group_size >= 1
+            and cfg.rollout.teacher_envs_per_task % cfg.rl.grpo_group_size
+        ):
             raise ValueError(
-                f"grpo groups of {cfg.grpo_group_size} must divide teacher_envs_per_task {cfg.teacher_envs_per_task}:"
+                f"grpo groups of {cfg.rl.grpo_group_size} must divide teacher_envs_per_task {cfg.rollout.teacher_envs_per_task}:"
                 " a group holds one prompt condition (the teacher's, or the students')"
             )
-        if cfg.baseline_controller:
+        if cfg.step.baseline_controller:
             raise ValueError(
                 f"baseline_controller scales PPO's / GRPO's step size; method {cfg.method!r} has its controller already"
             )
@@ -287,13 +302,14 @@ class MOSAR(TrainingMethod):
         if sel is not None and sel.exploring(iteration):
             # auto teacher, exploration: every env rolls out a candidate, all students, no teacher yet
             return [
-                EnvPlan(k, p, True, "explore") for p in sel.exploration_prompts(task, iteration, cfg.envs_per_task)
+                EnvPlan(k, p, True, "explore")
+                for p in sel.exploration_prompts(task, iteration, cfg.rollout.envs_per_task)
             ], None
         pool = sel.students(task) if sel is not None else [p.text for p in sched.prompt_sets[task].train]
-        students = [pool[i] for i in sched.np_rng.choice(len(pool), cfg.num_student_prompts, replace=False)]
+        students = [pool[i] for i in sched.np_rng.choice(len(pool), cfg.rollout.num_student_prompts, replace=False)]
         teacher = sel.teacher(task) if sel is not None else sched.teacher_prompts[k]
-        plans = [EnvPlan(k, teacher, False, "teacher")] * cfg.teacher_envs_per_task
-        for s, n in zip(students, cfg.student_env_split):
+        plans = [EnvPlan(k, teacher, False, "teacher")] * cfg.rollout.teacher_envs_per_task
+        for s, n in zip(students, cfg.rollout.student_env_split):
             plans += [EnvPlan(k, s, True, "student")] * n
         return plans, teacher
 
@@ -304,23 +320,23 @@ class MOSAR(TrainingMethod):
         return 1.0 if self.cfg.ablation == "no-task-weights" else w
 
     def actor_advantages(self, adv, is_student):
-        return scale_actor_advantages(adv, is_student, self.cfg.alpha_s)
+        return scale_actor_advantages(adv, is_student, self.cfg.rl.alpha_s)
 
     def optimizers(self, rl_groups, distill_params, adam):
-        opt_r = make_adamw(rl_groups, self.cfg.eta_0, adam) if self.uses_rl else None
+        opt_r = make_adamw(rl_groups, self.cfg.step.eta_0, adam) if self.uses_rl else None
         if self.cfg.ablation == "shared-optimizer":
             return opt_r, opt_r  # one AdamW state fed by both steps (App. C.1)
-        return opt_r, make_adamw([{"params": distill_params}], self.cfg.eta_0, adam)
+        return opt_r, make_adamw([{"params": distill_params}], self.cfg.step.eta_0, adam)
 
     def rates(self, iteration, scale):
         """eta_R = s eta_0 (controller), eta_D = 0.55 c_i eta_0 with c_i a cosine over ``cosine_iterations``
         scheduled iterations (App. A.3); the shared-optimizer ablation: eta_0 and 0.55 eta_0, no controller
         (App. C.1)."""
         cfg = self.cfg
-        c = cosine_factor(iteration, cfg.cosine_iterations, cfg.cosine_floor)
+        c = cosine_factor(iteration, cfg.step.cosine_iterations, cfg.step.cosine_floor)
         if cfg.ablation == "shared-optimizer":
-            return cfg.eta_0, cfg.distill_lr_scale * cfg.eta_0, c
-        return scale * cfg.eta_0, cfg.distill_lr_scale * c * cfg.eta_0, c
+            return cfg.step.eta_0, cfg.distill.distill_lr_scale * cfg.step.eta_0, c
+        return scale * cfg.step.eta_0, cfg.distill.distill_lr_scale * c * cfg.step.eta_0, c
 
 
 #: every method by ``TrainConfig.method``

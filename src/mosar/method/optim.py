@@ -85,13 +85,13 @@ class Optimizers:
         self.cfg, self.method = cfg, cfg.training_method
         pol = [p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith("value_head.")]
         val = list(policy.value_head.parameters())
-        adam = AdamWConfig(max_grad_norm=cfg.max_grad_norm)
-        kept_out = {id(p) for g in cfg.rl_freeze for p in policy.parameter_groups()[g]}
+        adam = AdamWConfig(max_grad_norm=cfg.step.max_grad_norm)
+        kept_out = {id(p) for g in cfg.rl.rl_freeze for p in policy.parameter_groups()[g]}
         rl_groups = [
             {"params": [p for p in pol if id(p) not in kept_out], "lr_scale": 1.0}
         ]  # rl_freeze: not moved by U_R
         if cfg.uses_value:
-            rl_groups.append({"params": val, "lr_scale": cfg.value_lr / self.method.rl_rate})
+            rl_groups.append({"params": val, "lr_scale": cfg.critic.value_lr / self.method.rl_rate})
         self.opt_r, self.opt_d = self.method.optimizers(rl_groups, pol, adam)
         self.step_sizes: dict[str, float] = {}
 

@@ -11,7 +11,6 @@ random ones do not; flip the advantage's sign or stale the old log-probs and it 
 
 from __future__ import annotations
 
-from dataclasses import replace
 
 import numpy as np
 import torch
@@ -55,9 +54,9 @@ class SyntheticRewardTrainer(Trainer):
                         self.policy,
                         prefix,
                         torch.randn((n, self.H, self.D), generator=g),
-                        cfg.num_denoise_steps,
-                        cfg.stochastic_window,
-                        cfg.noise_level,
+                        cfg.rollout.num_denoise_steps,
+                        cfg.rollout.stochastic_window,
+                        cfg.rollout.noise_level,
                         g,
                     ).actions[:, 0, 0]
                     for _ in range(base_samples)
@@ -75,7 +74,9 @@ class SyntheticRewardTrainer(Trainer):
         """Share of (observation, fixed x_1) whose Euler chunk's first x clears the observation's threshold."""
         prefix = self._prefix()
         hits = [
-            euler_sample(lambda x, t: self.policy.velocity(prefix, x, t), x1, self.cfg.num_denoise_steps)[:, 0, 0]
+            euler_sample(lambda x, t: self.policy.velocity(prefix, x, t), x1, self.cfg.rollout.num_denoise_steps)[
+                :, 0, 0
+            ]
             > self.threshold
             for x1 in self.eval_x1
         ]
@@ -114,7 +115,7 @@ class SyntheticRewardTrainer(Trainer):
 
 def climb(cfg: TrainConfig, iterations: int, **kw) -> list[dict]:
     """Per iteration (0 = before any update) the deterministic success and the step's diagnostics."""
-    cfg = replace(cfg, episode_chunks=1, iterations=iterations, tensorboard=False, rl_prompts="teacher")
+    cfg = cfg.override(episode_chunks=1, iterations=iterations, tensorboard=False, rl_prompts="teacher")
     trainer = SyntheticRewardTrainer(cfg, **kw)
     try:
         out = [{"iteration": 0, "success": trainer.deterministic_success()}]

@@ -36,23 +36,23 @@ class PromptSchedule:
         self.prompt_sets = {t: suite.task(t).prompts for t in cfg.tasks}
         self.instructions = {t: suite.task(t).instructions for t in cfg.tasks}
         self.teacher_prompts = [self.instructions[t]["specific"] for t in cfg.tasks]  # p_T of each task
-        self.selector = self._make_selector() if cfg.teacher_selection == "auto" else None
+        self.selector = self._make_selector() if cfg.distill.teacher_selection == "auto" else None
         self.np_rng = np.random.default_rng([cfg.seed, 17])
 
     def _make_selector(self) -> TeacherSelector:
         """``teacher_selection auto``: candidates per task (training prompts; + Table A4's three; or a file)."""
         cfg = self.cfg
-        if cfg.teacher_candidates in ("training", "training+table-a4"):
+        if cfg.distill.teacher_candidates in ("training", "training+table-a4"):
             cands = {t: [p.text for p in self.prompt_sets[t].train] for t in cfg.tasks}
-            if cfg.teacher_candidates == "training+table-a4":
+            if cfg.distill.teacher_candidates == "training+table-a4":
                 for t in cfg.tasks:
                     cands[t] += [self.instructions[t][k] for k in ("vague", "default", "specific")]
         else:
-            data = load_prompt_file(cfg.teacher_candidates)
+            data = load_prompt_file(cfg.distill.teacher_candidates)
             cands = {t: [text for text, _ in data[t]] for t in cfg.tasks}
         return TeacherSelector(
             {t: list(dict.fromkeys(c)) for t, c in cands.items()},
-            cfg.teacher_explore_iterations,
+            cfg.distill.teacher_explore_iterations,
             cfg.gate.tau_hi,
             cfg.gate.alpha_ema,
         )
@@ -74,7 +74,7 @@ class PromptSchedule:
         of (seed, iteration, task) only: every method sees the same one. With group advantages the roles move
         in blocks of a group (the rollouts of one initial state), so a group holds one condition: MOSAR's
         teacher prompt, or its students'."""
-        cfg, n = self.cfg, self.cfg.envs_per_task
+        cfg, n = self.cfg, self.cfg.rollout.envs_per_task
         block = cfg.group_size if cfg.group_advantages else 1
         out = list(plans)
         for k in range(len(cfg.tasks)):

@@ -83,39 +83,39 @@ class Trainer:
         self.rank, self.world = init_from_env()  # torchrun: data-parallel learners (mosar.method.dist)
         self.progress = progress and self.rank == 0
         self._guard = SignalGuard()
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        if cfg.infra.threads:
+            torch.set_num_threads(cfg.infra.threads)
         self.out = check_writable_dir(cfg.out) if self.rank == 0 else Path(cfg.out)  # before any slow start-up
-        self.device = resolve_device(cfg.device)  # an unusable device fails here, before any rollout
+        self.device = resolve_device(cfg.infra.device)  # an unusable device fails here, before any rollout
         self.policy = load_policy(cfg.checkpoint).to(self.device)
         self.policy.set_mode("posttrain")
         for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
             for p in self.policy.parameter_groups()[g]:
                 p.requires_grad_(False)
         self.reference = None  # the frozen base: the OPSD teacher, and the RL step's anchor (rl_anchor > 0)
-        if cfg.frozen_teacher or cfg.rl_anchor > 0:
+        if cfg.frozen_teacher or cfg.rl.rl_anchor > 0:
             self.reference = load_policy(cfg.checkpoint).to(self.device)
             self.reference.requires_grad_(False)
             self.reference.eval()
         self.frozen_teacher = self.reference if cfg.frozen_teacher else None
         # teacher ratchet / ema: a held copy of the trainable parameters relabels (mosar.method.teacher_update)
         self.held_teacher = (
-            HeldTeacher.of(self.policy, cfg.teacher, cfg.teacher_ema_tau)
-            if cfg.teacher in ("ratchet", "ema") and cfg.uses_distillation
+            HeldTeacher.of(self.policy, cfg.distill.teacher, cfg.distill.teacher_ema_tau)
+            if cfg.distill.teacher in ("ratchet", "ema") and cfg.uses_distillation
             else None
         )
         self.teacher_policy = self.frozen_teacher or (self.held_teacher.policy if self.held_teacher else None)
         self.H, self.D = self.policy.chunk_horizon, self.policy.action_dim
         self.k_exec = executed_steps(self.policy)  # steps of a chunk run before re-planning (open-loop horizon)
-        self.env_config = env_config_for(self.policy, time_limit=cfg.episode_chunks * self.k_exec)
+        self.env_config = env_config_for(self.policy, time_limit=cfg.rollout.episode_chunks * self.k_exec)
         # the benchmark (its tasks, prompt pools and envs), behind the policy's state / action normalisation if any
         self.suite = normalized(get_suite(cfg.env_suite, self.env_config), getattr(self.policy, "normalization", None))
         check_policy_fits(self.suite, self.policy)
         self.schedule = PromptSchedule(cfg, self.suite)  # each iteration's prompts and roles
         self.teacher_prompts = self.schedule.teacher_prompts  # p_T of each task
         self.anchor = (
-            Anchor(self.reference, self.teacher_prompts, cfg.anchor_prompt, cfg.anchor_scope, self.device)
-            if cfg.rl_anchor > 0
+            Anchor(self.reference, self.teacher_prompts, cfg.rl.anchor_prompt, cfg.rl.anchor_scope, self.device)
+            if cfg.rl.rl_anchor > 0
             else None
         )
         self.gate = TaskGate(cfg.gate)
@@ -127,32 +127,36 @@ class Trainer:
         self.group_size = cfg.group_size
         specs = []
         for k, task in enumerate(cfg.tasks):
-            for j in range(cfg.envs_per_task):
+            for j in range(cfg.rollout.envs_per_task):
                 specs.append(EnvSpec(task, j // self.group_size, False, cfg.seed))  # a group shares its initial state
-        self.own = owned_envs(len(specs), cfg.envs_per_task, self.group_size, self.rank, self.world)  # this rank's
+        self.own = owned_envs(
+            len(specs), cfg.rollout.envs_per_task, self.group_size, self.rank, self.world
+        )  # this rank's
         self.logp_steps = (
-            self.k_exec if cfg.logp_steps == "executed" else None
+            self.k_exec if cfg.rl.logp_steps == "executed" else None
         )  # the PPO ratio's chunk steps (None: all H)
         # whether U_R leaves the whole prefix pathway (language LoRA, prefix transformer) alone: frozen or kept out of
         # its AdamW, with the value loss detached from it; then its forward runs without a graph (3x cheaper on CPU)
         prefix_path = {"language_lora", "prefix"} & set(self.policy.parameter_groups())
-        self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl_freeze) and (
-            cfg.value_detach or not cfg.uses_value
+        self.rl_prefix_fixed = prefix_path <= set(cfg.freeze) | set(cfg.rl.rl_freeze) and (
+            cfg.critic.value_detach or not cfg.uses_value
         )
         # where the loss is the actor's alone (no critic, anchor or distillation), a sample with no actor signal
         # (a uniform group's under drop_uniform_groups, a deterministic chunk's under noisy_chunks) leaves the batch:
         # the update costs only the samples that carry signal
-        self.actor_only_batch = not cfg.uses_value and not cfg.uses_distillation and cfg.rl_anchor == 0
+        self.actor_only_batch = not cfg.uses_value and not cfg.uses_distillation and cfg.rl.rl_anchor == 0
         mine = [specs[i] for i in self.own]
-        if envs is None and cfg.env_backend == "ray":
+        if envs is None and cfg.infra.env_backend == "ray":
             from mosar.envs.ray_envs import RayEnvs  # optional: the [ray] extra
 
-            envs = RayEnvs(mine, self.suite, seed=cfg.seed, num_workers=cfg.workers or None, address=cfg.ray_address)
-        self.envs = envs or make_envs(mine, self.suite, seed=cfg.seed, num_workers=cfg.workers or None)
+            envs = RayEnvs(
+                mine, self.suite, seed=cfg.seed, num_workers=cfg.infra.workers or None, address=cfg.infra.ray_address
+            )
+        self.envs = envs or make_envs(mine, self.suite, seed=cfg.seed, num_workers=cfg.infra.workers or None)
         self.num_envs = len(self.own)
         self.probe: Probe | None = None  # fixed observations for the deterministic policy's drift
         self.events: list[tuple] = []  # (kind, iteration, minibatch): the order of updates, for tests
-        self.run_dir = RunDir(self.out, self.rank, self.world, cfg.tensorboard)
+        self.run_dir = RunDir(self.out, self.rank, self.world, cfg.infra.tensorboard)
         self.checkpointed_metrics: dict | None = None  # the record kept in the checkpoint resumed from
 
     @property
@@ -184,7 +188,7 @@ class Trainer:
         the iteration); returns the raw samples."""
         cfg, pol = self.cfg, self.policy
         obs = self.envs.reset([p.prompt for p in plans], episode=self.iteration if episode is None else episode)
-        n_env, L = self.num_envs, cfg.episode_chunks
+        n_env, L = self.num_envs, cfg.rollout.episode_chunks
         active = np.ones(n_env, dtype=bool)
         rec: dict[str, list] = {
             k: []
@@ -213,14 +217,14 @@ class Trainer:
                 hs = self.sample_chunk(prefix, x1, noisy)
                 logp = (
                     hs.logp
-                    if self.logp_steps is None or cfg.rl_objective == "flow"  # flow: its own, in build_batch
+                    if self.logp_steps is None or cfg.rl.rl_objective == "flow"  # flow: its own, in build_batch
                     else transition_logprob(  # the executed steps' density only
                         lambda x, t: pol.velocity(prefix, x, t),
                         hs.x_t,
                         hs.x_next,
                         hs.t,
-                        cfg.num_denoise_steps,
-                        cfg.noise_level,
+                        cfg.rollout.num_denoise_steps,
+                        cfg.rollout.noise_level,
                         self.logp_steps,
                     )
                 )
@@ -280,15 +284,15 @@ class Trainer:
         """One rollout chunk per row: the hybrid ODE-SDE sampler (App. B.3; ``noisy`` the rows that take its
         stochastic step, None: all), or with ``rollout_sampler`` euler the deterministic chunk (no row does)."""
         cfg = self.cfg
-        if cfg.rollout_sampler == "euler":
+        if cfg.rollout.rollout_sampler == "euler":
             noisy = torch.zeros(x1.shape[0], dtype=torch.bool)
         return sample_actions_hybrid(
             self.policy,
             prefix,
             x1,
-            cfg.num_denoise_steps,
-            cfg.stochastic_window,
-            cfg.noise_level,
+            cfg.rollout.num_denoise_steps,
+            cfg.rollout.stochastic_window,
+            cfg.rollout.noise_level,
             self.gen,
             noisy=noisy,
         )
@@ -297,7 +301,7 @@ class Trainer:
         """x_1 of this chunk for the active envs ``idx``: independent draws, or with ``shared_noise`` one draw per group
         of k envs that share an initial state (common random numbers), so the group's rollouts part only where the
         sampler's stochastic step (the transition the RL step credits) sends them apart."""
-        if not self.cfg.shared_noise:
+        if not self.cfg.rollout.shared_noise:
             return torch.randn((len(idx), self.H, self.D), generator=self.gen)
         group = torch.as_tensor(idx // self.group_size)
         draws = torch.randn((-(-self.num_envs // self.group_size), self.H, self.D), generator=self.gen)
@@ -307,7 +311,7 @@ class Trainer:
         """``noisy_chunks`` m > 0: per env the m chunks of the episode (of ``chunks``, uniformly, without replacement)
         whose sampling takes the stochastic step, as an (L, n_env) bool; the others run deterministic (Eq. A1), so an
         outcome that differs within a group is credited to m decisions instead of every chunk's. None: every chunk."""
-        m = self.cfg.noisy_chunks
+        m = self.cfg.rollout.noisy_chunks
         if not m:
             return None
         plan = torch.zeros((chunks, n_env), dtype=torch.bool)
@@ -318,7 +322,7 @@ class Trainer:
     def episode_scores(self, raw: Rollout) -> np.ndarray:
         """Each episode's score for the RL step: its success, plus ``grasp_bonus`` for a failure that held a picked
         object (mosar.rl.rewards; 0 by default, the paper's reward)."""
-        return episode_scores(raw.success, list(raw.outcome), self.cfg.grasp_bonus)
+        return episode_scores(raw.success, list(raw.outcome), self.cfg.rl.grasp_bonus)
 
     @staticmethod
     def chunk_rewards(raw: Rollout, score: np.ndarray) -> np.ndarray:
@@ -340,31 +344,33 @@ class Trainer:
         score = self.episode_scores(raw)
         if cfg.group_advantages:
             ret_env = score
-            adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.grpo_group_size)
-            if cfg.advantage_control == "shuffle":  # the control: the same values, tied to other episodes of the group
-                adv_env = shuffle_within_groups(adv_env, cfg.grpo_group_size, self.gen)
+            adv_env = grpo_advantages(torch.from_numpy(ret_env), cfg.rl.grpo_group_size)
+            if (
+                cfg.diagnostics.advantage_control == "shuffle"
+            ):  # the control: the same values, tied to other episodes of the group
+                adv_env = shuffle_within_groups(adv_env, cfg.rl.grpo_group_size, self.gen)
             adv = adv_env[raw.env]
             returns = torch.from_numpy(ret_env[env])
         else:
             rewards = torch.from_numpy(self.chunk_rewards(raw, score))
             trunc = raw.trunc
-            if cfg.value_fit_steps:  # each sample's Monte-Carlo return: the critic fit's target
-                mc = discounted_returns(rewards, torch.from_numpy(raw.term), torch.from_numpy(trunc), cfg.gamma)
+            if cfg.critic.value_fit_steps:  # each sample's Monte-Carlo return: the critic fit's target
+                mc = discounted_returns(rewards, torch.from_numpy(raw.term), torch.from_numpy(trunc), cfg.rl.gamma)
                 mc = mc[chunk, env]
             values = raw.values
-            if cfg.value_crossfit:
+            if cfg.critic.value_crossfit:
                 values = self.crossfit_values(raw, plans, mc)
                 # the cross-fitted values' fit to the returns they were not fitted on
                 self.crossfit_ev = self.explained_variance(torch.from_numpy(values)[chunk, env], mc)
             next_values = np.zeros_like(values)
             next_values[:-1] = values[1:]
-            final = 0.0 if cfg.value_crossfit else raw.final_value  # the cross-fit returns end at the time limit
+            final = 0.0 if cfg.critic.value_crossfit else raw.final_value  # the cross-fit returns end at the time limit
             next_values[trunc] = np.broadcast_to(final, values.shape)[trunc]
             a, r = gae(
                 rewards,
                 *(torch.from_numpy(x) for x in (values, next_values, raw.term, trunc)),
-                cfg.gamma,
-                cfg.gae_lambda,
+                cfg.rl.gamma,
+                cfg.rl.gae_lambda,
             )
             adv = a[chunk, env]
             returns = r[chunk, env]
@@ -372,20 +378,20 @@ class Trainer:
         # GRPO differs from PPO only in the advantage (App. A.5): its group-standardised returns are
         # used as they are; GAE advantages are normalised over B (Table A1)
         keep = raw.noisy.clone()  # the samples the actor learns from: the chunks that took a stochastic step
-        if cfg.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
+        if cfg.rl.drop_uniform_groups:  # all-success / all-failure groups of k rollouts of one state: no actor signal
             keep &= mixed_group_mask(torch.from_numpy(score), self.group_size)[torch.from_numpy(env)]
         if cfg.group_advantages:
             actor_adv = adv.to(torch.float32) * raw.noisy
         else:
             actor_adv = torch.zeros(len(env), dtype=torch.float32)
             actor_adv[keep] = normalize_over_ranks(adv[keep])
-        if cfg.advantage_control == "negate":  # controls: an update that should not help
+        if cfg.diagnostics.advantage_control == "negate":  # controls: an update that should not help
             actor_adv = -actor_adv
-        elif cfg.advantage_control == "random":
+        elif cfg.diagnostics.advantage_control == "random":
             actor_adv = torch.randn(actor_adv.shape, generator=self.gen) * keep
-        if cfg.actor_advantages == "positive":  # only the better-than-baseline samples pull
+        if cfg.rl.actor_advantages == "positive":  # only the better-than-baseline samples pull
             actor_adv = actor_adv.clamp(min=0.0)
-        if cfg.actor_weighting == "episode":  # GRPO's per-episode mean: every episode the same total weight
+        if cfg.rl.actor_weighting == "episode":  # GRPO's per-episode mean: every episode the same total weight
             actor_adv = actor_adv * episode_weights(raw.env, keep)
         actor_adv = self.method.actor_advantages(actor_adv, is_student)  # MOSAR: alpha_S on the students'
         dev = self.device
@@ -406,13 +412,13 @@ class Trainer:
             raw.env,
             raw.noisy,
         )
-        if self.actor_only_batch and not bool(keep.all()) and int(keep.sum()) >= cfg.num_minibatches:
+        if self.actor_only_batch and not bool(keep.all()) and int(keep.sum()) >= cfg.rl.num_minibatches:
             batch = batch.subset(
                 keep
             )  # a sample outside keep adds nothing to the actor-only loss: neither kept nor run
-        if cfg.value_fit_steps:
+        if cfg.critic.value_fit_steps:
             batch.mc_returns = mc
-        if cfg.rl_objective == "flow":
+        if cfg.rl.rl_objective == "flow":
             self.flow_old_losses(batch)
         return batch
 
@@ -424,14 +430,14 @@ class Trainer:
         actor = {k: v for k, v in groups.items() if k != "value"}
 
         def drift() -> float:  # since the last iteration, the mean over ranks
-            return mean_over_ranks({"d": self.probe.peek(self.policy, cfg.num_denoise_steps)})["d"]
+            return mean_over_ranks({"d": self.probe.peek(self.policy, cfg.rollout.num_denoise_steps)})["d"]
 
         d = drift()
         out, factor = {"drift_uncapped": d}, 1.0
         for _ in range(3):
-            if d <= cfg.drift_cap:
+            if d <= cfg.step.drift_cap:
                 break
-            alpha = (cfg.drift_cap / d) ** 0.5
+            alpha = (cfg.step.drift_cap / d) ** 0.5
             shrink_update(before, actor, alpha)
             factor *= alpha
             d = drift()
@@ -445,7 +451,7 @@ class Trainer:
     def pooled_features(self, vision: Tensor, state: Tensor, prompts: list[str]) -> Tensor:
         """The value head's input, the prefix's pooled features, of every sample (no graph), in minibatch-sized
         chunks."""
-        size = max(1, -(-len(prompts) // self.cfg.num_minibatches))
+        size = max(1, -(-len(prompts) // self.cfg.rl.num_minibatches))
         with torch.no_grad(), autocast(self.device):
             return torch.cat(
                 [
@@ -466,8 +472,8 @@ class Trainer:
             head,
             feats,
             target,
-            cfg.value_fit_steps,
-            cfg.value_fit_lr,
+            cfg.critic.value_fit_steps,
+            cfg.critic.value_fit_lr,
             self.gen,
             average_gradients,
         )
@@ -509,10 +515,10 @@ class Trainer:
         """rl_objective flow: each sample's fixed draws and, in ``b.logp``, minus its flow-matching loss under the
         rollout policy (FPO's l_old, mosar.rl.fpo), in chunks of the minibatch size."""
         b.flow_eps, b.flow_t = (
-            x.to(self.device) for x in flow_draws(len(b), self.cfg.flow_draws, self.H, self.D, self.gen)
+            x.to(self.device) for x in flow_draws(len(b), self.cfg.rl.flow_draws, self.H, self.D, self.gen)
         )
         b.logp = torch.zeros(len(b), dtype=torch.float32, device=self.device)
-        size = max(1, -(-len(b) // self.cfg.num_minibatches))
+        size = max(1, -(-len(b) // self.cfg.rl.num_minibatches))
         for start in range(0, len(b), size):
             mb = torch.arange(start, min(start + size, len(b)))
             with autocast(self.device):
@@ -525,7 +531,7 @@ class Trainer:
         """FPO's per-sample loss at the samples ``rows`` of ``b`` (``field_fn``: the field on their contexts, one row
         each)."""
         return flow_matching_losses(
-            field_fn, b.actions[rows], b.flow_eps[rows], b.flow_t[rows], self.logp_steps, self.cfg.flow_loss
+            field_fn, b.actions[rows], b.flow_eps[rows], b.flow_t[rows], self.logp_steps, self.cfg.rl.flow_loss
         )
 
     # ------------------------------------------------------------------ gate
@@ -568,7 +574,7 @@ class Trainer:
             if rows is not None:
                 field_fn = lambda x, t, sub=prefix.select(rows): self.policy.velocity(sub, x, t)  # noqa: E731
             act = mb if rows is None else mb[rows]
-            if cfg.rl_objective == "flow":  # FPO: log rho = l_old - l_theta (b.logp holds -l_old)
+            if cfg.rl.rl_objective == "flow":  # FPO: log rho = l_old - l_theta (b.logp holds -l_old)
                 logp = -self._flow_losses(field_fn, b, act)
                 old = b.logp[act]  # |log rho| <= 20: a squared norm over a large chunk cannot overflow rho to inf
                 logp = old + (logp - old).clamp(-FPO_MAX_LOG_RATIO, FPO_MAX_LOG_RATIO)
@@ -578,37 +584,37 @@ class Trainer:
                     b.x_t[act],
                     b.x_next[act],
                     b.t[act],
-                    cfg.num_denoise_steps,
-                    cfg.noise_level,
+                    cfg.rollout.num_denoise_steps,
+                    cfg.rollout.noise_level,
                     self.logp_steps,
                 )
-            vprefix = prefix.detach() if cfg.value_detach else prefix
+            vprefix = prefix.detach() if cfg.critic.value_detach else prefix
             value = self.policy.value(vprefix).float() if cfg.uses_value else None
             anchor = self.anchor.loss(self.policy, b, mb, prefix, prompts, self.gen) if self.anchor else None
-        actor = dual_clip_actor_loss(logp, b.logp[act], b.actor_adv[act], cfg.clip_eps, cfg.dual_clip)
-        warmup = self.iteration < cfg.value_warmup  # value warm-up: the critic learns before the actor moves
+        actor = dual_clip_actor_loss(logp, b.logp[act], b.actor_adv[act], cfg.rl.clip_eps, cfg.rl.dual_clip)
+        warmup = self.iteration < cfg.critic.value_warmup  # value warm-up: the critic learns before the actor moves
         no_actor = warmup or len(act) == 0  # no actor gradient at all
         loss = torch.zeros((), device=self.device) if no_actor else actor.loss.mean()
-        loss = loss if anchor is None or warmup else loss + cfg.rl_anchor * anchor
+        loss = loss if anchor is None or warmup else loss + cfg.rl.rl_anchor * anchor
         logs = {} if anchor is None else {"anchor_loss": float(anchor.detach())}
         vloss = torch.zeros((), device=self.device)
         if cfg.uses_value:
-            vloss = clipped_value_loss(value, b.value[mb], b.returns[mb], cfg.value_clip).mean()
-            loss = loss + cfg.value_loss_coef * vloss
+            vloss = clipped_value_loss(value, b.value[mb], b.returns[mb], cfg.critic.value_clip).mean()
+            loss = loss + cfg.critic.value_loss_coef * vloss
         if not torch.isfinite(loss):
             raise NonFiniteLoss(f"non-finite RL loss at iteration {self.iteration}")
         dev = float((actor.ratio.detach() - 1).abs().max()) if len(act) else 0.0
-        if first and dev > cfg.ratio_tolerance:
+        if first and dev > cfg.diagnostics.ratio_tolerance:
             raise RuntimeError(
                 f"on-policy ratio check failed: max |rho - 1| = {dev:.2e} on the first minibatch "
-                f"(tolerance {cfg.ratio_tolerance}); the log-prob recomputation is off-policy"
+                f"(tolerance {cfg.diagnostics.ratio_tolerance}); the log-prob recomputation is off-policy"
             )
         self.policy.zero_grad(set_to_none=True)  # also the rl_freeze groups, whose gradient U_R leaves unused
         if loss.requires_grad:  # no graph: a minibatch without a noisy chunk in an actor-only loss
             loss.backward()
         average_gradients(self._params(self.opt_r))
         set_lr(self.opt_r, self.step_sizes["eta_R"])  # one state may serve both steps (shared-optimizer ablation)
-        clipped_step(self.opt_r, cfg.max_grad_norm)
+        clipped_step(self.opt_r, cfg.step.max_grad_norm)
         if len(act):
             logs.update(
                 actor_loss=float(actor.loss.detach().mean()),
@@ -634,7 +640,7 @@ class Trainer:
         x1 = torch.randn((len(idx), self.H, self.D), generator=self.gen).to(self.device)
         with autocast(self.device):
             _, field_fn = self._velocity(policy, b.vision[idx], b.state[idx], prompts)
-            return euler_sample(field_fn, x1, self.cfg.num_denoise_steps).float()
+            return euler_sample(field_fn, x1, self.cfg.rollout.num_denoise_steps).float()
 
     def distill_objective(
         self, b: Batch, idx: Tensor, targets: Tensor, weights: dict[int, float], teachers: dict[int, str] | None = None
@@ -653,7 +659,7 @@ class Trainer:
         t = sample_distill_time(len(idx), self.gen).to(dev)
         with autocast(dev):
             _, field_fn = self._velocity(self.policy, b.vision[idx], b.state[idx], [b.prompts[i] for i in idx.tolist()])
-            if self.cfg.distill_loss == "velocity":
+            if self.cfg.distill.distill_loss == "velocity":
                 if teachers is None:
                     raise ValueError("distill_loss 'velocity' needs the teacher prompts")
                 with torch.no_grad():  # the teacher's field at the same points: sg[v(x_t, t | o, p_T)]
@@ -682,7 +688,7 @@ class Trainer:
         loss.backward()
         average_gradients(self._params(self.opt_d))
         set_lr(self.opt_d, self.step_sizes["eta_D"])  # in the shared-optimizer ablation: 0.55 eta_0 on the shared state
-        clipped_step(self.opt_d, self.cfg.max_grad_norm)
+        clipped_step(self.opt_d, self.cfg.step.max_grad_norm)
         return {"distill_loss": float(per.detach().mean()), "distill_objective": float(loss.detach())}
 
     @staticmethod
@@ -695,16 +701,16 @@ class Trainer:
         self.opt_d.zero_grad(set_to_none=True)
         average_gradients(self._params(self.opt_d))
         set_lr(self.opt_d, self.step_sizes["eta_D"])
-        clipped_step(self.opt_d, self.cfg.max_grad_norm)
+        clipped_step(self.opt_d, self.cfg.step.max_grad_norm)
 
     # ------------------------------------------------------------------ one iteration
     def collect(self) -> tuple[list[EnvPlan], dict[int, str], Rollout, dict[int, float], Batch]:
         """Alg. 1 lines 1-9: prompt schedule, rollouts, gate update, the batch B."""
         waves, plans, teachers = [], [], {}
-        for w in range(self.cfg.rollout_waves):  # each wave: a fresh prompt plan, every env's next reset
+        for w in range(self.cfg.rollout.rollout_waves):  # each wave: a fresh prompt plan, every env's next reset
             wave_plans, teachers = self.plan()
             wave_plans = [wave_plans[i] for i in self.own]  # this rank's envs
-            waves.append(self.rollout(wave_plans, episode=self.iteration * self.cfg.rollout_waves + w))
+            waves.append(self.rollout(wave_plans, episode=self.iteration * self.cfg.rollout.rollout_waves + w))
             plans += wave_plans
         raw = waves[0] if len(waves) == 1 else concat_rollouts(waves, self.num_envs)
         teachers = self.schedule.choose_teachers(raw, plans, teachers)  # OPSD-M: the better prompt of its pair
@@ -726,20 +732,24 @@ class Trainer:
             te = [i for i, p in enumerate(plans) if p.condition == "teacher"]
             hits, n = all_reduce_sum(torch.tensor([float(raw.success[te].sum()), float(len(te))])).tolist()
             self.held_teacher.observe(self.iteration, hits, n, self.policy)
-        if self.probe is None and cfg.probe_per_cell:
-            self.probe = Probe.from_batch(batch, plans, cfg.tasks, cfg.probe_per_cell, self.H, self.D, cfg.seed + 101)
-            self.probe.measure(self.policy, cfg.num_denoise_steps)
+        if self.probe is None and cfg.diagnostics.probe_per_cell:
+            self.probe = Probe.from_batch(
+                batch, plans, cfg.tasks, cfg.diagnostics.probe_per_cell, self.H, self.D, cfg.seed + 101
+            )
+            self.probe.measure(self.policy, cfg.rollout.num_denoise_steps)
         groups = {k: v for k, v in self.policy.parameter_groups().items() if v and v[0].requires_grad}
         before = snapshot(groups)
         logs: dict[str, list] = {}
         mb_count, first = 0, True
-        if self.world > 1 and all_reduce_min(float(len(batch))) < cfg.num_minibatches:  # every rank must step together
+        if (
+            self.world > 1 and all_reduce_min(float(len(batch))) < cfg.rl.num_minibatches
+        ):  # every rank must step together
             raise ValueError(
-                f"a rank collected fewer samples than num_minibatches={cfg.num_minibatches}; use more envs"
+                f"a rank collected fewer samples than num_minibatches={cfg.rl.num_minibatches}; use more envs"
             )
-        for epoch in range(cfg.epochs):
+        for epoch in range(cfg.rl.epochs):
             perm = torch.randperm(len(batch), generator=self.gen)
-            for mb in torch.tensor_split(perm, cfg.num_minibatches):
+            for mb in torch.tensor_split(perm, cfg.rl.num_minibatches):
                 if len(mb) == 0 and self.world == 1:
                     continue
                 if cfg.uses_rl:
@@ -765,8 +775,8 @@ class Trainer:
                         self.events.append(("distill", self.iteration, mb_count))
                         times["distill"] += time.perf_counter() - t1
                 mb_count += 1
-        capped = self.cap_drift(before, groups) if cfg.drift_cap else {}
-        fit = self.fit_critic(batch) if cfg.value_fit_steps else {}
+        capped = self.cap_drift(before, groups) if cfg.step.drift_cap else {}
+        fit = self.fit_critic(batch) if cfg.critic.value_fit_steps else {}
         samples, hits, episodes = all_reduce_sum(
             torch.tensor([len(batch), float(raw.success.sum()), len(raw.success)])
         ).tolist()  # over every rank
@@ -783,7 +793,7 @@ class Trainer:
         if cfg.uses_value:  # the critic's fit to this batch's GAE returns, before the update
             metrics["value_explained_variance"] = self.explained_variance(batch.value, batch.returns)
         metrics.update(fit | capped)
-        if cfg.value_crossfit:
+        if cfg.critic.value_crossfit:
             metrics["value_crossfit_explained_variance"] = self.crossfit_ev
         metrics["eta_D_over_eta_R"] = rates["eta_D"] / rates["eta_R"] if rates["eta_R"] else float("nan")
         metrics.update(self._mean_logs(logs))
@@ -791,7 +801,7 @@ class Trainer:
             metrics["first_minibatch_ratio_dev"] = -all_reduce_min(-logs["ratio_dev"][0])  # the worst rank's
         metrics.update({f"update_norm/{k}": v for k, v in update_norms(before, groups).items()})
         if self.probe is not None:  # per-cell drift from this rank's probe; the totals averaged over ranks
-            drift = self.probe.measure(self.policy, cfg.num_denoise_steps)
+            drift = self.probe.measure(self.policy, cfg.rollout.num_denoise_steps)
             drift.update(mean_over_ranks({k: drift[k] for k in ("drift", "drift_total")}))
             metrics.update(drift)
         metrics["rms_grad_R"] = rms_gradient(self.opt_r) if self.opt_r is not None else float("nan")
@@ -813,12 +823,13 @@ class Trainer:
                 )
             metrics[f"{task}/w"] = weights[k]
         if self.method.reports_rl_prompt:  # the one prompt each task rolled out (--rl-prompts train draws one each)
-            n = len(plans) // cfg.rollout_waves
-            if cfg.rollout_waves == 1:
+            n = len(plans) // cfg.rollout.rollout_waves
+            if cfg.rollout.rollout_waves == 1:
                 metrics["rl_prompt"] = {cfg.tasks[p.task]: p.prompt for p in plans}
             else:  # each wave drew its own: the iteration's success is theirs together, not one prompt's
                 metrics["rl_prompt_waves"] = [
-                    {cfg.tasks[p.task]: p.prompt for p in plans[w * n : (w + 1) * n]} for w in range(cfg.rollout_waves)
+                    {cfg.tasks[p.task]: p.prompt for p in plans[w * n : (w + 1) * n]}
+                    for w in range(cfg.rollout.rollout_waves)
                 ]
         if self.selector is not None:  # the teacher each task will use next, its estimate and interval; the changes
             metrics["teacher"] = self.selector.log()
@@ -827,12 +838,12 @@ class Trainer:
             # App. A.3: s <- s sqrt(f*/f) on the clip fraction; or, as an option, on the measured drift
             # of the deterministic policy (the same rule with the drift and its target); PPO / GRPO with
             # baseline_controller: the same rule on their cosine rate (a trust region; not in the paper)
-            if cfg.controller == "drift":
-                f, target = metrics.get("drift", 0.0), cfg.drift_target
+            if cfg.step.controller == "drift":
+                f, target = metrics.get("drift", 0.0), cfg.step.drift_target
             else:
-                f, target = metrics.get("clip_fraction", 0.0), cfg.clip_fraction_target
+                f, target = metrics.get("clip_fraction", 0.0), cfg.step.clip_fraction_target
             self.scale = controller_update(
-                self.scale, f, target, cfg.controller_max_factor, cfg.scale_min, cfg.scale_max
+                self.scale, f, target, cfg.step.controller_max_factor, cfg.step.scale_min, cfg.step.scale_max
             )
         times["total"] = time.perf_counter() - t0
         metrics.update({f"time/{k}": v for k, v in times.items()})

@@ -18,10 +18,13 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
+import tyro
 
+from mosar.configs import check_at_least, flatten, override
 from mosar.envs.pretrain_instructions import POOLS, Pool, pretrain_instructions
 from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
@@ -44,15 +47,9 @@ from mosar.policy.builtin import BuiltinVLA, BuiltinVLAConfig, at_resolution
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
-    """Settings of ``mosar pretrain`` (every field overridable from the CLI)."""
+class DemoConfig:
+    """Expert demonstrations: how many per task, their layouts, the noise on their executed actions."""
 
-    out: str = "runs/base"
-    """run directory: demos, resumable state, and the base checkpoint in out/base"""
-    suite: str = SUITE
-    """tabletop suite version the demonstrations are collected on (mosar.suites)"""
-    tasks: tuple[str, ...] = tuple(TASKS)
-    """tasks the demonstrations cover (default: all ten)"""
     episodes_per_task: int = 60
     """expert demonstrations per task"""
     demo_seed: int = 1000
@@ -61,6 +58,35 @@ class PretrainConfig:
     """share of demos whose executed actions get noise (labels stay clean)"""
     noise_std: float = 0.04
     """std of that noise on the normalised x, y, z targets"""
+    time_limit: int = 150
+    """control steps per demo episode"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, ("episodes_per_task", "time_limit"))
+        if not 0.0 <= self.noise_fraction <= 1.0:
+            raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """The instructions the samples are labelled with."""
+
+    specific_share: float = 0.0
+    """share of samples labelled with the task's specific instruction (rest: uniform pool)"""
+    instruction_pool: Pool = "all"
+    """the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)"""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.specific_share <= 1.0:
+            raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
+        if self.instruction_pool not in POOLS:
+            raise ValueError(f"unknown instruction_pool {self.instruction_pool!r}; pools: {', '.join(POOLS)}")
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """The behaviour-cloning steps (flow matching on the demonstrations, Eq. 2)."""
+
     steps: int = 3000
     """optimizer steps"""
     batch_size: int = 128
@@ -73,32 +99,49 @@ class PretrainConfig:
     """linear warm-up steps of the rate"""
     augment_shift: int = 3
     """random image shift (pixels), DrQ-style"""
-    seed: int = 0
-    """training seed"""
-    workers: int = 0
-    """demo-collection processes (0: one per core)"""
+    flow_samples: int = 1
+    """(noise, time) draws per observation: the action expert is trained K times per prefix"""
+    train_language_lora: bool = False
+    """also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)"""
     checkpoint_every: int = 250
     """steps between resumable training-state saves"""
-    time_limit: int = 150
-    """control steps per demo episode"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, ("steps", "batch_size", "checkpoint_every", "flow_samples"))
+        if self.lr <= 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+
+
+@dataclass(frozen=True)
+class VLAShapeConfig:
+    """The policy's camera resolution and chunk length: a fresh built-in VLA is made at them, an --init base moved to the
+    resolution."""
+
     image_size: int = 64
     """camera resolution of the built-in VLA (pixels, square)"""
     chunk_horizon: int = 8
     """H: control steps per action chunk of the built-in VLA"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, ("chunk_horizon",))
+
+
+@dataclass(frozen=True)
+class PretrainInfraConfig:
+    """Where it runs: demo-collection workers, torch threads and device."""
+
+    workers: int = 0
+    """demo-collection processes (0: one per core)"""
     threads: int = 0
     """torch threads (0: leave torch's default)"""
     device: str = "cpu"
     """auto | cpu | cuda[:i] for the policy's training steps (bf16 autocast on CUDA, loss in fp32)"""
-    init: str = ""
-    """start from this base checkpoint instead of a fresh network (fine-tuning a base)"""
-    specific_share: float = 0.0
-    """share of samples labelled with the task's specific instruction (rest: uniform pool)"""
-    instruction_pool: Pool = "all"
-    """the pool: all (Table A4's three + our own phrasings) | table-a4 (the three alone)"""
-    train_language_lora: bool = False
-    """also train the text encoder's LoRA (default: MiniLM as shipped, LoRA inert)"""
-    flow_samples: int = 1
-    """(noise, time) draws per observation: the action expert is trained K times per prefix"""
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Recovery demonstrations: a policy acts first, then the expert takes over (mosar.pretrain.recovery)."""
+
     recovery_episodes_per_task: int = 0
     """recovery demonstrations per task (policy first, then the expert; mosar.pretrain.recovery)"""
     recovery_policy: str = ""
@@ -109,6 +152,19 @@ class PretrainConfig:
     """the expert takes over at a control step drawn from 0..this"""
     recovery_num_steps: int = 10
     """Euler steps of that policy"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, ("recovery_episodes_per_task",), low=0)
+        if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
+            raise FileNotFoundError(
+                f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)"
+            )
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger: the policy acts, the expert labels its chunk at every re-plan (mosar.pretrain.dagger)."""
+
     dagger_episodes_per_task: int = 0
     """DAgger episodes per task: the policy acts, the expert labels its chunk at every re-plan"""
     dagger_policy: str = ""
@@ -119,6 +175,23 @@ class PretrainConfig:
     """earlier rounds' dagger.npz files, aggregated with this run's (DAgger's data set)"""
     dagger_share: float = 0.0
     """share of each batch drawn from the DAgger frames (0: every frame alike)"""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.dagger_share < 1.0:
+            raise ValueError(f"dagger_share must be in [0, 1), got {self.dagger_share}")
+        for f in self.dagger_data:
+            if not Path(f).is_file():
+                raise FileNotFoundError(f"dagger_data file {f!r} not found (expected an earlier run's dagger.npz)")
+        if self.dagger_share and not (self.dagger_episodes_per_task or self.dagger_data):
+            raise ValueError(
+                f"dagger_share {self.dagger_share} needs DAgger frames: --dagger-episodes-per-task or --dagger-data"
+            )
+
+
+@dataclass(frozen=True)
+class SelfImitationConfig:
+    """Self-imitation: the policy explores, its successful episodes are kept (mosar.pretrain.self_imitation)."""
+
     self_episodes_per_task: int = 0
     """self-imitation rollouts per task: the policy explores, its successful episodes are kept (mosar.pretrain.self_imitation)"""
     self_policy: str = ""
@@ -129,6 +202,19 @@ class PretrainConfig:
     """noise level nu of their hybrid ODE-SDE sampler (0: the deterministic sampler)"""
     self_window: int = 3
     """its stochastic-step window J (of recovery_num_steps Euler steps)"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, ("self_episodes_per_task",), low=0)
+        if self.self_episodes_per_task and not (self.self_noise >= 0 and math.isfinite(self.self_noise)):
+            raise ValueError(f"self_noise must be a finite number >= 0, got {self.self_noise}")
+        if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
+            raise FileNotFoundError(f"self policy {self.self_policy!r} not found (expected a checkpoint directory)")
+
+
+@dataclass(frozen=True)
+class SloppyConfig:
+    """A sloppy operator's demonstrations (AR(1) noise on the expert's targets), labelled with pool phrasings only."""
+
     sloppy_episodes_per_task: int = 0
     """demonstrations of a sloppy operator, labelled with pool phrasings only"""
     sloppy_std: float = 0.05
@@ -139,71 +225,93 @@ class PretrainConfig:
     """layout seed of the sloppy demonstrations"""
 
     def __post_init__(self) -> None:
-        check_suite(self.suite)
         if self.sloppy_episodes_per_task < 0 or self.sloppy_std < 0 or not 0 <= self.sloppy_rho < 1:
             raise ValueError(
                 f"sloppy demonstrations: episodes >= 0, std >= 0 and rho in [0, 1) expected, got "
                 f"{self.sloppy_episodes_per_task}, {self.sloppy_std}, {self.sloppy_rho}"
             )
+
+
+#: PretrainConfig's groups by attribute name (one per data source beside the BC steps and the network); every field
+#: name is unique across them, and keeps its flag (``--recovery-seed``).
+PRETRAIN_GROUPS: dict[str, type] = {
+    "demos": DemoConfig,
+    "labels": LabelConfig,
+    "bc": BCConfig,
+    "vla": VLAShapeConfig,
+    "infra": PretrainInfraConfig,
+    "recovery": RecoveryConfig,
+    "dagger": DaggerConfig,
+    "self_imitation": SelfImitationConfig,
+    "sloppy": SloppyConfig,
+}
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Settings of ``mosar pretrain`` (every field overridable from the CLI by its own flag; ``--help`` lists them by
+    group); in code a field is read through its group (``cfg.bc.steps``) and changed by its name alone
+    (``PretrainConfig().override(steps=10, recovery_seed=1)``)."""
+
+    out: str = "runs/base"
+    """run directory: demos, resumable state, and the base checkpoint in out/base"""
+    suite: str = SUITE
+    """tabletop suite version the demonstrations are collected on (mosar.suites)"""
+    tasks: tuple[str, ...] = tuple(TASKS)
+    """tasks the demonstrations cover (default: all ten)"""
+    seed: int = 0
+    """training seed"""
+    init: str = ""
+    """start from this base checkpoint instead of a fresh network (fine-tuning a base)"""
+    demos: Annotated[DemoConfig, tyro.conf.OmitArgPrefixes] = DemoConfig()
+    labels: Annotated[LabelConfig, tyro.conf.OmitArgPrefixes] = LabelConfig()
+    bc: Annotated[BCConfig, tyro.conf.OmitArgPrefixes] = BCConfig()
+    vla: Annotated[VLAShapeConfig, tyro.conf.OmitArgPrefixes] = VLAShapeConfig()
+    infra: Annotated[PretrainInfraConfig, tyro.conf.OmitArgPrefixes] = PretrainInfraConfig()
+    recovery: Annotated[RecoveryConfig, tyro.conf.OmitArgPrefixes] = RecoveryConfig()
+    dagger: Annotated[DaggerConfig, tyro.conf.OmitArgPrefixes] = DaggerConfig()
+    self_imitation: Annotated[SelfImitationConfig, tyro.conf.OmitArgPrefixes] = SelfImitationConfig()
+    sloppy: Annotated[SloppyConfig, tyro.conf.OmitArgPrefixes] = SloppyConfig()
+
+    def override(self, **changes) -> PretrainConfig:
+        """This configuration with ``changes`` made, each named by its field alone wherever it lives."""
+        return override(self, PRETRAIN_GROUPS, **changes)
+
+    def __post_init__(self) -> None:
+        """Each group checked its own fields when it was made; here, what spans groups."""
+        check_suite(self.suite)
         for t in self.tasks:
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; known tasks: {', '.join(TASKS)}")
-        for name in (
-            "episodes_per_task",
-            "steps",
-            "batch_size",
-            "checkpoint_every",
-            "time_limit",
-            "chunk_horizon",
-            "flow_samples",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.noise_fraction <= 1.0:
-            raise ValueError(f"noise_fraction must be in [0, 1], got {self.noise_fraction}")
-        if not 0.0 <= self.specific_share <= 1.0:
-            raise ValueError(f"specific_share must be in [0, 1], got {self.specific_share}")
-        if self.instruction_pool not in POOLS:
-            raise ValueError(f"unknown instruction_pool {self.instruction_pool!r}; pools: {', '.join(POOLS)}")
         if self.init and not (resolve_checkpoint(self.init) / "config.json").exists():
             raise FileNotFoundError(
                 f"init checkpoint {self.init!r} not found (expected a base directory with config.json)"
             )
-        if self.recovery_episodes_per_task < 0:
-            raise ValueError(f"recovery_episodes_per_task must be >= 0, got {self.recovery_episodes_per_task}")
-        if self.recovery_episodes_per_task and not (self.recovery_policy or self.init):
+        if self.recovery.recovery_episodes_per_task and not (self.recovery.recovery_policy or self.init):
             raise ValueError("recovery demonstrations need a policy: pass --recovery-policy or --init")
-        if self.dagger_episodes_per_task < 0 or (
-            self.dagger_episodes_per_task and not (self.dagger_policy or self.init)
+        if self.dagger.dagger_episodes_per_task < 0 or (
+            self.dagger.dagger_episodes_per_task and not (self.dagger.dagger_policy or self.init)
         ):
             raise ValueError("DAgger needs episodes >= 0 and a policy: pass --dagger-policy or --init")
-        if self.self_episodes_per_task < 0:
-            raise ValueError(f"self_episodes_per_task must be >= 0, got {self.self_episodes_per_task}")
-        if self.self_episodes_per_task and not (self.self_policy or self.init):
+        if self.self_imitation.self_episodes_per_task and not (self.self_imitation.self_policy or self.init):
             raise ValueError("self-imitation needs a policy: pass --self-policy or --init")
-        if self.self_episodes_per_task and not (self.self_noise >= 0 and math.isfinite(self.self_noise)):
-            raise ValueError(f"self_noise must be a finite number >= 0, got {self.self_noise}")
-        if self.self_episodes_per_task and not 1 <= self.self_window <= self.recovery_num_steps:
+        if self.self_imitation.self_episodes_per_task and not (
+            1 <= self.self_imitation.self_window <= self.recovery.recovery_num_steps
+        ):
             raise ValueError(
-                f"self_window must be in [1, recovery_num_steps={self.recovery_num_steps}], got {self.self_window}"
+                f"self_window must be in [1, recovery_num_steps={self.recovery.recovery_num_steps}], got "
+                f"{self.self_imitation.self_window}"
             )
-        if self.self_policy and not (resolve_checkpoint(self.self_policy) / "config.json").exists():
-            raise FileNotFoundError(f"self policy {self.self_policy!r} not found (expected a checkpoint directory)")
-        if not 0.0 <= self.dagger_share < 1.0:
-            raise ValueError(f"dagger_share must be in [0, 1), got {self.dagger_share}")
-        for f in self.dagger_data:
-            if not Path(f).is_file():
-                raise FileNotFoundError(f"dagger_data file {f!r} not found (expected an earlier run's dagger.npz)")
-        if self.dagger_share and not (self.dagger_episodes_per_task or self.dagger_data):
-            raise ValueError(
-                f"dagger_share {self.dagger_share} needs DAgger frames: --dagger-episodes-per-task or --dagger-data"
-            )
-        if self.recovery_policy and not (resolve_checkpoint(self.recovery_policy) / "config.json").exists():
-            raise FileNotFoundError(
-                f"recovery policy {self.recovery_policy!r} not found (expected a checkpoint directory)"
-            )
-        if self.lr <= 0 or not math.isfinite(self.lr):
-            raise ValueError(f"lr must be a positive number, got {self.lr}")
+
+    def to_dict(self) -> dict:
+        """The configuration as saved (nested by group)."""
+        return asdict(self)
+
+
+def flat_pretrain_config(saved: dict) -> dict:
+    """A saved pretraining configuration (a resumable state, a base's metadata) as one flat dict: nested by group,
+    or flat as written before the groups."""
+    return flatten(saved, PRETRAIN_GROUPS)
 
 
 # ------------------------------------------------------------------------------ demonstrations
@@ -228,14 +336,14 @@ def _collect_job(args) -> dict:
     from mosar.envs.expert import ScriptedExpert  # startup: MuJoCo loads in the demo workers, not with the CLI
     from mosar.envs.tabletop import EnvConfig, TabletopEnv  # startup
 
-    env_cfg = EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite)
+    env_cfg = EnvConfig(image_size=cfg.vla.image_size, time_limit=cfg.demos.time_limit, suite=cfg.suite)
     frames: dict[str, list] = {"external": [], "wrist": [], "state": [], "action": []}
     lengths, kept, tried = [], [], 0
-    seed = cfg.sloppy_seed if sloppy else cfg.demo_seed
+    seed = cfg.sloppy.sloppy_seed if sloppy else cfg.demos.demo_seed
     for i in indices:
         env = TabletopEnv(task, env_cfg, seed=seed, env_index=i)
         rng = np.random.default_rng([seed, i, 7])
-        noisy = rng.random() < cfg.noise_fraction
+        noisy = rng.random() < cfg.demos.noise_fraction
         obs = env.reset()
         expert = ScriptedExpert(env)
         ep: dict[str, list] = {k: [] for k in frames}
@@ -248,13 +356,13 @@ def _collect_job(args) -> dict:
             ep["state"].append(obs["state"])
             executed = a.copy()
             if sloppy:  # the operator's own noisy action is what was recorded
-                drift = sloppy_drift(drift, rng, cfg.sloppy_std, cfg.sloppy_rho)
+                drift = sloppy_drift(drift, rng, cfg.sloppy.sloppy_std, cfg.sloppy.sloppy_rho)
                 executed = apply_drift(executed, drift)
                 ep["action"].append(executed.astype(np.float32))
             else:  # the expert's clean label; the executed action may carry noise
                 ep["action"].append(a.astype(np.float32))
                 if noisy:
-                    executed[:3] = np.clip(executed[:3] + rng.normal(0, cfg.noise_std, 3), -1, 1)
+                    executed[:3] = np.clip(executed[:3] + rng.normal(0, cfg.demos.noise_std, 3), -1, 1)
             obs, _, term, trunc, _ = env.step(executed)
             done = term or trunc
         tried += 1
@@ -288,7 +396,7 @@ def collect_demos(
         return data
     from rich.progress import Progress
 
-    episodes = cfg.episodes_per_task if episodes is None else episodes
+    episodes = cfg.demos.episodes_per_task if episodes is None else episodes
     per_job = max(1, episodes // 4)
     jobs = [
         (t, list(range(a, min(a + per_job, episodes))), cfg, *extra)
@@ -299,7 +407,7 @@ def collect_demos(
     with Progress(disable=not progress, transient=True) as bar:
         tid = bar.add_task(label, total=len(cfg.tasks) * episodes)
         with ProcessPoolExecutor(
-            max_workers=cfg.workers or os.cpu_count() or 1, mp_context=get_context("spawn")
+            max_workers=cfg.infra.workers or os.cpu_count() or 1, mp_context=get_context("spawn")
         ) as pool:
             for part in pool.map(job, jobs):
                 parts.append(part)
@@ -341,9 +449,9 @@ def check_demos_match(
         raise ValueError(f"{what} was collected on suite {str(meta['suite'])}; this run is on {cfg.suite}{advice}")
     if image_hw is None and "external" in meta:
         image_hw = tuple(meta["external"].shape[1:3])
-    if image_hw is not None and tuple(image_hw) != (cfg.image_size, cfg.image_size):
+    if image_hw is not None and tuple(image_hw) != (cfg.vla.image_size, cfg.vla.image_size):
         raise ValueError(
-            f"{what} has {image_hw[0]} x {image_hw[1]} images; this run's --image-size is {cfg.image_size}{advice}"
+            f"{what} has {image_hw[0]} x {image_hw[1]} images; this run's --image-size is {cfg.vla.image_size}{advice}"
         )
 
 
@@ -383,7 +491,7 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
     and not this run's own. Read from the files' headers before any collection starts."""
     own = (Path(cfg.out) / "dagger.npz").resolve()
     seen = set()
-    for f in cfg.dagger_data:
+    for f in cfg.dagger.dagger_data:
         where = Path(f).resolve()
         if where == own:
             raise ValueError(f"--dagger-data {f!r} is this run's own dagger.npz (it is aggregated already)")
@@ -407,8 +515,10 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
                 f"--dagger-data {f!r}: {frames} chunk labels and {n_img} frames for {int(meta['lengths'].sum())} "
                 "states; the file is damaged"
             )
-        if horizon < cfg.chunk_horizon:
-            raise ValueError(f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.chunk_horizon}")
+        if horizon < cfg.vla.chunk_horizon:
+            raise ValueError(
+                f"--dagger-data {f!r} has chunks of {horizon} steps; this run needs {cfg.vla.chunk_horizon}"
+            )
         check_demos_match(meta, cfg, f"--dagger-data {f!r}", image_hw=(h, w))  # the header's size: no image is read
 
 
@@ -530,11 +640,10 @@ def resume_state(cfg: PretrainConfig, state_path: Path, init_dir: Path | None, i
         "checkpoint_every",
         "device",
     )  # may change on resume (steps: extend a run)
-    mine = {k: v for k, v in asdict(cfg).items() if k not in free}
-    older = {
-        k: v for k, v in asdict(PretrainConfig()).items() if k not in st["config"]
-    }  # fields added since: their defaults
-    theirs = {k: v for k, v in {**older, **st["config"]}.items() if k not in free}
+    mine = {k: v for k, v in flat_pretrain_config(cfg.to_dict()).items() if k not in free}
+    saved = flat_pretrain_config(st["config"])
+    older = {k: v for k, v in flat_pretrain_config(PretrainConfig().to_dict()).items() if k not in saved}  # added since
+    theirs = {k: v for k, v in {**older, **saved}.items() if k not in free}
     if mine != theirs:
         diff = sorted(k for k in mine if mine[k] != theirs.get(k))
         raise ValueError(f"{state_path} was written with another configuration (differs in {diff}); use a new --out")
@@ -551,9 +660,9 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     console = Console()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    dev = resolve_device(cfg.device)  # an unusable device fails before the demonstrations are collected
+    if cfg.infra.threads:
+        torch.set_num_threads(cfg.infra.threads)
+    dev = resolve_device(cfg.infra.device)  # an unusable device fails before the demonstrations are collected
     out = Path(cfg.out)  # made and checked writable by pretrain()
     init_dir = resolve_checkpoint(cfg.init) if cfg.init else None  # resolved once: loaded, hashed and recorded alike
     if init_dir is not None and not (init_dir / WEIGHTS).is_file():
@@ -570,13 +679,13 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     )
     demos["episode_recovery"] = np.zeros(len(demos["lengths"]), dtype=bool)
     rollout_success: dict[str, float] = {}
-    if cfg.recovery_episodes_per_task:
+    if cfg.recovery.recovery_episodes_per_task:
         rec = collect_demos(
             cfg,
             out / "recovery.npz",
             progress,
             collect_recovery_job,
-            cfg.recovery_episodes_per_task,
+            cfg.recovery.recovery_episodes_per_task,
             "collecting recovery demonstrations",
         )
         console.print(
@@ -584,13 +693,13 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             f"episodes, {int(rec['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)"
         )
         demos = merge_demos(demos, rec)
-    if cfg.dagger_episodes_per_task:
+    if cfg.dagger.dagger_episodes_per_task:
         dag = collect_demos(
             cfg,
             out / "dagger.npz",
             progress,
             collect_dagger_job,
-            cfg.dagger_episodes_per_task,
+            cfg.dagger.dagger_episodes_per_task,
             "collecting DAgger labels",
         )
         console.print(
@@ -600,42 +709,44 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         if "episode_success" in dag and len(dag["lengths"]):
             rollout_success = policy_rollout_success(dag, cfg.tasks)
             console.print(
-                f"DAgger rollouts of {cfg.dagger_policy or cfg.init} (specific instruction) succeeded: "
+                f"DAgger rollouts of {cfg.dagger.dagger_policy or cfg.init} (specific instruction) succeeded: "
                 + ", ".join(f"{t} {100 * v:.0f} %" for t, v in rollout_success.items())
                 + f"; mean {100 * np.mean(list(rollout_success.values())):.1f} %"
             )
         demos = merge_demos(demos, dag, "episode_dagger")
     self_success: dict[str, float] = {}
-    if cfg.self_episodes_per_task:
+    if cfg.self_imitation.self_episodes_per_task:
         slf = collect_demos(
             cfg,
             out / "self.npz",
             progress,
             collect_self_job,
-            cfg.self_episodes_per_task,
+            cfg.self_imitation.self_episodes_per_task,
             "collecting self-imitation rollouts",
         )
         self_success = policy_rollout_success(slf, cfg.tasks)
         console.print(
             f"self-imitation: {len(slf['lengths'])} successful of {int(slf['tried'])} rollouts of "
-            f"{cfg.self_policy or cfg.init} (hybrid sampler, nu {cfg.self_noise}), {int(slf['lengths'].sum())} frames "
+            f"{cfg.self_imitation.self_policy or cfg.init} (hybrid sampler, nu {cfg.self_imitation.self_noise}), {int(slf['lengths'].sum())} frames "
             f"({time.perf_counter() - t0:.0f} s); "
             + ", ".join(f"{t} {100 * v:.0f} %" for t, v in self_success.items())
             + f"; mean {100 * np.mean(list(self_success.values())):.1f} %"
         )
         demos = merge_demos(demos, slf, "episode_self")
-    for f in cfg.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
+    for (
+        f
+    ) in cfg.dagger.dagger_data:  # DAgger's aggregation: the states earlier rounds' policies visited, with their labels
         with np.load(f, allow_pickle=False) as z:
             earlier = {k: z[k] for k in z.files}
         demos = merge_demos(demos, earlier, "episode_dagger")
         console.print(f"DAgger frames from {f}: {int(earlier['lengths'].sum())}")
-    if cfg.sloppy_episodes_per_task:
+    if cfg.sloppy.sloppy_episodes_per_task:
         slop = collect_demos(
             cfg,
             out / "sloppy.npz",
             progress,
             _collect_job,
-            cfg.sloppy_episodes_per_task,
+            cfg.sloppy.sloppy_episodes_per_task,
             "collecting sloppy demonstrations",
             extra=(True,),
         )
@@ -644,29 +755,30 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             f"{int(slop['lengths'].sum())} frames ({time.perf_counter() - t0:.0f} s)"
         )
         demos = merge_demos(demos, slop, "episode_sloppy")
-    ds = ChunkDataset(demos, cfg.chunk_horizon)
+    ds = ChunkDataset(demos, cfg.vla.chunk_horizon)
     torch.manual_seed(cfg.seed)
     if init_dir is not None:
         policy = load_policy(init_dir)
-        if policy.cfg.chunk_horizon != cfg.chunk_horizon:
+        if policy.cfg.chunk_horizon != cfg.vla.chunk_horizon:
             raise ValueError(
                 f"init checkpoint {cfg.init!r} has chunk_horizon {policy.cfg.chunk_horizon}; this run asks "
-                f"for {cfg.chunk_horizon}"
+                f"for {cfg.vla.chunk_horizon}"
             )
-        if policy.cfg.image_size != cfg.image_size:
-            policy = at_resolution(policy, cfg.image_size)
+        if policy.cfg.image_size != cfg.vla.image_size:
+            policy = at_resolution(policy, cfg.vla.image_size)
         console.print(f"starting from {cfg.init}")
     else:
         policy = BuiltinVLA(
-            BuiltinVLAConfig(chunk_horizon=cfg.chunk_horizon, image_size=cfg.image_size, suite=cfg.suite)
+            BuiltinVLAConfig(chunk_horizon=cfg.vla.chunk_horizon, image_size=cfg.vla.image_size, suite=cfg.suite)
         )
     policy.cfg = replace(policy.cfg, suite=cfg.suite)  # a fine-tuned base acts in the suite it was tuned on
     policy = policy.to(dev)
-    policy.set_mode("pretrain-language" if cfg.train_language_lora else "pretrain")
+    policy.set_mode("pretrain-language" if cfg.bc.train_language_lora else "pretrain")
     params = policy.trainable_parameters()
-    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(params, lr=cfg.bc.lr, betas=(0.9, 0.95), weight_decay=cfg.bc.weight_decay)
     sched = lambda s: (
-        min(1.0, (s + 1) / cfg.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+        min(1.0, (s + 1) / cfg.bc.warmup)
+        * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.bc.steps) / cfg.bc.steps)))
     )
     gen = torch.Generator().manual_seed(cfg.seed)
     step, history = 0, []
@@ -676,7 +788,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         gen.set_state(st["generator"])
         step, history = st["step"], st["history"]
         console.print(f"resuming pretraining at step {step}")
-    pools = [pretrain_instructions(t, cfg.instruction_pool) for t in cfg.tasks]
+    pools = [pretrain_instructions(t, cfg.labels.instruction_pool) for t in cfg.tasks]
     specific = [TASKS[t].instructions["specific"] for t in cfg.tasks]
     ext, wri, sta = (torch.from_numpy(demos[k]) for k in ("external", "wrist", "state"))
     with Progress(
@@ -686,27 +798,27 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         TimeRemainingColumn(),
         disable=not progress,
     ) as bar:
-        tid = bar.add_task("pretrain", total=cfg.steps, completed=step, loss=float("nan"))
+        tid = bar.add_task("pretrain", total=cfg.bc.steps, completed=step, loss=float("nan"))
         running = None
-        while step < cfg.steps:
-            idx = sample_frames(ds, cfg.batch_size, cfg.dagger_share, gen)
-            prompt_pick = torch.randint(0, 10_000, (cfg.batch_size,), generator=gen).numpy()
-            use_specific = (torch.rand(cfg.batch_size, generator=gen) < cfg.specific_share).numpy()
+        while step < cfg.bc.steps:
+            idx = sample_frames(ds, cfg.bc.batch_size, cfg.dagger.dagger_share, gen)
+            prompt_pick = torch.randint(0, 10_000, (cfg.bc.batch_size,), generator=gen).numpy()
+            use_specific = (torch.rand(cfg.bc.batch_size, generator=gen) < cfg.labels.specific_share).numpy()
             prompts = batch_prompts(ds, idx, prompt_pick, use_specific, pools, specific)
             images = {
-                "external": _shift(ext[idx], cfg.augment_shift, gen),
-                "wrist": _shift(wri[idx], cfg.augment_shift, gen),
+                "external": _shift(ext[idx], cfg.bc.augment_shift, gen),
+                "wrist": _shift(wri[idx], cfg.bc.augment_shift, gen),
             }
-            actions = torch.from_numpy(ds.chunk(idx)).repeat(cfg.flow_samples, 1, 1)
+            actions = torch.from_numpy(ds.chunk(idx)).repeat(cfg.bc.flow_samples, 1, 1)
             noise = torch.randn(actions.shape, generator=gen)
             t = sample_distill_time(actions.shape[0], gen)
             for g in opt.param_groups:
-                g["lr"] = cfg.lr * sched(step)
+                g["lr"] = cfg.bc.lr * sched(step)
             images, state, actions, noise, t = to_device(images, sta[idx], actions, noise, t, device=dev)
             with autocast(dev):
                 prefix = policy.encode_prefix(policy.encode_vision(images), state, prompts)
-                if cfg.flow_samples > 1:
-                    prefix = prefix.repeat(cfg.flow_samples)
+                if cfg.bc.flow_samples > 1:
+                    prefix = prefix.repeat(cfg.bc.flow_samples)
                 loss = distillation_loss(lambda x, tt: policy.velocity(prefix, x, tt), actions, noise, t).mean()  # fp32
             if not torch.isfinite(loss):
                 raise FloatingPointError(
@@ -718,10 +830,10 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
             opt.step()
             step += 1
             running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
-            if step % 25 == 0 or step == cfg.steps:
+            if step % 25 == 0 or step == cfg.bc.steps:
                 history.append((step, running))
             bar.update(tid, completed=step, loss=running)
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            if step % cfg.bc.checkpoint_every == 0 or step == cfg.bc.steps:
                 tmp = state_path.with_name(state_path.name + ".tmp")
                 torch.save(
                     {
@@ -746,10 +858,10 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
         "sloppy_frames": int(ds.frame_sloppy.sum()),
         "dagger_frames": int(ds.frame_dagger.sum()),
         "dagger_policy_rollout_success": rollout_success,  # the DAgger policy's (not this base's), on dagger_seed's layouts
-        "dagger_policy": cfg.dagger_policy or cfg.init if cfg.dagger_episodes_per_task else "",
+        "dagger_policy": cfg.dagger.dagger_policy or cfg.init if cfg.dagger.dagger_episodes_per_task else "",
         "self_frames": int(ds.frame_self.sum()),
         "self_policy_rollout_success": self_success,  # the exploring policy's, on self_seed's layouts
-        "self_policy": cfg.self_policy or cfg.init if cfg.self_episodes_per_task else "",
+        "self_policy": cfg.self_imitation.self_policy or cfg.init if cfg.self_imitation.self_episodes_per_task else "",
     }
     if cfg.init:  # keep the lineage: the metadata of the base this run started from
         meta["init_meta"] = read_metadata(init_dir)

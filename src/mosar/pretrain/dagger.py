@@ -69,14 +69,14 @@ def collect_dagger_job(args) -> dict:
     task, indices, cfg = args
 
     def episode(env, make_env, policy, prompt, gen):
-        return dagger_episode(env, make_env(render=False), policy, prompt, gen, cfg.recovery_num_steps)
+        return dagger_episode(env, make_env(render=False), policy, prompt, gen, cfg.recovery.recovery_num_steps)
 
     return policy_rollouts(
         task,
         indices,
         cfg,
-        cfg.dagger_policy or cfg.init,
-        cfg.dagger_seed,
+        cfg.dagger.dagger_policy or cfg.init,
+        cfg.dagger.dagger_seed,
         13,
         episode,
         FRAME_KEYS,

@@ -68,7 +68,7 @@ def policy_worker(task: str, cfg, policy_path: str):
     return (
         policy,
         TASKS[task].instructions["specific"],
-        EnvConfig(image_size=cfg.image_size, time_limit=cfg.time_limit, suite=cfg.suite),
+        EnvConfig(image_size=cfg.vla.image_size, time_limit=cfg.demos.time_limit, suite=cfg.suite),
     )
 
 
@@ -119,18 +119,18 @@ def policy_rollouts(
 def collect_recovery_job(args) -> dict:
     """A worker's share of the recovery demonstrations: ``(task, env indices, PretrainConfig)``."""
     task, indices, cfg = args
-    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.recovery_policy or cfg.init)
+    policy, prompt, env_cfg = policy_worker(task, cfg, cfg.recovery.recovery_policy or cfg.init)
     from mosar.envs.expert import ScriptedExpert  # startup
     from mosar.envs.tabletop import TabletopEnv  # startup
 
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
     lengths = []
     for i in indices:
-        env = TabletopEnv(task, env_cfg, seed=cfg.recovery_seed, env_index=i)
-        rng = np.random.default_rng([cfg.recovery_seed, i, 11])
-        takeover = int(rng.integers(0, cfg.recovery_max_takeover + 1))
+        env = TabletopEnv(task, env_cfg, seed=cfg.recovery.recovery_seed, env_index=i)
+        rng = np.random.default_rng([cfg.recovery.recovery_seed, i, 11])
+        takeover = int(rng.integers(0, cfg.recovery.recovery_max_takeover + 1))
         gen = torch.Generator().manual_seed(int(rng.integers(0, 2**31)))
-        ep = recovery_episode(env, ScriptedExpert(env), policy, prompt, takeover, gen, cfg.recovery_num_steps)
+        ep = recovery_episode(env, ScriptedExpert(env), policy, prompt, takeover, gen, cfg.recovery.recovery_num_steps)
         env.close()
         if ep is not None:
             for k in FRAME_KEYS:

@@ -55,8 +55,24 @@ def collect_self_job(args) -> dict:
     task, indices, cfg = args
 
     def episode(env, make_env, policy, prompt, gen):
-        return self_episode(env, policy, prompt, gen, cfg.recovery_num_steps, cfg.self_window, cfg.self_noise)
+        return self_episode(
+            env,
+            policy,
+            prompt,
+            gen,
+            cfg.recovery.recovery_num_steps,
+            cfg.self_imitation.self_window,
+            cfg.self_imitation.self_noise,
+        )
 
     return policy_rollouts(
-        task, indices, cfg, cfg.self_policy or cfg.init, cfg.self_seed, 17, episode, FRAME_KEYS, successes_only=True
+        task,
+        indices,
+        cfg,
+        cfg.self_imitation.self_policy or cfg.init,
+        cfg.self_imitation.self_seed,
+        17,
+        episode,
+        FRAME_KEYS,
+        successes_only=True,
     )
