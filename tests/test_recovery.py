@@ -4,6 +4,7 @@ with the expert's own labels; their frames always carry the specific instruction
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from mosar.envs.expert import ScriptedExpert
@@ -113,3 +114,20 @@ def test_recovery_frames_get_the_specific_instruction_and_pretraining_uses_them(
     assert 0 < meta["recovery_frames"] < meta["frames"]
     with np.load(tmp_path / "run" / "recovery.npz") as z:
         assert int(z["tried"]) == 2 and z["lengths"].sum() == meta["recovery_frames"]
+
+
+def test_a_recovery_policy_of_another_resolution_is_refused_before_any_episode(tmp_path):
+    """The packaged base sees 64-px images: at --image-size 32 its recovery episodes would fail in a worker with a
+    tensor-size traceback after the expert demonstrations; the run is refused first, naming both sizes."""
+    cfg = PretrainConfig().override(
+        out=str(tmp_path / "run"),
+        tasks=("SauceBottlesCrate",),
+        episodes_per_task=1,
+        image_size=32,
+        recovery_episodes_per_task=1,
+        recovery_policy="base",
+        workers=1,
+    )
+    with pytest.raises(ValueError, match="recovery policy 'base' sees 64-px images; this run's --image-size is 32"):
+        pretrain(cfg, progress=False)
+    assert not (tmp_path / "run" / "demos.npz").exists()  # refused before the expert demonstrations

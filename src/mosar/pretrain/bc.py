@@ -10,6 +10,7 @@ detailed-instruction data does; none of the paper's prompts is in any pool."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -522,6 +523,26 @@ def check_dagger_data(cfg: PretrainConfig) -> None:
         check_demos_match(meta, cfg, f"--dagger-data {f!r}", image_hw=(h, w))  # the header's size: no image is read
 
 
+def check_acting_policies(cfg: PretrainConfig) -> None:
+    """The policies that act in this run's episodes (recovery, DAgger, self-imitation; each defaults to ``--init``)
+    see images of this run's ``--image-size``; read from their config.json before any collection starts."""
+    acting = (
+        ("recovery", cfg.recovery.recovery_episodes_per_task, cfg.recovery.recovery_policy),
+        ("dagger", cfg.dagger.dagger_episodes_per_task, cfg.dagger.dagger_policy),
+        ("self", cfg.self_imitation.self_episodes_per_task, cfg.self_imitation.self_policy),
+    )
+    for source, episodes, path in acting:
+        if not episodes:
+            continue
+        where = resolve_checkpoint(path or cfg.init)
+        size = json.loads((where / "config.json").read_text()).get("config", {}).get("image_size")
+        if size is not None and size != cfg.vla.image_size:
+            raise ValueError(
+                f"the {source} policy {path or cfg.init!r} sees {size}-px images; this run's --image-size is "
+                f"{cfg.vla.image_size}: collect at --image-size {size} or pass a policy made at {cfg.vla.image_size}"
+            )
+
+
 class ChunkDataset:
     """Frames with their next-H expert action chunk (padded with the episode's last action)."""
 
@@ -671,6 +692,7 @@ def _pretrain(cfg: PretrainConfig, progress: bool) -> Path:
     state_path = out / "pretrain_state.pt"
     st = resume_state(cfg, state_path, init_dir, init_sha, dev)  # before any collection, as the checks below
     check_dagger_data(cfg)  # before any collection: a wrong file fails now, not after an hour
+    check_acting_policies(cfg)
     t0 = time.perf_counter()
     demos = collect_demos(cfg, out / "demos.npz", progress)
     console.print(
