@@ -12,7 +12,7 @@ from typing import get_args
 
 import pytest
 
-from mosar.cli import EvalCommand, Protocol, main, parse_train_args
+from mosar.cli import EvalActing, EvalCommand, EvalEpisodes, Protocol, main, parse_train_args
 from mosar.eval.protocols import PROTOCOLS
 from mosar.eval.run import evaluate
 from mosar.configs import literal_choices
@@ -257,5 +257,8 @@ def test_train_configurations_are_named_first_and_fields_override_them():
 
 def test_eval_offers_exactly_the_protocols_that_exist():
     assert get_args(Protocol) == PROTOCOLS
-    fields = {f.name for f in dataclass_fields(EvalCommand)}
+    assert [f for cls in (EvalEpisodes, EvalActing) for f in fields_without_help(cls)] == []
+    assert [f for f in fields_without_help(EvalCommand) if f not in ("episodes", "acting")] == []
+    fields = {f.name for cls in (EvalCommand, EvalEpisodes, EvalActing) for f in dataclass_fields(cls)}
+    fields -= {"episodes", "acting"}
     assert set(inspect.signature(evaluate).parameters) >= fields - {"checkpoint", "server", "protocols", "out"}

@@ -185,40 +185,55 @@ Protocol = Literal["trained", "unseen", "ood", "goal-swap", "distractors", "teac
 
 
 @dataclass(frozen=True)
+class EvalEpisodes:
+    """Which episodes: the protocols, their prompts and tasks, how many of each."""
+
+    protocols: tuple[Protocol, ...] = ("unseen",)
+    """the paper's protocols (docs/evaluation.md); prompts: your own file (--prompts)"""
+    prompts: str | None = None
+    """a prompt file ({task: [{text, type}]}, YAML or JSON); adds the prompts protocol"""
+    tasks: tuple[str, ...] = ()
+    """training tasks to evaluate (default: all of the suite's)"""
+    trials: int | None = None
+    """episodes per task of the ood / goal-swap / distractors / teacher protocols (default: each protocol's)"""
+    reps: int | None = None
+    """repetitions of each prompt of the trained / unseen / prompts protocols (default: each protocol's)"""
+    time_limit: int | None = None
+    """control steps per episode (default: the suite's)"""
+
+
+@dataclass(frozen=True)
+class EvalActing:
+    """How the policy acts: its sampler, denoising steps, open-loop horizon and device."""
+
+    sampler: Literal["euler", "hybrid"] = "euler"
+    """euler: the deterministic sampler (the paper's evaluation) | hybrid: the rollouts' ODE-SDE one (J 3, nu 0.5)"""
+    num_steps: int | None = None
+    """Euler steps (default: the checkpoint's training N, else 10)"""
+    open_loop_steps: int | None = None
+    """steps of each chunk executed before re-planning (default: the policy's own)"""
+    device: str = "cpu"
+    """auto | cpu | cuda[:i] (bf16 autocast on CUDA)"""
+
+
+@dataclass(frozen=True)
 class EvalCommand:
-    """``mosar eval``: what to evaluate, on which protocols, and how the episodes run."""
+    """``mosar eval``: what to evaluate, on which benchmark, where the results go; which episodes; how the policy
+    acts."""
 
     checkpoint: str = "base"
     """a run (its latest iteration), a policy directory or a packaged base's name (`mosar bases`; base: the packaged
     base)"""
     server: str = ""
     """ws://HOST:PORT: evaluate the policy behind an openpi-protocol server instead of a checkpoint"""
-    protocols: tuple[Protocol, ...] = ("unseen",)
-    """the paper's protocols (docs/evaluation.md); prompts: your own file (--prompts)"""
     out: str = "runs/eval"
     """evaluation directory (episodes.csv, summary.json, report.md); an interrupted evaluation resumes there"""
-    trials: int | None = None
-    """episodes per task of the ood / goal-swap / distractors / teacher protocols (default: each protocol's)"""
-    reps: int | None = None
-    """repetitions of each prompt of the trained / unseen / prompts protocols (default: each protocol's)"""
-    prompts: str | None = None
-    """a prompt file ({task: [{text, type}]}, YAML or JSON); adds the prompts protocol"""
-    workers: int = 0
-    """env worker processes (0: one per core)"""
-    tasks: tuple[str, ...] = ()
-    """training tasks to evaluate (default: all of the suite's)"""
-    num_steps: int | None = None
-    """Euler steps (default: the checkpoint's training N, else 10)"""
-    time_limit: int | None = None
-    """control steps per episode (default: the suite's)"""
-    device: str = "cpu"
-    """auto | cpu | cuda[:i] (bf16 autocast on CUDA)"""
-    open_loop_steps: int | None = None
-    """steps of each chunk executed before re-planning (default: the policy's own)"""
-    sampler: Literal["euler", "hybrid"] = "euler"
-    """euler: the deterministic sampler (the paper's evaluation) | hybrid: the rollouts' ODE-SDE one (J 3, nu 0.5)"""
     env_suite: str = "tabletop"
     """the benchmark: tabletop | package.module:factory (docs/envs.md)"""
+    workers: int = 0
+    """env worker processes (0: one per core)"""
+    episodes: Annotated[EvalEpisodes, tyro.conf.OmitArgPrefixes] = EvalEpisodes()
+    acting: Annotated[EvalActing, tyro.conf.OmitArgPrefixes] = EvalActing()
 
 
 def eval_cmd(config: Annotated[EvalCommand, tyro.conf.arg(name="")] = EvalCommand()) -> int:
@@ -226,8 +241,8 @@ def eval_cmd(config: Annotated[EvalCommand, tyro.conf.arg(name="")] = EvalComman
     distractors, teacher, prompts); paired statistics come from `mosar report`."""
     from mosar.eval.run import evaluate  # startup
 
-    c = config
-    checkpoint, server, protocols, tasks, prompts = c.checkpoint, c.server, c.protocols, c.tasks, c.prompts
+    c, e, act = config, config.episodes, config.acting
+    checkpoint, server, protocols, tasks, prompts = c.checkpoint, c.server, e.protocols, e.tasks, e.prompts
     if not checkpoint and not server:
         raise ValueError("pass --checkpoint RUN_OR_DIR_OR_BASE or --server ws://HOST:PORT")
     if server:
@@ -243,17 +258,17 @@ def eval_cmd(config: Annotated[EvalCommand, tyro.conf.arg(name="")] = EvalComman
         checkpoint,
         protocols,
         c.out,
-        c.trials,
-        c.reps,
+        e.trials,
+        e.reps,
         prompts,
         c.workers or None,
         tasks or None,
-        num_steps=c.num_steps,
-        time_limit=c.time_limit,
+        num_steps=act.num_steps,
+        time_limit=e.time_limit,
         server=server or None,
-        device=c.device,
-        open_loop_steps=c.open_loop_steps,
-        sampler=c.sampler,
+        device=act.device,
+        open_loop_steps=act.open_loop_steps,
+        sampler=act.sampler,
         env_suite=c.env_suite,
     )
     return 0
