@@ -4,11 +4,11 @@ the step size, infrastructure, diagnostics), named presets, any field overridabl
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from typing import Annotated, Literal, get_args
 
 import tyro
-from dataclasses import asdict, dataclass, replace
 
 from mosar.configs import check_at_least, check_choices, check_positive, field_groups, flatten, override
 from mosar.constants import PAPER_ROBOLAB
