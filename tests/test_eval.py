@@ -326,6 +326,11 @@ def test_evaluation_takes_n_and_time_limit_from_the_checkpoint_and_arguments(tmp
     assert (n, env.time_limit) == (6, 40)
     with pytest.raises(ValueError, match="num_steps"):
         eval_settings(trained, policy, num_steps=0)
+    from mosar.method.config import SMOKE_TRAIN
+
+    grouped = SMOKE_TRAIN.override(num_denoise_steps=5).to_dict()  # what the trainer writes today: N in "rollout"
+    nested = str(save_policy(tmp_path / "nested", policy, {"kind": "posttrained", "train_config": grouped}))
+    assert eval_settings(nested, policy)[0] == 5
 
 
 def test_episodes_are_written_as_waves_end_and_a_cut_protocol_resumes_where_it_stopped(tmp_path):

@@ -67,3 +67,14 @@ def flatten(saved: dict, groups: Mapping[str, type]) -> dict:
     for group in groups:
         flat.update(saved.get(group, {}))
     return flat
+
+
+def saved_field(saved: dict, name: str, default=None):
+    """Field ``name`` of a saved configuration, at its top (flat, as written before the groups) or in one of its
+    groups, without knowing which configuration wrote it; ``default`` where it has none."""
+    if name in saved:
+        return saved[name]
+    for value in saved.values():
+        if isinstance(value, dict) and name in value:
+            return value[name]
+    return default

@@ -17,7 +17,7 @@ from mosar.io import check_writable_dir, exclusive_dir, write_json_atomic
 from mosar.eval.summary import markdown, read_episodes, summarise, write_episodes
 from mosar.policy.device import resolve_device
 from mosar.constants import PAPER_ROBOLAB
-from mosar.method.config import flat_config
+from mosar.configs import saved_field
 from mosar.envs.tabletop import env_config_for
 from mosar.policy.act import executed_steps
 from mosar.policy.checkpoint import load_policy, read_metadata, resolve_checkpoint
@@ -82,9 +82,7 @@ def eval_settings(checkpoint: str, policy, num_steps: int | None = None, time_li
     or the suite's default."""
     if num_steps is None:
         meta = read_metadata(resolve_checkpoint(checkpoint))
-        num_steps = int(
-            flat_config(meta.get("train_config", {})).get("num_denoise_steps", PAPER_ROBOLAB.num_denoise_steps)
-        )
+        num_steps = int(saved_field(meta.get("train_config", {}), "num_denoise_steps", PAPER_ROBOLAB.num_denoise_steps))
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     kw = {} if time_limit is None else {"time_limit": time_limit}
