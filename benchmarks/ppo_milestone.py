@@ -143,7 +143,7 @@ def main() -> None:
         "--controls",
         nargs="*",
         default=["random"],
-        help="advantage controls run beside the true one (random | negate; grpo also shuffle)",
+        help="advantage controls run beside the true one (random | negate | constant; grpo also shuffle)",
     )
     ap.add_argument("--anchor", type=float, default=0.0, help="rl_anchor beta (KL to the frozen base; 0: none)")
     ap.add_argument(

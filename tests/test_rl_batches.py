@@ -171,3 +171,23 @@ def test_group_advantages_are_refused_where_they_cannot_apply():
     ]:
         with pytest.raises(ValueError, match=msg):
             SMOKE_TRAIN.override(**kw)
+
+
+@pytest.mark.parametrize("method", ["ppo", "grpo"])
+def test_the_constant_control_pulls_every_learned_sample_alike(make, method):
+    """advantage_control constant: advantage 1 on every sample the actor learns from (a regression of the policy onto
+    its own chunks), whatever the episodes' outcomes; the true advantages differ between a success and a failure."""
+    got = {}
+    for control in ("none", "constant"):
+        tr = make(
+            method=method,
+            advantage_control=control,
+            iterations=1,
+            **({"grpo_group_size": 4} if method == "grpo" else {}),
+        )
+        plans, _ = tr.plan()
+        raw = tr.rollout(plans)
+        raw.success = np.array([True, False, False, False, True, True, False, True])
+        got[control] = tr.build_batch(raw, plans).actor_adv
+    assert torch.equal(got["constant"], torch.ones_like(got["constant"]))
+    assert got["none"].std() > 0.1

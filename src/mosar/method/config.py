@@ -278,9 +278,10 @@ class InfraConfig:
 class DiagnosticsConfig:
     """Checks that run beside training: advantage controls, the drift probe, the on-policy ratio check."""
 
-    advantage_control: Literal["none", "negate", "random", "shuffle"] = "none"
+    advantage_control: Literal["none", "negate", "random", "shuffle", "constant"] = "none"
     """diagnostics, the actor advantages replaced (must not help): none | negate | random | shuffle (GRPO: each
-    group's advantages permuted among its episodes)"""
+    group's advantages permuted among its episodes) | constant (1 on every sample the actor learns from: the update
+    regresses the policy onto its own chunks, what the step does without any credit)"""
     probe_per_cell: int = 8
     """drift probe: stored observations per task x condition (0: off)"""
     ratio_tolerance: float = 1e-3

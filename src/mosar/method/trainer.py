@@ -389,6 +389,8 @@ class Trainer:
             actor_adv = -actor_adv
         elif cfg.diagnostics.advantage_control == "random":
             actor_adv = torch.randn(actor_adv.shape, generator=self.gen) * keep
+        elif cfg.diagnostics.advantage_control == "constant":  # every learned sample pulled alike: own chunks regressed
+            actor_adv = keep.to(torch.float32)
         if cfg.rl.actor_advantages == "positive":  # only the better-than-baseline samples pull
             actor_adv = actor_adv.clamp(min=0.0)
         if cfg.rl.actor_weighting == "episode":  # GRPO's per-episode mean: every episode the same total weight
