@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from dataclasses import fields, replace
 from functools import cache
-from typing import Literal, Mapping, TypeVar, get_args, get_origin, get_type_hints
+from typing import Annotated, Literal, Mapping, TypeVar, get_args, get_origin, get_type_hints
+
+import tyro
 
 C = TypeVar("C")
 
@@ -38,6 +40,17 @@ def check_positive(config, names: tuple[str, ...]) -> None:
     for name in names:
         if not getattr(config, name) > 0:
             raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+
+
+def groups_of(cls: type) -> dict[str, type]:
+    """The groups of the configuration class ``cls``: its fields typed ``Annotated[Group, tyro.conf.OmitArgPrefixes]``
+    (a group's fields keep their own flags), by attribute name. A nested dataclass with prefixed flags (TrainConfig's
+    ``gate``) is a field, not a group."""
+    return {
+        name: get_args(hint)[0]
+        for name, hint in get_type_hints(cls, include_extras=True).items()
+        if get_origin(hint) is Annotated and tyro.conf.OmitArgPrefixes in get_args(hint)[1:]
+    }
 
 
 def field_groups(groups: Mapping[str, type]) -> dict[str, str]:

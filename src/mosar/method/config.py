@@ -10,7 +10,7 @@ from typing import Annotated, Literal, get_args
 
 import tyro
 
-from mosar.configs import check_at_least, check_choices, check_positive, field_groups, flatten, override
+from mosar.configs import check_at_least, check_choices, check_positive, field_groups, flatten, groups_of, override
 from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TRAINING_TASKS
 from mosar.envs.suite import check_tasks, get_suite, train_prompts
@@ -291,20 +291,6 @@ class DiagnosticsConfig:
         check_choices(self)
 
 
-#: TrainConfig's groups by attribute name; every field name is unique across them (``TrainConfig.override`` and
-#: ``flat_config`` route a field by its name alone; ``field_groups`` refuses a shared one).
-GROUPS: dict[str, type] = {
-    "rollout": RolloutConfig,
-    "rl": RLConfig,
-    "critic": CriticConfig,
-    "distill": DistillConfig,
-    "step": StepSizeConfig,
-    "infra": InfraConfig,
-    "diagnostics": DiagnosticsConfig,
-}
-FIELD_GROUP: dict[str, str] = field_groups(GROUPS)
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Settings of ``mosar train``; Table A1 names in the comments. The run's own fields, then its groups (``cfg.rl.
@@ -536,6 +522,11 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+
+#: TrainConfig's groups by attribute name, read from its fields; every field name is unique across them
+#: (``TrainConfig.override`` and ``flat_config`` route a field by its name alone; ``field_groups`` refuses a shared one).
+GROUPS: dict[str, type] = groups_of(TrainConfig)
+FIELD_GROUP: dict[str, str] = field_groups(GROUPS)
 
 #: Table A1 as printed (4 B300 GPUs in the paper; far too slow on a CPU).
 PAPER_ROBOLAB_TRAIN = TrainConfig()

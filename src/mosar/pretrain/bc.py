@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import tyro
 
-from mosar.configs import check_at_least, flatten, override
+from mosar.configs import check_at_least, flatten, groups_of, override
 from mosar.envs.pretrain_instructions import POOLS, Pool, pretrain_instructions
 from mosar.io import check_writable_dir, exclusive_dir
 from mosar.envs.scenes import TASKS
@@ -233,21 +233,6 @@ class SloppyConfig:
             )
 
 
-#: PretrainConfig's groups by attribute name (one per data source beside the BC steps and the network); every field
-#: name is unique across them, and keeps its flag (``--recovery-seed``).
-PRETRAIN_GROUPS: dict[str, type] = {
-    "demos": DemoConfig,
-    "labels": LabelConfig,
-    "bc": BCConfig,
-    "vla": VLAShapeConfig,
-    "infra": PretrainInfraConfig,
-    "recovery": RecoveryConfig,
-    "dagger": DaggerConfig,
-    "self_imitation": SelfImitationConfig,
-    "sloppy": SloppyConfig,
-}
-
-
 @dataclass(frozen=True)
 class PretrainConfig:
     """Settings of ``mosar pretrain`` (every field overridable from the CLI by its own flag; ``--help`` lists them by
@@ -307,6 +292,11 @@ class PretrainConfig:
     def to_dict(self) -> dict:
         """The configuration as saved (nested by group)."""
         return asdict(self)
+
+
+#: PretrainConfig's groups by attribute name, read from its fields (one per data source beside the BC steps and the
+#: network); every field name is unique across them, and keeps its flag (``--recovery-seed``).
+PRETRAIN_GROUPS: dict[str, type] = groups_of(PretrainConfig)
 
 
 def flat_pretrain_config(saved: dict) -> dict:
