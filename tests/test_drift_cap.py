@@ -7,6 +7,7 @@ import torch
 from mosar.method.config import SMOKE_TRAIN
 from mosar.method.drift import shrink_update
 from mosar.method.trainer import Trainer
+from mosar.rl.schedule import controller_update
 
 PPO_SMOKE = SMOKE_TRAIN.override(
     method="ppo",
@@ -17,12 +18,13 @@ PPO_SMOKE = SMOKE_TRAIN.override(
     baseline_lr=2e-4,  # a step far above the cap below
     iterations=1,
 )
+PPO_BOUNDS = (PPO_SMOKE.step.controller_max_factor, PPO_SMOKE.step.scale_min, PPO_SMOKE.step.scale_max)
 
 
 def _one_iteration(tmp_path, name: str, **fields) -> dict:
     trainer = Trainer(PPO_SMOKE.override(out=str(tmp_path / name), **fields), progress=False)
     try:
-        return trainer.iteration_step()
+        return trainer.iteration_step() | {"s_next": trainer.scale}  # s_next: the controller's s for the next one
     finally:
         trainer.close()
 
@@ -38,7 +40,8 @@ def test_shrink_update_interpolates_toward_the_snapshot():
 def test_an_update_above_the_cap_is_scaled_back_and_the_value_head_is_not(tmp_path):
     free = _one_iteration(tmp_path, "free")
     cap = free["drift"] / 20
-    capped = _one_iteration(tmp_path, "capped", drift_cap=cap)
+    target = free["drift"] / 4  # between the capped drift and the update's own
+    capped = _one_iteration(tmp_path, "capped", drift_cap=cap, drift_target=target)
     # the same update before the cap (one seed, one machine), then scaled back to the cap
     assert capped["drift_uncapped"] == pytest.approx(free["drift"], rel=1e-3)
     assert capped["drift"] <= cap * 1.05 and capped["drift_cap_factor"] < 0.5
@@ -46,6 +49,12 @@ def test_an_update_above_the_cap_is_scaled_back_and_the_value_head_is_not(tmp_pa
         capped["drift_cap_factor"] * free["update_norm/expert"], rel=0.02
     )
     assert capped["update_norm/value"] == pytest.approx(free["update_norm/value"], rel=1e-3)
+    # the controller sets the next step from the update's own drift, not the capped one: reading the capped drift
+    # (below its target) it would raise s while the cap cuts every update back (issue 43's crossfit_cap run)
+    assert capped["s_next"] == pytest.approx(
+        controller_update(1.0, capped["drift_uncapped"], target, *PPO_BOUNDS), rel=1e-6
+    )
+    assert capped["s_next"] < 1.0
     loose = _one_iteration(tmp_path, "loose", drift_cap=free["drift"] * 2)
     assert loose["drift_cap_factor"] == 1.0 and loose["drift"] == pytest.approx(free["drift"], rel=1e-3)
 

@@ -239,7 +239,7 @@ class StepSizeConfig:
     """a trust region on each update (not in the paper): where the probe's drift of the Euler chunk after the
     iteration's update exceeds drift_cap, the update of every trained group but the value head is scaled back, by
     sqrt(cap / drift) up to 3 times, before the next rollouts; the controller bounds the drift's mean, this each
-    step (0: none; needs probe_per_cell)"""
+    step, and the drift controller reads the update's drift before the cap (0: none; needs probe_per_cell)"""
     max_grad_norm: float = _P.adamw.max_grad_norm
     """gradient clipping (total L2 norm) of every step (App. A.3)"""
 

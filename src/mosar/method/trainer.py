@@ -840,8 +840,8 @@ class Trainer:
             # App. A.3: s <- s sqrt(f*/f) on the clip fraction; or, as an option, on the measured drift
             # of the deterministic policy (the same rule with the drift and its target); PPO / GRPO with
             # baseline_controller: the same rule on their cosine rate (a trust region; not in the paper)
-            if cfg.step.controller == "drift":
-                f, target = metrics.get("drift", 0.0), cfg.step.drift_target
+            if cfg.step.controller == "drift":  # under drift_cap, the update's own drift: the cap's cut hides it
+                f, target = metrics.get("drift_uncapped", metrics.get("drift", 0.0)), cfg.step.drift_target
             else:
                 f, target = metrics.get("clip_fraction", 0.0), cfg.step.clip_fraction_target
             self.scale = controller_update(
