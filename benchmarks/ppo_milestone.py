@@ -58,7 +58,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="MustardInRightBin")
     ap.add_argument(
-        "--prompts", default="train", choices=["train", "teacher"], help="PPO's and the evaluation's prompts"
+        "--prompts",
+        default="train",
+        choices=["train", "teacher", "mixed"],
+        help="PPO's prompts (mixed: every training prompt in every wave, one per group) and the evaluation's (mixed: the training prompts)",
     )
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--envs", type=int, default=256, help="episodes per iteration")
@@ -216,7 +219,7 @@ def main() -> None:
         for s in a.seeds
         for c in controls
     }  # every config validated before any training
-    protocol = "trained" if a.prompts == "train" else "teacher"
+    protocol = "teacher" if a.prompts == "teacher" else "trained"
     kw = dict(reps=a.reps, trials=a.trials, tasks=(a.task,), progress=not a.no_progress)
     samplers = {
         "eval": dict(sampler="euler"),

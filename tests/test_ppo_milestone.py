@@ -47,6 +47,18 @@ def test_prompt_trend_is_last_draw_minus_first_per_prompt(tmp_path):
     )  # a wrong draw is off by >= 0.1
     (tmp_path / "train_metrics.jsonl").write_text(json.dumps({"iteration": 0, "success": 0.5}) + "\n")
     assert ppo_milestone.prompt_trend(tmp_path) == []  # a log without prompts
+    mixed = [
+        {"a": [1, 4], "b": [2, 4]},
+        {"a": [3, 4], "b": [2, 4]},
+        {"a": [2, 4], "b": [1, 4]},
+    ]  # every prompt each time
+    (tmp_path / "train_metrics.jsonl").write_text(
+        "".join(
+            json.dumps({"iteration": i, "success": 0.0, "rl_prompt_success": {"T": m}}) + "\n"
+            for i, m in enumerate(mixed)
+        )
+    )
+    assert sorted(ppo_milestone.prompt_trend(tmp_path)) == pytest.approx([-0.25, 0.25], abs=1e-9)
 
 
 def test_the_base_reference_is_its_evaluation_on_each_iterations_wave_prompts(tmp_path):
@@ -57,10 +69,12 @@ def test_the_base_reference_is_its_evaluation_on_each_iterations_wave_prompts(tm
         {"iteration": 0, "success": 0.1, "rl_prompt_waves": [{"T": "a"}, {"T": "b"}]},
         {"iteration": 1, "success": 0.2, "rl_prompt": {"T": "c"}},  # one wave, the older log
         {"iteration": 2, "success": 0.3, "rl_prompt_waves": [{"T": "a"}, {"T": "z"}]},  # z: never evaluated
+        {"iteration": 3, "success": 0.4, "rl_prompt_success": {"T": {"a": [0, 2], "b": [1, 6]}}},  # mixed: by episodes
     ]
     (tmp_path / "train_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in logs))
     ref = ppo_milestone.base_on_iteration_prompts(tmp_path, base)
     assert ref[:2] == pytest.approx([0.75, 0.0], abs=1e-9) and ref[2] != ref[2]  # NaN
+    assert ref[3] == pytest.approx((2 * 0.5 + 6 * 1.0) / 8, abs=1e-9)  # unweighted: 0.75
 
 
 def test_a_run_counts_as_done_only_with_its_evaluation_and_whole_log(tmp_path):

@@ -1,11 +1,14 @@
 """RL batches that carry a signal: k rollouts of one initial state, groups whose episodes all succeeded or
 all failed dropped from the actor loss, and a value-head warm-up before the first policy step."""
 
+from collections import Counter
+
 import numpy as np
 import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN
+from mosar.method.schedule import mixed_prompts
 from mosar.rl.advantages import grpo_advantages, mixed_group_mask, shuffle_within_groups
 
 
@@ -120,6 +123,32 @@ def test_each_ppo_iteration_logs_the_prompt_it_rolled_out(make):
     tr = make(method="ppo", rl_prompts="teacher", iterations=1)
     m = tr.iteration_step()
     assert m["rl_prompt"] == {t: tr.teacher_prompts[k] for k, t in enumerate(tr.cfg.tasks)}
+
+
+def test_mixed_prompts_deal_the_pool_evenly_over_the_groups():
+    pool = [f"p{i}" for i in range(10)]
+    got = mixed_prompts(pool, 256, 8, np.random.default_rng(0))
+    assert all(len(set(got[g : g + 8])) == 1 for g in range(0, 256, 8)), "a group of one initial state: one prompt"
+    counts = Counter(got[::8])
+    assert set(counts) == set(pool) and set(counts.values()) <= {3, 4}  # 32 groups over 10 prompts
+    assert got != mixed_prompts(pool, 256, 8, np.random.default_rng(1))
+
+
+def test_mixed_ppo_rolls_out_every_prompt_in_groups_and_logs_each_ones_success(make):
+    """--rl-prompts mixed: in one wave each group of an initial state under its own training prompt (the roles dealt
+    in blocks of a group), and the log's per-prompt counts add up to the iteration's rollouts."""
+    tr = make(method="ppo", rl_prompts="mixed", envs_per_task=8, rollouts_per_state=2, iterations=1)
+    plans, _ = tr.plan()
+    for k, task in enumerate(tr.cfg.tasks):
+        mine = [p.prompt for p in plans if p.task == k]
+        assert all(mine[j] == mine[j + 1] for j in range(0, 8, 2)) and len(set(mine)) == 4
+        assert set(mine) <= {p.text for p in tr.schedule.prompt_sets[task].train}
+    m = tr.iteration_step()
+    assert "rl_prompt" not in m and "rl_prompt_waves" not in m
+    per = m["rl_prompt_success"]
+    assert set(per) == set(tr.cfg.tasks) and all(len(v) == 4 for v in per.values())
+    assert sum(n for v in per.values() for _, n in v.values()) == 16
+    assert sum(h for v in per.values() for h, _ in v.values()) == pytest.approx(m["success"] * 16, abs=1e-6)
 
 
 def test_mosar_with_group_advantages_keeps_one_condition_per_group_and_scales_the_students(make):

@@ -34,12 +34,23 @@ def prompt_trend(eval_dir: Path) -> list[float]:
     for r in read_metrics(eval_dir / "train_metrics.jsonl"):
         for task, prompt in (r.get("rl_prompt") or {}).items():
             draws.setdefault(f"{task}: {prompt}", []).append(float(r["success"]))
+        for key, (hits, n) in prompt_counts(r).items():  # --rl-prompts mixed: every prompt, every iteration
+            draws.setdefault(key, []).append(hits / n)
     return [d[-1] - d[0] for d in draws.values() if len(d) >= 2]
+
+
+def prompt_counts(record: dict) -> dict[str, tuple[int, int]]:
+    """``"task: prompt" -> (successes, episodes)`` of one iteration's log under ``--rl-prompts mixed``, else {}."""
+    return {
+        f"{task}: {prompt}": (hits, n)
+        for task, per in (record.get("rl_prompt_success") or {}).items()
+        for prompt, (hits, n) in per.items()
+    }
 
 
 def base_on_iteration_prompts(eval_dir: Path, base_rows: list[dict]) -> list[float]:
     """Per iteration of a run, the base's evaluation success on the prompts that iteration rolled out (the mean over
-    its waves' prompts): a reference line for the rollout curve, whose level moves with the prompt drawn more than
+    its waves' prompts; under ``--rl-prompts mixed`` weighted by their episodes): a reference line for the rollout curve, whose level moves with the prompt drawn more than
     with the policy (the rollouts' layouts are not the evaluation's, so it is a guide, not a pairing). NaN where
     the log names no prompt or the base was not evaluated on it."""
     rate: dict[str, list[float]] = {}
@@ -49,8 +60,12 @@ def base_on_iteration_prompts(eval_dir: Path, base_rows: list[dict]) -> list[flo
     out = []
     for r in read_metrics(eval_dir / "train_metrics.jsonl"):
         waves = r.get("rl_prompt_waves") or ([r["rl_prompt"]] if r.get("rl_prompt") else [])
-        keys = [f"{task}: {prompt}" for w in waves for task, prompt in w.items()]
-        out.append(float(np.mean([mean[k] for k in keys])) if keys and all(k in mean for k in keys) else float("nan"))
+        weights = {f"{task}: {prompt}": 1.0 for w in waves for task, prompt in w.items()}  # one wave each
+        weights |= {k: float(n) for k, (_, n) in prompt_counts(r).items()}  # mixed: by its episodes
+        known = weights and all(k in mean for k in weights)
+        out.append(
+            float(np.average([mean[k] for k in weights], weights=list(weights.values()))) if known else float("nan")
+        )
     return out
 
 

@@ -61,8 +61,9 @@ class RolloutConfig:
     """a group's rollouts of one initial state (grpo_group_size with group advantages, else rollouts_per_state >= 2)
     draw the same x_1 at every chunk (common random numbers: their outcomes part by the sampler's stochastic steps
     alone, which the RL step credits; not in the paper)"""
-    rl_prompts: Literal["train", "teacher"] = "train"
-    """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher"""
+    rl_prompts: Literal["train", "teacher", "mixed"] = "train"
+    """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher | mixed (every training
+    prompt on an equal share of each wave's groups of one initial state, a fresh deal each wave; not in the paper)"""
 
     def __post_init__(self) -> None:
         check_choices(self)

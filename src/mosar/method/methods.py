@@ -18,6 +18,7 @@ from mosar.method.batch import EnvPlan, Rollout
 from mosar.method.dist import all_reduce_sum
 from mosar.method.gate import TaskGate
 from mosar.method.optim import make_adamw
+from mosar.method.schedule import mixed_prompts
 from mosar.rl.advantages import scale_actor_advantages
 from mosar.rl.schedule import cosine_factor
 
@@ -41,6 +42,13 @@ class TrainingMethod:
     rl: ClassVar[bool] = False  # U_R (PPO over the denoising chain)
     auto_teacher_frozen: ClassVar[bool] = True  # what teacher 'auto' means: the frozen base (OPSD) or the policy
     reports_rl_prompt: ClassVar[bool] = False  # log the prompt each task rolled out
+
+    @property
+    def mixes_prompts(self) -> bool:
+        """Whether a task's envs roll out several prompts in one wave, one per group of an initial state (the roles
+        are then dealt in blocks of a group)."""
+        return False
+
     takes_baseline_controller: ClassVar[bool] = False  # the drift controller on the baseline's rate
     group_advantage_note: ClassVar[str] = "does not take it (use method grpo)"  # why rl_advantage group is refused
     shuffle_hint: ClassVar[str] = ""  # what to use instead of advantage_control shuffle
@@ -156,16 +164,22 @@ class PPO(TrainingMethod):
 
     @property
     def needs_prompt_pool(self) -> bool:
-        return self.cfg.rollout.rl_prompts == "train"
+        return self.cfg.rollout.rl_prompts in ("train", "mixed")
+
+    @property
+    def mixes_prompts(self) -> bool:
+        return self.cfg.rollout.rl_prompts == "mixed"
 
     def plan_task(self, sched, k, task, iteration):
         cfg = self.cfg
+        n = cfg.rollout.envs_per_task
         if cfg.rollout.rl_prompts == "teacher":
-            prompt = sched.teacher_prompts[k]
-        else:
-            pool = [p.text for p in sched.prompt_sets[task].train]
-            prompt = pool[int(sched.np_rng.integers(len(pool)))]
-        return [EnvPlan(k, prompt, False, "rl")] * cfg.rollout.envs_per_task, None
+            return [EnvPlan(k, sched.teacher_prompts[k], False, "rl")] * n, None
+        pool = [p.text for p in sched.prompt_sets[task].train]
+        if cfg.rollout.rl_prompts == "mixed":
+            return [EnvPlan(k, p, False, "rl") for p in mixed_prompts(pool, n, cfg.group_size, sched.np_rng)], None
+        prompt = pool[int(sched.np_rng.integers(len(pool)))]
+        return [EnvPlan(k, prompt, False, "rl")] * n, None
 
     def rates(self, iteration, scale):
         if self.uses_controller:  # s baseline_lr: the controller in place of the cosine (as MOSAR's eta_R)

@@ -26,6 +26,15 @@ def owned_envs(total: int, envs_per_task: int, unit: int, rank: int, world: int)
     return [i for i in range(total) if (i // unit) % world == rank]
 
 
+def mixed_prompts(pool: list[str], envs: int, group: int, rng: np.random.Generator) -> list[str]:
+    """``rl_prompts mixed``: a prompt per env, one per group of ``group`` envs (an initial state's rollouts), the
+    pool dealt over the groups in fresh random orders, so that every prompt holds ``floor`` or ``ceil`` of
+    (groups / prompts) of them."""
+    groups = -(-envs // group)
+    order = np.concatenate([rng.permutation(len(pool)) for _ in range(-(-groups // len(pool)))])[:groups]
+    return [pool[order[j // group]] for j in range(envs)]
+
+
 class PromptSchedule:
     """The prompt plan of every iteration: per task its training prompt pool, its instructions, its teacher prompt
     p_T (the specific instruction), the auto teacher's ``selector`` (``teacher_selection`` auto) and the run's
@@ -75,7 +84,7 @@ class PromptSchedule:
         in blocks of a group (the rollouts of one initial state), so a group holds one condition: MOSAR's
         teacher prompt, or its students'."""
         cfg, n = self.cfg, self.cfg.rollout.envs_per_task
-        block = cfg.group_size if cfg.group_advantages else 1
+        block = cfg.group_size if cfg.group_advantages or self.method.mixes_prompts else 1
         out = list(plans)
         for k in range(len(cfg.tasks)):
             perm = np.random.default_rng([cfg.seed, 29, iteration, k]).permutation(n // block)
