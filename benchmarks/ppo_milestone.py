@@ -256,33 +256,42 @@ def main() -> None:
         f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
     )
     curves = {
-        c: [rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds] for c in controls
-    }  # read once: tables and plot
+        c: {seed: rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds if trained(root, seed, c)}
+        for c in controls
+    }  # read once: tables and plot (a control trained at some seeds only, e.g. added later: those)
     for name in [
         n for n in ("eval", "eval_hybrid") if (root / n / "base").exists()
     ]:  # what was evaluated, now or before
         print(
             f"\nevaluation sampler: {'deterministic (Euler, the paper protocols)' if name == 'eval' else 'hybrid ODE-SDE (the rollouts)'}"
         )
-        seeds = [s for s in a.seeds if all((root / name / f"s{s}" / c / "episodes.csv").exists() for c in controls)]
-        if seeds != a.seeds:  # e.g. --hybrid-eval given for some seeds' runs only: each table says what it pools
-            print(
-                f"(seeds {sorted(set(a.seeds) - set(seeds))} lack this evaluation for some run: left out of this table)"
-            )
-        if not seeds:
+        evaluated = {
+            c: [s for s in a.seeds if s in curves[c] and (root / name / f"s{s}" / c / "episodes.csv").exists()]
+            for c in controls
+        }
+        seeds = evaluated["none"]
+        for c in controls:  # e.g. --hybrid-eval given for some seeds' runs only: each table says what it pools
+            if evaluated[c] != a.seeds:
+                print(
+                    f"({'true' if c == 'none' else c}: seeds {sorted(set(a.seeds) - set(evaluated[c]))} lack this evaluation)"
+                )
+        per_control = {c: [s for s in evaluated[c] if s in seeds] for c in controls}
+        if not seeds or not all(per_control.values()):
             continue
-        pooled_curves = {c: [curves[c][a.seeds.index(s)] for s in seeds] for c in controls}
-        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, seeds, pooled_curves)
+        pooled_curves = {c: [curves[c][s] for s in per_control[c]] for c in controls}
+        vs_base, vs_controls = table(root / name, protocol, controls, a.controls, per_control, pooled_curves)
         if name == "eval":  # the milestone is judged on the deterministic chunk the paper evaluates
             ran = max(
                 len(c) for c in pooled_curves["none"]
             )  # iterations the true runs' logs hold, whatever the flag says now
-            met, lines = milestone_verdict(vs_base, vs_controls, len(set(seeds)), ran)
+            fewest = min(len(set(v)) for v in per_control.values())  # the seeds pooled by every comparison
+            met, lines = milestone_verdict(vs_base, vs_controls, fewest, ran)
             print(f"milestone {'MET' if met else 'not met'}:", *lines, sep="\n")
             settings = {
                 k: v for k, v in vars(a).items() if k not in ("out", "report_only", "no_progress", "checkpoint")
             }
-            write_json_atomic(root / "summary.json", milestone_summary(vs_base, vs_controls, seeds, ran, met, settings))
+            summary = milestone_summary(vs_base, vs_controls, seeds, ran, met, settings, per_control)
+            write_json_atomic(root / "summary.json", summary)
             print(f"summary: {root / 'summary.json'}")
     base_rows = read_episodes(root / "eval" / "base" / "episodes.csv") if (root / "eval" / "base").exists() else []
     reference = [
@@ -291,7 +300,7 @@ def main() -> None:
         if base_rows and (root / "eval" / f"s{seed}" / "none" / "train_metrics.jsonl").exists()
     ]
     plot_rollouts(
-        curves,
+        {c: list(per.values()) for c, per in curves.items()},
         root / "rollout_success.png",
         f"{a.task}, {a.prompts} prompts, {a.envs * a.rollout_waves} episodes per update ({a.rollout_waves} wave(s))",
         a.rollout_sampler,
@@ -299,21 +308,30 @@ def main() -> None:
     )
 
 
+def trained(root: Path, seed: int, control: str) -> bool:
+    """Whether the run (seed, control) was trained and evaluated: its training log travels with its evaluation."""
+    return (root / "eval" / f"s{seed}" / control / "train_metrics.jsonl").exists()
+
+
 def table(
     ev: Path,
     protocol: str,
     controls: list[str],
     ctl_names: list[str],
-    seeds: list[int],
+    seeds: dict[str, list[int]],
     curves: dict[str, list[list[float]]],
 ) -> tuple[PairedComparison, dict[str, PairedComparison]]:
-    """Each run's evaluation against the base's (paired per episode, pooled over seeds) and against each control;
-    returns the true run's comparisons (with the base, with each control)."""
+    """Each run's evaluation against the base's (paired per episode, pooled over its ``seeds``) and the true run's
+    against each control (pooled over the control's seeds, the true run's at those same seeds); returns the true
+    run's comparisons (with the base, with each control)."""
     rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
     b = episode_rates(rows(ev / "base"))
-    runs = {c: pooled([episode_rates(rows(ev / f"s{s}" / c)) for s in seeds]) for c in controls}
+    rates = {(s, c): episode_rates(rows(ev / f"s{s}" / c)) for c in controls for s in seeds[c]}
+    runs = {c: pooled([rates[s, c] for s in seeds[c]]) for c in controls}
     vs_base = {c: compare(b, runs[c]) for c in controls}
-    vs_controls = {ctl: compare(runs[ctl], runs["none"]) for ctl in ctl_names}  # the true run against each control
+    vs_controls = {
+        ctl: compare(runs[ctl], pooled([rates[s, "none"] for s in seeds[ctl]])) for ctl in ctl_names
+    }  # the true run against each control, at the control's seeds
     print(
         f"{'advantages':<10} {'rollout it 0-4':>15} {'last 5':>8} | {'eval %':>7} {'vs base':>8} {'t':>6}"
         + "".join(f" | vs {c:<6} {'t':>6}" for c in ctl_names)
@@ -332,9 +350,13 @@ def table(
                 f" | {100 * dc.mean_difference:>+9.1f} {dc.t_statistic:>6.2f}" for dc in vs_controls.values()
             )
         print(line)
-    print(f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds {seeds})")
+    pools = sorted({tuple(v) for v in seeds.values()})
+    print(
+        f"({len(b)} {protocol} episodes, paired per episode with the base; runs pooled over seeds "
+        + (f"{seeds['none']})" if len(pools) == 1 else ", ".join(f"{c}: {v}" for c, v in seeds.items()) + ")")
+    )
     for c in controls:  # the rollouts' change within each prompt, last draw - first, over the seeds' runs
-        deltas = [x for s in seeds for x in prompt_trend(ev / f"s{s}" / c)]
+        deltas = [x for s in seeds[c] for x in prompt_trend(ev / f"s{s}" / c)]
         if len(deltas) >= 2:
             print(
                 f"rollout success within a prompt, last draw - first ({'true' if c == 'none' else c}): "

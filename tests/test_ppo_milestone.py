@@ -2,6 +2,9 @@
 met only when every one holds."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -94,4 +97,37 @@ def test_the_summary_holds_the_gains_in_points_with_the_settings():
         "shuffle": pytest.approx(3.1)
     }
     assert s["seeds"] == [0, 1] and s["iterations"] == 8 and s["met"] and s["settings"] == {"lr": 4e-6}
+    assert s["seeds_vs_control"] == {"shuffle": [0, 1]}  # by default the true run's seeds
     json.dumps(s)  # written as JSON
+
+
+def _evaluation(d, success: list[int], iterations: int = 0) -> None:
+    """A synthetic evaluation of mosar eval's columns (one prompt, 40 layouts) and, for a trained run, its log."""
+    d.mkdir(parents=True)
+    head = "task,protocol,prompt,prompt_type,seed,layout,distractors,success,steps,other_scorer,other_success,outcome"
+    rows = [f"T,trained,p,S-PROP,7,{i},0,{s},10,,,{'success' if s else 'never_grasped'}" for i, s in enumerate(success)]
+    (d / "episodes.csv").write_text("\n".join([head, *rows]) + "\n")
+    (d / "summary.json").write_text("{}")
+    if iterations:
+        log = [{"iteration": i, "success": 0.5, "rl_prompt": {"T": "p"}} for i in range(iterations)]
+        (d / "train_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+
+
+def test_report_only_pools_a_control_run_at_fewer_seeds_over_its_own_seeds(tmp_path):
+    """A control added later at one seed of two (the constant control beside crossfit/): the report pools the true
+    run over both seeds against the base and compares it with the control at the control's seed only, and the
+    verdict counts the fewer seeds."""
+    ev = tmp_path / "eval"
+    _evaluation(ev / "base", [1] * 10 + [0] * 30)
+    _evaluation(ev / "s0" / "none", [1] * 20 + [0] * 20, 3)
+    _evaluation(ev / "s1" / "none", [1] * 16 + [0] * 24, 3)
+    _evaluation(ev / "s0" / "constant", [0] * 40, 3)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "ppo_milestone.py"
+    args = ["--out", str(tmp_path), "--seeds", "0", "1", "--controls", "constant", "--iterations", "3", "--report-only"]
+    done = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["seeds"] == [0, 1] and s["gain"] == pytest.approx(100 * (0.45 - 0.25))  # both seeds pooled
+    assert s["seeds_vs_control"] == {"constant": [0]}
+    assert s["gain_vs_control"]["constant"] == pytest.approx(50.0)  # seed 0's 0.5 against 0.0, not the pooled 0.45
+    assert "MISS 1 seed(s) pooled" in done.stdout

@@ -122,9 +122,11 @@ def milestone_summary(
     iterations: int,
     met: bool,
     settings: dict,
+    control_seeds: dict[str, list[int]] | None = None,
 ) -> dict:
     """The attempt's numbers in points (the true run against the base and against each control, paired per
-    episode, seeds pooled) with the settings that made them: what ``summary.json`` beside its README holds."""
+    episode, seeds pooled; ``control_seeds``: the seeds of each control's comparison, default ``seeds``) with the
+    settings that made them: what ``summary.json`` beside its README holds."""
     return {
         "gain": 100 * vs_base.mean_difference,
         "t": vs_base.t_statistic,
@@ -132,6 +134,7 @@ def milestone_summary(
         "t_vs_control": {c: d.t_statistic for c, d in vs_controls.items()},
         "pairs": vs_base.prompts,
         "seeds": list(seeds),
+        "seeds_vs_control": {c: list((control_seeds or {}).get(c, seeds)) for c in vs_controls},
         "iterations": iterations,
         "met": met,
         "settings": settings,
