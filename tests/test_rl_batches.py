@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN
-from mosar.method.schedule import mixed_prompts
+from mosar.method.methods import mixed_prompts
 from mosar.rl.advantages import grpo_advantages, mixed_group_mask, shuffle_within_groups
 
 

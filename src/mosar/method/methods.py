@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -18,13 +19,21 @@ from mosar.method.batch import EnvPlan, Rollout
 from mosar.method.dist import all_reduce_sum
 from mosar.method.gate import TaskGate
 from mosar.method.optim import make_adamw
-from mosar.method.schedule import mixed_prompts
 from mosar.rl.advantages import scale_actor_advantages
 from mosar.rl.schedule import cosine_factor
 
 if TYPE_CHECKING:  # annotations only: the config's properties ask the method, the schedule asks it for its plan
     from mosar.method.config import TrainConfig  # cycle
     from mosar.method.schedule import PromptSchedule  # cycle
+
+
+def mixed_prompts(pool: list[str], envs: int, group: int, rng: np.random.Generator) -> list[str]:
+    """``rl_prompts mixed``: a prompt per env, one per group of ``group`` envs (an initial state's rollouts), the
+    pool dealt over the groups in fresh random orders, so that every prompt holds ``floor`` or ``ceil`` of
+    (groups / prompts) of them."""
+    groups = -(-envs // group)
+    order = np.concatenate([rng.permutation(len(pool)) for _ in range(-(-groups // len(pool)))])[:groups]
+    return [pool[order[j // group]] for j in range(envs)]
 
 
 def _ratchet_refusal(cfg: TrainConfig) -> str:

@@ -26,15 +26,6 @@ def owned_envs(total: int, envs_per_task: int, unit: int, rank: int, world: int)
     return [i for i in range(total) if (i // unit) % world == rank]
 
 
-def mixed_prompts(pool: list[str], envs: int, group: int, rng: np.random.Generator) -> list[str]:
-    """``rl_prompts mixed``: a prompt per env, one per group of ``group`` envs (an initial state's rollouts), the
-    pool dealt over the groups in fresh random orders, so that every prompt holds ``floor`` or ``ceil`` of
-    (groups / prompts) of them."""
-    groups = -(-envs // group)
-    order = np.concatenate([rng.permutation(len(pool)) for _ in range(-(-groups // len(pool)))])[:groups]
-    return [pool[order[j // group]] for j in range(envs)]
-
-
 class PromptSchedule:
     """The prompt plan of every iteration: per task its training prompt pool, its instructions, its teacher prompt
     p_T (the specific instruction), the auto teacher's ``selector`` (``teacher_selection`` auto) and the run's
