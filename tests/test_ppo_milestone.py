@@ -131,3 +131,12 @@ def test_report_only_pools_a_control_run_at_fewer_seeds_over_its_own_seeds(tmp_p
     assert s["seeds_vs_control"] == {"constant": [0]}
     assert s["gain_vs_control"]["constant"] == pytest.approx(50.0)  # seed 0's 0.5 against 0.0, not the pooled 0.45
     assert "MISS 1 seed(s) pooled" in done.stdout
+
+
+def test_drift_ratios_undo_the_cap_on_both_drift_and_update():
+    logs = [
+        {"iteration": 0, "drift": 0.0, "update_norm/expert": 0.0},  # the warm-up: no actor update
+        {"iteration": 1, "drift": 2e-4, "update_norm/expert": 0.02},
+        {"iteration": 2, "drift": 3e-4, "drift_uncapped": 1.2e-2, "drift_cap_factor": 0.1, "update_norm/expert": 2e-3},
+    ]
+    assert ppo_milestone.drift_ratios(logs) == pytest.approx([0.5, 30.0], rel=1e-9)  # capped: 3e-4 / 2e-3^2 = 75

@@ -19,6 +19,18 @@ def rollout_success(eval_dir: Path) -> list[float]:
     ]  # rollout success of the iteration (every env rolls out that iteration's prompt)
 
 
+def drift_ratios(records: list[dict]) -> list[float]:
+    """Per iteration with an actor update, drift / |update|^2, both before the drift cap (the capped update norm is
+    the uncapped one times the cap's factor)."""
+    out = []
+    for r in records:
+        norm = r.get("update_norm/expert", 0.0) / r.get("drift_cap_factor", 1.0)
+        drift = r.get("drift_uncapped", r.get("drift", 0.0))
+        if norm > 0 and drift > 0:
+            out.append(drift / norm**2)
+    return out
+
+
 def evaluated_run(eval_dir: Path, iterations: int) -> bool:
     """Whether a run was trained to its end and evaluated: its training log is copied beside the evaluation
     only after the evaluation is complete."""
