@@ -81,6 +81,12 @@ def main() -> None:
         help="an update moving the probe's Euler chunk by more than this is scaled back (0: none)",
     )
     ap.add_argument(
+        "--probe-per-cell",
+        type=int,
+        default=CPU_TRAIN.diagnostics.probe_per_cell,
+        help="observations of the drift probe (the drift controller's and the cap's measure)",
+    )
+    ap.add_argument(
         "--value-crossfit",
         action="store_true",
         help="ppo: GAE's values from the value head fitted on the other half of the batch's groups (needs --value-fit-steps)",
@@ -198,6 +204,7 @@ def main() -> None:
             value_fit_steps=a.value_fit_steps,
             value_crossfit=a.value_crossfit,
             drift_cap=a.drift_cap,
+            probe_per_cell=a.probe_per_cell,
             rollout_waves=a.rollout_waves,
             logp_steps=a.logp_steps,
             rl_objective=a.rl_objective,
@@ -248,7 +255,8 @@ def main() -> None:
         f"{', uniform groups dropped' if a.drop_uniform_groups else ''}, value warm-up {a.value_warmup}"
         f"{f', critic fit {a.value_fit_steps} steps' if a.value_fit_steps else ''}"
         f"{' (cross-fitted in the batch)' if a.value_crossfit else ''}"
-        f"{f', drift cap {a.drift_cap:g}' if a.drift_cap else ''}, "
+        f"{f', drift cap {a.drift_cap:g}' if a.drift_cap else ''}"
+        f"{f', probe of {a.probe_per_cell}' if a.probe_per_cell != CPU_TRAIN.diagnostics.probe_per_cell else ''}, "
         f"grasp bonus {a.grasp_bonus:g}, noisy chunks {a.noisy_chunks or 'all'}{', x_1 shared in a group' if a.shared_noise else ''}, nu {a.noise_level:g}), "
         f"ratio {a.rl_objective}{f' ({a.flow_draws} draws, {a.flow_loss})' if a.rl_objective == 'flow' else ''} over {a.logp_steps} steps, "
         f"{a.actor_advantages} advantages, {a.actor_weighting} weighting, "
