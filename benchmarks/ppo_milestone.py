@@ -264,7 +264,11 @@ def main() -> None:
         f"anchor {a.anchor:g}, {'expert only' if a.expert_only else 'LoRA + expert'}, seeds {a.seeds}"
     )
     curves = {
-        c: {seed: rollout_success(root / "eval" / f"s{seed}" / c) for seed in a.seeds if trained(root, seed, c)}
+        c: {
+            seed: rollout_success(root / "eval" / f"s{seed}" / c)
+            for seed in a.seeds
+            if evaluated_run(root / "eval" / f"s{seed}" / c, 1)
+        }
         for c in controls
     }  # read once: tables and plot (a control trained at some seeds only, e.g. added later: those)
     for name in [
@@ -314,11 +318,6 @@ def main() -> None:
         a.rollout_sampler,
         reference,
     )
-
-
-def trained(root: Path, seed: int, control: str) -> bool:
-    """Whether the run (seed, control) was trained and evaluated: its training log travels with its evaluation."""
-    return (root / "eval" / f"s{seed}" / control / "train_metrics.jsonl").exists()
 
 
 def table(

@@ -26,6 +26,17 @@ def owned_envs(total: int, envs_per_task: int, unit: int, rank: int, world: int)
     return [i for i in range(total) if (i // unit) % world == rank]
 
 
+def prompt_tallies(raw: Rollout, plans: list[EnvPlan], task: int, prompts: list[str]) -> torch.Tensor:
+    """``(len(prompts), 2)``: per prompt, the successes and episodes of task ``task``'s envs that rolled it out this
+    iteration, summed over every rank (an env under another prompt is not counted)."""
+    at = {text: i for i, text in enumerate(prompts)}
+    counts = torch.zeros(len(prompts), 2)
+    for i, p in enumerate(plans):
+        if p.task == task and p.prompt in at:
+            counts[at[p.prompt]] += torch.tensor([float(raw.success[i]), 1.0])
+    return all_reduce_sum(counts)
+
+
 class PromptSchedule:
     """The prompt plan of every iteration: per task its training prompt pool, its instructions, its teacher prompt
     p_T (the specific instruction), the auto teacher's ``selector`` (``teacher_selection`` auto) and the run's
@@ -93,12 +104,19 @@ class PromptSchedule:
         sel = self.selector
         for k, task in enumerate(self.cfg.tasks):
             cands = sel.tasks[task].candidates
-            counts = torch.zeros(len(cands), 2)
-            for i, p in enumerate(plans):
-                if p.task == k and p.prompt in cands:
-                    counts[cands.index(p.prompt)] += torch.tensor([float(raw.success[i]), 1.0])
-            counts = all_reduce_sum(counts)
+            counts = prompt_tallies(raw, plans, k, cands)
             sel.observe(task, iteration, {c: (float(h), int(n)) for c, (h, n) in zip(cands, counts.tolist()) if n})
+
+    def prompt_success(self, raw: Rollout, plans: list[EnvPlan]) -> dict[str, dict[str, list[int]]]:
+        """Per task and training prompt rolled out, ``[successes, episodes]`` of this iteration over every rank
+        (``rl_prompts mixed``'s log)."""
+        out: dict[str, dict[str, list[int]]] = {}
+        for k, task in enumerate(self.cfg.tasks):
+            pool = [p.text for p in self.prompt_sets[task].train]
+            for text, (hits, n) in zip(pool, prompt_tallies(raw, plans, k, pool).tolist()):
+                if n:
+                    out.setdefault(task, {})[text] = [int(hits), int(n)]
+        return out
 
     def state_dict(self) -> dict:
         return {

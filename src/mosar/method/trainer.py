@@ -424,21 +424,6 @@ class Trainer:
             self.flow_old_losses(batch)
         return batch
 
-    def prompt_success(self, raw: Rollout, plans: list[EnvPlan]) -> dict[str, dict[str, list[int]]]:
-        """Per task and training prompt, ``[successes, episodes]`` of this iteration's rollouts over every rank."""
-        pools = {k: [p.text for p in self.schedule.prompt_sets[t].train] for k, t in enumerate(self.cfg.tasks)}
-        keys = [(k, text) for k, pool in pools.items() for text in pool]
-        at = {key: i for i, key in enumerate(keys)}
-        counts = torch.zeros(len(keys), 2)
-        for i, p in enumerate(plans):
-            counts[at[(p.task, p.prompt)]] += torch.tensor([float(raw.success[i]), 1.0])
-        counts = all_reduce_sum(counts)
-        out: dict[str, dict[str, list[int]]] = {}
-        for (k, text), (hits, n) in zip(keys, counts.tolist()):
-            if n:
-                out.setdefault(self.cfg.tasks[k], {})[text] = [int(hits), int(n)]
-        return out
-
     def cap_drift(self, before: dict, groups: dict) -> dict:
         """drift_cap: the iteration's update scaled back toward ``before`` (the value head left as it is) while the
         probe's drift since the last iteration exceeds the cap, by sqrt(cap / drift) (the drift grows as the step's
@@ -840,7 +825,7 @@ class Trainer:
                 )
             metrics[f"{task}/w"] = weights[k]
         if self.method.mixes_prompts:  # every prompt in every wave: its rollout success, over every rank
-            metrics["rl_prompt_success"] = self.prompt_success(raw, plans)
+            metrics["rl_prompt_success"] = self.schedule.prompt_success(raw, plans)
         elif self.method.reports_rl_prompt:  # the one prompt each task rolled out (--rl-prompts train draws one each)
             n = len(plans) // cfg.rollout.rollout_waves
             if cfg.rollout.rollout_waves == 1:
