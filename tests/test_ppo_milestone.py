@@ -140,3 +140,30 @@ def test_drift_ratios_undo_the_cap_on_both_drift_and_update():
         {"iteration": 2, "drift": 3e-4, "drift_uncapped": 1.2e-2, "drift_cap_factor": 0.1, "update_norm/expert": 2e-3},
     ]
     assert ppo_milestone.drift_ratios(logs) == pytest.approx([0.5, 30.0], rel=1e-9)  # capped: 3e-4 / 2e-3^2 = 75
+
+
+def test_update_totals_are_the_path_length_and_the_random_walk_distance():
+    logs = [{"iteration": 0}, {"iteration": 1, "update_norm/expert": 3.0}, {"iteration": 2, "update_norm/expert": 4.0}]
+    path, walk = ppo_milestone.update_totals(logs)
+    assert path == pytest.approx(7.0, rel=1e-9) and walk == pytest.approx(5.0, rel=1e-9)  # 3 + 4 and |(3, 4)|
+
+
+def test_step_vs_gain_pairs_each_run_with_the_base_and_ranks_gain_against_path_length(tmp_path):
+    ev = tmp_path / "eval"
+    _evaluation(ev / "base", [1] * 10 + [0] * 30)
+    runs = []
+    for s, (norm, wins) in enumerate([(0.01, 22), (0.02, 16), (0.04, 4)]):  # the longer the path, the lower the gain
+        d = ev / f"s{s}" / "none"
+        _evaluation(d, [1] * wins + [0] * (40 - wins))
+        log = [{"iteration": i, "update_norm/expert": norm} for i in range(3)]
+        (d / "train_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+        runs.append(str(d))
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "step_vs_gain.py"
+    done = subprocess.run([sys.executable, str(script), *runs], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    assert "0.030" in lines[1] and "+30.0" in lines[1]  # 3 x 0.01; 22 / 40 against 10 / 40
+    assert "-15.0" in lines[3]
+    assert "-1.00" in lines[-1]
+    missing = subprocess.run([sys.executable, str(script), str(tmp_path / "nope")], capture_output=True, text=True)
+    assert missing.returncode != 0 and "nope" in missing.stderr

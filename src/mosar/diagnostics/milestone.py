@@ -31,6 +31,14 @@ def drift_ratios(records: list[dict]) -> list[float]:
     return out
 
 
+def update_totals(records: list[dict]) -> tuple[float, float]:
+    """How far a run's actor moved in parameter space: the sum of its updates' norms ``sum_i |u_i|`` (the path
+    length, which a consistent signal adds up along) and the root of their squares ``sqrt(sum_i |u_i|^2)`` (the
+    distance independent noise random-walks), both of the action expert's update as applied (after any cap)."""
+    norms = np.array([r.get("update_norm/expert", 0.0) for r in records], dtype=np.float64)
+    return float(norms.sum()), float(np.sqrt((norms**2).sum()))
+
+
 def evaluated_run(eval_dir: Path, iterations: int) -> bool:
     """Whether a run was trained to its end and evaluated: its training log is copied beside the evaluation
     only after the evaluation is complete."""
