@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mosar.eval.stats import PairedComparison
@@ -148,22 +149,37 @@ def test_update_totals_are_the_path_length_and_the_random_walk_distance():
     assert path == pytest.approx(7.0, rel=1e-9) and walk == pytest.approx(5.0, rel=1e-9)  # 3 + 4 and |(3, 4)|
 
 
+def _trained_run(d, wins: int, norms: list[float]) -> str:
+    _evaluation(d, [1] * wins + [0] * (40 - wins))
+    log = [{"iteration": i, "update_norm/expert": n} for i, n in enumerate(norms)]
+    (d / "train_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+    return str(d)
+
+
 def test_step_vs_gain_pairs_each_run_with_the_base_and_ranks_gain_against_path_length(tmp_path):
     ev = tmp_path / "eval"
     _evaluation(ev / "base", [1] * 10 + [0] * 30)
-    runs = []
-    for s, (norm, wins) in enumerate([(0.01, 22), (0.02, 16), (0.04, 4)]):  # the longer the path, the lower the gain
-        d = ev / f"s{s}" / "none"
-        _evaluation(d, [1] * wins + [0] * (40 - wins))
-        log = [{"iteration": i, "update_norm/expert": norm} for i in range(3)]
-        (d / "train_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
-        runs.append(str(d))
+    runs = [  # gain falls with the path length (0.03, 0.05, 0.08), not with the random walk (0.017, 0.05, 0.028)
+        _trained_run(ev / "s0" / "none", 22, [0.01] * 3),
+        _trained_run(ev / "s1" / "none", 16, [0.05]),
+        _trained_run(ev / "s2" / "none", 4, [0.01] * 8),
+    ]
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "step_vs_gain.py"
-    done = subprocess.run([sys.executable, str(script), *runs], capture_output=True, text=True, timeout=300)
+    run = lambda *args: subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)  # noqa: E731
+    done = run(*runs)
     assert done.returncode == 0, done.stderr[-2000:]
     lines = done.stdout.splitlines()
-    assert "0.030" in lines[1] and "+30.0" in lines[1]  # 3 x 0.01; 22 / 40 against 10 / 40
-    assert "-15.0" in lines[3]
-    assert "-1.00" in lines[-1]
-    missing = subprocess.run([sys.executable, str(script), str(tmp_path / "nope")], capture_output=True, text=True)
+    diff = np.array([0.0] * 10 + [1.0] * 12 + [0.0] * 18)  # run s0 against the base, per paired episode
+    t = diff.mean() / (diff.std(ddof=1) / np.sqrt(len(diff)))
+    assert lines[1].split()[1:] == ["3", "0.030", "0.0173", "+30.0", f"{t:.2f}", "40"]
+    assert lines[2].split()[1:5] == ["1", "0.050", "0.0500", "+15.0"]
+    assert lines[3].split()[1:5] == ["8", "0.080", "0.0283", "-15.0"]
+    assert "-1.00 (exact permutation p 0.333" in lines[-1]  # 2 of the 3! pairings reach |rho| = 1
+    assert "need" in run(*runs[:2]).stdout.splitlines()[-1]  # two runs: no correlation claimed
+    missing = run(str(tmp_path / "nope"))
     assert missing.returncode != 0 and "nope" in missing.stderr
+    _evaluation(tmp_path / "short" / "eval" / "base", [1] * 10 + [0] * 20)  # 30 episodes against the run's 40
+    unpaired = run(runs[0], "--base", str(tmp_path / "short" / "eval" / "base"))
+    assert unpaired.returncode != 0 and "not a paired evaluation" in unpaired.stderr
+    other = run(runs[0], "--protocol", "unseen")
+    assert other.returncode != 0 and "no 'unseen' episodes" in other.stderr
