@@ -44,12 +44,12 @@ from mosar.diagnostics.options import add_choice_arg, add_exploration_args, expl
 from mosar.method.trainer import train_to_end  # noqa: E402
 from mosar.diagnostics.milestone import (  # noqa: E402
     base_on_iteration_prompts,
-    episode_rates,
     evaluated_run,
     milestone_summary,
     milestone_verdict,
     pooled,
     prompt_trend,
+    protocol_rates,
     rollout_success,
 )
 
@@ -331,9 +331,8 @@ def table(
     """Each run's evaluation against the base's (paired per episode, pooled over its ``seeds``) and the true run's
     against each control (pooled over the control's seeds, the true run's at those same seeds); returns the true
     run's comparisons (with the base, with each control)."""
-    rows = lambda d: [r for r in read_episodes(d / "episodes.csv") if r["protocol"] == protocol]
-    b = episode_rates(rows(ev / "base"))
-    rates = {(s, c): episode_rates(rows(ev / f"s{s}" / c)) for c in controls for s in seeds[c]}
+    b = protocol_rates(ev / "base", protocol)
+    rates = {(s, c): protocol_rates(ev / f"s{s}" / c, protocol) for c in controls for s in seeds[c]}
     runs = {c: pooled([rates[s, c] for s in seeds[c]]) for c in controls}
     vs_base = {c: compare(b, runs[c]) for c in controls}
     vs_controls = {

@@ -19,19 +19,9 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import permutation_test, spearmanr
 
-from mosar.diagnostics.milestone import episode_rates, update_totals
+from mosar.diagnostics.milestone import protocol_rates, update_totals
 from mosar.eval.stats import compare
-from mosar.eval.summary import read_episodes
 from mosar.io import read_metrics
-
-
-def protocol_rates(csv: Path, protocol: str) -> dict[tuple, float]:
-    """Per-episode success of one protocol's rows; a file without any names the protocols it has."""
-    rows = read_episodes(csv)
-    chosen = [r for r in rows if r["protocol"] == protocol]
-    if not chosen:
-        raise SystemExit(f"{csv} has no {protocol!r} episodes (it has {sorted({r['protocol'] for r in rows})})")
-    return episode_rates(chosen)
 
 
 def main() -> None:
@@ -49,10 +39,14 @@ def main() -> None:
             if not need.exists():
                 raise SystemExit(f"{need} is missing: every run needs its episodes, its training log and a base")
     print(f"{'run':<58} {'iters':>5} {'sum|u|':>7} {'rms-walk':>8} {'gain':>6} {'t':>6} {'pairs':>5}")
+    try:  # each base read once (the runs of one study share it)
+        base_rates = {base: protocol_rates(base, a.protocol) for base in set(bases)}
+        run_rates = [protocol_rates(run, a.protocol) for run in runs]
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     lengths, gains = [], []
-    for run, base in zip(runs, bases):
-        b = protocol_rates(base / "episodes.csv", a.protocol)
-        x = protocol_rates(run / "episodes.csv", a.protocol)
+    for run, base, x in zip(runs, bases, run_rates):
+        b = base_rates[base]
         if set(b) != set(x):
             raise SystemExit(
                 f"{run} and {base} do not hold the same {a.protocol} episodes ({len(x)} against {len(b)}, "

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from mosar.eval.stats import PairedComparison
+from mosar.eval.summary import read_episodes
 from mosar.io import read_metrics
 
 
@@ -92,6 +93,16 @@ def base_on_iteration_prompts(eval_dir: Path, base_rows: list[dict]) -> list[flo
 def episode_rates(rows: list[dict]) -> dict[tuple, float]:
     """Success per episode (task, prompt, seed, layout)."""
     return {(r["task"], r["prompt"], r["seed"], r["layout"]): float(r["success"]) for r in rows}
+
+
+def protocol_rates(eval_dir: Path, protocol: str) -> dict[tuple, float]:
+    """Success per episode of one protocol's rows in ``eval_dir/episodes.csv``; a file without any is an error
+    naming the protocols it has."""
+    rows = read_episodes(eval_dir / "episodes.csv")
+    chosen = [r for r in rows if r["protocol"] == protocol]
+    if not chosen:
+        raise ValueError(f"{eval_dir} has no {protocol!r} episodes (it has {sorted({r['protocol'] for r in rows})})")
+    return episode_rates(chosen)
 
 
 def pooled(rates_by_seed: list[dict[tuple, float]]) -> dict[tuple, float]:
