@@ -16,6 +16,7 @@ from mosar.method.checkpointing import check_same_config
 from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, flat_config
 from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
+from mosar.policy.checkpoint import write_checksums
 
 
 @pytest.fixture()
@@ -321,3 +322,19 @@ def test_a_checkpoint_written_before_the_groups_or_with_opsd_teacher_resumes(tmp
     check_same_config(tmp_path, SMOKE_TRAIN, flat)  # the same settings, saved flat: resumes
     with pytest.raises(ValueError, match=r"differs in \['clip_eps'\]"):
         check_same_config(tmp_path, SMOKE_TRAIN, {**flat, "clip_eps": 0.3})
+
+
+def test_a_run_resumes_from_the_same_base_at_another_path_but_not_from_other_weights(tmp_path):
+    """A run's config stores its starting checkpoint's absolute path: the same files elsewhere (another checkout)
+    resume, a checkpoint whose files differ is refused by name."""
+    a, b, c = (tmp_path / n for n in ("a", "b", "c"))
+    for d, weights in ((a, b"w"), (b, b"w"), (c, b"v")):
+        d.mkdir()
+        (d / "model.safetensors").write_bytes(weights)
+        write_checksums(d)
+    saved = {**flat_config(SMOKE_TRAIN.to_dict()), "checkpoint": str(a)}
+    check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(b)), saved)
+    with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):
+        check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(c)), saved)
+    with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):  # no checksums to compare: by path
+        check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(tmp_path / "missing")), saved)

@@ -23,6 +23,7 @@ from mosar.io import metrics_line, read_metrics_lines, write_text_atomic
 from mosar.method.config import TrainConfig, flat_config
 from mosar.method.dist import barrier
 from mosar.policy.checkpoint import (
+    CHECKSUMS,
     CorruptCheckpoint,
     read_pointer,
     read_weights,
@@ -82,11 +83,23 @@ FREE_ON_RESUME = ("resume", "workers", "threads", "iterations", "env_backend", "
 """Config fields a resumed run may change (a run directory may be moved, a run extended)."""
 
 
+def same_checkpoint(a: str | Path, b: str | Path) -> bool:
+    """Whether two checkpoint paths name the same weights: the same path, or two directories whose checksums.json
+    (SHA-256 of every file) are identical, as one packaged base is in two checkouts or virtual environments."""
+    if str(a) == str(b):
+        return True
+    sums = [Path(p) / CHECKSUMS for p in (a, b)]
+    return all(s.is_file() for s in sums) and json.loads(sums[0].read_text()) == json.loads(sums[1].read_text())
+
+
 def check_same_config(out: Path, cfg: TrainConfig, saved: dict) -> None:
-    """Refuse to resume a run written with another configuration (a field added later had its default then)."""
+    """Refuse to resume a run written with another configuration (a field added later had its default then). The
+    starting checkpoint is compared by content (``same_checkpoint``), so a run resumes from another checkout."""
     free = dict.fromkeys(FREE_ON_RESUME)
     mine = flat_config(cfg.to_dict()) | free
     theirs = flat_config(TrainConfig().to_dict()) | flat_config(saved) | free
+    if same_checkpoint(mine["checkpoint"], theirs["checkpoint"]):
+        theirs["checkpoint"] = mine["checkpoint"]
     if mine != theirs:
         diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
         raise ValueError(
