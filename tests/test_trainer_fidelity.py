@@ -2,6 +2,7 @@
 broken on purpose (teacher prompt, Eq. 9's normalisation, the controller, the shared-optimizer
 rate, GRPO's advantage, OPSD-M's ties, the env roles)."""
 
+import shutil
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,7 +17,7 @@ from mosar.method.checkpointing import check_same_config
 from mosar.method.config import CPU_TRAIN, SMOKE_TRAIN, flat_config
 from mosar.rl.advantages import grpo_advantages
 from mosar.rl.schedule import controller_update, cosine_factor
-from mosar.policy.checkpoint import write_checksums
+from mosar.policy.checkpoint import policy_fingerprint, resolve_checkpoint
 
 
 @pytest.fixture()
@@ -325,16 +326,25 @@ def test_a_checkpoint_written_before_the_groups_or_with_opsd_teacher_resumes(tmp
 
 
 def test_a_run_resumes_from_the_same_base_at_another_path_but_not_from_other_weights(tmp_path):
-    """A run's config stores its starting checkpoint's absolute path: the same files elsewhere (another checkout)
-    resume, a checkpoint whose files differ is refused by name."""
+    """A run's config stores its starting checkpoint as given (a path or a packaged name): with the fingerprint the
+    run recorded at its start, the same policy at another path or under a name resumes and other weights are refused
+    (even at the same path); a run that recorded none is compared by the two checkpoints' contents today."""
+    base = resolve_checkpoint("base")
     a, b, c = (tmp_path / n for n in ("a", "b", "c"))
-    for d, weights in ((a, b"w"), (b, b"w"), (c, b"v")):
-        d.mkdir()
-        (d / "model.safetensors").write_bytes(weights)
-        write_checksums(d)
+    for d in (a, b, c):
+        shutil.copytree(base, d)
+    (c / "config.json").write_text((c / "config.json").read_text().replace("}", ', "unused": 1}', 1))
+    fa, fc = policy_fingerprint(a), policy_fingerprint(c)
+    assert fa == policy_fingerprint(b) == policy_fingerprint(base) != fc
     saved = {**flat_config(SMOKE_TRAIN.to_dict()), "checkpoint": str(a)}
-    check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(b)), saved)
+    for other in (b, "base"):
+        check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(other)), saved, fa, fa)
+    with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):  # the same path, other weights now
+        check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(a)), saved, fc, fa)
+    check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint="base"), saved)  # none recorded: by contents
     with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):
         check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(c)), saved)
-    with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):  # no checksums to compare: by path
-        check_same_config(tmp_path, SMOKE_TRAIN.override(checkpoint=str(tmp_path / "missing")), saved)
+    with pytest.raises(ValueError, match=r"differs in \['checkpoint'\]"):  # the start's files are gone
+        check_same_config(
+            tmp_path, SMOKE_TRAIN.override(checkpoint="base"), {**saved, "checkpoint": str(tmp_path / "x")}
+        )

@@ -23,10 +23,11 @@ from mosar.io import metrics_line, read_metrics_lines, write_text_atomic
 from mosar.method.config import TrainConfig, flat_config
 from mosar.method.dist import barrier
 from mosar.policy.checkpoint import (
-    CHECKSUMS,
     CorruptCheckpoint,
+    policy_fingerprint,
     read_pointer,
     read_weights,
+    resolve_checkpoint,
     save_policy,
     verify_checkpoint,
     write_checksums,
@@ -84,22 +85,30 @@ FREE_ON_RESUME = ("resume", "workers", "threads", "iterations", "env_backend", "
 
 
 def same_checkpoint(a: str | Path, b: str | Path) -> bool:
-    """Whether two checkpoint paths name the same weights: the same path, or two directories whose checksums.json
-    (SHA-256 of every file) are identical, as one packaged base is in two checkouts or virtual environments."""
-    if str(a) == str(b):
-        return True
-    sums = [Path(p) / CHECKSUMS for p in (a, b)]
-    return all(s.is_file() for s in sums) and json.loads(sums[0].read_text()) == json.loads(sums[1].read_text())
+    """Whether two checkpoints as given (paths, run directories or packaged names) hold the same policy today: the
+    same policy fingerprint (weights and config), as one packaged base has in two checkouts. For runs saved before
+    the starting policy's fingerprint was recorded; one that cannot be read counts as different."""
+    try:
+        return policy_fingerprint(resolve_checkpoint(str(a))) == policy_fingerprint(resolve_checkpoint(str(b)))
+    except (OSError, CorruptCheckpoint):
+        return False
 
 
-def check_same_config(out: Path, cfg: TrainConfig, saved: dict) -> None:
+def check_same_config(
+    out: Path, cfg: TrainConfig, saved: dict, fingerprint: str | None = None, saved_fingerprint: str | None = None
+) -> None:
     """Refuse to resume a run written with another configuration (a field added later had its default then). The
-    starting checkpoint is compared by content (``same_checkpoint``), so a run resumes from another checkout."""
+    starting checkpoint is compared by what it holds, not by its path, so a run resumes from another checkout: by the
+    policy fingerprint the run recorded when it started (``saved_fingerprint``, against today's ``fingerprint``), or,
+    for a run that recorded none, by the two paths' contents today (``same_checkpoint``)."""
     free = dict.fromkeys(FREE_ON_RESUME)
     mine = flat_config(cfg.to_dict()) | free
     theirs = flat_config(TrainConfig().to_dict()) | flat_config(saved) | free
-    if same_checkpoint(mine["checkpoint"], theirs["checkpoint"]):
-        theirs["checkpoint"] = mine["checkpoint"]
+    if saved_fingerprint is not None and fingerprint is not None:
+        same = saved_fingerprint == fingerprint
+    else:
+        same = same_checkpoint(mine["checkpoint"], theirs["checkpoint"])
+    theirs["checkpoint"] = mine["checkpoint"] if same else f"{theirs['checkpoint']} (other weights)"
     if mine != theirs:
         diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
         raise ValueError(

@@ -46,7 +46,7 @@ from mosar.method.drift import Probe, shrink_update, snapshot, update_norms
 from mosar.method.gate import TaskGate
 from mosar.method.optim import Optimizers, clipped_step, rms_gradient, set_lr
 from mosar.io import exclusive_dir
-from mosar.policy.checkpoint import load_matching_state
+from mosar.policy.checkpoint import load_matching_state, policy_fingerprint, resolve_checkpoint
 from mosar.policy.device import autocast, resolve_device, to_device
 from mosar.policy.interface import Prefix, sample_actions_hybrid
 from mosar.rl.advantages import (
@@ -88,6 +88,7 @@ class Trainer:
         self.out = check_writable_dir(cfg.out) if self.rank == 0 else Path(cfg.out)  # before any slow start-up
         self.device = resolve_device(cfg.infra.device)  # an unusable device fails here, before any rollout
         self.policy = load_policy(cfg.checkpoint).to(self.device)
+        self.base_fingerprint = policy_fingerprint(resolve_checkpoint(cfg.checkpoint))  # resume checks it
         self.policy.set_mode("posttrain")
         for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
             for p in self.policy.parameter_groups()[g]:
@@ -886,6 +887,7 @@ class Trainer:
             "gen": self.gen.get_state(),
             **self.schedule.state_dict(),  # np_rng, selector
             "config": self.cfg.to_dict(),
+            "base_fingerprint": self.base_fingerprint,
             "probe": self.probe.state_dict() if self.probe is not None else None,
             "metrics": metrics,
             "held_teacher": self.held_teacher.state_dict() if self.held_teacher is not None else None,
@@ -928,7 +930,9 @@ class Trainer:
         if found is None:
             return False
         d, state, weights = found
-        check_same_config(self.out, self.cfg, state["config"])  # before anything is read into this run
+        check_same_config(  # before anything is read into this run
+            self.out, self.cfg, state["config"], self.base_fingerprint, state.get("base_fingerprint")
+        )
         load_matching_state(self.policy, weights, d)  # a renamed or missing tensor is refused, not skipped
         self.load_state_dict(state, self.run_dir.rank_state(d))
         return True

@@ -46,6 +46,13 @@ def write_checksums(directory: str | Path, names: list[str] | None = None) -> No
     _atomic_bytes(d / CHECKSUMS, json.dumps({n: sha256_file(d / n) for n in names}, indent=1).encode())
 
 
+def policy_fingerprint(directory: str | Path) -> str:
+    """SHA-256 over the files that define a policy (its weights and config; not meta.json, which carries the time
+    it was saved): the same policy copied to another checkout or virtual environment has the same fingerprint."""
+    d = Path(directory)
+    return hashlib.sha256("".join(f"{n}:{sha256_file(d / n)}\n" for n in (CONFIG, WEIGHTS)).encode()).hexdigest()
+
+
 def verify_checkpoint(directory: str | Path) -> None:
     """Raise ``CorruptCheckpoint`` naming the first file that is missing or whose hash differs from
     checksums.json. A directory without checksums.json (written before they existed) passes."""
