@@ -104,13 +104,14 @@ def check_same_config(
     free = dict.fromkeys(FREE_ON_RESUME)
     mine = flat_config(cfg.to_dict()) | free
     theirs = flat_config(TrainConfig().to_dict()) | flat_config(saved) | free
+    start, mine_start = theirs.pop("checkpoint"), mine.pop("checkpoint")  # compared by content, below
     if saved_fingerprint is not None and fingerprint is not None:
         same = saved_fingerprint == fingerprint
     else:
-        same = same_checkpoint(mine["checkpoint"], theirs["checkpoint"])
-    theirs["checkpoint"] = mine["checkpoint"] if same else f"{theirs['checkpoint']} (other weights)"
-    if mine != theirs:
-        diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
+        same = same_checkpoint(mine_start, start)
+    differ = {k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k)}
+    diff = sorted(differ if same else differ | {"checkpoint"})
+    if diff:
         raise ValueError(
             f"cannot resume {out}: its checkpoint was written with another configuration (differs in {diff})"
         )

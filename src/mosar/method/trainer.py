@@ -87,15 +87,16 @@ class Trainer:
             torch.set_num_threads(cfg.infra.threads)
         self.out = check_writable_dir(cfg.out) if self.rank == 0 else Path(cfg.out)  # before any slow start-up
         self.device = resolve_device(cfg.infra.device)  # an unusable device fails here, before any rollout
-        self.policy = load_policy(cfg.checkpoint).to(self.device)
-        self.base_fingerprint = policy_fingerprint(resolve_checkpoint(cfg.checkpoint))  # resume checks it
+        start = resolve_checkpoint(cfg.checkpoint)  # a packaged name or a run directory, resolved once
+        self.policy = load_policy(start).to(self.device)
+        self.base_fingerprint = policy_fingerprint(start)  # resume checks it
         self.policy.set_mode("posttrain")
         for g in cfg.freeze:  # e.g. the prefix transformer: Table A1 adapts the VLM body by LoRA only
             for p in self.policy.parameter_groups()[g]:
                 p.requires_grad_(False)
         self.reference = None  # the frozen base: the OPSD teacher, and the RL step's anchor (rl_anchor > 0)
         if cfg.frozen_teacher or cfg.rl.rl_anchor > 0:
-            self.reference = load_policy(cfg.checkpoint).to(self.device)
+            self.reference = load_policy(start).to(self.device)
             self.reference.requires_grad_(False)
             self.reference.eval()
         self.frozen_teacher = self.reference if cfg.frozen_teacher else None
