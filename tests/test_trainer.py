@@ -203,3 +203,26 @@ def test_every_run_label_builds_at_every_size(size):
     for label in RUN_LABELS:
         cfg = train_preset(f"{size}:{label}")
         assert (cfg.method, cfg.ablation) == RUN_LABELS[label][:2]
+
+
+@pytest.mark.parametrize("label", ["ppo-climb", "grpo-climb", "mosar-climb"])
+def test_the_climbing_rl_labels_train_at_smoke_size(tiny_base, tmp_path, label):
+    """The milestone's RL setting inside each study method (issue 43 part 4) runs end to end: several rollout
+    waves into one update, the flow ratio over Euler rollouts, the critic fitted (PPO, MOSAR), the drift cap; its
+    RL step leaves the language LoRA where it was (PPO / GRPO: nothing else trains it)."""
+    cfg = train_preset(f"smoke:{label}")
+    fit = {"value_fit_steps": 20} if cfg.uses_value else {}
+    cfg = cfg.override(checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, rollout_waves=2, **fit)
+    tr = Trainer(cfg, progress=False)
+    try:
+        lora = {k: v.clone() for k, v in tr.policy.named_parameters() if "lora" in k}
+        (m,) = tr.run()
+        moved = [k for k, v in tr.policy.named_parameters() if "lora" in k and not torch.equal(v, lora[k])]
+    finally:
+        tr.close()
+    assert lora, "the smoke base has no language LoRA to check"
+    assert m["samples"] > 0 and m["eta_R"] > 0
+    if cfg.uses_value:
+        assert "value_fit_explained_variance" in m
+    if label != "mosar-climb":
+        assert moved == []

@@ -642,7 +642,52 @@ VARIANT_LABELS = {
     "mosar-ratchet-teacher": ("mosar", "none", {"teacher": "ratchet"}),
     "mosar-ema-teacher": ("mosar", "none", {"teacher": "ema"}),
 }
-RUN_LABELS = {**PAPER_LABELS, **VARIANT_LABELS}
+
+
+def climb_overrides(method: str, preset: TrainConfig) -> dict:
+    """The milestone's RL setting (issue 43, ``results/ppo_milestone/fpo_critic/sauce``: PPO +11.4 on
+    SauceBottlesCrate's training prompts in 10 iterations, t 4.02) inside a study method at a size preset: the
+    RL step trains the action expert only, its ratio is FPO's flow-matching-loss ratio (4 draws, mean over the
+    chunk) over the executed steps of Euler rollouts, 2 epochs, the drift controller (s up to 10) and a drift
+    cap of 3e-4 for every method; PPO and MOSAR a critic warmed up on the base's rollouts, fitted 1000 steps on
+    each batch, cross-fitted within groups of 8 rollouts of one initial state; PPO / GRPO deal every training
+    prompt on each wave (``rl_prompts mixed``). The update sees ~256 episodes: rollout waves
+    ``ceil(256 / (envs_per_task x tasks))``, at most 4 (the ``cpu`` preset: 4 waves of 16 envs x 4 tasks; the
+    milestone: 2 waves of 128 envs on one task). The RL rate is the milestone's 6e-6 x s; MOSAR's eta_0 with it,
+    its distillation rate kept (distill_lr_scale 0.55 / 3)."""
+    envs = preset.rollout.envs_per_task
+    group = 8 if envs % 8 == 0 else envs // 2
+    waves = min(4, math.ceil(256 / (envs * len(preset.tasks))))
+    common = dict(
+        rl_freeze=("language_lora",),
+        rl_objective="flow",
+        flow_loss="mean",
+        rollout_sampler="euler",
+        logp_steps="executed",
+        epochs=2,
+        controller="drift",
+        drift_target=1e-4,
+        scale_max=10.0,
+        drift_cap=3e-4,
+        probe_per_cell=max(preset.diagnostics.probe_per_cell, 16),
+        rollout_waves=waves,
+        grasp_bonus=0.0,
+    )
+    critic = dict(value_warmup=1, value_fit_steps=1000, value_crossfit=True, rollouts_per_state=group)
+    baseline = dict(baseline_lr=6e-6, baseline_controller=True, rl_prompts="mixed")
+    if method == "ppo":
+        return common | critic | baseline
+    if method == "grpo":
+        return common | baseline | dict(grpo_group_size=group)
+    if method == "mosar":
+        rate = 6e-6 / preset.step.eta_0
+        return common | critic | dict(eta_0=6e-6, distill_lr_scale=preset.distill.distill_lr_scale / rate)
+    raise ValueError(f"no climbing RL setting for method {method!r} (ppo, grpo, mosar)")
+
+
+#: the study's rows on the climbing RL (issue 43, part 4): label -> method; their overrides depend on the size
+CLIMB_LABELS = {"ppo-climb": "ppo", "grpo-climb": "grpo", "mosar-climb": "mosar"}
+RUN_LABELS = {**PAPER_LABELS, **VARIANT_LABELS, **{k: (m, "none", {}) for k, m in CLIMB_LABELS.items()}}
 
 
 def train_preset(name: str) -> TrainConfig:
@@ -656,4 +701,6 @@ def train_preset(name: str) -> TrainConfig:
     if label not in RUN_LABELS:
         raise ValueError(f"unknown run label {label!r}; labels: {', '.join(RUN_LABELS)}")
     method, ablation, overrides = RUN_LABELS[label]
+    if label in CLIMB_LABELS:
+        overrides = climb_overrides(method, PRESETS[size])
     return PRESETS[size].override(method=method, ablation=ablation, **overrides)
