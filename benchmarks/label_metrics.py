@@ -16,7 +16,7 @@ import tempfile
 import time
 from dataclasses import replace
 
-from mosar.method.config import RUN_LABELS, SMOKE_TRAIN
+from mosar.method.config import RUN_LABELS, train_preset
 from mosar.method.trainer import Trainer
 
 #: option combinations outside the labels: the milestone's GRPO, PPO's chunk options, controls
@@ -60,11 +60,10 @@ EXTRA = {
 def configs():
     """(name, config): the smoke preset at 6 iterations (the auto teacher explores for 3) with each label's method,
     ablation and overrides, then ``EXTRA``'s."""
-    for label, (method, ablation, over) in RUN_LABELS.items():
-        yield label, SMOKE_TRAIN.override(iterations=6, method=method, ablation=ablation, **over)
+    for label in RUN_LABELS:
+        yield label, train_preset(f"smoke:{label}").override(iterations=6)
     for name, (label, over) in EXTRA.items():
-        method, ablation, base = RUN_LABELS[label]
-        yield name, SMOKE_TRAIN.override(iterations=6, method=method, ablation=ablation, **base, **over)
+        yield name, train_preset(f"smoke:{label}").override(iterations=6, **over)
 
 
 def clean(m: dict) -> dict:

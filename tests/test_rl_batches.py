@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from mosar.method.config import SMOKE_TRAIN
-from mosar.method.methods import mixed_prompts
+from mosar.envs.suite import get_suite
+from mosar.method.methods import dealt_prompts, mixed_prompts
+from mosar.method.schedule import PromptSchedule
 from mosar.rl.advantages import grpo_advantages, mixed_group_mask, shuffle_within_groups
 
 
@@ -220,3 +222,33 @@ def test_the_constant_control_pulls_every_learned_sample_alike(make, method):
         got[control] = tr.build_batch(raw, plans).actor_adv
     assert torch.equal(got["constant"], torch.ones_like(got["constant"]))
     assert got["none"].std() > 0.1
+
+
+def test_dealt_prompts_take_the_next_cards_of_the_iterations_deck():
+    pool = [f"p{i}" for i in range(10)]
+    deck = [3, 1, 4, 1, 5]
+    assert dealt_prompts(pool, deck, 4, 2) == ["p3", "p3", "p1", "p1"] and deck == [4, 1, 5]
+    with pytest.raises(ValueError, match="holds 3 cards, a wave needs 4"):
+        dealt_prompts(pool, deck, 8, 2)
+
+
+@pytest.mark.parametrize("mode", ["dealt", "mixed"])
+def test_dealt_prompts_spread_an_iterations_groups_over_the_pool_across_its_waves(mode):
+    """``rl_prompts dealt`` with fewer groups per wave than prompts (the study's 16 envs in groups of 8: 2 per wave)
+    still deals the iteration's groups evenly: 4 waves x 2 groups over 10 prompts, no prompt twice; ``mixed``
+    deals each wave afresh, so an iteration repeats some prompt and leaves out others."""
+    task = "SauceBottlesCrate"
+    cfg = SMOKE_TRAIN.override(method="ppo", rl_prompts=mode, rollouts_per_state=2, rollout_waves=4, tasks=(task,))
+    sched = PromptSchedule(cfg, get_suite(cfg.env_suite))
+    pool = {p.text for p in sched.prompt_sets[task].train}
+    distinct = []
+    for it in range(4):
+        waves = [sched.plan(it)[0] for _ in range(cfg.rollout.rollout_waves)]
+        assert all(w[j].prompt == w[j + 1].prompt for w in waves for j in (0, 2)), "a group: one prompt"
+        groups = [w[j].prompt for w in waves for j in (0, 2)]
+        assert set(groups) <= pool
+        distinct.append(len(set(groups)))
+    if mode == "dealt":
+        assert distinct == [8] * 4
+    else:
+        assert min(distinct) < 8

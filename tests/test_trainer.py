@@ -1,13 +1,16 @@
 """The trainer on the real env and a real (tiny, untrained) built-in VLA, smoke preset."""
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
+from pathlib import Path
 
 import pytest
 import torch
 
-from mosar.method.config import PRESETS, RUN_LABELS, SMOKE_TRAIN, TrainConfig, train_preset
+from mosar.method.config import PRESETS, RUN_LABELS, SMOKE_TRAIN, TrainConfig, flat_config, train_preset
 from mosar.method.trainer import NonFiniteLoss, Trainer
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def _cfg(base, tmp_path, **kw):
@@ -205,24 +208,42 @@ def test_every_run_label_builds_at_every_size(size):
         assert (cfg.method, cfg.ablation) == RUN_LABELS[label][:2]
 
 
+def test_ppo_climb_is_the_milestones_setting_but_for_what_the_preset_scales():
+    """``cpu:ppo-climb`` against the committed milestone run's config (results/ppo_milestone/fpo_critic/sauce):
+    every field equal but the ones ``climb_overrides`` scales to the study and says so."""
+    milestone = flat_config(json.loads((RESULTS / "ppo_milestone/fpo_critic/sauce/train_config.json").read_text()))
+    ours = flat_config(json.loads(json.dumps(asdict(train_preset("cpu:ppo-climb")))))
+    scaled = {"checkpoint", "out", "tensorboard", "tasks", "iterations", "envs_per_task", "rollout_waves"}
+    scaled |= {"probe_per_cell", "rl_prompts", "rl_freeze"}  # 16 per cell; dealt over the waves; + prefix (frozen)
+    differ = sorted(k for k in milestone.keys() | ours.keys() if k not in scaled and milestone.get(k) != ours.get(k))
+    assert differ == []
+    assert ours["rl_freeze"] == ["language_lora", "prefix"] and "prefix" in ours["freeze"]
+
+
 @pytest.mark.parametrize("label", ["ppo-climb", "grpo-climb", "mosar-climb"])
 def test_the_climbing_rl_labels_train_at_smoke_size(tiny_base, tmp_path, label):
-    """The milestone's RL setting inside each study method (issue 43 part 4) runs end to end: several rollout
-    waves into one update, the flow ratio over Euler rollouts, the critic fitted (PPO, MOSAR), the drift cap; its
-    RL step leaves the language LoRA where it was (PPO / GRPO: nothing else trains it)."""
+    """The milestone's RL setting inside each study method (issue 43 part 4) runs end to end past the critic's
+    warm-up: several rollout waves into one update, the flow ratio over Euler rollouts, the critic fitted (PPO,
+    MOSAR), the drift cap; under constant advantages (a gradient whatever the smoke episodes' outcomes) its RL
+    step moves the expert and leaves the language LoRA where it was (PPO / GRPO: nothing else trains it)."""
     cfg = train_preset(f"smoke:{label}")
     fit = {"value_fit_steps": 20} if cfg.uses_value else {}
-    cfg = cfg.override(checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=1, rollout_waves=2, **fit)
+    cfg = cfg.override(
+        checkpoint=tiny_base, out=str(tmp_path / "run"), threads=1, iterations=2, rollout_waves=2, **fit
+    ).override(advantage_control="constant")
     tr = Trainer(cfg, progress=False)
     try:
-        lora = {k: v.clone() for k, v in tr.policy.named_parameters() if "lora" in k}
-        (m,) = tr.run()
-        moved = [k for k, v in tr.policy.named_parameters() if "lora" in k and not torch.equal(v, lora[k])]
+        tr.iteration_step()  # PPO / MOSAR: the critic's warm-up
+        groups = tr.policy.parameter_groups()
+        lora, expert = ([p.detach().clone() for p in groups[g]] for g in ("language_lora", "expert"))
+        m = tr.iteration_step()
+        groups = tr.policy.parameter_groups()
+        moved = lambda g, before: any(not torch.equal(a, p) for a, p in zip(before, groups[g]))
+        assert moved("expert", expert), "the RL step trains the action expert"
+        if label != "mosar-climb":
+            assert not moved("language_lora", lora), "the RL step leaves the language LoRA"
     finally:
         tr.close()
-    assert lora, "the smoke base has no language LoRA to check"
-    assert m["samples"] > 0 and m["eta_R"] > 0
+    assert "drift_uncapped" in m and m["eta_R"] > 0
     if cfg.uses_value:
         assert "value_fit_explained_variance" in m
-    if label != "mosar-climb":
-        assert moved == []

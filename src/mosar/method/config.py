@@ -61,9 +61,11 @@ class RolloutConfig:
     """a group's rollouts of one initial state (grpo_group_size with group advantages, else rollouts_per_state >= 2)
     draw the same x_1 at every chunk (common random numbers: their outcomes part by the sampler's stochastic steps
     alone, which the RL step credits; not in the paper)"""
-    rl_prompts: Literal["train", "teacher", "mixed"] = "train"
+    rl_prompts: Literal["train", "teacher", "mixed", "dealt"] = "train"
     """PPO / GRPO prompts: train (one of the task's ten per iteration, App. A.5) | teacher | mixed (every training
-    prompt on an equal share of each wave's groups of one initial state, a fresh deal each wave; not in the paper)"""
+    prompt on an equal share of each wave's groups of one initial state, a fresh deal each wave; not in the paper) |
+    dealt (the same over the iteration's groups, one deal over all its waves: where a wave holds fewer groups than
+    prompts, the iteration still spreads its groups over them evenly; not in the paper)"""
 
     def __post_init__(self) -> None:
         check_choices(self)
@@ -646,21 +648,34 @@ VARIANT_LABELS = {
 
 def climb_overrides(method: str, preset: TrainConfig) -> dict:
     """The milestone's RL setting (issue 43, ``results/ppo_milestone/fpo_critic/sauce``: PPO +11.4 on
-    SauceBottlesCrate's training prompts in 10 iterations, t 4.02) inside a study method at a size preset: the
-    RL step trains the action expert only, its ratio is FPO's flow-matching-loss ratio (4 draws, mean over the
-    chunk) over the executed steps of Euler rollouts, 2 epochs, the drift controller (s up to 10) and a drift
-    cap of 3e-4 for every method; PPO and MOSAR a critic warmed up on the base's rollouts, fitted 1000 steps on
-    each batch, cross-fitted within groups of 8 rollouts of one initial state; PPO / GRPO deal every training
-    prompt on each wave (``rl_prompts mixed``). The update sees ~256 episodes: rollout waves
-    ``ceil(256 / (envs_per_task x tasks))``, at most 4 (the ``cpu`` preset: 4 waves of 16 envs x 4 tasks; the
-    milestone: 2 waves of 128 envs on one task). The RL rate is the milestone's 6e-6 x s; MOSAR's eta_0 with it,
-    its distillation rate kept (distill_lr_scale 0.55 / 3)."""
+    SauceBottlesCrate's training prompts in 10 iterations, t 4.02) inside a study method at a size preset.
+
+    Carried as is: the RL step trains the action expert only (``rl_freeze`` language LoRA and prefix), its ratio is
+    FPO's flow-matching-loss ratio (4 draws, mean over the chunk) over the executed steps of Euler rollouts, 2
+    epochs, the drift controller (target 1e-4, s up to 10) and a drift cap of 3e-4 on every update; PPO and MOSAR a
+    value head trained by the value loss only, warmed up for one iteration on the base's rollouts, fitted 1000
+    steps on each batch and cross-fitted within groups of rollouts of one initial state; an RL rate of 6e-6 s.
+
+    Scaled to the preset (computed from its own tasks and envs: ``--tasks`` / ``envs_per_task`` given later do not
+    recompute it): ~256 episodes per update, rollout waves ``ceil(256 / (envs_per_task x tasks))`` up to 4 (``cpu``:
+    4 waves of 16 envs on each of 4 tasks, 64 episodes of 8 initial states per task; the milestone: 2 waves of 128
+    envs on one task); groups of 8 rollouts (``envs // 2`` where 8 does not divide the envs: 2 at ``smoke``); the
+    probe 16 observations per task x condition (the milestone: 64 on one); PPO / GRPO prompts dealt evenly over the
+    iteration's groups (``rl_prompts dealt``: at ``cpu`` 8 groups per task, 8 of the 10 prompts per iteration; the
+    milestone's per-wave ``mixed`` gave each of them 3-4 of 32).
+
+    MOSAR: eta_R = 6e-6 s (``eta_0`` 6e-6) and eta_D as in the preset (``distill_lr_scale`` times eta_0 / 6e-6), but
+    its distillation also takes 2 epochs (``cpu:mosar``: 4), the drift cap scales it back with the RL step, the
+    controller reads their joint drift, and a task's teacher and students each roll out 1 initial state per wave. GRPO
+    has no critic (the milestone's PPO needed one: GRPO with this ratio from Euler rollouts lost 6-25 points,
+    ``results/ppo_milestone/fpo_euler``)."""
     envs = preset.rollout.envs_per_task
     group = 8 if envs % 8 == 0 else envs // 2
     waves = min(4, math.ceil(256 / (envs * len(preset.tasks))))
     common = dict(
-        rl_freeze=("language_lora",),
+        rl_freeze=("language_lora", "prefix"),
         rl_objective="flow",
+        flow_draws=4,
         flow_loss="mean",
         rollout_sampler="euler",
         logp_steps="executed",
@@ -669,19 +684,24 @@ def climb_overrides(method: str, preset: TrainConfig) -> dict:
         drift_target=1e-4,
         scale_max=10.0,
         drift_cap=3e-4,
-        probe_per_cell=max(preset.diagnostics.probe_per_cell, 16),
+        probe_per_cell=16,
         rollout_waves=waves,
         grasp_bonus=0.0,
     )
-    critic = dict(value_warmup=1, value_fit_steps=1000, value_crossfit=True, rollouts_per_state=group)
-    baseline = dict(baseline_lr=6e-6, baseline_controller=True, rl_prompts="mixed")
+    critic = dict(
+        value_warmup=1, value_fit_steps=1000, value_crossfit=True, value_detach=True, rollouts_per_state=group
+    )
+    baseline = dict(baseline_lr=6e-6, baseline_controller=True, rl_prompts="dealt")
     if method == "ppo":
         return common | critic | baseline
     if method == "grpo":
         return common | baseline | dict(grpo_group_size=group)
     if method == "mosar":
-        rate = 6e-6 / preset.step.eta_0
-        return common | critic | dict(eta_0=6e-6, distill_lr_scale=preset.distill.distill_lr_scale / rate)
+        return (
+            common
+            | critic
+            | dict(eta_0=6e-6, distill_lr_scale=preset.distill.distill_lr_scale * preset.step.eta_0 / 6e-6)
+        )
     raise ValueError(f"no climbing RL setting for method {method!r} (ppo, grpo, mosar)")
 
 

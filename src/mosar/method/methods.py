@@ -36,6 +36,16 @@ def mixed_prompts(pool: list[str], envs: int, group: int, rng: np.random.Generat
     return [pool[order[j // group]] for j in range(envs)]
 
 
+def dealt_prompts(pool: list[str], deck: list[int], envs: int, group: int) -> list[str]:
+    """``rl_prompts dealt``: a prompt per env, one per group of ``group`` envs, the next groups' cards taken off
+    ``deck`` (the iteration's deal of pool indices, ``PromptSchedule.iteration_deck``), which it shortens."""
+    groups = -(-envs // group)
+    if len(deck) < groups:
+        raise ValueError(f"the iteration's deck holds {len(deck)} cards, a wave needs {groups}")
+    cards, deck[:] = deck[:groups], deck[groups:]
+    return [pool[cards[j // group]] for j in range(envs)]
+
+
 def _ratchet_refusal(cfg: TrainConfig) -> str:
     return (
         "teacher 'ratchet' judges the policy by its rollouts under one fixed teacher prompt: MOSAR with "
@@ -173,11 +183,11 @@ class PPO(TrainingMethod):
 
     @property
     def needs_prompt_pool(self) -> bool:
-        return self.cfg.rollout.rl_prompts in ("train", "mixed")
+        return self.cfg.rollout.rl_prompts in ("train", "mixed", "dealt")
 
     @property
     def mixes_prompts(self) -> bool:
-        return self.cfg.rollout.rl_prompts == "mixed"
+        return self.cfg.rollout.rl_prompts in ("mixed", "dealt")
 
     def plan_task(self, sched, k, task, iteration):
         cfg = self.cfg
@@ -187,6 +197,10 @@ class PPO(TrainingMethod):
         pool = [p.text for p in sched.prompt_sets[task].train]
         if cfg.rollout.rl_prompts == "mixed":
             return [EnvPlan(k, p, False, "rl") for p in mixed_prompts(pool, n, cfg.group_size, sched.np_rng)], None
+        if cfg.rollout.rl_prompts == "dealt":
+            groups = -(-n // cfg.group_size) * cfg.rollout.rollout_waves
+            deck = sched.iteration_deck(k, iteration, len(pool), groups)
+            return [EnvPlan(k, p, False, "rl") for p in dealt_prompts(pool, deck, n, cfg.group_size)], None
         prompt = pool[int(sched.np_rng.integers(len(pool)))]
         return [EnvPlan(k, prompt, False, "rl")] * n, None
 

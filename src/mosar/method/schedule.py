@@ -49,6 +49,17 @@ class PromptSchedule:
         self.teacher_prompts = [self.instructions[t]["specific"] for t in cfg.tasks]  # p_T of each task
         self.selector = self._make_selector() if cfg.distill.teacher_selection == "auto" else None
         self.np_rng = np.random.default_rng([cfg.seed, 17])
+        self._decks: dict[int, tuple[int, list[int]]] = {}  # rl_prompts dealt: per task (iteration, cards left)
+
+    def iteration_deck(self, k: int, iteration: int, prompts: int, cards: int) -> list[int]:
+        """``rl_prompts dealt``: task ``k``'s deal for ``iteration``, ``cards`` pool indices from fresh permutations
+        of its ``prompts`` (so every prompt holds floor or ceil of cards / prompts), drawn at the iteration's first
+        wave; each wave takes its groups' cards off it. Drawn from ``np_rng`` at a fixed point of the iteration, so
+        a resumed run deals as the uninterrupted one."""
+        if self._decks.get(k, (None, []))[0] != iteration:
+            order = np.concatenate([self.np_rng.permutation(prompts) for _ in range(-(-cards // prompts))])[:cards]
+            self._decks[k] = (iteration, [int(i) for i in order])
+        return self._decks[k][1]
 
     def _make_selector(self) -> TeacherSelector:
         """``teacher_selection auto``: candidates per task (training prompts; + Table A4's three; or a file)."""
