@@ -235,6 +235,8 @@ def main() -> None:
         ),
     }
     samplers = {k: v for k, v in samplers.items() if k == "eval" or a.hybrid_eval}
+    if a.report_only and not (root / "eval" / "base" / "episodes.csv").exists():
+        raise SystemExit(f"--report-only: {root} holds no evaluation (no {root / 'eval' / 'base' / 'episodes.csv'})")
     if not a.report_only:
         for name, smp in samplers.items():
             evaluate(

@@ -183,3 +183,14 @@ def test_step_vs_gain_pairs_each_run_with_the_base_and_ranks_gain_against_path_l
     assert unpaired.returncode != 0 and "not a paired evaluation" in unpaired.stderr
     other = run(runs[0], "--protocol", "unseen")
     assert other.returncode != 0 and "no 'unseen' episodes" in other.stderr
+
+
+def test_report_only_on_a_directory_without_an_evaluation_names_it(tmp_path):
+    """--report-only on a mistyped --out: a clear error naming the missing evaluation, nothing written."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "ppo_milestone.py"
+    out = tmp_path / "typo"
+    done = subprocess.run(
+        [sys.executable, str(script), "--out", str(out), "--report-only"], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode != 0 and "holds no evaluation" in done.stderr and str(out) in done.stderr
+    assert not out.exists()
