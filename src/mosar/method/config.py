@@ -15,6 +15,7 @@ from mosar.constants import PAPER_ROBOLAB
 from mosar.envs.scenes import TRAINING_TASKS
 from mosar.envs.suite import check_tasks, get_suite, train_prompts
 from mosar.method.gate import GateConfig, tau_lo_from_budget
+from mosar.method.methods import METHODS as METHOD_CLASSES
 from mosar.method.methods import TrainingMethod, method_of
 from mosar.rl.rewards import check_grasp_bonus
 
@@ -668,7 +669,7 @@ def climb_overrides(method: str, preset: TrainConfig) -> dict:
     its distillation also takes 2 epochs (``cpu:mosar``: 4), the drift cap scales it back with the RL step, the
     controller reads their joint drift, and a task's teacher and students each roll out 1 initial state per wave. GRPO
     has no critic (the milestone's PPO needed one: GRPO with this ratio from Euler rollouts lost 6-25 points,
-    ``results/ppo_milestone/fpo_euler``)."""
+    ``results/ppo_milestone/fpo_euler``). Each method's own part is its ``climb_fields`` (``mosar.method.methods``)."""
     envs = preset.rollout.envs_per_task
     group = 8 if envs % 8 == 0 else envs // 2
     waves = min(4, math.ceil(256 / (envs * len(preset.tasks))))
@@ -688,21 +689,11 @@ def climb_overrides(method: str, preset: TrainConfig) -> dict:
         rollout_waves=waves,
         grasp_bonus=0.0,
     )
-    critic = dict(
-        value_warmup=1, value_fit_steps=1000, value_crossfit=True, value_detach=True, rollouts_per_state=group
-    )
-    baseline = dict(baseline_lr=6e-6, baseline_controller=True, rl_prompts="dealt")
-    if method == "ppo":
-        return common | critic | baseline
-    if method == "grpo":
-        return common | baseline | dict(grpo_group_size=group)
-    if method == "mosar":
-        return (
-            common
-            | critic
-            | dict(eta_0=6e-6, distill_lr_scale=preset.distill.distill_lr_scale * preset.step.eta_0 / 6e-6)
-        )
-    raise ValueError(f"no climbing RL setting for method {method!r} (ppo, grpo, mosar)")
+    own = METHOD_CLASSES[method].climb_fields(preset, group) if method in METHOD_CLASSES else None
+    if own is None:
+        climbing = ", ".join(m for m, c in METHOD_CLASSES.items() if c.climb_fields(preset, group) is not None)
+        raise ValueError(f"no climbing RL setting for method {method!r} ({climbing})")
+    return common | own
 
 
 #: the study's rows on the climbing RL (issue 43, part 4): label -> method; their overrides depend on the size

@@ -53,6 +53,16 @@ def _ratchet_refusal(cfg: TrainConfig) -> str:
     )
 
 
+def _climb_critic(group: int) -> dict:
+    """The milestone's critic (issue 43): warmed up one iteration on the base's rollouts, fitted 1000 steps on each
+    batch by the value loss only, cross-fitted within groups of ``group`` rollouts of one initial state."""
+    return dict(value_warmup=1, value_fit_steps=1000, value_crossfit=True, value_detach=True, rollouts_per_state=group)
+
+
+#: the milestone's baseline step: AdamW s x 6e-6 with s from the drift controller, the prompts dealt over the groups
+_CLIMB_BASELINE = dict(baseline_lr=6e-6, baseline_controller=True, rl_prompts="dealt")
+
+
 class TrainingMethod:
     """The defaults: a method with neither step. Subclasses say what they run and supply its pieces."""
 
@@ -74,6 +84,12 @@ class TrainingMethod:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
+
+    @classmethod
+    def climb_fields(cls, preset: TrainConfig, group: int) -> dict | None:
+        """What this method adds to the PPO milestone's climbing RL setting (``config.climb_overrides``), given the
+        preset and its groups of ``group`` rollouts of one initial state; None: the method has no RL step to climb."""
+        return None
 
     @property
     def label(self) -> str:
@@ -204,6 +220,10 @@ class PPO(TrainingMethod):
         prompt = pool[int(sched.np_rng.integers(len(pool)))]
         return [EnvPlan(k, prompt, False, "rl")] * n, None
 
+    @classmethod
+    def climb_fields(cls, preset, group):
+        return _climb_critic(group) | _CLIMB_BASELINE
+
     def rates(self, iteration, scale):
         if self.uses_controller:  # s baseline_lr: the controller in place of the cosine (as MOSAR's eta_R)
             return self.cfg.step.baseline_lr * scale, self.cfg.step.baseline_lr * scale, 1.0
@@ -215,6 +235,10 @@ class GRPO(PPO):
 
     name = "grpo"
     group_advantage_note = "has them already"
+
+    @classmethod
+    def climb_fields(cls, preset, group):
+        return _CLIMB_BASELINE | dict(grpo_group_size=group)  # no critic
 
     @property
     def group_advantages(self) -> bool:
@@ -283,6 +307,11 @@ class MOSAR(TrainingMethod):
     rl = True
     auto_teacher_frozen = False  # the current policy teaches (sg[pi_theta], Eq. 1)
     shuffle_hint = ", or rl_advantage group"
+
+    @classmethod
+    def climb_fields(cls, preset, group):  # eta_R = 6e-6 s; eta_D as in the preset
+        scale = preset.distill.distill_lr_scale * preset.step.eta_0 / 6e-6
+        return _climb_critic(group) | dict(eta_0=6e-6, distill_lr_scale=scale)
 
     @property
     def label(self) -> str:
