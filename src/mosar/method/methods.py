@@ -27,13 +27,18 @@ if TYPE_CHECKING:  # annotations only: the config's properties ask the method, t
     from mosar.method.schedule import PromptSchedule  # cycle
 
 
+def deal(rng: np.random.Generator, prompts: int, cards: int) -> list[int]:
+    """``cards`` indices of ``prompts`` from fresh random permutations laid end to end, so every index holds
+    ``floor`` or ``ceil`` of cards / prompts (``rl_prompts`` mixed and dealt)."""
+    order = np.concatenate([rng.permutation(prompts) for _ in range(-(-cards // prompts))])[:cards]
+    return [int(i) for i in order]
+
+
 def mixed_prompts(pool: list[str], envs: int, group: int, rng: np.random.Generator) -> list[str]:
     """``rl_prompts mixed``: a prompt per env, one per group of ``group`` envs (an initial state's rollouts), the
     pool dealt over the groups in fresh random orders, so that every prompt holds ``floor`` or ``ceil`` of
     (groups / prompts) of them."""
-    groups = -(-envs // group)
-    order = np.concatenate([rng.permutation(len(pool)) for _ in range(-(-groups // len(pool)))])[:groups]
-    return [pool[order[j // group]] for j in range(envs)]
+    return dealt_prompts(pool, deal(rng, len(pool), -(-envs // group)), envs, group)
 
 
 def dealt_prompts(pool: list[str], deck: list[int], envs: int, group: int) -> list[str]:

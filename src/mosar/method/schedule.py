@@ -10,6 +10,7 @@ import torch
 from mosar.eval.protocols import load_prompt_file
 from mosar.method.batch import EnvPlan, Rollout
 from mosar.method.dist import all_reduce_sum
+from mosar.method.methods import deal
 from mosar.method.teacher_select import TeacherSelector
 
 
@@ -57,8 +58,7 @@ class PromptSchedule:
         wave; each wave takes its groups' cards off it. Drawn from ``np_rng`` at a fixed point of the iteration, so
         a resumed run deals as the uninterrupted one."""
         if self._decks.get(k, (None, []))[0] != iteration:
-            order = np.concatenate([self.np_rng.permutation(prompts) for _ in range(-(-cards // prompts))])[:cards]
-            self._decks[k] = (iteration, [int(i) for i in order])
+            self._decks[k] = (iteration, deal(self.np_rng, prompts, cards))
         return self._decks[k][1]
 
     def _make_selector(self) -> TeacherSelector:
